@@ -227,6 +227,33 @@ pub struct DeadlineRow {
     pub theta_swaps: u64,
     pub main_cpu: Option<usize>,
     pub background_cpu: Option<usize>,
+    /// Where the window's network ran: `worker thread` (an `InferenceWorker` beside the paced
+    /// thread, as deployed) or `inline` (on the paced thread at the window-boundary sample, kept
+    /// for comparison; not counted in the headline).
+    #[serde(default)]
+    pub inference: String,
+    /// Scheduling and CPU of the inference worker thread (worker rows).
+    #[serde(default)]
+    pub worker_policy: Option<String>,
+    /// Windows dropped because the worker was still busy with the previous one.
+    #[serde(default)]
+    pub windows_dropped_busy: u64,
+    /// Windows lost otherwise: read too late, stale or failed results (worker rows).
+    #[serde(default)]
+    pub windows_lost_other: u64,
+    /// Samples from a window becoming due to its result applied to the filter: median and
+    /// maximum (worker rows; 5 ms per sample).
+    #[serde(default)]
+    pub result_delay_samples_p50: Option<f64>,
+    #[serde(default)]
+    pub result_delay_samples_max: Option<u64>,
+}
+
+impl DeadlineRow {
+    /// Whether the network ran inline on the paced thread (the comparison rows).
+    pub fn is_inline(&self) -> bool {
+        self.inference == "inline"
+    }
 }
 
 /// The compute ceiling.
@@ -525,13 +552,23 @@ pub fn render_markdown(r: &Report) -> String {
             let _ = writeln!(s, "- **{}**: {}", d.scenario, d.method);
         }
     }
-    let _ = writeln!(s, "\n| scenario | policy | samples | windows | misses (response) | misses (processing) | response p50 / p99.9 / max | processing p99.9 / max | window-sample processing p50 / max | wake-up p99.9 / max | steal on the real-time CPU | background rounds (p50) |\n|---|---|---|---|---|---|---|---|---|---|---|---|");
+    let _ = writeln!(s, "\n| scenario | policy | inference | samples | windows | misses (response) | misses (processing) | response p50 / p99.9 / max | processing p99.9 / max | window-sample processing p50 / max | wake-up p99.9 / max | windows dropped (busy / other) | result delay p50 / max (samples) | steal on the real-time CPU | background rounds (p50) |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|");
     for d in &r.deadline {
+        let delay = match (d.result_delay_samples_p50, d.result_delay_samples_max) {
+            (Some(p), Some(m)) => format!("{p:.0} / {m}"),
+            _ => "-".into(),
+        };
+        let dropped = if d.is_inline() {
+            "-".to_string()
+        } else {
+            format!("{} / {}", d.windows_dropped_busy, d.windows_lost_other)
+        };
         let _ = writeln!(
             s,
-            "| {} | {} | {} | {} | {} | {} | {} / {} / {} | {} / {} | {} / {} | {} / {} | {} | {}{} |",
+            "| {} | {} | {} | {} | {} | {} | {} | {} / {} / {} | {} / {} | {} / {} | {} / {} | {} | {} | {} | {}{} |",
             d.scenario,
             d.policy,
+            d.worker_policy.as_ref().map_or_else(|| d.inference.clone(), |w| format!("{} ({w})", d.inference)),
             d.samples,
             d.windows,
             d.misses_response,
@@ -545,6 +582,8 @@ pub fn render_markdown(r: &Report) -> String {
             us(d.window_processing.max_us),
             us(d.wake_latency.p999_us),
             us(d.wake_latency.max_us),
+            dropped,
+            delay,
             f(d.steal_ms_main_cpu, 0) + " ms",
             d.background_rounds,
             d.background_round.map_or(String::new(), |p| format!(" ({})", us(p.p50_us)))

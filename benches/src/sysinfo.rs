@@ -135,10 +135,13 @@ mod linux {
     }
     pub const SCHED_OTHER: i32 = 0;
     pub const SCHED_FIFO: i32 = 1;
+    pub const SCHED_IDLE: i32 = 5;
+    pub const PRIO_PROCESS: i32 = 0;
     unsafe extern "C" {
         pub fn sched_getaffinity(pid: i32, size: usize, mask: *mut CpuSet) -> i32;
         pub fn sched_setaffinity(pid: i32, size: usize, mask: *const CpuSet) -> i32;
         pub fn sched_setscheduler(pid: i32, policy: i32, param: *const SchedParam) -> i32;
+        pub fn setpriority(which: i32, who: u32, prio: i32) -> i32;
     }
 }
 
@@ -206,6 +209,55 @@ pub fn set_fifo(priority: i32) -> Result<(), String> {
     #[cfg(not(target_os = "linux"))]
     {
         Err(format!("SCHED_FIFO {priority} is only implemented on Linux"))
+    }
+}
+
+/// A low-priority policy for a helper thread that shares a CPU with a real-time one.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum LowPriority {
+    /// Time-sharing (SCHED_OTHER) at this nice value (1..=19).
+    Nice(i32),
+    /// SCHED_IDLE: runs only when nothing else on its CPU wants to.
+    Idle,
+}
+
+impl LowPriority {
+    /// Human-readable name, e.g. `SCHED_OTHER nice 10`.
+    pub fn describe(&self) -> String {
+        match self {
+            Self::Nice(n) => format!("SCHED_OTHER nice {n}"),
+            Self::Idle => "SCHED_IDLE".into(),
+        }
+    }
+}
+
+/// Puts the calling thread under `policy` (no privilege needed: it only lowers the priority).
+/// On Linux the nice value of `setpriority(PRIO_PROCESS, 0)` is the calling thread's.
+pub fn set_low_priority(policy: LowPriority) -> Result<(), String> {
+    #[cfg(target_os = "linux")]
+    {
+        let (pol, nice) = match policy {
+            LowPriority::Nice(n) => (linux::SCHED_OTHER, n),
+            LowPriority::Idle => (linux::SCHED_IDLE, 0),
+        };
+        let p = linux::SchedParam { priority: 0 };
+        // SAFETY: valid sched_param for the calling thread (pid 0).
+        if unsafe { linux::sched_setscheduler(0, pol, &p) } != 0 {
+            return Err(format!(
+                "sched_setscheduler({}) failed: {}",
+                policy.describe(),
+                std::io::Error::last_os_error()
+            ));
+        }
+        // SAFETY: plain integer arguments; who = 0 is the calling thread.
+        if nice != 0 && unsafe { linux::setpriority(linux::PRIO_PROCESS, 0, nice) } != 0 {
+            return Err(format!("setpriority(nice {nice}) failed: {}", std::io::Error::last_os_error()));
+        }
+        Ok(())
+    }
+    #[cfg(not(target_os = "linux"))]
+    {
+        Err(format!("{} is only implemented on Linux", policy.describe()))
     }
 }
 

@@ -65,7 +65,8 @@ fn bench_quick_smoke() {
         .collect();
     assert_eq!(ekf_n, vec![4, 8, 16]);
     let deadline = v["deadline"].as_array().unwrap();
-    assert!(deadline.len() == 2 || deadline.len() == 4, "one or two policies x two scenarios");
+    assert!(deadline.len() == 3 || deadline.len() == 6, "one or two policies x two scenarios + inline comparison");
+    assert_eq!(deadline.iter().filter(|d| d["inference"] == "inline").count() * 3, deadline.len());
     for d in deadline {
         assert!(d["samples"].as_u64().unwrap() >= 200 && d["windows"].as_u64().unwrap() >= 1, "{d}");
         if d["scenario"].as_str().unwrap().contains("adaptation") {

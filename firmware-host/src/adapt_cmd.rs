@@ -15,7 +15,7 @@ use mosaic_runtime::adapt::offline::collect_windows;
 use mosaic_runtime::adapt::online::graph_hashes;
 use mosaic_runtime::adapt::rng::SplitMix;
 use mosaic_runtime::adapt::{
-    reference_from_gt, CheckpointSink, FeedCounters, Learner, LearnerConfig, OnlineAdaptation, OnlineConfig,
+    reference_from_gt, AnchorSet, CheckpointSink, FeedCounters, Learner, LearnerConfig, OnlineAdaptation, OnlineConfig,
     ReferenceNoise, RoundReport,
 };
 use mosaic_runtime::bundle::{Bundle, CARRIERS};
@@ -111,6 +111,15 @@ pub struct AdaptArgs {
     /// Seed of the batch order.
     #[arg(long, default_value_t = 1)]
     seed: u64,
+    /// Ignore the bundle's source-domain anchors (no rehearsal, no source guard).
+    #[arg(long)]
+    no_anchors: bool,
+    /// One anchor train step after every this-many target steps (0: anchors only guard).
+    #[arg(long, default_value_t = 1)]
+    anchor_every: usize,
+    /// The guard rejects a round whose anchor loss exceeds its first-round value by more than this.
+    #[arg(long, default_value_t = 0.6)]
+    anchor_tolerance: f32,
     #[command(flatten)]
     ort: OrtArgs,
 }
@@ -154,9 +163,17 @@ pub fn run_adapt(a: &AdaptArgs) -> Result<()> {
         held_back: (a.capacity / a.held_back_every.max(2)).max(8),
         held_back_every: a.held_back_every,
         seed: a.seed,
+        anchor_every: a.anchor_every,
+        anchor_tolerance: a.anchor_tolerance,
         ..LearnerConfig::default()
     };
     let mut learner = Learner::new(&rt, &bundle, cfg)?;
+    if !a.no_anchors {
+        if let Some(anchors) = AnchorSet::from_bundle(&rt, &bundle)? {
+            println!("source anchors: {} windows of the bundle's training domains", anchors.len());
+            learner.set_anchors(anchors)?;
+        }
+    }
     if let Some(r) = &a.resume {
         learner.resume(&Checkpoint::load(r, Some(p_len))?)?;
         println!("resumed from {}", r.display());
@@ -272,6 +289,9 @@ pub struct DemoArgs {
     /// Mounting of the shifted IMU on the original body: roll,pitch,yaw in degrees.
     #[arg(long, value_delimiter = ',', allow_hyphen_values = true, default_values_t = [20.0, -15.0, 90.0])]
     mount_deg: Vec<f64>,
+    /// Factor on the target domain's propeller vibration amplitudes (0: no vibration).
+    #[arg(long, default_value_t = 1.0)]
+    vibration_scale: f64,
     /// Stream speed: 1 = real time, 2 = twice as fast, 0 = as fast as possible (no deadlines).
     #[arg(long, default_value_t = 1.0)]
     speed: f64,
@@ -322,6 +342,15 @@ pub struct DemoArgs {
     /// Start from <out>/adapter.ckpt when it exists (default: a fresh adapter).
     #[arg(long)]
     resume: bool,
+    /// Ignore the bundle's source-domain anchors (no rehearsal, no source guard).
+    #[arg(long)]
+    no_anchors: bool,
+    /// One anchor train step after every this-many target steps (0: anchors only guard).
+    #[arg(long, default_value_t = 1)]
+    anchor_every: usize,
+    /// The guard rejects a round whose anchor loss exceeds its first-round value by more than this.
+    #[arg(long, default_value_t = 0.6)]
+    anchor_tolerance: f32,
     #[command(flatten)]
     ort: OrtArgs,
 }
@@ -390,6 +419,10 @@ struct DemoReport {
     adapt_sequence_ate_online_m: Option<f64>,
     loss_by_round: Vec<f32>,
     held_back_loss_by_round: Vec<Option<f32>>,
+    /// Loss of the source-domain anchors after each round's steps, and at the first round.
+    anchor_loss_by_round: Vec<Option<f32>>,
+    anchor_loss_ref: Option<f32>,
+    anchor_steps_by_round: Vec<u32>,
     guard_by_round: Vec<String>,
     new_window_selected_ratio_by_round: Vec<Option<f32>>,
     mean_mismatch_by_round: Vec<f32>,
@@ -495,7 +528,7 @@ fn write_canonical(dir: &Path, seq: &Sequence, original: &Path, shift: &DomainSh
             "license": orig.pointer("/source/license").cloned().unwrap_or(serde_json::Value::Null),
             "conversion": format!("mosaic adapt-demo synthetic target domain from {}: {:?}", original.display(), shift),
         },
-        "notes": "Target domain for the adaptation demonstration: IMU remounted and given a low-cost error profile; ground-truth position and velocity unchanged, attitude is the new IMU's (R_B^W R_S^B).",
+        "notes": "Target domain for the adaptation demonstration: IMU remounted, given a low-cost error profile and hard-mounted (propeller vibration); ground-truth position and velocity unchanged, attitude is the new IMU's (R_B^W R_S^B).",
     });
     std::fs::write(dir.join("meta.json"), serde_json::to_string_pretty(&meta)? + "\n")?;
     Ok(())
@@ -630,7 +663,12 @@ pub fn run_demo(a: &DemoArgs) -> Result<()> {
     let p_len = bundle.manifest.theta_len;
     let mount: [f64; 3] =
         a.mount_deg.clone().try_into().map_err(|_| anyhow::anyhow!("--mount-deg needs roll,pitch,yaw"))?;
-    let Some(shift) = parse_shift("demo", Some(mount))? else { bail!("no domain shift") };
+    let Some(mut shift) = parse_shift("demo", Some(mount))? else { bail!("no domain shift") };
+    if !(a.vibration_scale.is_finite() && a.vibration_scale >= 0.0) {
+        bail!("--vibration-scale must be a finite number >= 0, got {}", a.vibration_scale);
+    }
+    shift.acc_vibration_mps2 = shift.acc_vibration_mps2.map(|v| v * a.vibration_scale);
+    shift.gyro_vibration_rps = shift.gyro_vibration_rps.map(|v| v * a.vibration_scale);
 
     println!("[1/6] bundle {} ({}): hashing the base graphs", bundle.manifest.name, a.model.display());
     let hashes_before: BTreeMap<String, String> = graph_hashes(&bundle)?.into_iter().collect();
@@ -703,8 +741,11 @@ pub fn run_demo(a: &DemoArgs) -> Result<()> {
             mismatch_threshold: a.mismatch_threshold,
             guard_tolerance: a.guard_tolerance,
             seed: a.seed,
+            anchor_every: a.anchor_every,
+            anchor_tolerance: a.anchor_tolerance,
             ..LearnerConfig::default()
         },
+        anchors: !a.no_anchors,
         slots: 16,
         min_round_interval: if a.speed > 0.0 && a.speed.is_finite() {
             Duration::from_secs_f64((a.round_interval_s / a.speed).max(0.0))
@@ -853,6 +894,9 @@ pub fn run_demo(a: &DemoArgs) -> Result<()> {
         adapt_sequence_ate_online_m: online_metrics.map(|m| m.ate_m),
         loss_by_round: reports.iter().map(|r| r.train_loss).collect(),
         held_back_loss_by_round: reports.iter().map(|r| r.held_loss_after).collect(),
+        anchor_loss_by_round: reports.iter().map(|r| r.anchor_loss_after).collect(),
+        anchor_loss_ref: reports.first().and_then(|r| r.anchor_loss_ref),
+        anchor_steps_by_round: reports.iter().map(|r| r.anchor_steps).collect(),
         guard_by_round: reports.iter().map(|r| format!("{:?}", r.guard)).collect(),
         new_window_selected_ratio_by_round: reports.iter().map(|r| r.new_selected_ratio).collect(),
         mean_mismatch_by_round: reports.iter().map(|r| r.mean_mismatch).collect(),
@@ -873,6 +917,7 @@ pub fn run_demo(a: &DemoArgs) -> Result<()> {
             "ref_yaw_noise_deg": a.ref_yaw_noise_deg, "top_m": a.top_m, "epochs_per_round": a.epochs_per_round, "lr": a.lr,
             "mismatch_threshold": a.mismatch_threshold, "round_interval_s": a.round_interval_s, "guard_tolerance": a.guard_tolerance, "seed": a.seed, "resume": a.resume, "slots": cfg.slots,
             "buffer_capacity": cfg.learner.capacity, "held_back": cfg.learner.held_back, "held_back_every": cfg.learner.held_back_every,
+            "anchors": !a.no_anchors, "anchor_every": a.anchor_every, "anchor_tolerance": a.anchor_tolerance,
             "ort_threads": a.ort.threads,
         }),
         wall_s: t_start.elapsed().as_secs_f64(),

@@ -117,6 +117,19 @@ pub struct Manifest {
     pub provenance: serde_json::Value,
     #[serde(default)]
     pub ekf: serde_json::Value,
+    /// Source-domain anchor windows for adaptation (`python -m mosaic_export.anchors`): `file`
+    /// (raw f32 `[N, T, 6]`, IMU in L0), `windows` N, `carrier` (N carrier indices), provenance.
+    #[serde(default)]
+    pub anchors: serde_json::Value,
+}
+
+/// Source-domain windows shipped with a bundle (see [`Manifest::anchors`]).
+#[derive(Debug, Clone, PartialEq)]
+pub struct AnchorWindows {
+    /// `[N, T, 6]` row-major: acc m/s^2 then gyro rad/s, frame L0 of each window.
+    pub imu_l0: Vec<f32>,
+    /// Carrier index of each window.
+    pub carrier: Vec<usize>,
 }
 
 /// Tensor names each graph must have, in order (the contract).
@@ -279,6 +292,35 @@ impl Bundle {
             }
         }
         Some(out)
+    }
+
+    /// The bundle's anchor windows, `None` when the manifest has none. A manifest entry that does
+    /// not match its file (count, carriers) is an error naming the file.
+    pub fn anchor_windows(&self) -> Result<Option<AnchorWindows>, Error> {
+        let a = &self.manifest.anchors;
+        if a.is_null() {
+            return Ok(None);
+        }
+        let mpath = self.path("manifest.json");
+        let bad = |what: &str| Error::file(&mpath, format!("anchors: {what}"));
+        let file = a.get("file").and_then(|v| v.as_str()).ok_or_else(|| bad("no `file`"))?;
+        let n = a.get("windows").and_then(|v| v.as_u64()).ok_or_else(|| bad("no `windows` count"))? as usize;
+        let carrier: Vec<usize> = a
+            .get("carrier")
+            .and_then(|v| v.as_array())
+            .ok_or_else(|| bad("no `carrier` list"))?
+            .iter()
+            .map(|c| c.as_u64().map(|c| c as usize).filter(|&c| c < CARRIERS.len()))
+            .collect::<Option<_>>()
+            .ok_or_else(|| bad("carrier indices must be 0..4"))?;
+        if carrier.len() != n || n == 0 {
+            return Err(bad(&format!("{} carrier entries for {n} windows", carrier.len())));
+        }
+        let imu_l0 = read_f32_file(&self.path(file), Some(n * self.manifest.window * 6))?;
+        if imu_l0.iter().any(|v| !v.is_finite()) {
+            return Err(Error::file(&self.path(file), "non-finite values"));
+        }
+        Ok(Some(AnchorWindows { imu_l0, carrier }))
     }
 
     /// Reads the initial adapter theta (raw little-endian f32, `theta_len` values).

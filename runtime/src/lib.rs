@@ -12,6 +12,10 @@
 //! Everything on the real-time path owns its memory from construction: after
 //! initialisation no heap allocation happens per sample or per window.
 //!
+//! The network can run inline at the window-boundary sample ([`pipeline::Pipeline`] with a model)
+//! or on a worker thread of its own ([`inference_worker::InferenceWorker`], pipeline in
+//! external-velocity mode), which keeps the real-time thread's per-sample work to the filter.
+//!
 //! The `std` feature (default) adds ONNX Runtime sessions, model bundles and files. Without it the
 //! crate is `no_std`: [`imu`], [`geometry`], [`ring`], [`ekf`] and [`wire`] build for a
 //! microcontroller.
@@ -34,6 +38,8 @@ pub mod checkpoint;
 #[cfg(feature = "std")]
 #[doc(hidden)]
 pub mod fuzzing;
+#[cfg(feature = "std")]
+pub mod inference_worker;
 #[cfg(feature = "std")]
 pub mod metrics;
 #[cfg(feature = "std")]

@@ -497,7 +497,10 @@ impl<const N: usize> Pipeline<N> {
         let Some(model) = self.model.as_mut() else {
             if self.cfg.external_velocity {
                 if let Some(first) = self.ring.window_start() {
-                    let psi0 = crate::geometry::yaw_of_quat(&first.r_wb);
+                    // The same expression as `SampleRing::fill_window_l0`, so that velocities
+                    // computed on a window read back with `fill_pending_window_l0` are applied in
+                    // exactly the frame the synchronous path uses.
+                    let psi0 = crate::geometry::yaw_of(first.r_wb.to_rotation_matrix().matrix());
                     self.pending = Some((end_index, psi0));
                 }
             }
@@ -541,6 +544,25 @@ impl<const N: usize> Pipeline<N> {
             len: self.window,
             psi0_rad: psi0,
         })
+    }
+
+    /// Writes the pending window's IMU in its L0 frame into `out` (`[T, 6]` row-major f32, the
+    /// network input, exactly as the synchronous path fills it) and returns its psi0 (rad).
+    ///
+    /// Call it at the sample that made the window due: once another sample has been pushed the
+    /// ring no longer ends at that window and this is an error, as is a call without a pending
+    /// window or with `out` of the wrong length. Allocates nothing on success.
+    pub fn fill_pending_window_l0(&self, out: &mut [f32]) -> Result<f64, Error> {
+        let Some((end, _)) = self.pending else {
+            return Err(Error::Config("no window is pending".into()));
+        };
+        if self.next_index != end + 1 {
+            return Err(Error::Config(format!(
+                "the pending window ended at sample {end}, the ring has moved on to {} samples",
+                self.next_index
+            )));
+        }
+        self.ring.fill_window_l0(out).map_err(|e| Error::Config(format!("pending window: {e}")))
     }
 
     /// Applies externally computed dense velocities (`[T, 3]`, m/s, frame L0 of the pending

@@ -1,11 +1,14 @@
 //! The adapter's train step and update rounds against the bundle: parity of one Adam step with
 //! the PyTorch fixture, the calibrated router's mismatch against the composed model, loss and
-//! mismatch falling over rounds, and the guard restoring theta after a harmful round.
+//! mismatch falling over rounds, the guard restoring theta after a harmful round, and the
+//! source-domain anchors (labels from the base model, rehearsal steps, source guard).
 
 mod common;
 
 use common::{fixture, max_abs_diff};
-use mosaic_runtime::adapt::{carrier_prior, GuardOutcome, Learner, LearnerConfig, MismatchScorer, TrainStep};
+use mosaic_runtime::adapt::{
+    carrier_prior, AnchorSet, GuardOutcome, Learner, LearnerConfig, MismatchScorer, TrainStep,
+};
 use mosaic_runtime::bundle::Bundle;
 use mosaic_runtime::model::{ModelOptions, MosaicModel};
 use mosaic_runtime::onnx::OrtRuntime;
@@ -201,4 +204,80 @@ fn adapt_round_needs_rows_and_rejects_bad_settings() {
     ] {
         assert!(Learner::new(rt, &b, bad.clone()).is_err(), "{bad:?}");
     }
+}
+
+#[test]
+fn adapt_anchors_are_the_base_models_own_predictions() {
+    let rt = rt();
+    let b = bundle();
+    let windows = b.anchor_windows().expect("anchors readable").expect("the bundle ships anchors");
+    let set = AnchorSet::from_bundle(rt, &b).expect("anchor set").expect("anchors");
+    assert_eq!(set.len(), windows.carrier.len());
+    // Grouped by carrier, contiguous, every carrier of the bundle present.
+    let groups = set.groups();
+    assert_eq!(groups.iter().map(|g| g.2).sum::<usize>(), set.len());
+    assert_eq!(groups.iter().map(|g| g.0).collect::<Vec<_>>(), vec![0, 1, 2, 3]);
+    for &(c, first, n) in &groups {
+        assert!((first..first + n).all(|i| set.carrier(i) == Some(c)));
+    }
+    // Each row is the frozen base model on that window: the first window of each carrier.
+    let mut model = MosaicModel::new(rt, &b, ModelOptions { adapter: false, theta: None }).expect("model");
+    let t6 = b.manifest.window * 6;
+    let mut cache = vec![0f32; model.cache_len()];
+    for &(c, first, _) in &groups {
+        let i = windows.carrier.iter().position(|&x| x == c).expect("window of the carrier");
+        model.input_mut().expect("input").copy_from_slice(&windows.imu_l0[i * t6..(i + 1) * t6]);
+        model.infer().expect("infer");
+        model.write_cache_row(&mut cache).expect("cache");
+        let (row_cache, row_label) = set.row(first).expect("row");
+        assert_eq!(row_label, model.vel_l0(), "carrier {c}: label = base velocity");
+        assert_eq!(row_cache, cache.as_slice(), "carrier {c}: cache row");
+    }
+    assert!(set.row(set.len()).is_none());
+}
+
+fn anchored(cfg: LearnerConfig) -> Learner {
+    let mut l = learner_with_fixture_rows(cfg);
+    let set = AnchorSet::from_bundle(rt(), &bundle()).expect("anchor set").expect("anchors");
+    l.set_anchors(set).expect("set anchors");
+    l
+}
+
+#[test]
+fn adapt_anchor_steps_and_source_guard() {
+    // Fixture rows whose labels disagree with the base model pull the adapter away from it; with
+    // no rehearsal and no tolerance the anchors' loss rises and the source guard must restore the
+    // previous state exactly, while a loose tolerance keeps the same round.
+    let base = LearnerConfig {
+        carrier: 3,
+        held_back_every: 2,
+        held_back: 8,
+        capacity: 32,
+        lr: 3e-3,
+        anchor_every: 0,
+        ..LearnerConfig::default()
+    };
+    let mut strict = anchored(LearnerConfig { anchor_tolerance: 0.0, ..base.clone() });
+    assert_eq!(strict.anchor_count(), 32);
+    let theta0 = strict.theta().to_vec();
+    let ref0 = strict.anchor_loss().expect("anchor loss").expect("anchors");
+    let mut loose = anchored(LearnerConfig { anchor_tolerance: 1e6, ..base.clone() });
+    let rl = loose.round().expect("round");
+    eprintln!("loose: {rl:?}");
+    let rs = strict.round().expect("round");
+    eprintln!("strict: {rs:?}");
+    assert_eq!(rl.anchor_steps, 0);
+    assert_eq!(rl.anchor_loss_ref, Some(ref0));
+    let after = rl.anchor_loss_after.expect("anchor loss after");
+    assert!(after > ref0, "fitting the fixture rows moves the source outputs: {ref0} -> {after}");
+    assert_eq!(rl.guard, GuardOutcome::Accepted, "{rl:?}");
+    assert_eq!(rs.guard, GuardOutcome::RejectedSource, "{rs:?}");
+    assert_eq!(strict.theta(), theta0.as_slice(), "theta restored");
+    assert_eq!(strict.train_step().step(), 0);
+    // Rehearsal: one anchor step per target step, each counted as an Adam step.
+    let mut rehearse = anchored(LearnerConfig { anchor_every: 1, anchor_tolerance: 1e6, ..base });
+    let rr = rehearse.round().expect("round");
+    assert_eq!((rr.steps, rr.anchor_steps), (1, 1), "{rr:?}");
+    assert_eq!(rehearse.train_step().step(), 2);
+    assert!(rr.anchor_loss_after.is_some_and(f32::is_finite), "{rr:?}");
 }

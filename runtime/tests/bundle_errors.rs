@@ -151,3 +151,32 @@ fn bundle_wrong_theta_length_is_rejected() {
     assert!(e.contains("theta has 10 values"), "{e}");
     let _ = std::fs::remove_dir_all(&d);
 }
+
+#[test]
+fn bundle_anchor_entries_that_do_not_match_their_file_are_named() {
+    // Truncated anchor file, re-hashed so that only the length check can catch it.
+    let dir = copy_bundle("anchors-short");
+    let file = dir.join("anchors_imu_l0.f32");
+    let bytes = std::fs::read(&file).expect("read");
+    std::fs::write(&file, &bytes[..bytes.len() - 4 * 6 * 500]).expect("write");
+    rehash(&dir, None, "anchors_imu_l0.f32");
+    let b = Bundle::load(&dir).expect("the bundle itself still loads");
+    let e = b.anchor_windows().expect_err("short anchor file").to_string();
+    assert!(e.contains("anchors_imu_l0.f32") && e.contains("expected"), "{e}");
+    // A carrier list that does not match the count, and an out-of-range carrier.
+    let dir = copy_bundle("anchors-carriers");
+    let mut m = manifest(&dir);
+    m["anchors"]["carrier"].as_array_mut().expect("list").pop();
+    write_manifest(&dir, &m);
+    let e = Bundle::load(&dir).expect("loads").anchor_windows().expect_err("count").to_string();
+    assert!(e.contains("manifest.json") && e.contains("carrier entries"), "{e}");
+    m["anchors"]["carrier"].as_array_mut().expect("list").push(serde_json::json!(7));
+    write_manifest(&dir, &m);
+    let e = Bundle::load(&dir).expect("loads").anchor_windows().expect_err("range").to_string();
+    assert!(e.contains("carrier indices"), "{e}");
+    // No anchors at all is fine: adaptation then runs without them.
+    m.as_object_mut().expect("object").remove("anchors");
+    write_manifest(&dir, &m);
+    assert!(Bundle::load(&dir).expect("loads").anchor_windows().expect("ok").is_none());
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -6,8 +6,13 @@
 //!
 //! ```text
 //! x_S = R_S^B^T x_B                         (specific force m/s^2, angular rate rad/s)
-//! y   = (1 + scale) * x_S + bias + n,       n ~ N(0, sigma^2) white, per sample and axis
+//! y   = (1 + scale) * x_S + bias + vib(t) + n,   n ~ N(0, sigma^2) white, per sample and axis
+//! vib(t) = A sin(phi(t) + phase_axis),  phi' = 2 pi f0 (1 + 0.1 sin(2 pi 0.05 t))
 //! ```
+//!
+//! `vib` is the vibration an IMU picks up on an airframe without damping: a propeller tone at f0
+//! whose frequency wanders by +-10 % as the motors change speed, on every axis (amplitude A per
+//! axis, accelerometer and gyroscope).
 //!
 //! The shifted sequence's body frame is the sensor frame (`docs/contracts.md`: B is the IMU frame
 //! after mounting), so its ground-truth attitude becomes `R_S^W = R_B^W R_S^B`; positions and
@@ -40,6 +45,12 @@ pub struct DomainShift {
     pub gyro_noise_rps: f64,
     /// White accelerometer noise per sample, m/s^2 (1 sigma).
     pub acc_noise_mps2: f64,
+    /// Vibration amplitude on the accelerometer, sensor axes, m/s^2 (0: none).
+    pub acc_vibration_mps2: [f64; 3],
+    /// Vibration amplitude on the gyroscope, sensor axes, rad/s.
+    pub gyro_vibration_rps: [f64; 3],
+    /// Vibration fundamental (propeller tone), Hz; below the 100 Hz Nyquist limit of 200 Hz data.
+    pub vibration_hz: f64,
     /// Seed of the noise.
     pub seed: u64,
 }
@@ -48,10 +59,11 @@ impl DomainShift {
     /// The demonstration's target domain: the IMU turned 90 deg about its up axis and tilted
     /// (roll 20 deg, pitch -15 deg), with a consumer-grade error profile (gyro bias ~0.4 deg/s,
     /// accelerometer bias ~0.1 m/s^2, 1.5-3 % scale errors, noise of a low-cost MEMS part at
-    /// 200 Hz).
+    /// 200 Hz), hard-mounted on the airframe so that it picks up a 45 Hz propeller tone
+    /// (2-3 m/s^2, 0.05-0.08 rad/s).
     pub fn demo() -> Self {
         Self {
-            name: "mount90-lowcost".into(),
+            name: "mount90-lowcost-vib".into(),
             mounting_rpy_deg: [20.0, -15.0, 90.0],
             gyro_bias_rps: [0.006, -0.008, 0.005],
             acc_bias_mps2: [0.12, -0.09, 0.15],
@@ -59,6 +71,9 @@ impl DomainShift {
             acc_scale: [-0.02, 0.025, 0.015],
             gyro_noise_rps: 0.004,
             acc_noise_mps2: 0.06,
+            acc_vibration_mps2: [2.0, 2.5, 3.0],
+            gyro_vibration_rps: [0.05, 0.06, 0.08],
+            vibration_hz: 45.0,
             seed: 20_250_801,
         }
     }
@@ -77,10 +92,13 @@ impl DomainShift {
             .chain(&self.acc_bias_mps2)
             .chain(&self.gyro_scale)
             .chain(&self.acc_scale)
-            .chain([&self.gyro_noise_rps, &self.acc_noise_mps2])
+            .chain(&self.acc_vibration_mps2)
+            .chain(&self.gyro_vibration_rps)
+            .chain([&self.gyro_noise_rps, &self.acc_noise_mps2, &self.vibration_hz])
             .all(|v| v.is_finite())
             && self.gyro_noise_rps >= 0.0
             && self.acc_noise_mps2 >= 0.0
+            && (0.0..100.0).contains(&self.vibration_hz)
     }
 
     /// The sequence as the shifted sensor measures it (same timestamps and trajectory).
@@ -88,19 +106,33 @@ impl DomainShift {
         let r_bs = self.r_body_sensor();
         let r_sb = r_bs.inverse();
         let mut rng = SplitMix::new(self.seed);
+        // Phase of the propeller tone, integrated sample by sample from its wandering frequency.
+        let t0_ns = seq.imu.first().map_or(0, |s| s.t_ns);
+        let mut phase = 0.0f64;
+        let mut last_t_s = 0.0f64;
         let imu: Vec<ImuSample> = seq
             .imu
             .iter()
             .map(|s| {
+                let t_s = (s.t_ns - t0_ns) as f64 * 1e-9;
+                let f_hz = self.vibration_hz * (1.0 + 0.1 * (std::f64::consts::TAU * 0.05 * t_s).sin());
+                phase += std::f64::consts::TAU * f_hz * (t_s - last_t_s);
+                last_t_s = t_s;
                 let a = r_sb * s.acc();
                 let w = r_sb * s.gyro();
                 let mut acc = [0f64; 3];
                 let mut gyro = [0f64; 3];
                 for i in 0..3 {
-                    acc[i] =
-                        (1.0 + self.acc_scale[i]) * a[i] + self.acc_bias_mps2[i] + self.acc_noise_mps2 * rng.normal();
-                    gyro[i] =
-                        (1.0 + self.gyro_scale[i]) * w[i] + self.gyro_bias_rps[i] + self.gyro_noise_rps * rng.normal();
+                    // A different phase per axis (the tone reaches each axis through the frame).
+                    let vib = (phase + 2.1 * i as f64).sin();
+                    acc[i] = (1.0 + self.acc_scale[i]) * a[i]
+                        + self.acc_bias_mps2[i]
+                        + self.acc_vibration_mps2[i] * vib
+                        + self.acc_noise_mps2 * rng.normal();
+                    gyro[i] = (1.0 + self.gyro_scale[i]) * w[i]
+                        + self.gyro_bias_rps[i]
+                        + self.gyro_vibration_rps[i] * vib
+                        + self.gyro_noise_rps * rng.normal();
                 }
                 ImuSample::new(s.t_ns, acc, gyro)
             })
@@ -180,6 +212,8 @@ mod tests {
             acc_scale: [0.0; 3],
             gyro_noise_rps: 0.0,
             acc_noise_mps2: 0.0,
+            acc_vibration_mps2: [0.0; 3],
+            gyro_vibration_rps: [0.0; 3],
             ..DomainShift::demo()
         };
         let out = shift.apply(&seq);
@@ -194,13 +228,14 @@ mod tests {
         }
         assert_eq!(gt[3].p_w_m, seq.gt.as_ref().expect("gt")[3].p_w_m);
         assert_eq!(gt[3].v_w_mps, Vector3::new(200.0, 0.0, 0.0));
-        assert_eq!(out.name, "still+mount90-lowcost");
+        assert_eq!(out.name, "still+mount90-lowcost-vib");
     }
 
     #[test]
     fn errors_are_applied_and_deterministic() {
         let seq = still_sequence(20_000, UnitQuaternion::identity());
-        let shift = DomainShift { mounting_rpy_deg: [0.0; 3], ..DomainShift::demo() };
+        let vibrating = DomainShift { mounting_rpy_deg: [0.0; 3], ..DomainShift::demo() };
+        let shift = DomainShift { acc_vibration_mps2: [0.0; 3], gyro_vibration_rps: [0.0; 3], ..vibrating.clone() };
         let a = shift.apply(&seq);
         let b = shift.apply(&seq);
         assert_eq!(a.imu, b.imu);
@@ -214,6 +249,16 @@ mod tests {
         assert!((var.sqrt() - 0.06).abs() < 3e-3, "acc noise {}", var.sqrt());
         let other = DomainShift { seed: 1, ..shift.clone() }.apply(&seq);
         assert_ne!(other.imu, a.imu);
+        // The propeller tone adds A^2 / 2 of variance and (over 100 s) no mean.
+        let v = vibrating.apply(&seq);
+        let mean_v = v.imu.iter().map(|s| s.acc_mps2[0]).sum::<f64>() / n;
+        assert!((mean_v - 0.12).abs() < 5e-3, "mean with vibration {mean_v}");
+        let rms = (v.imu.iter().map(|s| (s.acc_mps2[0] - 0.12).powi(2)).sum::<f64>() / n).sqrt();
+        let want = (0.06f64.powi(2) + 2.0f64.powi(2) / 2.0).sqrt();
+        assert!((rms - want).abs() < 0.01 * want, "acc rms with vibration {rms}, want {want}");
+        let g_rms = (v.imu.iter().map(|s| (s.gyro_rps[2] - (1.03 * 0.1 + 0.005)).powi(2)).sum::<f64>() / n).sqrt();
+        let g_want = (0.004f64.powi(2) + 0.08f64.powi(2) / 2.0).sqrt();
+        assert!((g_rms - g_want).abs() < 0.01 * g_want, "gyro rms with vibration {g_rms}, want {g_want}");
     }
 
     #[test]

@@ -12,7 +12,11 @@
 //!
 //! The round's report gives the selected-sample ratio (train rows whose mismatch exceeds
 //! `mismatch_threshold`, i.e. weight on the expected carrier below 1 - threshold), losses and
-//! timings. No heap allocation after [`Learner::new`].
+//! timings. With source-domain anchors ([`Learner::set_anchors`], `super::anchors`) one anchor
+//! step (an anchor batch of one carrier, labelled by the frozen base model, with that carrier's
+//! prior) follows every `anchor_every` target steps, and the guard also rejects a round when the
+//! anchor loss exceeds its value at the first round by more than `anchor_tolerance`.
+//! No heap allocation after [`Learner::new`] and [`Learner::set_anchors`].
 
 use std::time::Instant;
 
@@ -22,6 +26,7 @@ use crate::model::K;
 use crate::onnx::OrtRuntime;
 use crate::Error;
 
+use super::anchors::AnchorSet;
 use super::buffer::{OnlineBuffer, Placement, RowMeta};
 use super::rng::SplitMix;
 use super::scorer::MismatchScorer;
@@ -60,6 +65,13 @@ pub struct LearnerConfig {
     pub min_train_rows: usize,
     /// Seed of the batch shuffling.
     pub seed: u64,
+    /// With anchors: one anchor train step after every this-many target steps (0: the anchors
+    /// only guard, they are not trained on).
+    pub anchor_every: usize,
+    /// With anchors: the guard rejects a round whose anchor loss is more than this above the
+    /// anchor loss at the first round (loss units of the train-step graph: NLL + MSE in (m/s)^2
+    /// + 0.1 KL per window; the base model's own output scores the minimum).
+    pub anchor_tolerance: f32,
 }
 
 impl Default for LearnerConfig {
@@ -78,6 +90,8 @@ impl Default for LearnerConfig {
             held_back_every: 8,
             min_train_rows: 8,
             seed: 1,
+            anchor_every: 1,
+            anchor_tolerance: 0.6,
         }
     }
 }
@@ -93,6 +107,9 @@ pub enum GuardOutcome {
     Rejected,
     /// A train step produced non-finite values: the previous theta was restored.
     RejectedNonFinite,
+    /// The target held-back loss was fine but the source anchors' loss rose past the tolerance:
+    /// the previous theta was restored.
+    RejectedSource,
     /// No held-back rows yet: the new theta was kept unchecked.
     Unchecked,
 }
@@ -131,6 +148,11 @@ pub struct RoundReport {
     /// Held-back loss before and after the round's steps.
     pub held_loss_before: Option<f32>,
     pub held_loss_after: Option<f32>,
+    /// Anchor (source-domain) loss at the first round, and after this round's steps.
+    pub anchor_loss_ref: Option<f32>,
+    pub anchor_loss_after: Option<f32>,
+    /// Anchor train steps run.
+    pub anchor_steps: u32,
     pub guard: GuardOutcome,
     /// Learning rate used.
     pub lr: f32,
@@ -162,6 +184,9 @@ pub struct Learner {
     rounds: u32,
     version: u64,
     lr_scale: f32,
+    anchors: Option<AnchorSet>,
+    anchor_next: usize,
+    anchor_ref: Option<f32>,
 }
 
 impl Learner {
@@ -181,9 +206,14 @@ impl Learner {
         if !(0.0..1.0).contains(&cfg.prior_on) || cfg.prior_on < 0.25 {
             return Err(Error::Config(format!("prior_on {} must be in [0.25, 1)", cfg.prior_on)));
         }
-        let tolerance_ok = cfg.guard_tolerance.is_finite() && cfg.guard_tolerance >= 0.0;
+        let tolerance_ok = cfg.guard_tolerance.is_finite()
+            && cfg.guard_tolerance >= 0.0
+            && cfg.anchor_tolerance.is_finite()
+            && cfg.anchor_tolerance >= 0.0;
         if cfg.epochs_per_round == 0 || !tolerance_ok {
-            return Err(Error::Config("epochs_per_round must be >= 1 and guard_tolerance >= 0".into()));
+            return Err(Error::Config(
+                "epochs_per_round must be >= 1, guard_tolerance and anchor_tolerance >= 0".into(),
+            ));
         }
         let mut ts = TrainStep::new(rt, bundle)?;
         ts.set_carrier_prior(&carrier_prior(cfg.carrier, cfg.prior_on))?;
@@ -199,6 +229,9 @@ impl Learner {
             rounds: 0,
             version: 0,
             lr_scale: 1.0,
+            anchors: None,
+            anchor_next: 0,
+            anchor_ref: None,
             cfg,
             ts,
             scorer,
@@ -233,6 +266,69 @@ impl Learner {
     /// Whether the buffer holds enough train rows for a round.
     pub fn ready(&self) -> bool {
         self.buf.train_len() >= self.cfg.min_train_rows.max(1)
+    }
+
+    /// Keeps source-domain anchors beside the buffer (trained on and guarded, see the module
+    /// documentation). Their rows must match the train-step graph.
+    pub fn set_anchors(&mut self, anchors: AnchorSet) -> Result<(), Error> {
+        if anchors.cache_len() != self.ts.cache_len() || anchors.label_len() != self.ts.label_len() {
+            return Err(Error::Contract(format!(
+                "anchor rows of {} / {} values, the train step takes {} / {}",
+                anchors.cache_len(),
+                anchors.label_len(),
+                self.ts.cache_len(),
+                self.ts.label_len()
+            )));
+        }
+        self.anchors = (!anchors.is_empty()).then_some(anchors);
+        self.anchor_ref = None;
+        Ok(())
+    }
+    /// Number of anchor rows (0 without anchors).
+    pub fn anchor_count(&self) -> usize {
+        self.anchors.as_ref().map_or(0, AnchorSet::len)
+    }
+
+    /// Loads anchor batch `k` (round-robin over the carriers, then over each carrier's rows) and
+    /// sets that carrier's prior. The caller restores the expected carrier's prior.
+    fn load_anchor_batch(&mut self, k: usize) -> Result<bool, Error> {
+        let Some(a) = self.anchors.as_ref() else { return Ok(false) };
+        let groups = a.groups();
+        if groups.is_empty() {
+            return Ok(false);
+        }
+        let (c, first, n) = groups[k % groups.len()];
+        let b = self.ts.batch();
+        let start = (k / groups.len()) * b;
+        for j in 0..b {
+            let (cache, label) =
+                a.row(first + (start + j) % n).ok_or_else(|| Error::Contract("anchor row out of range".into()))?;
+            self.ts.set_row(j, cache, label)?;
+        }
+        self.ts.set_carrier_prior(&carrier_prior(c, self.cfg.prior_on))?;
+        Ok(true)
+    }
+
+    fn restore_prior(&mut self) -> Result<(), Error> {
+        self.ts.set_carrier_prior(&carrier_prior(self.cfg.carrier, self.cfg.prior_on))
+    }
+
+    /// Mean loss over every anchor row (each carrier's batches with its own prior) at the current
+    /// theta; `None` without anchors.
+    pub fn anchor_loss(&mut self) -> Result<Option<f32>, Error> {
+        let Some(a) = self.anchors.as_ref() else { return Ok(None) };
+        let groups = a.groups();
+        let b = self.ts.batch();
+        let (mut sum, mut count) = (0f64, 0u32);
+        for (gi, &(_, _, n)) in groups.iter().enumerate() {
+            for batch in 0..n.div_ceil(b) {
+                self.load_anchor_batch(gi + batch * groups.len())?;
+                sum += f64::from(self.ts.evaluate()?);
+                count += 1;
+            }
+        }
+        self.restore_prior()?;
+        Ok((count > 0).then(|| (sum / f64::from(count)) as f32))
     }
 
     /// Starts from a checkpoint's theta, Adam state and step.
@@ -362,6 +458,10 @@ impl Learner {
         self.snap_v.copy_from_slice(self.ts.adam_v());
         let snap_step = self.ts.step();
         rep.held_loss_before = self.held_back_loss()?;
+        if self.anchor_ref.is_none() {
+            self.anchor_ref = self.anchor_loss()?;
+        }
+        rep.anchor_loss_ref = self.anchor_ref;
         let mut guard_time = t_guard.elapsed().as_secs_f64();
 
         // 4. Train.
@@ -386,6 +486,17 @@ impl Learner {
                 }
                 rep.steps += 1;
                 rep.max_step_time_s = rep.max_step_time_s.max(t_step.elapsed().as_secs_f64());
+                let every = self.cfg.anchor_every;
+                if every > 0 && rep.steps as usize % every == 0 && self.load_anchor_batch(self.anchor_next)? {
+                    self.anchor_next = self.anchor_next.wrapping_add(1);
+                    let out = self.ts.train(lr);
+                    self.restore_prior()?;
+                    if out?.is_none() {
+                        non_finite = true;
+                        break 'epochs;
+                    }
+                    rep.anchor_steps += 1;
+                }
             }
         }
         rep.train_loss = if rep.steps > 0 { (loss_sum / f64::from(rep.steps)) as f32 } else { f32::NAN };
@@ -397,7 +508,12 @@ impl Learner {
             GuardOutcome::RejectedNonFinite
         } else {
             rep.held_loss_after = self.held_back_loss()?;
-            match (rep.held_loss_before, rep.held_loss_after) {
+            rep.anchor_loss_after = self.anchor_loss()?;
+            let source_ok = match (self.anchor_ref, rep.anchor_loss_after) {
+                (Some(r), Some(after)) => after.is_finite() && after <= r + self.cfg.anchor_tolerance,
+                _ => true,
+            };
+            let target = match (rep.held_loss_before, rep.held_loss_after) {
                 (Some(before), Some(after)) => {
                     if after.is_finite() && after <= before + self.cfg.guard_tolerance * before.abs() {
                         GuardOutcome::Accepted
@@ -406,6 +522,11 @@ impl Learner {
                     }
                 }
                 _ => GuardOutcome::Unchecked,
+            };
+            if target.kept() && !source_ok {
+                GuardOutcome::RejectedSource
+            } else {
+                target
             }
         };
         if rep.guard.kept() {

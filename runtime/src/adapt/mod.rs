@@ -14,6 +14,8 @@
 //! - [`train_step::TrainStep`]: the train-step graph with its optimiser state (ping-pong buffers).
 //! - [`scorer::MismatchScorer`]: the calibrated router over cached rows.
 //! - [`buffer::OnlineBuffer`]: fixed-capacity labelled windows, Top-M selection.
+//! - [`anchors::AnchorSet`]: source-domain windows labelled by the frozen base model (rehearsal
+//!   and guard against forgetting).
 //! - [`labels`]: reference samples, L0 labels, simulated references for replay.
 //! - [`learner::Learner`]: one update round (selection, steps, guard, report); offline or online.
 //! - [`offline::collect_windows`]: a recorded sequence's windows into a learner.
@@ -25,6 +27,7 @@
 //!
 //! After initialisation nothing here allocates on the inference path or in the update loop.
 
+pub mod anchors;
 pub mod buffer;
 pub mod domain;
 pub mod labels;
@@ -36,6 +39,7 @@ pub mod scorer;
 pub mod sink;
 pub mod train_step;
 
+pub use anchors::AnchorSet;
 pub use buffer::{OnlineBuffer, Placement, RowMeta};
 pub use domain::DomainShift;
 pub use labels::{reference_from_gt, LabelError, RefSample, ReferenceNoise, ReferenceTrack};

@@ -80,6 +80,8 @@ pub struct OnlineConfig {
     pub idle_sleep: Duration,
     /// Round reports kept for readers (oldest dropped beyond).
     pub report_capacity: usize,
+    /// Use the bundle's source-domain anchors when it has them (`super::anchors`).
+    pub anchors: bool,
 }
 
 impl Default for OnlineConfig {
@@ -97,6 +99,7 @@ impl Default for OnlineConfig {
             min_round_interval: Duration::ZERO,
             idle_sleep: Duration::from_millis(10),
             report_capacity: 4096,
+            anchors: true,
         }
     }
 }
@@ -427,6 +430,11 @@ impl OnlineAdaptation {
             return Err(Error::file(bundle.path("manifest.json"), format!("rate_hz {} is not positive", m.rate_hz)));
         }
         let mut learner = Learner::new(rt, bundle, cfg.learner.clone())?;
+        if cfg.anchors {
+            if let Some(a) = super::anchors::AnchorSet::from_bundle(rt, bundle)? {
+                learner.set_anchors(a)?;
+            }
+        }
         let mut resumed_from = None;
         if let (Some(path), true) = (&cfg.checkpoint, cfg.resume) {
             if path.is_file() {

@@ -13,7 +13,9 @@
 //! - the whole pipeline per sample (sample in -> pose out), window-boundary samples separately,
 //!   and the real-time factor of the full replay on one thread;
 //! - the wire decoders (MB/s), the adapter train step and the update round (M = 64 of 256);
-//! - deadline misses at 200 Hz while windows run, and while update rounds run on the second core;
+//! - deadline misses at 200 Hz while windows run, and while update rounds run on the second core,
+//!   with the network on an `InferenceWorker` thread beside the paced thread (as deployed) and,
+//!   for comparison, inline on the paced thread;
 //! - peers on the same graphs and data: the Python reference pipeline (onnxruntime + NumPy EKF)
 //!   and PyTorch eager inference; the FMA peak; peak RSS; Rust and ONNX Runtime allocations.
 //!
@@ -626,14 +628,16 @@ fn orchestrate(opts: &Opts) -> Result<()> {
     let win_p999 = opt(w1.p999_ms());
     // Headline: the rows under SCHED_FIFO (how the estimator thread is deployed) when they ran,
     // else the time-sharing rows; both are in the table.
-    let fifo_rows: Vec<_> = one.deadline.iter().filter(|d| d.policy == "SCHED_FIFO").collect();
-    let other_rows: Vec<_> = one.deadline.iter().filter(|d| d.policy != "SCHED_FIFO").collect();
+    // The inline-inference rows are a comparison, not the deployed configuration.
+    let deployed: Vec<_> = one.deadline.iter().filter(|d| !d.is_inline()).collect();
+    let fifo_rows: Vec<_> = deployed.iter().copied().filter(|d| d.policy == "SCHED_FIFO").collect();
+    let other_rows: Vec<_> = deployed.iter().copied().filter(|d| d.policy != "SCHED_FIFO").collect();
     let headline_rows = if fifo_rows.is_empty() { &other_rows } else { &fifo_rows };
     let deadline_policy = headline_rows.first().map_or("none".to_string(), |d| d.policy.clone());
     let misses: u64 = headline_rows.iter().map(|d| d.misses_response).sum();
     let misses_timesharing: Option<u64> =
         (!other_rows.is_empty()).then(|| other_rows.iter().map(|d| d.misses_response).sum());
-    let misses_processing: u64 = one.deadline.iter().map(|d| d.misses_processing).sum();
+    let misses_processing: u64 = deployed.iter().map(|d| d.misses_processing).sum();
     let frac = windows.first().and_then(|w| w.fraction_of_peak);
     let ort_py_window =
         windows.iter().find(|w| w.implementation == "python-ort" && w.variant == "base").map(|w| w.latency.p50_us);
@@ -660,8 +664,12 @@ fn orchestrate(opts: &Opts) -> Result<()> {
         },
         RatioRow {
             name: "paced_window_vs_back_to_back".into(),
-            value: headline_rows.first().and_then(|d| opt(speed_ratio(d.window_processing.p50_us, one.window_adapted.p50_us))),
-            definition: "window-boundary sample in the paced 200 Hz run (adapted model, median, headline policy) / the same graphs back to back in the window benchmark: the cost of cold caches and of other work between windows".into(),
+            value: one
+                .deadline
+                .iter()
+                .find(|d| d.is_inline() && d.policy == deadline_policy)
+                .and_then(|d| opt(speed_ratio(d.window_processing.p50_us, one.window_adapted.p50_us))),
+            definition: "window-boundary sample of the paced 200 Hz comparison run with the network inline (adapted model, median, headline policy) / the same graphs back to back in the window benchmark: the cost of cold caches and of other work between windows".into(),
         },
         RatioRow {
             name: "rust_ort_vs_torch_window".into(),

@@ -13,10 +13,12 @@ use std::time::{Duration, Instant};
 
 use anyhow::{anyhow, bail, Context, Result};
 use mosaic_benches::report::{AdaptSection, AllocRow, DeadlineRow, PipelineRow};
+use mosaic_benches::sysinfo::LowPriority;
 use mosaic_benches::{count_over, elapsed_ns, percentiles, percentiles_of, split_samples, sysinfo, traj, Percentiles};
 use mosaic_runtime::bundle::{read_f32_file, Bundle};
 use mosaic_runtime::geometry::{rz, yaw_of_quat};
 use mosaic_runtime::imu::ImuSample;
+use mosaic_runtime::inference_worker::{InferenceWorker, Submit};
 use mosaic_runtime::model::{softmax, ModelOptions, MosaicModel, K};
 use mosaic_runtime::onnx::{GraphRunner, OrtConfig, OrtRuntime};
 use mosaic_runtime::pipeline::{Phase, Pipeline, PipelineConfig};
@@ -187,12 +189,13 @@ pub fn child_main(opts: &Opts) -> Result<()> {
             policies.push(false);
         }
         let main_cpu = pinned.then(|| allowed[0]);
+        let worker = Inference::Worker(WORKER_POLICY);
         for fifo in policies {
             let pol = if fifo { "SCHED_FIFO" } else { "SCHED_OTHER" };
             say(&format!("[1 thread] deadline, {pol}: {:.0} s paced at 200 Hz, windows only", opts.deadline_s));
             result
                 .deadline
-                .push(deadline_run(&rt, &bundle, &seq, carrier, &fixture, opts, fifo, None, main_cpu, bg_cpu)?);
+                .push(deadline_run(&rt, &bundle, &seq, carrier, &fixture, opts, fifo, None, main_cpu, bg_cpu, worker)?);
             say(&format!(
                 "[1 thread] deadline, {pol}: {:.0} s paced at 200 Hz, update rounds on the second core",
                 opts.deadline_s
@@ -208,6 +211,24 @@ pub fn child_main(opts: &Opts) -> Result<()> {
                 Some(&mut state),
                 main_cpu,
                 bg_cpu,
+                worker,
+            )?);
+            say(&format!(
+                "[1 thread] deadline, {pol}: {:.0} s paced at 200 Hz, update rounds on the second core, network inline (comparison)",
+                opts.deadline_s
+            ));
+            result.deadline.push(deadline_run(
+                &rt,
+                &bundle,
+                &seq,
+                carrier,
+                &fixture,
+                opts,
+                fifo,
+                Some(&mut state),
+                main_cpu,
+                bg_cpu,
+                Inference::Inline,
             )?);
         }
     }
@@ -252,11 +273,17 @@ fn pipeline_config(seq: &Sequence, carrier: usize, bundle: &Bundle) -> PipelineC
 
 fn start_pipeline(model: MosaicModel, seq: &Sequence, carrier: usize, bundle: &Bundle) -> Result<Pipeline> {
     let mut p: Pipeline = Pipeline::new(Some(model), pipeline_config(seq, carrier, bundle))?;
+    init_reference(&mut p, seq)?;
+    Ok(p)
+}
+
+/// Initialises from ground truth where the sequence starts moving.
+fn init_reference(p: &mut Pipeline, seq: &Sequence) -> Result<()> {
     if seq.init == InitMode::Reference {
         let g = seq.gt.as_ref().and_then(|g| g.first()).context("reference initialisation needs ground truth")?;
         p.init_from_state(g.t_ns, g.q_wb, g.v_w_mps, g.p_w_m)?;
     }
-    Ok(p)
+    Ok(())
 }
 
 /// The whole sequence through the pipeline (base model, as `mosaic replay`), every push timed.
@@ -568,13 +595,58 @@ fn adapt_bench(state: &mut AdaptState, steps: usize, rounds: usize) -> Result<(A
     Ok((section, rows))
 }
 
+/// Where the paced thread's window velocities come from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Inference {
+    /// An [`InferenceWorker`] thread on the paced thread's CPU under this low-priority policy
+    /// (how the estimator is deployed).
+    Worker(LowPriority),
+    /// The network inline on the paced thread at the window-boundary sample (for comparison).
+    Inline,
+}
+
+/// Scheduling of the inference worker thread in the deadline runs, on the paced thread's CPU.
+/// Measured on the 2-core VM with a fuzzer (nice 0) busy on both CPUs, 10 s per row: with nice 10
+/// every result was applied within 9 samples (45 ms) and no window was dropped; SCHED_IDLE
+/// starved the worker behind the other load (result delay up to 202 samples, one window
+/// dropped) without lowering the paced thread's wake-up tail, which comes from outside the
+/// worker (it is as long under SCHED_FIFO, where the worker cannot delay the paced thread).
+pub const WORKER_POLICY: LowPriority = LowPriority::Nice(10);
+
+/// Runs the sequence unpaced until the filter runs and two windows went through (with the worker:
+/// each window's result waited for, as at start-up).
+fn warm_up(p: &mut Pipeline, worker: Option<&mut InferenceWorker>, seq: &Sequence) -> Result<(usize, i64)> {
+    let n = seq.imu.len();
+    let mut k = 0;
+    let mut t_ns = 0i64;
+    let mut worker = worker;
+    while k < n && !(p.phase() == Phase::Running && p.counters().windows >= 2) {
+        let _ = p.push(&seq.imu[k]);
+        if let Some(w) = worker.as_deref_mut() {
+            if w.submit(p) == Submit::Submitted {
+                w.wait_idle();
+                let _ = w.poll_apply(p)?;
+            }
+        }
+        t_ns = seq.imu[k].t_ns;
+        k += 1;
+    }
+    if p.phase() != Phase::Running {
+        bail!("the pipeline never initialised on {} (no still period?)", seq.name);
+    }
+    Ok((k, t_ns))
+}
+
 /// One paced run at 200 Hz through the pipeline with the adapted model.
 ///
-/// Sample k is released at `t0 + k * 5 ms`; the thread sleeps until then, pushes the sample and
-/// takes the time when the pose is out. A response miss is a pose later than release + 5 ms; a
-/// processing miss is a push that alone took longer than 5 ms. With `background`, update rounds
-/// run back to back on the second CPU and each finished round's theta is swapped into the model
-/// between samples (through a mailbox the real-time thread only `try_lock`s).
+/// Sample k is released at `t0 + k * 5 ms`; the thread sleeps until then, applies a finished
+/// window result (worker rows), pushes the sample, hands a newly due window to the worker and
+/// takes the time. A response miss is a sample finished later than release + 5 ms; a processing
+/// miss is a sample whose own work took longer than 5 ms. With [`Inference::Worker`] the network
+/// runs on an [`InferenceWorker`] thread pinned to the paced thread's CPU at a lower priority;
+/// with [`Inference::Inline`] the window-boundary sample runs it itself. With `background`,
+/// update rounds run back to back on the second CPU and each finished round's theta goes to the
+/// model between windows (the worker's mailbox, or a mailbox the paced thread only `try_lock`s).
 #[allow(clippy::too_many_arguments)]
 fn deadline_run(
     rt: &OrtRuntime,
@@ -587,6 +659,7 @@ fn deadline_run(
     background: Option<&mut AdaptState>,
     main_cpu: Option<usize>,
     bg_cpu: Option<usize>,
+    inference: Inference,
 ) -> Result<DeadlineRow> {
     let mut model = MosaicModel::new(rt, bundle, ModelOptions { adapter: true, theta: None })?;
     for w in fixture.iter().cycle().take(5) {
@@ -594,28 +667,41 @@ fn deadline_run(
         model.infer()?;
     }
     let theta_len = model.theta().len();
-    let mut p = start_pipeline(model, seq, carrier, bundle)?;
-    // Unpaced until the filter runs and two windows went through.
+    let window = model.window();
+    let (mut p, mut worker) = match inference {
+        Inference::Inline => (start_pipeline(model, seq, carrier, bundle)?, None),
+        Inference::Worker(low) => {
+            let mut cfg = pipeline_config(seq, carrier, bundle);
+            cfg.external_velocity = true;
+            cfg.window_without_model = (window, window / 2);
+            let mut p: Pipeline = Pipeline::new(None, cfg)?;
+            init_reference(&mut p, seq)?;
+            let worker = InferenceWorker::with_setup(model, move || {
+                if let Some(c) = main_cpu {
+                    sysinfo::pin_current_thread(&[c])?;
+                }
+                sysinfo::set_low_priority(low)
+            })?;
+            (p, Some(worker))
+        }
+    };
+    let (k, mut t_ns) = warm_up(&mut p, worker.as_mut(), seq)?;
     let n = seq.imu.len();
-    let mut k = 0;
-    let mut t_ns = 0i64;
-    while k < n && !(p.phase() == Phase::Running && p.counters().windows >= 2) {
-        let _ = p.push(&seq.imu[k]);
-        t_ns = seq.imu[k].t_ns;
-        k += 1;
-    }
-    if p.phase() != Phase::Running {
-        bail!("the pipeline never initialised on {} (no still period?)", seq.name);
-    }
     let m = (opts.deadline_s * 1e9 / PERIOD_NS as f64).round().max(1.0) as usize;
     let mut response = Vec::with_capacity(m);
     let mut processing = Vec::with_capacity(m);
     let mut wake = Vec::with_capacity(m);
     let mut window_proc = Vec::with_capacity(m / 200 + 2);
+    let mut delays: Vec<u64> = Vec::with_capacity(m / 200 + 2);
     let mut windows = 0u64;
     let mut swaps = 0u64;
     let mut swap_errors = 0u64;
+    let mut apply_errors = 0u64;
+    let worker_c0 = worker.as_ref().map(InferenceWorker::counters).unwrap_or_default();
+    let mut last_due = p.pending_window().map(|w| w.start_index);
+    let mut due_at: Option<usize> = None;
     let mailbox: Mutex<(bool, Vec<f32>)> = Mutex::new((false, vec![0.0; theta_len]));
+    let theta_handle = worker.as_ref().map(InferenceWorker::theta_handle);
     let stop = AtomicBool::new(false);
     let has_bg = background.is_some();
     let steal0 = main_cpu.and_then(sysinfo::cpu_steal_ms);
@@ -633,9 +719,22 @@ fn deadline_run(
                     if times.len() < times.capacity() {
                         times.push(elapsed_ns(t0));
                     }
-                    if let Ok(mut g) = mailbox.lock() {
-                        g.1.copy_from_slice(&state.theta);
-                        g.0 = true;
+                    match &theta_handle {
+                        // The mailbox is only busy while the worker copies a window in or out.
+                        Some(h) => {
+                            for _ in 0..1000 {
+                                if h.offer(&state.theta) || stop.load(Ordering::Relaxed) {
+                                    break;
+                                }
+                                std::thread::sleep(Duration::from_micros(100));
+                            }
+                        }
+                        None => {
+                            if let Ok(mut g) = mailbox.lock() {
+                                g.1.copy_from_slice(&state.theta);
+                                g.0 = true;
+                            }
+                        }
                     }
                 }
                 Ok(times)
@@ -650,7 +749,17 @@ fn deadline_run(
                 std::thread::sleep(release - now);
             }
             let t_begin = Instant::now();
-            if has_bg {
+            if let Some(w) = worker.as_mut() {
+                match w.poll_apply(&mut p) {
+                    Ok(Some(_)) => {
+                        if let (Some(d), true) = (due_at.take(), delays.len() < delays.capacity()) {
+                            delays.push((j - d) as u64);
+                        }
+                    }
+                    Ok(None) => {}
+                    Err(_) => apply_errors += 1,
+                }
+            } else if has_bg {
                 if let Ok(mut g) = mailbox.try_lock() {
                     if g.0 {
                         g.0 = false;
@@ -666,9 +775,22 @@ fn deadline_run(
             let s = ImuSample::new(t_ns, src.acc_mps2, src.gyro_rps);
             let w0 = p.counters().windows;
             let _ = p.push(&s);
+            let is_window = match worker.as_mut() {
+                Some(w) => {
+                    let _ = w.submit(&p);
+                    let due = p.pending_window().map(|pw| pw.start_index);
+                    let new = due.is_some() && due != last_due;
+                    if new {
+                        last_due = due;
+                        due_at = Some(j);
+                    }
+                    new
+                }
+                None => p.counters().windows != w0,
+            };
             let t_end = Instant::now();
             let proc_ns = u64::try_from((t_end - t_begin).as_nanos()).unwrap_or(u64::MAX);
-            if p.counters().windows != w0 {
+            if is_window {
                 windows += 1;
                 if window_proc.len() < window_proc.capacity() {
                     window_proc.push(proc_ns);
@@ -686,9 +808,13 @@ fn deadline_run(
     let (bg_result, sched_result): (Option<Result<Vec<u64>>>, Result<(), String>) = bg_result;
     sched_result.map_err(|e| anyhow!("scheduling policy of the paced thread: {e}"))?;
     let steal = steal0.zip(main_cpu.and_then(sysinfo::cpu_steal_ms)).map(|(a, b)| b - a);
-    if swap_errors > 0 {
-        bail!("{swap_errors} theta swaps failed");
+    if swap_errors > 0 || apply_errors > 0 {
+        bail!("{swap_errors} theta swaps and {apply_errors} window applications failed");
     }
+    let worker_c = worker.as_mut().map(|w| {
+        w.finish();
+        w.counters()
+    });
     let (rounds, round_p) = match bg_result {
         Some(r) => {
             let times = r?;
@@ -696,23 +822,56 @@ fn deadline_run(
         }
         None => (0, None),
     };
+    let (dropped_busy, lost_other) = match worker_c {
+        Some(c) => {
+            swaps = c.theta_swaps - worker_c0.theta_swaps;
+            (
+                c.dropped_busy - worker_c0.dropped_busy,
+                (c.dropped_missed + c.results_stale + c.failed)
+                    - (worker_c0.dropped_missed + worker_c0.results_stale + worker_c0.failed),
+            )
+        }
+        None => (0, 0),
+    };
+    delays.sort_unstable();
     let misses_response = count_over(&response, PERIOD_NS);
     let misses_processing = count_over(&processing, PERIOD_NS);
-    let method = format!(
-        "paced: sample k released at t0 + k x 5 ms, the thread{} sleeps until the release, then pushes it through the pipeline (adapted model: encoder + router + head + residual at window boundaries, EKF every sample), under the policy of the row (SCHED_FIFO priority 50 or time-sharing; the background round is always time-shared); response = release to pose out, a miss when > 5 ms; processing = the push alone{}",
-        main_cpu.map_or(String::new(), |c| format!(" (pinned to CPU {c})")),
-        if has_bg {
-            format!("; update rounds back to back on {}, each new theta swapped into the model between samples", bg_cpu.map_or("any CPU".to_string(), |c| format!("CPU {c}")))
-        } else {
-            String::new()
+    let worker_policy = match inference {
+        Inference::Worker(low) => {
+            Some(format!("{}{}", low.describe(), main_cpu.map_or(String::new(), |c| format!(", CPU {c}"))))
         }
-    );
+        Inference::Inline => None,
+    };
+    let bg_text = if has_bg {
+        format!(
+            "; update rounds back to back on {}, each new theta {}",
+            bg_cpu.map_or("any CPU".to_string(), |c| format!("CPU {c}")),
+            if worker.is_some() {
+                "offered to the worker's mailbox and swapped in before its next window"
+            } else {
+                "swapped into the model between samples"
+            }
+        )
+    } else {
+        String::new()
+    };
+    let method = match &worker_policy {
+        Some(wp) => format!(
+            "paced: sample k released at t0 + k x 5 ms, the thread{} sleeps until the release, applies a finished window result, pushes the sample through the pipeline (external-velocity mode: EKF every sample) and, at a window boundary, copies the window to the InferenceWorker thread ({wp}: encoder + router + head + residual there), under the policy of the row (SCHED_FIFO priority 50 or time-sharing); response = release to the end of that work (pose out and window handed over), a miss when > 5 ms; processing = that work alone; result delay = samples from a window becoming due to its update applied{bg_text}",
+            main_cpu.map_or(String::new(), |c| format!(" (pinned to CPU {c})")),
+        ),
+        None => format!(
+            "for comparison, the network inline: the paced thread{} pushes each sample through the pipeline with the adapted model, running encoder + router + head + residual itself at window boundaries, under the policy of the row; response and processing as above{bg_text}",
+            main_cpu.map_or(String::new(), |c| format!(" (pinned to CPU {c})")),
+        ),
+    };
+    let mut scenario =
+        if has_bg { "windows + adaptation rounds on the second core" } else { "windows (adapted model)" }.to_string();
+    if worker.is_none() {
+        scenario = format!("inline inference (for comparison): {scenario}");
+    }
     Ok(DeadlineRow {
-        scenario: if has_bg {
-            "windows + adaptation rounds on the second core".into()
-        } else {
-            "windows (adapted model)".into()
-        },
+        scenario,
         policy: if fifo { "SCHED_FIFO".into() } else { "SCHED_OTHER".into() },
         method,
         period_ms: PERIOD_NS as f64 / 1e6,
@@ -730,5 +889,11 @@ fn deadline_run(
         theta_swaps: swaps,
         main_cpu,
         background_cpu: if has_bg { bg_cpu } else { None },
+        inference: if worker.is_some() { "worker thread".into() } else { "inline".into() },
+        worker_policy,
+        windows_dropped_busy: dropped_busy,
+        windows_lost_other: lost_other,
+        result_delay_samples_p50: (!delays.is_empty()).then(|| delays[delays.len() / 2] as f64),
+        result_delay_samples_max: delays.last().copied(),
     })
 }

@@ -1,0 +1,59 @@
+"""The bundle's anchor windows: chosen from validation windows only, spread over sequences, and
+recorded in the manifest with their hash."""
+
+import hashlib
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+
+from mosaic_export import CARRIERS
+from mosaic_export.anchors import ANCHOR_FILE, choose, write_anchors
+
+ROOT = Path(__file__).resolve().parents[2]
+BUNDLE = ROOT / "models" / "mosaic-v1"
+
+
+def test_choose_spreads_over_sequences_and_carriers():
+    carrier = np.array([0] * 6 + [1] * 3 + [3] * 10)
+    seq = np.array(["a", "a", "a", "b", "b", "c"] + ["p", "p", "p"] + [f"d{i % 2}" for i in range(10)])
+    ids = choose(carrier, seq, per_carrier=3, seed=0)
+    picked = [(int(carrier[i]), str(seq[i])) for i in ids]
+    assert [c for c, _ in picked] == [0, 0, 0, 1, 1, 1, 3, 3, 3]
+    assert {s for c, s in picked if c == 0} == {"a", "b", "c"}, "one window from each sequence first"
+    assert len(set(ids)) == len(ids)
+    assert choose(carrier, seq, 3, 0) == ids, "deterministic"
+    assert choose(carrier, seq, 10, 0).count(ids[3]) == 1 and len(choose(carrier, seq, 10, 0)) == 6 + 3 + 10
+
+
+def test_write_anchors_records_file_hash_and_provenance(tmp_path):
+    bundle = tmp_path / "bundle"
+    bundle.mkdir()
+    shutil.copy(BUNDLE / "manifest.json", bundle / "manifest.json")
+    t = json.loads((bundle / "manifest.json").read_text())["window"]
+    rng = np.random.default_rng(1)
+    n = 24
+    win = tmp_path / "val.npz"
+    np.savez(win, imu_l0=rng.normal(size=(n, t, 6)).astype(np.float32), carrier=np.arange(n) % 4,
+             seq=np.array([f"s{i % 5}" for i in range(n)]))
+    info = write_anchors(bundle, win, per_carrier=2, seed=0)
+    m = json.loads((bundle / "manifest.json").read_text())
+    data = (bundle / ANCHOR_FILE).read_bytes()
+    assert len(data) == info["windows"] * t * 6 * 4 == 8 * t * 6 * 4
+    assert m["files"][ANCHOR_FILE] == hashlib.sha256(data).hexdigest()
+    assert m["anchors"]["carrier"] == [0, 0, 1, 1, 2, 2, 3, 3]
+    assert "validation" in m["anchors"]["source"]
+
+
+def test_shipped_anchors_never_come_from_evaluation_sequences():
+    m = json.loads((BUNDLE / "manifest.json").read_text())
+    a = m["anchors"]
+    data = (BUNDLE / a["file"]).read_bytes()
+    assert hashlib.sha256(data).hexdigest() == m["files"][a["file"]]
+    assert len(data) == a["windows"] * m["window"] * 6 * 4
+    assert sorted(set(a["carrier"])) == list(range(len(CARRIERS)))
+    eval_names = {p.name for p in (ROOT / "data" / "eval").iterdir() if p.is_dir()}
+    for s in a["sequence"]:
+        assert s not in eval_names and not any(s.startswith(e) for e in eval_names), s
+    assert np.isfinite(np.frombuffer(data, dtype="<f4")).all()

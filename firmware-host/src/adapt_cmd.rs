@@ -289,6 +289,10 @@ pub struct DemoArgs {
     /// Mounting of the shifted IMU on the original body: roll,pitch,yaw in degrees.
     #[arg(long, value_delimiter = ',', allow_hyphen_values = true, default_values_t = [20.0, -15.0, 90.0])]
     mount_deg: Vec<f64>,
+    /// The target flights flown this many times slower (1: as recorded), before the shift: 2 (the
+    /// default) gives a slower airframe whose flights the base router only half recognises.
+    #[arg(long, default_value_t = 2.0)]
+    time_stretch: f64,
     /// Factor on the target domain's propeller vibration amplitudes (0: no vibration).
     #[arg(long, default_value_t = 1.0)]
     vibration_scale: f64,
@@ -528,7 +532,7 @@ fn write_canonical(dir: &Path, seq: &Sequence, original: &Path, shift: &DomainSh
             "license": orig.pointer("/source/license").cloned().unwrap_or(serde_json::Value::Null),
             "conversion": format!("mosaic adapt-demo synthetic target domain from {}: {:?}", original.display(), shift),
         },
-        "notes": "Target domain for the adaptation demonstration: IMU remounted, given a low-cost error profile and hard-mounted (propeller vibration); ground-truth position and velocity unchanged, attitude is the new IMU's (R_B^W R_S^B).",
+        "notes": "Target domain for the adaptation demonstration: the flight flown slower (--time-stretch), the IMU remounted, given a low-cost error profile and hard-mounted (propeller vibration); ground-truth position and velocity unchanged, attitude is the new IMU's (R_B^W R_S^B).",
     });
     std::fs::write(dir.join("meta.json"), serde_json::to_string_pretty(&meta)? + "\n")?;
     Ok(())
@@ -674,14 +678,22 @@ pub fn run_demo(a: &DemoArgs) -> Result<()> {
     let hashes_before: BTreeMap<String, String> = graph_hashes(&bundle)?.into_iter().collect();
 
     println!(
-        "[2/6] target domain `{}`: mounting rpy {:?} deg, gyro bias {:?} rad/s, acc bias {:?} m/s^2",
-        shift.name, shift.mounting_rpy_deg, shift.gyro_bias_rps, shift.acc_bias_mps2
+        "[2/6] target domain `{}`: flights {}x slower, mounting rpy {:?} deg, gyro bias {:?} rad/s, acc bias {:?} m/s^2, vibration {:?} m/s^2 at {} Hz",
+        shift.name, a.time_stretch, shift.mounting_rpy_deg, shift.gyro_bias_rps, shift.acc_bias_mps2, shift.acc_vibration_mps2, shift.vibration_hz
     );
     let adapt_orig = Sequence::load(&a.adapt_seq, None)?;
     let test_orig = Sequence::load(&a.test_seq, None)?;
     if adapt_orig.gt.is_none() || test_orig.gt.is_none() {
         bail!("the adaptation and test sequences need ground truth");
     }
+    let stretch = |seq: Sequence| -> Result<Sequence> {
+        if a.time_stretch == 1.0 {
+            return Ok(seq);
+        }
+        mosaic_runtime::adapt::domain::time_stretch(&seq, a.time_stretch)
+            .map_err(|e| anyhow::anyhow!("{}: {e}", seq.name))
+    };
+    let (adapt_orig, test_orig) = (stretch(adapt_orig)?, stretch(test_orig)?);
     let mut adapt_seq = shift.apply(&adapt_orig);
     if let Some(max_s) = a.max_stream_s {
         let n = ((max_s * 200.0) as usize).max(1000);
@@ -918,6 +930,7 @@ pub fn run_demo(a: &DemoArgs) -> Result<()> {
             "mismatch_threshold": a.mismatch_threshold, "round_interval_s": a.round_interval_s, "guard_tolerance": a.guard_tolerance, "seed": a.seed, "resume": a.resume, "slots": cfg.slots,
             "buffer_capacity": cfg.learner.capacity, "held_back": cfg.learner.held_back, "held_back_every": cfg.learner.held_back_every,
             "anchors": !a.no_anchors, "anchor_every": a.anchor_every, "anchor_tolerance": a.anchor_tolerance,
+            "time_stretch": a.time_stretch, "vibration_scale": a.vibration_scale,
             "ort_threads": a.ort.threads,
         }),
         wall_s: t_start.elapsed().as_secs_f64(),

@@ -1,7 +1,8 @@
 //! On-device adaptation costs on this machine, every iteration recorded:
 //! - one train step (batch B, Adam in the graph) and one evaluation step (lr = 0);
 //! - the calibrated router's mismatch score of one buffered window;
-//! - one update round with M = 64 (scores of the whole buffer, Top-M, ceil(M / B) steps, guard);
+//! - one update round with M = 64 (scores of the whole buffer, Top-M, ceil(M / B) steps, as many
+//!   rehearsal steps on the bundle's source anchors, guard on held-back rows and anchors);
 //! - the real-time inference path (pipeline paced at the IMU rate) with and without the
 //!   adaptation thread running rounds beside it: per-sample latency from the sample's due time
 //!   to its pose, and deadline misses.
@@ -19,8 +20,8 @@ use mosaic_benches::{percentiles, Percentiles};
 use mosaic_runtime::adapt::offline::collect_windows;
 use mosaic_runtime::adapt::rng::SplitMix;
 use mosaic_runtime::adapt::{
-    reference_from_gt, Learner, LearnerConfig, MismatchScorer, OnlineAdaptation, OnlineConfig, ReferenceNoise,
-    TrainStep,
+    reference_from_gt, AnchorSet, Learner, LearnerConfig, MismatchScorer, OnlineAdaptation, OnlineConfig,
+    ReferenceNoise, TrainStep,
 };
 use mosaic_runtime::bundle::Bundle;
 use mosaic_runtime::model::{ModelOptions, MosaicModel};
@@ -222,6 +223,12 @@ fn main() -> Result<()> {
     // A buffer of real windows (labels from ground truth): two sequences give > 200 windows.
     eprintln!("filling the buffer from euroc_V1_01_easy and sim_quadruped_eval ...");
     let mut learner = Learner::new(&rt, &bundle, LearnerConfig { carrier: 3, top_m: 64, ..LearnerConfig::default() })?;
+    // As the demonstration and online adaptation run by default: with the bundle's source anchors
+    // (one rehearsal step per target step, anchor guard).
+    if let Some(anchors) = AnchorSet::from_bundle(&rt, &bundle)? {
+        eprintln!("source anchors: {} windows", anchors.len());
+        learner.set_anchors(anchors)?;
+    }
     let mut rng = SplitMix::new(1);
     let noise = ReferenceNoise { velocity_sigma_mps: 0.0, yaw_sigma_rad: 0.0 };
     for name in ["euroc_V1_01_easy", "sim_quadruped_eval"] {

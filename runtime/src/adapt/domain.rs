@@ -169,6 +169,57 @@ pub fn slice_sequence(seq: &Sequence, start: usize, end: usize) -> Sequence {
     }
 }
 
+/// The same flight flown `k` times slower (`k` > 1) or faster (`k` < 1): the trajectory
+/// `p'(t) = p(t / k)`, attitude `q'(t) = q(t / k)`, resampled at the original rate. The IMU is
+/// recomputed from the recorded one: angular rate `w' = w / k`, specific force
+/// `f' = f / k^2 + (1 - 1/k^2) R^T g_up` (the kinematic part scales with 1/k^2, gravity stays),
+/// velocity `v' = v / k`. Needs ground truth sampled with the IMU (the canonical format); the
+/// recorded sensor errors scale with the motion, a [`DomainShift`] applied afterwards adds new ones.
+pub fn time_stretch(seq: &Sequence, k: f64) -> Result<Sequence, String> {
+    if !(k.is_finite() && (0.25..=4.0).contains(&k)) {
+        return Err(format!("time stretch {k} outside 0.25..4"));
+    }
+    let gt = seq.gt.as_ref().ok_or("time stretch needs ground truth")?;
+    let n = seq.imu.len();
+    if n < 2 || gt.len() != n || gt.iter().zip(&seq.imu).any(|(g, s)| g.t_ns != s.t_ns) {
+        return Err("time stretch needs ground truth at every IMU sample".into());
+    }
+    let t0 = seq.imu[0].t_ns;
+    let dt_ns = (seq.imu[n - 1].t_ns - t0) as f64 / (n - 1) as f64;
+    let m = ((n - 1) as f64 * k).floor() as usize + 1;
+    let g = seq.gravity_mps2;
+    let inv_k2 = 1.0 / (k * k);
+    let mut imu = Vec::with_capacity(m);
+    let mut out_gt = Vec::with_capacity(m);
+    for j in 0..m {
+        let src = (j as f64 / k).min((n - 1) as f64);
+        let i = (src.floor() as usize).min(n - 2);
+        let a = src - i as f64;
+        let lerp = |x: Vector3<f64>, y: Vector3<f64>| x * (1.0 - a) + y * a;
+        let (s0, s1, g0, g1) = (&seq.imu[i], &seq.imu[i + 1], &gt[i], &gt[i + 1]);
+        let q = g0.q_wb.slerp(&g1.q_wb, a);
+        let f = lerp(s0.acc(), s1.acc()) * inv_k2 + still_specific_force(&q, g) * (1.0 - inv_k2);
+        let w = lerp(s0.gyro(), s1.gyro()) / k;
+        let t_ns = t0 + (j as f64 * dt_ns).round() as i64;
+        imu.push(ImuSample::new(t_ns, [f.x, f.y, f.z], [w.x, w.y, w.z]));
+        out_gt.push(GtState {
+            t_ns,
+            p_w_m: lerp(g0.p_w_m, g1.p_w_m),
+            q_wb: q,
+            v_w_mps: lerp(g0.v_w_mps, g1.v_w_mps) / k,
+        });
+    }
+    Ok(Sequence {
+        name: format!("{}+slow{k}", seq.name),
+        dir: seq.dir.clone(),
+        carrier: seq.carrier,
+        imu,
+        gt: Some(out_gt),
+        init: seq.init,
+        gravity_mps2: seq.gravity_mps2,
+    })
+}
+
 /// Specific force (m/s^2, body frame) a still body with attitude `q_wb` measures.
 pub fn still_specific_force(q_wb: &UnitQuaternion<f64>, gravity_mps2: f64) -> Vector3<f64> {
     q_wb.inverse() * Vector3::new(0.0, 0.0, gravity_mps2)
@@ -259,6 +310,48 @@ mod tests {
         let g_rms = (v.imu.iter().map(|s| (s.gyro_rps[2] - (1.03 * 0.1 + 0.005)).powi(2)).sum::<f64>() / n).sqrt();
         let g_want = (0.004f64.powi(2) + 0.08f64.powi(2) / 2.0).sqrt();
         assert!((g_rms - g_want).abs() < 0.01 * g_want, "gyro rms with vibration {g_rms}, want {g_want}");
+    }
+
+    #[test]
+    fn time_stretch_slows_the_motion_and_keeps_gravity() {
+        // Tilted body accelerating at a_w = (1, 0, 0.5) m/s^2 while turning at 0.1 rad/s about
+        // body z (attitude from ground truth, as the canonical format has it).
+        let n = 401;
+        let dt = 0.005;
+        let a_w = Vector3::new(1.0, 0.0, 0.5);
+        let att = |t: f64| {
+            UnitQuaternion::from_euler_angles(0.2, -0.1, 0.0) * UnitQuaternion::from_euler_angles(0.0, 0.0, 0.1 * t)
+        };
+        let mut seq = still_sequence(n, UnitQuaternion::identity());
+        let gt: Vec<GtState> = (0..n)
+            .map(|i| {
+                let t = i as f64 * dt;
+                GtState { t_ns: seq.imu[i].t_ns, p_w_m: a_w * (0.5 * t * t), q_wb: att(t), v_w_mps: a_w * t }
+            })
+            .collect();
+        for (s, g) in seq.imu.iter_mut().zip(&gt) {
+            let f = g.q_wb.inverse() * (a_w + Vector3::new(0.0, 0.0, 9.81));
+            *s = ImuSample::new(s.t_ns, [f.x, f.y, f.z], [0.0, 0.0, 0.1]);
+        }
+        seq.gt = Some(gt);
+        let k = 2.0;
+        let out = time_stretch(&seq, k).expect("stretch");
+        let og = out.gt.as_ref().expect("gt");
+        assert_eq!(out.imu.len(), 801);
+        assert_eq!(out.imu[1].t_ns - out.imu[0].t_ns, 5_000_000, "same rate");
+        for (s, g) in out.imu.iter().zip(og).step_by(37) {
+            let t = (s.t_ns - out.imu[0].t_ns) as f64 * 1e-9;
+            // Slower motion: acceleration / k^2, angular rate / k, velocity / k; gravity unchanged.
+            let f_want = g.q_wb.inverse() * (a_w / (k * k) + Vector3::new(0.0, 0.0, 9.81));
+            assert!((s.acc() - f_want).norm() < 1e-3, "t {t}: {:?} vs {f_want:?}", s.acc());
+            assert!((s.gyro() - Vector3::new(0.0, 0.0, 0.05)).norm() < 1e-12);
+            assert!((g.v_w_mps - a_w * (t / k) / k).norm() < 1e-9, "t {t}");
+            assert!((g.p_w_m - a_w * (0.5 * (t / k) * (t / k))).norm() < 1e-4, "t {t}");
+            assert!(g.q_wb.angle_to(&att(t / k)) < 1e-9);
+        }
+        assert_eq!(out.name, "still+slow2");
+        assert!(time_stretch(&seq, 0.0).is_err());
+        assert!(time_stretch(&Sequence { gt: None, ..seq.clone() }, 2.0).is_err());
     }
 
     #[test]

@@ -164,10 +164,14 @@ def write_synthetic_dir(out: Path, n_train: int, n_val: int, seed: int = 0) -> N
     np.savez(out / "val.npz", **synthetic_windows(n_val, seed + 1))
 
 
-def augment(imu: torch.Tensor, vel: torch.Tensor, gen: torch.Generator, acc_sigma: float, gyro_sigma: float):
-    """Random yaw rotation about L0 z of IMU and labels together, then Gaussian IMU noise."""
+def augment(imu: torch.Tensor, vel: torch.Tensor, gen: torch.Generator, acc_sigma: float, gyro_sigma: float,
+            yaw_range_rad: float = 2 * math.pi):
+    """Random yaw rotation about L0 z of IMU and labels together (uniform over `yaw_range_rad`
+    centred on 0; the full circle by default), then Gaussian IMU noise."""
     b = imu.shape[0]
-    psi = torch.rand(b, generator=gen) * (2 * math.pi)
+    psi = torch.rand(b, generator=gen) * yaw_range_rad
+    if yaw_range_rad < 2 * math.pi:
+        psi = psi - 0.5 * yaw_range_rad
     c, s = torch.cos(psi), torch.sin(psi)
     rz = torch.zeros(b, 3, 3)
     rz[:, 0, 0], rz[:, 0, 1], rz[:, 1, 0], rz[:, 1, 1], rz[:, 2, 2] = c, -s, s, c, 1.0
@@ -334,7 +338,7 @@ def training_report(state: dict, best: dict, wall_s: float, manifest_hint: dict)
         f"device `{args['device']}`, {torch.get_num_threads()} CPU threads",
         f"- optimiser: Adam lr {args['lr']} cosine to {args['lr_min']}, weight decay {args['weight_decay']}, "
         f"batch {args['batch']}; lambda_orth {args['lambda_orth']}, lambda_car {args['lambda_car']}; "
-        f"augmentation: yaw rotation, IMU noise acc {args['acc_noise']} m/s^2, gyro {args['gyro_noise']} rad/s",
+        f"augmentation: yaw rotation over {args.get('yaw_aug_deg', 360.0):g} deg, IMU noise acc {args['acc_noise']} m/s^2, gyro {args['gyro_noise']} rad/s",
         f"- seed {args['seed']}; command: `{state.get('command', '')}`",
         f"- data: {state['training_data']}",
         "",
@@ -394,6 +398,8 @@ def parse_args(argv):
     ap.add_argument("--lambda-car", type=float, default=0.1)
     ap.add_argument("--acc-noise", type=float, default=0.05, help="IMU noise sigma, m/s^2")
     ap.add_argument("--gyro-noise", type=float, default=0.005, help="IMU noise sigma, rad/s")
+    ap.add_argument("--yaw-aug-deg", type=float, default=360.0,
+                    help="width of the random yaw augmentation, degrees (360: any heading; 0: none)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--mse-norm", choices=("none", "carrier"), default="none",
                     help="carrier: divide the velocity MSE by each carrier's mean squared label speed")
@@ -475,7 +481,8 @@ def run(argv: list[str] | None = None) -> dict:
         run_loss, run_w = 0.0, 0.0
         for i in range(0, n, args.batch):
             idx = perm[i:i + args.batch]
-            imu, vel = augment(train.imu_l0[idx], train.vel_l0[idx], gen, args.acc_noise, args.gyro_noise)
+            imu, vel = augment(train.imu_l0[idx], train.vel_l0[idx], gen, args.acc_noise, args.gyro_noise,
+                               math.radians(args.yaw_aug_deg))
             car, wt = train.carrier[idx], train.weight[idx]
             if float(wt.sum()) <= 0:
                 continue

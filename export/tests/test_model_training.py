@@ -66,6 +66,23 @@ def test_augment_rotates_window_and_labels_together():
     assert 0.05 < float(noise[..., :3].std()) < 0.2 and 0.005 < float(noise[..., 3:].std()) < 0.02
 
 
+def test_augment_yaw_range_limits_the_rotation():
+    d = synthetic_windows(64, 1)
+    imu, vel = torch.from_numpy(d["imu_l0"]), torch.from_numpy(d["vel_l0"])
+    same, _ = augment(imu, vel, torch.Generator().manual_seed(0), 0.0, 0.0, yaw_range_rad=0.0)
+    assert torch.allclose(same, imu, atol=1e-5), "no rotation with a zero range"
+
+    def yaw_of_rotation(a, b):  # rotation angle from b to a, per window, from the first sample's acc
+        return torch.atan2(b[:, 0, 0] * a[:, 0, 1] - b[:, 0, 1] * a[:, 0, 0], (a[:, 0, :2] * b[:, 0, :2]).sum(-1))
+
+    lim = math.radians(20.0)
+    ai, _ = augment(imu, vel, torch.Generator().manual_seed(1), 0.0, 0.0, yaw_range_rad=2 * lim)
+    psi = yaw_of_rotation(ai, imu)
+    assert float(psi.abs().max()) <= lim + 1e-3 and float(psi.abs().max()) > 0.5 * lim
+    full, _ = augment(imu, vel, torch.Generator().manual_seed(1), 0.0, 0.0)
+    assert float(yaw_of_rotation(full, imu).abs().max()) > 2.0, "the default spans the full circle"
+
+
 def test_variant_routing_semantics():
     logits = torch.tensor([[0.5, 2.0, -1.0, 0.0], [3.0, 0.0, 0.0, 0.0]])
     car = torch.tensor([2, 1])

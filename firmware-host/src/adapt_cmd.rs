@@ -302,8 +302,9 @@ pub struct DemoArgs {
     /// Use only the first this-many seconds of the adaptation sequence.
     #[arg(long)]
     max_stream_s: Option<f64>,
-    /// Extra rounds of buffer replay after the stream ends (the paper's 10 extra epochs).
-    #[arg(long, default_value_t = 10)]
+    /// Extra rounds of buffer replay after the stream ends (the paper uses 10 extra epochs; 20
+    /// gives this demonstration's 30 % criterion a margin: -31 % with 10, -47 % with 20).
+    #[arg(long, default_value_t = 20)]
     replay_rounds: u32,
     /// Latency deadline per IMU sample at real time, ms (divided by --speed).
     #[arg(long, default_value_t = 20.0)]

@@ -318,7 +318,7 @@ impl Bundle {
         }
         let imu_l0 = read_f32_file(&self.path(file), Some(n * self.manifest.window * 6))?;
         if imu_l0.iter().any(|v| !v.is_finite()) {
-            return Err(Error::file(&self.path(file), "non-finite values"));
+            return Err(Error::file(self.path(file), "non-finite values"));
         }
         Ok(Some(AnchorWindows { imu_l0, carrier }))
     }

@@ -15,7 +15,7 @@ use mosaic_runtime::adapt::offline::collect_windows;
 use mosaic_runtime::adapt::online::graph_hashes;
 use mosaic_runtime::adapt::rng::SplitMix;
 use mosaic_runtime::adapt::{
-    reference_from_gt, AnchorSet, CheckpointSink, FeedCounters, Learner, LearnerConfig, OnlineAdaptation, OnlineConfig,
+    reference_from_gt, CheckpointSink, FeedCounters, Learner, LearnerConfig, OnlineAdaptation, OnlineConfig,
     ReferenceNoise, RoundReport,
 };
 use mosaic_runtime::bundle::{Bundle, CARRIERS};
@@ -72,6 +72,21 @@ fn parse_shift(name: &str, mount_deg: Option<[f64; 3]>) -> Result<Option<DomainS
 // ------------------------------------------------------------------------------------------------
 // Offline fine-tuning
 
+/// Source-domain anchors of the bundle (rehearsal and source guard), shared by `adapt` and
+/// `adapt-demo`.
+#[derive(Debug, Args)]
+pub struct AnchorArgs {
+    /// Ignore the bundle's source-domain anchors (no rehearsal, no source guard).
+    #[arg(long)]
+    no_anchors: bool,
+    /// One anchor train step after every this-many target steps (0: anchors only guard).
+    #[arg(long, default_value_t = 1)]
+    anchor_every: usize,
+    /// The guard rejects a round whose anchor loss exceeds its first-round value by more than this.
+    #[arg(long, default_value_t = 0.6)]
+    anchor_tolerance: f32,
+}
+
 /// `mosaic adapt`: offline fine-tuning of the adapter on target-domain sequences.
 #[derive(Debug, Args)]
 pub struct AdaptArgs {
@@ -111,15 +126,8 @@ pub struct AdaptArgs {
     /// Seed of the batch order.
     #[arg(long, default_value_t = 1)]
     seed: u64,
-    /// Ignore the bundle's source-domain anchors (no rehearsal, no source guard).
-    #[arg(long)]
-    no_anchors: bool,
-    /// One anchor train step after every this-many target steps (0: anchors only guard).
-    #[arg(long, default_value_t = 1)]
-    anchor_every: usize,
-    /// The guard rejects a round whose anchor loss exceeds its first-round value by more than this.
-    #[arg(long, default_value_t = 0.6)]
-    anchor_tolerance: f32,
+    #[command(flatten)]
+    anchors: AnchorArgs,
     #[command(flatten)]
     ort: OrtArgs,
 }
@@ -163,15 +171,15 @@ pub fn run_adapt(a: &AdaptArgs) -> Result<()> {
         held_back: (a.capacity / a.held_back_every.max(2)).max(8),
         held_back_every: a.held_back_every,
         seed: a.seed,
-        anchor_every: a.anchor_every,
-        anchor_tolerance: a.anchor_tolerance,
+        anchor_every: a.anchors.anchor_every,
+        anchor_tolerance: a.anchors.anchor_tolerance,
         ..LearnerConfig::default()
     };
     let mut learner = Learner::new(&rt, &bundle, cfg)?;
-    if !a.no_anchors {
-        if let Some(anchors) = AnchorSet::from_bundle(&rt, &bundle)? {
-            println!("source anchors: {} windows of the bundle's training domains", anchors.len());
-            learner.set_anchors(anchors)?;
+    if !a.anchors.no_anchors {
+        let n = learner.use_bundle_anchors(&rt, &bundle)?;
+        if n > 0 {
+            println!("source anchors: {n} windows of the bundle's training domains");
         }
     }
     if let Some(r) = &a.resume {
@@ -347,15 +355,8 @@ pub struct DemoArgs {
     /// Start from <out>/adapter.ckpt when it exists (default: a fresh adapter).
     #[arg(long)]
     resume: bool,
-    /// Ignore the bundle's source-domain anchors (no rehearsal, no source guard).
-    #[arg(long)]
-    no_anchors: bool,
-    /// One anchor train step after every this-many target steps (0: anchors only guard).
-    #[arg(long, default_value_t = 1)]
-    anchor_every: usize,
-    /// The guard rejects a round whose anchor loss exceeds its first-round value by more than this.
-    #[arg(long, default_value_t = 0.6)]
-    anchor_tolerance: f32,
+    #[command(flatten)]
+    anchors: AnchorArgs,
     #[command(flatten)]
     ort: OrtArgs,
 }
@@ -754,11 +755,11 @@ pub fn run_demo(a: &DemoArgs) -> Result<()> {
             mismatch_threshold: a.mismatch_threshold,
             guard_tolerance: a.guard_tolerance,
             seed: a.seed,
-            anchor_every: a.anchor_every,
-            anchor_tolerance: a.anchor_tolerance,
+            anchor_every: a.anchors.anchor_every,
+            anchor_tolerance: a.anchors.anchor_tolerance,
             ..LearnerConfig::default()
         },
-        anchors: !a.no_anchors,
+        anchors: !a.anchors.no_anchors,
         slots: 16,
         min_round_interval: if a.speed > 0.0 && a.speed.is_finite() {
             Duration::from_secs_f64((a.round_interval_s / a.speed).max(0.0))
@@ -930,7 +931,7 @@ pub fn run_demo(a: &DemoArgs) -> Result<()> {
             "ref_yaw_noise_deg": a.ref_yaw_noise_deg, "top_m": a.top_m, "epochs_per_round": a.epochs_per_round, "lr": a.lr,
             "mismatch_threshold": a.mismatch_threshold, "round_interval_s": a.round_interval_s, "guard_tolerance": a.guard_tolerance, "seed": a.seed, "resume": a.resume, "slots": cfg.slots,
             "buffer_capacity": cfg.learner.capacity, "held_back": cfg.learner.held_back, "held_back_every": cfg.learner.held_back_every,
-            "anchors": !a.no_anchors, "anchor_every": a.anchor_every, "anchor_tolerance": a.anchor_tolerance,
+            "anchors": !a.anchors.no_anchors, "anchor_every": a.anchors.anchor_every, "anchor_tolerance": a.anchors.anchor_tolerance,
             "time_stretch": a.time_stretch, "vibration_scale": a.vibration_scale,
             "ort_threads": a.ort.threads,
         }),

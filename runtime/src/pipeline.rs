@@ -496,11 +496,10 @@ impl<const N: usize> Pipeline<N> {
         }
         let Some(model) = self.model.as_mut() else {
             if self.cfg.external_velocity {
-                if let Some(first) = self.ring.window_start() {
-                    // The same expression as `SampleRing::fill_window_l0`, so that velocities
-                    // computed on a window read back with `fill_pending_window_l0` are applied in
-                    // exactly the frame the synchronous path uses.
-                    let psi0 = crate::geometry::yaw_of(first.r_wb.to_rotation_matrix().matrix());
+                // The ring's own psi0 (as `fill_window_l0` returns it), so that velocities computed
+                // on a window read back with `fill_pending_window_l0` are applied in exactly the
+                // frame the synchronous path uses.
+                if let Some(psi0) = self.ring.window_psi0() {
                     self.pending = Some((end_index, psi0));
                 }
             }

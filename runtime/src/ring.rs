@@ -108,6 +108,11 @@ impl<const CAP: usize> SampleRing<CAP> {
         self.window_entries().next()
     }
 
+    /// Yaw psi0 (rad) of the current window's first sample: the window's L0 anchor.
+    pub fn window_psi0(&self) -> Option<f64> {
+        self.window_start().map(|first| yaw_of(first.r_wb.to_rotation_matrix().matrix()))
+    }
+
     /// Writes the current window in L0 into `out` ([window, 6] row-major f32) and returns the yaw
     /// psi0 (rad) of the window's first sample (the L0 anchor).
     pub fn fill_window_l0(&self, out: &mut [f32]) -> Result<f64, RingError> {

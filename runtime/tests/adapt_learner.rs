@@ -217,14 +217,14 @@ fn adapt_anchors_are_the_base_models_own_predictions() {
     let groups = set.groups();
     assert_eq!(groups.iter().map(|g| g.2).sum::<usize>(), set.len());
     assert_eq!(groups.iter().map(|g| g.0).collect::<Vec<_>>(), vec![0, 1, 2, 3]);
-    for &(c, first, n) in &groups {
+    for &(c, first, n) in groups {
         assert!((first..first + n).all(|i| set.carrier(i) == Some(c)));
     }
     // Each row is the frozen base model on that window: the first window of each carrier.
     let mut model = MosaicModel::new(rt, &b, ModelOptions { adapter: false, theta: None }).expect("model");
     let t6 = b.manifest.window * 6;
     let mut cache = vec![0f32; model.cache_len()];
-    for &(c, first, _) in &groups {
+    for &(c, first, _) in groups {
         let i = windows.carrier.iter().position(|&x| x == c).expect("window of the carrier");
         model.input_mut().expect("input").copy_from_slice(&windows.imu_l0[i * t6..(i + 1) * t6]);
         model.infer().expect("infer");

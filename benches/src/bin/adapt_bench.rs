@@ -20,8 +20,8 @@ use mosaic_benches::{percentiles, Percentiles};
 use mosaic_runtime::adapt::offline::collect_windows;
 use mosaic_runtime::adapt::rng::SplitMix;
 use mosaic_runtime::adapt::{
-    reference_from_gt, AnchorSet, Learner, LearnerConfig, MismatchScorer, OnlineAdaptation, OnlineConfig,
-    ReferenceNoise, TrainStep,
+    reference_from_gt, Learner, LearnerConfig, MismatchScorer, OnlineAdaptation, OnlineConfig, ReferenceNoise,
+    TrainStep,
 };
 use mosaic_runtime::bundle::Bundle;
 use mosaic_runtime::model::{ModelOptions, MosaicModel};
@@ -225,10 +225,7 @@ fn main() -> Result<()> {
     let mut learner = Learner::new(&rt, &bundle, LearnerConfig { carrier: 3, top_m: 64, ..LearnerConfig::default() })?;
     // As the demonstration and online adaptation run by default: with the bundle's source anchors
     // (one rehearsal step per target step, anchor guard).
-    if let Some(anchors) = AnchorSet::from_bundle(&rt, &bundle)? {
-        eprintln!("source anchors: {} windows", anchors.len());
-        learner.set_anchors(anchors)?;
-    }
+    eprintln!("source anchors: {} windows", learner.use_bundle_anchors(&rt, &bundle)?);
     let mut rng = SplitMix::new(1);
     let noise = ReferenceNoise { velocity_sigma_mps: 0.0, yaw_sigma_rad: 0.0 };
     for name in ["euroc_V1_01_easy", "sim_quadruped_eval"] {

@@ -26,6 +26,8 @@ pub struct AnchorSet {
     labels: Vec<f32>,
     /// Carrier index of each row.
     carrier: Vec<usize>,
+    /// Contiguous row ranges per carrier (see [`AnchorSet::groups`]).
+    groups: heapless::Vec<(usize, usize, usize), K>,
 }
 
 impl AnchorSet {
@@ -42,6 +44,7 @@ impl AnchorSet {
             cache: vec![0.0; n * d],
             labels: vec![0.0; n * l],
             carrier: Vec::with_capacity(n),
+            groups: heapless::Vec::new(),
         };
         // Rows in carrier order, so that each carrier's rows are contiguous.
         let mut order: Vec<usize> = (0..n).collect();
@@ -59,6 +62,14 @@ impl AnchorSet {
             }
             set.labels[row * l..(row + 1) * l].copy_from_slice(v);
             set.carrier.push(w.carrier[i]);
+        }
+        let mut i = 0;
+        while i < n {
+            let c = set.carrier[i];
+            let len = set.carrier[i..].iter().take_while(|&&x| x == c).count();
+            // Rows are sorted by carrier and carriers are < K (checked by the bundle): no overflow.
+            let _ = set.groups.push((c, i, len));
+            i += len;
         }
         Ok(Some(set))
     }
@@ -93,16 +104,7 @@ impl AnchorSet {
         })
     }
     /// Contiguous row ranges per carrier: `(carrier, first row, rows)`, carriers with rows only.
-    pub fn groups(&self) -> heapless::Vec<(usize, usize, usize), K> {
-        let mut out = heapless::Vec::new();
-        let mut i = 0;
-        while i < self.len() {
-            let c = self.carrier[i];
-            let n = self.carrier[i..].iter().take_while(|&&x| x == c).count();
-            // At most K distinct carriers, and rows are sorted by carrier: this cannot overflow.
-            let _ = out.push((c, i, n));
-            i += n;
-        }
-        out
+    pub fn groups(&self) -> &[(usize, usize, usize)] {
+        &self.groups
     }
 }

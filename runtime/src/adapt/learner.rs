@@ -284,6 +284,17 @@ impl Learner {
         self.anchor_ref = None;
         Ok(())
     }
+    /// Attaches the bundle's anchors when it has them ([`AnchorSet::from_bundle`]); returns how
+    /// many rows were attached (0 without anchors).
+    pub fn use_bundle_anchors(&mut self, rt: &OrtRuntime, bundle: &Bundle) -> Result<usize, Error> {
+        match AnchorSet::from_bundle(rt, bundle)? {
+            Some(a) => {
+                self.set_anchors(a)?;
+                Ok(self.anchor_count())
+            }
+            None => Ok(0),
+        }
+    }
     /// Number of anchor rows (0 without anchors).
     pub fn anchor_count(&self) -> usize {
         self.anchors.as_ref().map_or(0, AnchorSet::len)
@@ -317,7 +328,8 @@ impl Learner {
     /// theta; `None` without anchors.
     pub fn anchor_loss(&mut self) -> Result<Option<f32>, Error> {
         let Some(a) = self.anchors.as_ref() else { return Ok(None) };
-        let groups = a.groups();
+        // A copy on the stack (at most K entries): the loop below needs `self` mutably.
+        let groups: heapless::Vec<(usize, usize, usize), K> = a.groups().iter().copied().collect();
         let b = self.ts.batch();
         let (mut sum, mut count) = (0f64, 0u32);
         for (gi, &(_, _, n)) in groups.iter().enumerate() {

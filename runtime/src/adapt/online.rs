@@ -431,9 +431,7 @@ impl OnlineAdaptation {
         }
         let mut learner = Learner::new(rt, bundle, cfg.learner.clone())?;
         if cfg.anchors {
-            if let Some(a) = super::anchors::AnchorSet::from_bundle(rt, bundle)? {
-                learner.set_anchors(a)?;
-            }
+            learner.use_bundle_anchors(rt, bundle)?;
         }
         let mut resumed_from = None;
         if let (Some(path), true) = (&cfg.checkpoint, cfg.resume) {

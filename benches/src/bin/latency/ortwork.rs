@@ -192,44 +192,18 @@ pub fn child_main(opts: &Opts) -> Result<()> {
         let worker = Inference::Worker(WORKER_POLICY);
         for fifo in policies {
             let pol = if fifo { "SCHED_FIFO" } else { "SCHED_OTHER" };
-            say(&format!("[1 thread] deadline, {pol}: {:.0} s paced at 200 Hz, windows only", opts.deadline_s));
-            result
-                .deadline
-                .push(deadline_run(&rt, &bundle, &seq, carrier, &fixture, opts, fifo, None, main_cpu, bg_cpu, worker)?);
-            say(&format!(
-                "[1 thread] deadline, {pol}: {:.0} s paced at 200 Hz, update rounds on the second core",
-                opts.deadline_s
-            ));
-            result.deadline.push(deadline_run(
-                &rt,
-                &bundle,
-                &seq,
-                carrier,
-                &fixture,
-                opts,
-                fifo,
-                Some(&mut state),
-                main_cpu,
-                bg_cpu,
-                worker,
-            )?);
-            say(&format!(
-                "[1 thread] deadline, {pol}: {:.0} s paced at 200 Hz, update rounds on the second core, network inline (comparison)",
-                opts.deadline_s
-            ));
-            result.deadline.push(deadline_run(
-                &rt,
-                &bundle,
-                &seq,
-                carrier,
-                &fixture,
-                opts,
-                fifo,
-                Some(&mut state),
-                main_cpu,
-                bg_cpu,
-                Inference::Inline,
-            )?);
+            let scenarios = [
+                ("windows only", false, worker),
+                ("update rounds on the second core", true, worker),
+                ("update rounds on the second core, network inline (comparison)", true, Inference::Inline),
+            ];
+            for (what, rounds, inference) in scenarios {
+                say(&format!("[1 thread] deadline, {pol}: {:.0} s paced at 200 Hz, {what}", opts.deadline_s));
+                let background = if rounds { Some(&mut state) } else { None };
+                result.deadline.push(deadline_run(
+                    &rt, &bundle, &seq, carrier, &fixture, opts, fifo, background, main_cpu, bg_cpu, inference,
+                )?);
+            }
         }
     }
     result.allocations = allocations;

@@ -164,20 +164,71 @@ def write_synthetic_dir(out: Path, n_train: int, n_val: int, seed: int = 0) -> N
     np.savez(out / "val.npz", **synthetic_windows(n_val, seed + 1))
 
 
+def parse_yaw_aug(spec: str) -> list[float]:
+    """Yaw augmentation width per carrier in degrees, in `CARRIERS` order, from "360" (every
+    carrier) or "pedestrian=360,vehicle=20,..." with an optional "default=W" for the others
+    (default of the default: 360)."""
+    spec = spec.strip()
+    try:
+        return [float(spec)] * K
+    except ValueError:
+        pass
+    widths: dict[str, float] = {}
+    for part in spec.split(","):
+        name, sep, value = part.partition("=")
+        name = name.strip()
+        if not sep or (name not in CARRIERS and name != "default"):
+            raise TrainError(f"--yaw-aug-deg: {part!r} is not CARRIER=DEGREES (carriers: {', '.join(CARRIERS)}, default)")
+        try:
+            widths[name] = float(value)
+        except ValueError:
+            raise TrainError(f"--yaw-aug-deg: {value!r} is not a number of degrees") from None
+    out = [widths.get(c, widths.get("default", 360.0)) for c in CARRIERS]
+    if any(not (0.0 <= w <= 360.0) for w in out):
+        raise TrainError("--yaw-aug-deg: widths must lie in [0, 360] degrees")
+    return out
+
+
+def lowpass(imu: torch.Tensor, cutoff_hz: torch.Tensor, rate_hz: float = 200.0, taps: int = 21) -> torch.Tensor:
+    """Low-pass filters each window (N, T, C) along time with its own cutoff (N,) in Hz: a
+    Hamming-windowed sinc FIR of unit DC gain, edges padded by repetition. Stands in for a sensor
+    whose output rate or bandwidth is lower than 200 Hz and was resampled (a phone IMU at ~100 Hz)."""
+    b, t, c = imu.shape
+    n = torch.arange(taps, dtype=torch.float32) - (taps - 1) / 2
+    fc = (cutoff_hz / rate_hz).clamp(1e-3, 0.5)[:, None]  # cycles per sample
+    h = 2 * fc * torch.sinc(2 * fc * n) * torch.hamming_window(taps, periodic=False)
+    h = h / h.sum(dim=1, keepdim=True)
+    x = imu.permute(0, 2, 1).reshape(1, b * c, t)
+    x = F.pad(x, ((taps - 1) // 2, taps // 2), mode="replicate")
+    w = h.repeat_interleave(c, dim=0)[:, None, :]
+    return F.conv1d(x, w, groups=b * c).reshape(b, c, t).permute(0, 2, 1)
+
+
 def augment(imu: torch.Tensor, vel: torch.Tensor, gen: torch.Generator, acc_sigma: float, gyro_sigma: float,
-            yaw_range_rad: float = 2 * math.pi):
+            yaw_range_rad: float | torch.Tensor = 2 * math.pi, lowpass_prob: float = 0.0,
+            lowpass_hz: tuple[float, float] = (20.0, 60.0)):
     """Random yaw rotation about L0 z of IMU and labels together (uniform over `yaw_range_rad`
-    centred on 0; the full circle by default), then Gaussian IMU noise."""
+    centred on 0; the full circle by default; a tensor gives each window its own width), then with
+    probability `lowpass_prob` per window a low-pass of the IMU with a cutoff uniform in
+    `lowpass_hz`, then Gaussian IMU noise."""
     b = imu.shape[0]
-    psi = torch.rand(b, generator=gen) * yaw_range_rad
-    if yaw_range_rad < 2 * math.pi:
-        psi = psi - 0.5 * yaw_range_rad
+    width = torch.as_tensor(yaw_range_rad, dtype=torch.float32).expand(b)
+    psi = torch.rand(b, generator=gen) * width
+    psi = psi - 0.5 * width * (width < 2 * math.pi)  # the full circle needs no centring
     c, s = torch.cos(psi), torch.sin(psi)
     rz = torch.zeros(b, 3, 3)
     rz[:, 0, 0], rz[:, 0, 1], rz[:, 1, 0], rz[:, 1, 1], rz[:, 2, 2] = c, -s, s, c, 1.0
     acc = torch.einsum("bij,btj->bti", rz, imu[:, :, 0:3])
     gyr = torch.einsum("bij,btj->bti", rz, imu[:, :, 3:6])
     v = torch.einsum("bij,btj->bti", rz, vel)
+    if lowpass_prob > 0:
+        lo, hi = lowpass_hz
+        cutoff = lo + (hi - lo) * torch.rand(b, generator=gen)
+        pick = torch.rand(b, generator=gen) < lowpass_prob
+        if bool(pick.any()):
+            both = torch.cat([acc, gyr], dim=2)
+            both[pick] = lowpass(both[pick], cutoff[pick])
+            acc, gyr = both[..., 0:3], both[..., 3:6]
     acc = acc + acc_sigma * torch.randn(acc.shape, generator=gen)
     gyr = gyr + gyro_sigma * torch.randn(gyr.shape, generator=gen)
     return torch.cat([acc, gyr], dim=2), v
@@ -338,7 +389,7 @@ def training_report(state: dict, best: dict, wall_s: float, manifest_hint: dict)
         f"device `{args['device']}`, {torch.get_num_threads()} CPU threads",
         f"- optimiser: Adam lr {args['lr']} cosine to {args['lr_min']}, weight decay {args['weight_decay']}, "
         f"batch {args['batch']}; lambda_orth {args['lambda_orth']}, lambda_car {args['lambda_car']}; "
-        f"augmentation: yaw rotation over {args.get('yaw_aug_deg', 360.0):g} deg, IMU noise acc {args['acc_noise']} m/s^2, gyro {args['gyro_noise']} rad/s",
+        f"augmentation: yaw rotation over {args.get('yaw_aug_deg', '360')} deg, IMU noise acc {args['acc_noise']} m/s^2, gyro {args['gyro_noise']} rad/s, low-pass on {args.get('lowpass_prob', 0.0):g} of the windows",
         f"- seed {args['seed']}; command: `{state.get('command', '')}`",
         f"- data: {state['training_data']}",
         "",
@@ -398,8 +449,12 @@ def parse_args(argv):
     ap.add_argument("--lambda-car", type=float, default=0.1)
     ap.add_argument("--acc-noise", type=float, default=0.05, help="IMU noise sigma, m/s^2")
     ap.add_argument("--gyro-noise", type=float, default=0.005, help="IMU noise sigma, rad/s")
-    ap.add_argument("--yaw-aug-deg", type=float, default=360.0,
-                    help="width of the random yaw augmentation, degrees (360: any heading; 0: none)")
+    ap.add_argument("--yaw-aug-deg", default="360",
+                    help="width of the random yaw augmentation, degrees (360: any heading; 0: none), for every "
+                         "carrier or per carrier: 'pedestrian=360,default=30'")
+    ap.add_argument("--lowpass-prob", type=float, default=0.0,
+                    help="fraction of training windows low-passed at a random 20-60 Hz cutoff (sensors that "
+                         "sample slower than 200 Hz; 0: none)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--mse-norm", choices=("none", "carrier"), default="none",
                     help="carrier: divide the velocity MSE by each carrier's mean squared label speed")
@@ -411,6 +466,7 @@ def parse_args(argv):
 
 def run(argv: list[str] | None = None) -> dict:
     args = parse_args(argv)
+    parse_yaw_aug(args.yaw_aug_deg)  # a malformed width fails before any data is read
     torch.set_num_threads(args.threads)
     if args.make_synthetic is not None:
         write_synthetic_dir(args.windows, args.make_synthetic, max(4, args.make_synthetic // 4), args.seed)
@@ -468,6 +524,9 @@ def run(argv: list[str] | None = None) -> dict:
     t_start = time.time()
     n = len(train)
     mse_scale = carrier_mse_scale(train) if args.mse_norm == "carrier" else None
+    yaw_width_rad = torch.tensor([math.radians(w) for w in parse_yaw_aug(args.yaw_aug_deg)])
+    print("yaw augmentation width per carrier (deg): "
+          + ", ".join(f"{c}={math.degrees(float(w)):g}" for c, w in zip(CARRIERS, yaw_width_rad)))
     if mse_scale is not None:
         print("velocity-MSE scale per carrier (m/s)^2: " + ", ".join(f"{c}={float(v):.2f}" for c, v in zip(CARRIERS, mse_scale)))
     for epoch in range(start_epoch, args.epochs + 1):
@@ -481,9 +540,9 @@ def run(argv: list[str] | None = None) -> dict:
         run_loss, run_w = 0.0, 0.0
         for i in range(0, n, args.batch):
             idx = perm[i:i + args.batch]
-            imu, vel = augment(train.imu_l0[idx], train.vel_l0[idx], gen, args.acc_noise, args.gyro_noise,
-                               math.radians(args.yaw_aug_deg))
             car, wt = train.carrier[idx], train.weight[idx]
+            imu, vel = augment(train.imu_l0[idx], train.vel_l0[idx], gen, args.acc_noise, args.gyro_noise,
+                               yaw_width_rad[car], args.lowpass_prob)
             if float(wt.sum()) <= 0:
                 continue
             loss, _, _, _ = batch_loss(net, imu.to(device), vel.to(device), car.to(device), wt.to(device),

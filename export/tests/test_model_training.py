@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 import torch
 
+from mosaic_export import CARRIERS
 from mosaic_export.bundle import verify_bundle
 from mosaic_export.model import ModelConfig, MosaicNet
 from mosaic_export.train import (
@@ -15,6 +16,8 @@ from mosaic_export.train import (
     batch_loss,
     cosine_lr,
     load_windows,
+    lowpass,
+    parse_yaw_aug,
     routing_weights,
     run,
     synthetic_windows,
@@ -81,6 +84,43 @@ def test_augment_yaw_range_limits_the_rotation():
     assert float(psi.abs().max()) <= lim + 1e-3 and float(psi.abs().max()) > 0.5 * lim
     full, _ = augment(imu, vel, torch.Generator().manual_seed(1), 0.0, 0.0)
     assert float(yaw_of_rotation(full, imu).abs().max()) > 2.0, "the default spans the full circle"
+
+
+def test_augment_per_window_widths_and_the_width_spec():
+    d = synthetic_windows(64, 2)
+    imu, vel = torch.from_numpy(d["imu_l0"]), torch.from_numpy(d["vel_l0"])
+    width = torch.zeros(64)
+    width[32:] = 2 * math.pi  # first half kept, second half any heading
+    ai, _ = augment(imu, vel, torch.Generator().manual_seed(3), 0.0, 0.0, yaw_range_rad=width)
+    assert torch.allclose(ai[:32], imu[:32], atol=1e-5)
+    assert not torch.allclose(ai[32:], imu[32:], atol=1e-2)
+
+    assert parse_yaw_aug("360") == [360.0] * len(CARRIERS)
+    widths = parse_yaw_aug("pedestrian=360, default=30")
+    assert widths == [360.0 if c == "pedestrian" else 30.0 for c in CARRIERS]
+    assert parse_yaw_aug("vehicle=0") == [0.0 if c == "vehicle" else 360.0 for c in CARRIERS]
+    for bad in ("cat=30", "vehicle", "vehicle=fast", "vehicle=400"):
+        with pytest.raises(TrainError):
+            parse_yaw_aug(bad)
+
+
+def test_lowpass_keeps_motion_and_removes_vibration():
+    t = torch.arange(500) / 200.0
+    slow, fast = torch.sin(2 * math.pi * 2.0 * t), torch.sin(2 * math.pi * 80.0 * t)
+    x = torch.stack([slow, fast, torch.full_like(t, 9.81)], dim=1)[None].repeat(2, 1, 1)
+    y = lowpass(x, torch.tensor([30.0, 95.0]))
+    inner = slice(50, 450)
+    ratio = lambda a, b: float(a[inner].std() / b[inner].std())  # noqa: E731
+    assert ratio(y[0, :, 0], slow) > 0.99 and ratio(y[0, :, 1], fast) < 0.05  # 30 Hz cutoff
+    assert ratio(y[1, :, 1], fast) > 0.5  # a 95 Hz cutoff keeps most of an 80 Hz tone
+    assert torch.allclose(y[:, :, 2], x[:, :, 2], atol=1e-4)  # unit gain at DC, edges included
+    # augment applies it to the chosen windows only and never to the labels
+    d = synthetic_windows(16, 3)
+    imu, vel = torch.from_numpy(d["imu_l0"]), torch.from_numpy(d["vel_l0"])
+    none, v0 = augment(imu, vel, torch.Generator().manual_seed(5), 0.0, 0.0, 0.0, lowpass_prob=0.0)
+    some, v1 = augment(imu, vel, torch.Generator().manual_seed(5), 0.0, 0.0, 0.0, lowpass_prob=1.0)
+    assert torch.allclose(none, imu, atol=1e-5) and torch.equal(v0, v1)
+    assert not torch.allclose(some, imu, atol=1e-4)
 
 
 def test_variant_routing_semantics():

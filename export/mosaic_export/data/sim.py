@@ -621,13 +621,19 @@ class SimResult:
 
 
 def draw_mounting(carrier: str, domain: str, rng: np.random.Generator) -> np.ndarray:
-    """IMU-to-body rotation R_bi: nominal = an axis-aligned orientation with a few degrees of error
-    (any of 24 for hand-held/body-worn devices, upright ones for vehicles, robots and drones);
+    """IMU-to-body rotation R_bi: nominal = an axis-aligned orientation with a few degrees of error:
+    any of 24 for hand-held/body-worn devices; x forward for vehicles (z up, or z down as in a
+    windscreen unit like comma2k19's) and legged robots (z up), where the IMU is installed along
+    the carrier's calibrated axes so its heading in L0 carries the direction of travel; upright
+    with any of 4 yaws for drones (a multirotor flies in any direction relative to its body).
     shifted = an arbitrary rotation."""
     if domain == "shifted":
         return random_rotation(rng)
     if carrier == "pedestrian":
         base = _AXIS_ROTS[int(rng.integers(len(_AXIS_ROTS)))]
+    elif carrier in ("vehicle", "quadruped"):
+        forward = [m for m in _AXIS_ROTS if m[0, 0] == 1.0 and (m[2, 2] == 1.0 or (carrier == "vehicle" and m[2, 2] == -1.0))]
+        base = forward[int(rng.integers(len(forward)))]  # vehicle: z up or down; robot: z up
     else:
         ups = [m for m in _AXIS_ROTS if m[2, 2] == 1.0]  # z up, any of 4 yaws
         base = ups[int(rng.integers(len(ups)))]

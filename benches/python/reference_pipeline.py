@@ -489,6 +489,8 @@ def softplus(x):
 class Model:
     def __init__(self, bundle: Path, manifest: dict, threads: int, adapter: bool = False):
         g = manifest["graphs"]
+        # input channels C of imu_l0 [1, T, C]: 6 (acc, gyro) or 9 (plus up_imu, world z in the IMU frame)
+        self.in_ch = int(next(t for t in g["encoder"]["inputs"] if t["name"] == "imu_l0")["shape"][2])
         self.enc = ort_session(bundle / g["encoder"]["file"], threads)
         self.head = ort_session(bundle / g["head"]["file"], threads)
         self.adapter = adapter
@@ -500,7 +502,7 @@ class Model:
             self.theta = np.fromfile(bundle / manifest["theta_init"], dtype="<f4")
 
     def infer(self, imu_l0):
-        """imu_l0 [1, T, 6] float32 -> (vel [T, 3], var [T, 3])."""
+        """imu_l0 [1, T, C] float32 -> (vel [T, 3], var [T, 3])."""
         feat, skip1, skip2, logits = self.enc.run(None, {"imu_l0": imu_l0})
         lg = logits[0]
         if self.adapter:
@@ -583,7 +585,10 @@ class Pipeline:
         r = rz(psi0).T[None, :, :] @ rot
         a = np.einsum("tij,tj->ti", r, self.r_acc[idx])
         w = np.einsum("tij,tj->ti", r, self.r_gyro[idx])
-        return np.concatenate([a, w], axis=1).astype(np.float32)[None], psi0
+        parts = [a, w]
+        if getattr(self.model, "in_ch", 6) == 9:
+            parts.append(rot[:, 2, :])  # up_imu: world z in the IMU frame, R^T e_z = third row of R
+        return np.concatenate(parts, axis=1).astype(np.float32)[None], psi0
 
     def pose_finite(self):
         return bool(np.all(np.isfinite(self.ekf.p)) and np.all(np.isfinite(self.ekf.v)) and np.all(np.isfinite(self.ekf.q)))

@@ -137,6 +137,10 @@ def main(argv=None) -> int:
     a = next(x for x in index["arrays"] if x["name"] == "imu_l0")
     fx = np.fromfile(args.bundle / "fixture" / a["file"], dtype="<f4").reshape(a["shape"])
     windows = [torch.from_numpy(np.ascontiguousarray(fx[i])) for i in range(fx.shape[0])]
+    enc_in = next(t for t in manifest["graphs"]["encoder"]["inputs"] if t["name"] == "imu_l0")["shape"]
+    if fx.shape[-1] != enc_in[2] or cfg.in_ch != enc_in[2]:
+        return fail(out, f"input channels disagree: fixture imu_l0 {list(fx.shape)}, encoder imu_l0 {enc_in}, "
+                         f"model_config in_ch {cfg.in_ch}", versions)
 
     def base(x):
         vel, var, _, _ = net(x)

@@ -10,8 +10,10 @@ between target steps and guards each round against a rise of their loss (runtime
 
 The windows come from the validation split of the training windows (never an evaluation
 sequence): `per_carrier` windows per carrier, spread over as many sequences as possible, chosen
-deterministically (seed). File layout: raw little-endian f32 `[N, T, 6]`, IMU in L0 exactly as
-the network's input (acc m/s^2, gyro rad/s).
+deterministically (seed). File layout: raw little-endian f32 `[N, T, C]`, IMU in L0 exactly as
+the network's input, C from the bundle's encoder input `imu_l0 [1, T, C]` (acc m/s^2, gyro rad/s,
+and with C = 9 up_imu, unitless); the windows files hold 9 channels, a 6-channel bundle gets the
+first six. The manifest's `anchors` entry records `channels` (C).
 
 usage: python -m mosaic_export.anchors --bundle models/mosaic-v1 --windows export/.cache/windows/val.npz
 """
@@ -53,16 +55,24 @@ def choose(carrier: np.ndarray, seq: np.ndarray, per_carrier: int, seed: int) ->
     return out
 
 
+def bundle_channels(manifest: dict) -> int:
+    """C of the bundle's encoder input `imu_l0 [1, T, C]`."""
+    spec = next(t for t in manifest["graphs"]["encoder"]["inputs"] if t["name"] == "imu_l0")
+    return int(spec["shape"][2])
+
+
 def write_anchors(bundle: Path, windows: Path, per_carrier: int = 8, seed: int = 0) -> dict:
     mpath = bundle / "manifest.json"
     manifest = json.loads(mpath.read_text())
     z = np.load(windows, allow_pickle=False)
     imu, car, seq = z["imu_l0"], z["carrier"], z["seq"]
     t = manifest["window"]
-    if imu.shape[1:] != (t, 6):
-        raise ValueError(f"{windows}: windows of shape {imu.shape[1:]}, the bundle expects ({t}, 6)")
+    c = bundle_channels(manifest)
+    if imu.ndim != 3 or imu.shape[1] != t or imu.shape[2] < c:
+        hint = " (rebuild the windows: they lack the up_imu channels)" if imu.ndim == 3 and imu.shape[2] < c else ""
+        raise ValueError(f"{windows}: windows of shape {imu.shape[1:]}, the bundle expects ({t}, {c}){hint}")
     ids = choose(car, seq, per_carrier, seed)
-    data = np.ascontiguousarray(imu[ids], dtype="<f4")
+    data = np.ascontiguousarray(imu[ids][..., :c], dtype="<f4")
     if not np.isfinite(data).all():
         raise ValueError(f"{windows}: non-finite values in the chosen anchor windows")
     out = bundle / ANCHOR_FILE
@@ -73,7 +83,7 @@ def write_anchors(bundle: Path, windows: Path, per_carrier: int = 8, seed: int =
         "file": ANCHOR_FILE,
         "windows": len(ids),
         "window": t,
-        "channels": 6,
+        "channels": c,
         "carrier": [int(car[i]) for i in ids],
         "sequence": [str(seq[i]) for i in ids],
         "source": f"{windows.name} (sha256 {windows_sha[:16]}), validation split of the training windows",

@@ -3,7 +3,9 @@
 A bundle is a folder `models/<name>/` with `manifest.json`, the ONNX graphs, the raw little-endian
 float32 `theta_init` file, the fixture (`fixture/index.json` + raw f32 files) and other listed files.
 `verify_bundle` rejects a bundle whose files, hashes, tensor names, shapes or dtypes disagree with
-its manifest, with a `BundleError` that names the file and what disagrees.
+its manifest, with a `BundleError` that names the file and what disagrees. The encoder input
+`imu_l0 [1, T, C]` has C = 9 (acc, gyro, up_imu) or C = 6 (acc, gyro: the paper's input, older
+bundles); model_config.json, the fixture's input windows and the anchor windows must agree with C.
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from mosaic_export import CARRIERS
+from mosaic_export.frames import INPUT_CHANNELS
 
 FORMAT_VERSION = 1
 GRAPH_NAMES = ("encoder", "head", "adapter_router", "adapter_residual", "adapter_train_step")
@@ -145,15 +148,25 @@ def _check_graph(bundle_dir: Path, gname: str, g: dict, opset: int) -> None:
                     raise BundleError(f"manifest.json: {gname} {kind[:-1]} {a['name']} lacks {key}")
 
 
-def _check_fixture(bundle_dir: Path, files: dict) -> None:
-    index_name = "fixture/index.json"
-    if index_name not in files:
-        return
+def _listed_json(bundle_dir: Path, files: dict, name: str) -> dict | None:
+    """The parsed JSON file `name` of the bundle, None when the manifest does not list it."""
+    if name not in files:
+        return None
     try:
-        index = json.loads((bundle_dir / index_name).read_text())
+        return json.loads((bundle_dir / name).read_text())
     except json.JSONDecodeError as e:
-        raise BundleError(f"{index_name}: not valid JSON ({e})") from e
+        raise BundleError(f"{name}: not valid JSON ({e})") from e
+
+
+def _check_fixture(bundle_dir: Path, files: dict, channels: int) -> None:
+    index_name = "fixture/index.json"
+    index = _listed_json(bundle_dir, files, index_name)
+    if index is None:
+        return
     for a in index.get("arrays", []):
+        if a.get("name") == "imu_l0" and (not a["shape"] or a["shape"][-1] != channels):
+            raise BundleError(f"{index_name}: imu_l0 shape {a['shape']} does not end in the encoder's "
+                              f"{channels} channels")
         rel = f"fixture/{a['file']}"
         if rel not in files:
             raise BundleError(f"{rel}: listed in {index_name} but not in the manifest's files")
@@ -222,7 +235,42 @@ def _verify(bundle_dir: Path, m: dict) -> dict:
         if enc.get(key) != [1] + list(c[key]):
             raise BundleError(f"{graphs['encoder']['file']}: {key} shape {enc.get(key)} != [1] + cache {c[key]}")
     imu = {t["name"]: t["shape"] for t in graphs["encoder"]["inputs"]}.get("imu_l0")
-    if imu != [1, m["window"], 6]:
-        raise BundleError(f"{graphs['encoder']['file']}: imu_l0 shape {imu} != [1, window {m['window']}, 6]")
-    _check_fixture(bundle_dir, files)
+    if not (isinstance(imu, list) and len(imu) == 3 and imu[:2] == [1, m["window"]] and imu[2] in INPUT_CHANNELS):
+        raise BundleError(f"{graphs['encoder']['file']}: imu_l0 shape {imu} != [1, window {m['window']}, C] "
+                          f"with C in {list(INPUT_CHANNELS)}")
+    channels = int(imu[2])
+    _check_model_config(bundle_dir, files, channels)
+    _check_fixture(bundle_dir, files, channels)
+    _check_anchors(bundle_dir, m, channels)
     return m
+
+
+def _check_model_config(bundle_dir: Path, files: dict, channels: int) -> None:
+    """model_config.json (when listed) agrees with the encoder's input channel count."""
+    name = "model_config.json"
+    mc = _listed_json(bundle_dir, files, name)
+    if mc is None:
+        return
+    in_ch = mc["model"]["in_ch"]
+    if in_ch != channels:
+        raise BundleError(f"{name}: model in_ch {in_ch} != the encoder input's {channels} channels")
+    norm = mc.get("normalisation", {})
+    for key in ("offset", "scale"):
+        if key in norm and len(norm[key]) != channels:
+            raise BundleError(f"{name}: normalisation {key} has {len(norm[key])} entries, "
+                              f"the input has {channels} channels")
+
+
+def _check_anchors(bundle_dir: Path, m: dict, channels: int) -> None:
+    """The anchor windows (when the manifest has an `anchors` entry) hold [N, T, C] floats."""
+    a = m.get("anchors")
+    if a is None:
+        return
+    if a.get("channels", channels) != channels:
+        raise BundleError(f"manifest.json: anchors channels {a['channels']} != the encoder input's {channels}")
+    path = bundle_dir / a["file"]
+    need = 4 * int(a["windows"]) * int(m["window"]) * channels
+    size = path.stat().st_size if path.is_file() else -1
+    if size != need:
+        raise BundleError(f"{a['file']}: {size} bytes, {a['windows']} anchor windows of "
+                          f"[{m['window']}, {channels}] need {need}")

@@ -7,7 +7,8 @@ runtime uses (samples T/4..T/2 and T/2..3T/4), the segment-average predicted vel
 average velocity and the aggregated variance n = sum_t s_t / |I|^2 are computed per axis; then per
 carrier and axis lambda^2 = median((z - z_true)^2 / n) / median(chi2_1) (a robust estimate of the
 variance ratio; chi2_1's median is 0.455). Errors that are correlated in time, which a per-sample
-variance cannot express, are absorbed in lambda.
+variance cannot express, are absorbed in lambda. The model gets the bundle's C input channels (the
+first C of the windows file's 9: a 6-channel bundle sees acc and gyro only).
 
 usage: python -m mosaic_export.calibrate --bundle models/mosaic-v1 --windows export/.cache/windows/val.npz
 """
@@ -22,6 +23,7 @@ import numpy as np
 import onnxruntime as ort
 
 from mosaic_export import CARRIERS
+from mosaic_export.anchors import bundle_channels
 
 CHI2_1_MEDIAN = 0.454936
 
@@ -41,11 +43,14 @@ def calibrate(bundle: Path, windows: Path, max_windows: int = 4000) -> dict:
     imu, vel, car = z["imu_l0"], z["vel_l0"], z["carrier"]
     n = min(len(car), max_windows)
     t = manifest["window"]
+    c = bundle_channels(manifest)
+    if imu.ndim != 3 or imu.shape[1] != t or imu.shape[2] < c:
+        raise ValueError(f"{windows}: imu_l0 windows of shape {imu.shape[1:]}, the bundle's encoder takes ({t}, {c})")
     q, h = t // 4, t // 2
     segs = [(q, h), (h, 3 * q)]
     ratios: dict[int, list[np.ndarray]] = {k: [] for k in range(len(CARRIERS))}
     for i in range(n):
-        feat, s1, s2, logits = enc.run(None, {"imu_l0": imu[i : i + 1]})
+        feat, s1, s2, logits = enc.run(None, {"imu_l0": np.ascontiguousarray(imu[i : i + 1, :, :c])})
         w = softmax(logits).astype(np.float32)
         v, s, _ = head.run(None, {"feat": feat, "skip1": s1, "skip2": s2, "routing_weights": w})
         v, s = v[0].astype(np.float64), s[0].astype(np.float64)

@@ -31,12 +31,11 @@ from mosaic_export.model import (
     AdapterConfig,
     ModelConfig,
     MosaicNet,
-    NORM_OFFSET,
-    NORM_SCALE,
     VAR_FLOOR_MPS2,
     VEL_SCALE_MPS,
     adapter_init_theta,
     count_params,
+    norm_offset_scale,
 )
 from mosaic_export.train_step import AdamConfig, TrainStep, trace_train_step
 
@@ -45,6 +44,11 @@ STRIDE = 250
 RATE_HZ = 200
 TRAIN_BATCH = 8
 PARITY_TOL = 1e-4
+# units string of the encoder input `imu_l0` per channel count C (frame L0 for acc and gyro)
+IMU_UNITS = {
+    6: "acc m/s^2 (0:3, specific force), gyro rad/s (3:6)",
+    9: "acc m/s^2 (0:3, specific force), gyro rad/s (3:6), up_imu unitless (6:9, world z in the IMU frame)",
+}
 
 
 class ExportError(RuntimeError):
@@ -106,7 +110,7 @@ def graph_specs(cfg: ModelConfig, theta_len: int, train_batch: int) -> dict:
     theta = tensor_spec("theta", [theta_len], "adapter parameters (flat)", "none")
     return {
         "encoder": ("encoder.onnx",
-                    [tensor_spec("imu_l0", [1, t, 6], "acc m/s^2 (0:3, specific force), gyro rad/s (3:6)", "L0")],
+                    [tensor_spec("imu_l0", [1, t, cfg.in_ch], IMU_UNITS[cfg.in_ch], "L0")],
                     [feat, skip1, skip2, tensor_spec("router_logits", [1, 4], "logit", "none")]),
         "head": ("head.onnx",
                  [feat, skip1, skip2, tensor_spec("routing_weights", [1, 4], "probability", "none")],
@@ -167,7 +171,7 @@ def count_flops(net: MosaicNet, adapter: Adapter, theta: torch.Tensor) -> dict:
     """FLOPs per window (2 x multiply-accumulates of conv/linear/matmul, via FlopCounterMode)."""
     from torch.utils.flop_counter import FlopCounterMode
 
-    x = torch.zeros(1, net.cfg.window, 6)
+    x = torch.zeros(1, net.cfg.window, net.cfg.in_ch)
     with torch.no_grad():
         with FlopCounterMode(display=False) as fc:
             f, u1, u2, lg = net.encode(x)
@@ -268,9 +272,10 @@ def export_bundle(net: MosaicNet, out_dir: Path | str, *, name: str, seed: int, 
     tmp.chmod(0o755)
     try:
         if fixture_windows is None:
-            fixture_windows, fixture_desc = real_windows(max(train_batch, 4), cfg.window, STRIDE)
+            fixture_windows, fixture_desc = real_windows(max(train_batch, 4), cfg.window, STRIDE, channels=cfg.in_ch)
         else:
             fixture_windows, fixture_desc = fixture_windows
+            fixture_windows = [_fit_channels(w, cfg) for w in fixture_windows]
         files = build_fixture(net, adapter, theta_init, theta_alt, fixture_windows, 4, train_batch, step,
                               tmp / "fixture", fixture_desc)
         write_f32(tmp / "theta_init.f32", theta_init.numpy())
@@ -309,7 +314,7 @@ def export_bundle(net: MosaicNet, out_dir: Path | str, *, name: str, seed: int, 
 
         model_config = {
             "model": cfg.to_dict(), "adapter": acfg.to_dict(), "theta_layout": adapter.layout.to_list(),
-            "normalisation": {"offset": list(NORM_OFFSET), "scale": list(NORM_SCALE),
+            "normalisation": {"offset": norm_offset_scale(cfg.in_ch)[0], "scale": norm_offset_scale(cfg.in_ch)[1],
                               "formula": "x_norm = (imu_l0 - offset) / scale, per channel"},
             "vel_scale_mps": VEL_SCALE_MPS, "var_floor_mps2": VAR_FLOOR_MPS2,
             "adapter_loss": {"lambda_car": step.lambda_car, "terms": "mean_batch(NLL + MSE + lambda_car * KL(w'||q))"},
@@ -368,6 +373,19 @@ def export_bundle(net: MosaicNet, out_dir: Path | str, *, name: str, seed: int, 
     return manifest
 
 
+def _fit_channels(w, cfg: ModelConfig):
+    """A fixture window with the model's input channels: a 9-channel window feeds a 6-channel model
+    as its first six channels; anything else is an error."""
+    import dataclasses
+
+    shape = tuple(w.imu_l0.shape)
+    if shape == (cfg.window, cfg.in_ch):
+        return w
+    if len(shape) == 2 and shape[0] == cfg.window and shape[1] > cfg.in_ch:
+        return dataclasses.replace(w, imu_l0=np.ascontiguousarray(w.imu_l0[:, :cfg.in_ch]))
+    raise ExportError(f"fixture window {w.source}: shape {list(shape)}, the model takes [{cfg.window}, {cfg.in_ch}]")
+
+
 def bundle_readme(name: str, cfg: ModelConfig, theta_len: int, train_batch: int, training_data: str, specs: dict) -> str:
     lines = [
         f"# Model bundle `{name}`",
@@ -382,7 +400,10 @@ def bundle_readme(name: str, cfg: ModelConfig, theta_len: int, train_batch: int,
         sig_in = ", ".join(f"{t['name']} {t['shape']}" for t in ins)
         sig_out = ", ".join(f"{t['name']} {t['shape']}" for t in outs)
         lines.append(f"- `{fname}`: {sig_in} -> {sig_out}")
+    imu = specs["encoder"][1][0]
     lines += [
+        "",
+        f"Encoder input `imu_l0` {imu['shape']} (time-major, frame {imu['frame']}): {imu['units']}.",
         "",
         "## Composition",
         "",

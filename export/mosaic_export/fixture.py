@@ -3,7 +3,8 @@
 Windows come from the canonical sequences `data/eval/<seq>/{imu.csv, gt.csv, meta.json}`
 (docs/contracts.md) when any with ground truth exist; otherwise from the raw EuRoC V1_01 copy in
 `shared/data/drone/euroc_V1_01_easy` (20 Hz TUM poses: attitude slerped to the IMU stamps, velocity
-from a cubic spline of the positions). Each window is built in L0 with `frames.window_l0`.
+from a cubic spline of the positions). Each window is built in L0 with `frames.window_l0`, with the
+model's C input channels (9: acc, gyro, up_imu; 6: acc, gyro).
 
 The fixture (`fixture/index.json` + raw little-endian float32 files) holds the input windows and
 the PyTorch reference outputs of every graph and of the composed model (base, adapted with
@@ -23,7 +24,7 @@ import torch
 from mosaic_export import CARRIERS
 from mosaic_export.bundle import write_f32
 from mosaic_export.data.loaders.common import data_root
-from mosaic_export.frames import quat_to_rotmat, window_l0
+from mosaic_export.frames import IMU_UP_CHANNELS, quat_to_rotmat, window_l0
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 EVAL_DIR = REPO_ROOT / "data" / "eval"
@@ -37,7 +38,7 @@ class FixtureDataError(ValueError):
 
 @dataclass
 class Window:
-    imu_l0: np.ndarray  # [T, 6] f32: acc m/s^2, gyro rad/s, frame L0
+    imu_l0: np.ndarray  # [T, C] f32: acc m/s^2, gyro rad/s, frame L0 (+ up_imu, unitless, when C = 9)
     vel_l0: np.ndarray  # [T, 3] f32: m/s, frame L0
     carrier: int  # index into CARRIERS
     source: str  # "<sequence>@<start sample>"
@@ -52,7 +53,8 @@ def _read_csv(path: Path, header_prefix: str) -> np.ndarray:
     return data
 
 
-def canonical_windows(seq_dir: Path, window: int, stride: int, max_windows: int) -> list[Window]:
+def canonical_windows(seq_dir: Path, window: int, stride: int, max_windows: int,
+                      channels: int = IMU_UP_CHANNELS) -> list[Window]:
     """Windows of one canonical sequence with ground truth (evenly spread over the sequence)."""
     meta = json.loads((seq_dir / "meta.json").read_text())
     carrier = meta.get("carrier")
@@ -63,15 +65,16 @@ def canonical_windows(seq_dir: Path, window: int, stride: int, max_windows: int)
     if imu.shape[0] != gt.shape[0] or imu.shape[1] != 7 or gt.shape[1] != 11:
         raise FixtureDataError(f"{seq_dir}: imu.csv {imu.shape} and gt.csv {gt.shape} do not pair row by row")
     r = quat_to_rotmat(gt[:, 4:8])
-    return _cut(imu[:, 1:4], imu[:, 4:7], r, gt[:, 8:11], CARRIERS.index(carrier), seq_dir.name, window, stride, max_windows)
+    return _cut(imu[:, 1:4], imu[:, 4:7], r, gt[:, 8:11], CARRIERS.index(carrier), seq_dir.name, window, stride,
+                max_windows, channels)
 
 
 @functools.lru_cache(maxsize=64)
-def _cached_canonical(seq_dir: str, _mtime_ns: int, window: int, stride: int, max_windows: int) -> tuple:
-    return tuple(canonical_windows(Path(seq_dir), window, stride, max_windows))
+def _cached_canonical(seq_dir: str, _mtime_ns: int, window: int, stride: int, max_windows: int, channels: int) -> tuple:
+    return tuple(canonical_windows(Path(seq_dir), window, stride, max_windows, channels))
 
 
-def _cut(acc, gyr, r, vel, carrier, name, window, stride, max_windows) -> list[Window]:
+def _cut(acc, gyr, r, vel, carrier, name, window, stride, max_windows, channels) -> list[Window]:
     n = acc.shape[0]
     starts = list(range(0, n - window + 1, stride))
     if not starts:
@@ -82,13 +85,14 @@ def _cut(acc, gyr, r, vel, carrier, name, window, stride, max_windows) -> list[W
     out = []
     for s in starts:
         sl = slice(s, s + window)
-        x, v, _ = window_l0(acc[sl], gyr[sl], r[sl], vel[sl])
+        x, v, _ = window_l0(acc[sl], gyr[sl], r[sl], vel[sl], channels=channels)
         if np.isfinite(x).all() and np.isfinite(v).all():
             out.append(Window(x, v, carrier, f"{name}@{s}"))
     return out
 
 
-def euroc_windows(window: int, stride: int, max_windows: int, root: Path = EUROC_DIR) -> list[Window]:
+def euroc_windows(window: int, stride: int, max_windows: int, root: Path = EUROC_DIR,
+                  channels: int = IMU_UP_CHANNELS) -> list[Window]:
     """Windows from the raw EuRoC V1_01 copy (drone). IMU frame = body frame (T_BS = I)."""
     from scipy.interpolate import CubicSpline
     from scipy.spatial.transform import Rotation, Slerp
@@ -106,11 +110,13 @@ def euroc_windows(window: int, stride: int, max_windows: int, root: Path = EUROC
     rot = Slerp(t_gt, Rotation.from_quat(gt[:, 4:8]))(t_imu)  # TUM order qx qy qz qw
     vel = CubicSpline(t_gt, gt[:, 1:4], axis=0)(t_imu, 1)
     return _cut(imu[:, 4:7], imu[:, 1:4], rot.as_matrix(), vel, CARRIERS.index("drone"), "euroc_V1_01_easy",
-                window, stride, max_windows)
+                window, stride, max_windows, channels)
 
 
-def real_windows(n: int, window: int = 500, stride: int = 250, eval_dir: Path = EVAL_DIR) -> tuple[list[Window], str]:
-    """n real windows, spread over carriers first, then sequences; returns (windows, description).
+def real_windows(n: int, window: int = 500, stride: int = 250, eval_dir: Path = EVAL_DIR,
+                 channels: int = IMU_UP_CHANNELS) -> tuple[list[Window], str]:
+    """n real windows of `channels` input channels (9 or 6), spread over carriers first, then
+    sequences; returns (windows, description).
 
     Within a carrier, recorded sequences come before simulated ones (`sim_*`).
     """
@@ -121,7 +127,7 @@ def real_windows(n: int, window: int = 500, stride: int = 250, eval_dir: Path = 
                       key=lambda p: (p.name.startswith("sim_"), p.name))
         for seq in seqs:
             try:
-                ws = list(_cached_canonical(str(seq), (seq / "gt.csv").stat().st_mtime_ns, window, stride, n))
+                ws = list(_cached_canonical(str(seq), (seq / "gt.csv").stat().st_mtime_ns, window, stride, n, channels))
             except (FixtureDataError, ValueError, OSError, json.JSONDecodeError):
                 continue  # a sequence still being written or malformed is skipped
             if ws:
@@ -130,7 +136,7 @@ def real_windows(n: int, window: int = 500, stride: int = 250, eval_dir: Path = 
     if by_carrier:
         desc = "canonical sequences in data/eval: " + ", ".join(sorted(names))
     else:
-        by_carrier = {CARRIERS.index("drone"): [euroc_windows(window, stride, n)]}
+        by_carrier = {CARRIERS.index("drone"): [euroc_windows(window, stride, n, channels=channels)]}
         desc = "raw EuRoC V1_01_easy (shared/data/drone), GT velocity from a spline of 20 Hz poses"
     out: list[Window] = []
     turn = {c: 0 for c in by_carrier}
@@ -185,7 +191,9 @@ def build_fixture(net, adapter, theta_init: torch.Tensor, theta_alt: torch.Tenso
         def stack(idx):
             return torch.stack([feats[i][idx] for i in range(n_infer)])
 
-        fx.add("imu_l0", imu[:n_infer].unsqueeze(1), "input windows [N, 1, T, 6]; acc m/s^2, gyro rad/s, L0")
+        c = imu.shape[-1]
+        fx.add("imu_l0", imu[:n_infer].unsqueeze(1),
+               f"input windows [N, 1, T, {c}]; acc m/s^2, gyro rad/s, L0" + (", up_imu unitless (6:9)" if c > 6 else ""))
         fx.add("vel_l0_gt", vel_gt[:n_infer].unsqueeze(1), "ground-truth velocity m/s, L0")
         fx.add("carrier", torch.tensor([[w.carrier] for w in windows[:n_infer]], dtype=torch.float32),
                "carrier index of each window (float), order of manifest carriers")

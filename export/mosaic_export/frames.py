@@ -1,13 +1,21 @@
 """Rotations and the local gravity-aligned window frame L0 (the runtime's `ring` module mirrors this).
 
 For a window starting at sample s with body-to-world attitudes R_t:
-    R_L0 = R_z(yaw(R_s))^T,   x_t = [R_L0 R_t acc_t ; R_L0 R_t gyro_t],   v_t^L0 = R_L0 v_t^W
-with yaw(R) = atan2(R[1,0], R[0,0]).
+    R_L0 = R_z(yaw(R_s))^T,   x_t = [R_L0 R_t acc_t ; R_L0 R_t gyro_t ; R_t^T e_z],   v_t^L0 = R_L0 v_t^W
+with yaw(R) = atan2(R[1,0], R[0,0]). The rows have C channels: 0:3 acc m/s^2 (specific force) and
+3:6 gyro rad/s, both in L0, then (C = 9) 6:9 `up_imu`, the world z axis (up; gravity along -z)
+expressed in the IMU/body frame, R_t^T e_z = the third row of R_t, unitless. up_imu is yaw
+invariant: a rotation about world z leaves it unchanged. C = 6 (no up_imu) is the paper's input and
+that of older bundles.
 """
 
 from __future__ import annotations
 
 import numpy as np
+
+IMU_CHANNELS = 6  # acc (0:3), gyro (3:6)
+IMU_UP_CHANNELS = 9  # acc, gyro, up_imu (6:9)
+INPUT_CHANNELS = (IMU_CHANNELS, IMU_UP_CHANNELS)  # the channel counts a network input may have
 
 
 def quat_to_rotmat(q_wxyz: np.ndarray) -> np.ndarray:
@@ -46,24 +54,34 @@ def rot_z(psi: np.ndarray | float) -> np.ndarray:
     return r
 
 
+def up_in_body(r_wb: np.ndarray) -> np.ndarray:
+    """World z (up) expressed in the body frame, R^T e_z = the third row of R: (..., 3, 3) -> (..., 3)."""
+    return np.asarray(r_wb)[..., 2, :]
+
+
 def window_l0(
     acc_body_mps2: np.ndarray,
     gyro_body_rps: np.ndarray,
     r_wb: np.ndarray,
     vel_w_mps: np.ndarray | None = None,
+    channels: int = IMU_UP_CHANNELS,
 ) -> tuple[np.ndarray, np.ndarray | None, float]:
     """Builds one network window in L0.
 
     acc_body_mps2, gyro_body_rps: (T, 3) body-frame readings; r_wb: (T, 3, 3) attitudes R_B^W at
-    each sample; vel_w_mps: optional (T, 3) world-frame velocity labels.
-    Returns (x_l0 (T, 6) float32, v_l0 (T, 3) float32 or None, psi0 rad).
+    each sample; vel_w_mps: optional (T, 3) world-frame velocity labels; channels: 9 (acc, gyro,
+    up_imu) or 6 (acc, gyro), see the module doc.
+    Returns (x_l0 (T, channels) float32, v_l0 (T, 3) float32 or None, psi0 rad).
     The arithmetic is done in float64 and rounded once to float32, as the runtime does.
     """
+    if channels not in INPUT_CHANNELS:
+        raise ValueError(f"window_l0: channels must be one of {INPUT_CHANNELS}, got {channels}")
     psi0 = float(yaw_of(r_wb[0]))
     r_l0 = rot_z(psi0).T
     r_l0_b = np.einsum("ij,tjk->tik", r_l0, r_wb)
     acc = np.einsum("tij,tj->ti", r_l0_b, acc_body_mps2)
     gyr = np.einsum("tij,tj->ti", r_l0_b, gyro_body_rps)
-    x = np.concatenate([acc, gyr], axis=1).astype(np.float32)
+    parts = [acc, gyr] if channels == IMU_CHANNELS else [acc, gyr, up_in_body(r_wb)]
+    x = np.concatenate(parts, axis=1).astype(np.float32)
     v = None if vel_w_mps is None else (vel_w_mps @ r_l0.T).astype(np.float32)
     return x, v, psi0

@@ -2,7 +2,8 @@
 
 Data flow for one window (time-major input, channel-major inside):
 
-    imu_l0 [B, T, 6]  (acc m/s^2, gyro rad/s, frame L0)
+    imu_l0 [B, T, C]  (acc m/s^2 and gyro rad/s in frame L0; C = 9 adds up_imu, the world z axis
+                       in the IMU frame, unitless; C = 6 is the paper's input: mosaic_export.frames)
       -> fixed normalisation -> encoder E -> F [B, Cf, Tf], skips u1 [B, C1, T1], u2 [B, C2, T2]
       -> router g(F) = z; logits e_k = gamma * cos(z, p_k) / tau           (router_logits [B, 4])
       -> w = Gumbel-Softmax(e) in training, softmax(e) at inference
@@ -34,12 +35,14 @@ import torch.nn.functional as F
 from torch import nn
 
 from mosaic_export import CARRIERS
+from mosaic_export.frames import IMU_UP_CHANNELS, INPUT_CHANNELS
 
 # ----------------------------------------------------------------------------------------------
 # Fixed input normalisation (part of the encoder graph): x_norm = (x - NORM_OFFSET) / NORM_SCALE.
-# Offsets remove the +9.81 m/s^2 specific force that a level IMU reads on L0 z.
-NORM_OFFSET = (0.0, 0.0, 9.81, 0.0, 0.0, 0.0)  # acc m/s^2 (x, y, z), gyro rad/s (x, y, z)
-NORM_SCALE = (5.0, 5.0, 5.0, 2.0, 2.0, 2.0)
+# Offsets remove the +9.81 m/s^2 specific force that a level IMU reads on L0 z. One entry per input
+# channel of the 9-channel input; a C-channel model uses the first C (`norm_offset_scale`).
+NORM_OFFSET = (0.0, 0.0, 9.81, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)  # acc m/s^2, gyro rad/s, up_imu (x, y, z each)
+NORM_SCALE = (5.0, 5.0, 5.0, 2.0, 2.0, 2.0, 1.0, 1.0, 1.0)
 VEL_SCALE_MPS = 4.0  # the decoder's velocity channels are multiplied by this (m/s)
 VAR_FLOOR_MPS2 = 1e-4  # lower bound of the predicted velocity variance, (m/s)^2
 GN_EPS = 1e-5
@@ -54,7 +57,7 @@ class ModelConfig:
     """Sizes of the base network. Time lengths follow from `window` and the three stride-2 convs."""
 
     window: int = 500
-    in_ch: int = 6
+    in_ch: int = IMU_UP_CHANNELS  # input channels C: 9 (acc, gyro, up_imu) or 6 (acc, gyro; older bundles)
     c_stem: int = 32
     c1: int = 48  # skip1 channels (at T/2)
     c2: int = 64  # skip2 channels (at T/4)
@@ -88,6 +91,13 @@ class ModelConfig:
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+
+def norm_offset_scale(in_ch: int) -> tuple[list[float], list[float]]:
+    """The fixed input normalisation (offset, scale) of a C-channel model, C entries each."""
+    if in_ch not in INPUT_CHANNELS:
+        raise ValueError(f"in_ch must be one of {INPUT_CHANNELS}, got {in_ch}")
+    return list(NORM_OFFSET[:in_ch]), list(NORM_SCALE[:in_ch])
 
 
 def conv_out_len(n: int, k: int, stride: int, pad: int) -> int:
@@ -160,7 +170,7 @@ class ResGN(nn.Module):
 
 
 class Encoder(nn.Module):
-    """E: normalised [B, 6, T] -> (F [B, Cf, Tf], u1 [B, C1, T1], u2 [B, C2, T2])."""
+    """E: normalised [B, C, T] -> (F [B, Cf, Tf], u1 [B, C1, T1], u2 [B, C2, T2])."""
 
     def __init__(self, cfg: ModelConfig):
         super().__init__()
@@ -253,8 +263,9 @@ class MosaicNet(nn.Module):
         if cfg.variant not in VARIANTS:
             raise ValueError(f"unknown variant {cfg.variant!r}; expected one of {VARIANTS}")
         self.cfg = cfg
-        self.register_buffer("norm_offset", torch.tensor(NORM_OFFSET).view(1, 6, 1), persistent=False)
-        self.register_buffer("norm_scale", torch.tensor(NORM_SCALE).view(1, 6, 1), persistent=False)
+        off, scale = norm_offset_scale(cfg.in_ch)
+        self.register_buffer("norm_offset", torch.tensor(off).view(1, cfg.in_ch, 1), persistent=False)
+        self.register_buffer("norm_scale", torch.tensor(scale).view(1, cfg.in_ch, 1), persistent=False)
         self.encoder = Encoder(cfg)
         self.router = Router(cfg)
         n_exp = 1 if cfg.variant == "single_expert" else cfg.n_experts
@@ -263,7 +274,7 @@ class MosaicNet(nn.Module):
 
     # -- graph pieces (the exported graphs call exactly these) --
     def encode(self, imu_l0: torch.Tensor):
-        """imu_l0 [B, T, 6] -> (feat, skip1, skip2, router_logits [B, 4] as exported)."""
+        """imu_l0 [B, T, C] -> (feat, skip1, skip2, router_logits [B, 4] as exported)."""
         x = (imu_l0.transpose(1, 2) - self.norm_offset) / self.norm_scale
         feat, u1, u2 = self.encoder(x)
         logits = self.router(feat)

@@ -2,16 +2,20 @@
 
     python -m mosaic_export.train --windows <dir with train.npz, val.npz> --out <run dir>
         [--variant mosaic|single_expert|onehot|single_carrier] [--epochs N] [--max-minutes M]
-        [--resume] [--seed S] [--device cpu|cuda] [--batch B] [--export models/<name>]
+        [--resume] [--seed S] [--device cpu|cuda] [--batch B] [--in-ch 9|6] [--export models/<name>]
 
-Windows files (from `python -m mosaic_export.data.build_windows`): `imu_l0 (N,500,6) f32` (acc m/s^2,
-gyro rad/s, frame L0), `vel_l0 (N,500,3) f32` (m/s, L0), `carrier (N,) int64` (index into CARRIERS),
-`weight (N,) f32` (per-window loss weight, carrier re-weighting), `seq (N,) str`.
+Windows files (from `python -m mosaic_export.data.build_windows`): `imu_l0 (N,500,9) f32` (acc m/s^2
+0:3 and gyro rad/s 3:6 in frame L0, up_imu 6:9: the world z axis in the IMU frame, unitless),
+`vel_l0 (N,500,3) f32` (m/s, L0), `carrier (N,) int64` (index into CARRIERS), `weight (N,) f32`
+(per-window loss weight, carrier re-weighting), `seq (N,) str`. `--in-ch` picks the network input:
+9 channels (default) or the paper's 6 (acc, gyro: the first six channels of the windows). Older
+windows files with 6 channels can train only `--in-ch 6`.
 
 Loss (paper Eq. loss): weighted mean over windows of NLL + velocity MSE + lambda_car * KL(w || q_c),
 plus lambda_orth * mean |cos| between prototypes. Adam (weight decay 1e-4), lr 1e-3 cosine-annealed
 to 1e-5 over --epochs, batch 128. Augmentation on the fly: a random rotation about gravity (L0 z)
-applied to the window and its labels together, and Gaussian noise on the IMU channels.
+applied to the window and its labels together (acc, gyro and velocity; up_imu is yaw invariant and
+passes through unchanged), and Gaussian noise on the acc and gyro channels.
 
 Variants (ablations of the paper's appendix):
   mosaic          K = 4 experts, Gumbel-Softmax routing in training, softmax at inference.
@@ -49,6 +53,7 @@ import torch
 import torch.nn.functional as F
 
 from mosaic_export import CARRIERS
+from mosaic_export.frames import IMU_CHANNELS, IMU_UP_CHANNELS, INPUT_CHANNELS
 from mosaic_export.model import (
     VARIANTS,
     ModelConfig,
@@ -74,7 +79,7 @@ class TrainError(ValueError):
 
 @dataclass
 class WindowSet:
-    imu_l0: torch.Tensor  # [N, T, 6] f32
+    imu_l0: torch.Tensor  # [N, T, C] f32 (C = the model's in_ch)
     vel_l0: torch.Tensor  # [N, T, 3] f32
     carrier: torch.Tensor  # [N] int64
     weight: torch.Tensor  # [N] f32
@@ -94,8 +99,13 @@ class WindowSet:
         return out
 
 
-def load_windows(path: Path, window: int = 500) -> WindowSet:
-    """Loads and validates one windows .npz file."""
+def load_windows(path: Path, window: int = 500, channels: int = IMU_UP_CHANNELS) -> WindowSet:
+    """Loads and validates one windows .npz file for a model of `channels` input channels (9 or 6).
+
+    The file holds 9 channels (or 6 in files written before up_imu existed); a 6-channel model keeps
+    the first six. A 6-channel file cannot feed a 9-channel model (TrainError)."""
+    if channels not in INPUT_CHANNELS:
+        raise TrainError(f"input channels must be one of {INPUT_CHANNELS}, got {channels}")
     if not path.is_file():
         raise TrainError(f"{path}: windows file not found")
     try:
@@ -111,8 +121,14 @@ def load_windows(path: Path, window: int = 500) -> WindowSet:
     except ValueError as e:  # e.g. an object array (seq must be saved as a numpy str array)
         raise TrainError(f"{path}: cannot read arrays without pickle ({e}); save seq as a str array") from e
     n = imu.shape[0] if imu.ndim == 3 else -1
-    if imu.shape != (n, window, 6) or n < 1:
-        raise TrainError(f"{path}: imu_l0 shape {imu.shape}, expected (N, {window}, 6)")
+    if n < 1 or imu.shape[1:] not in ((window, IMU_UP_CHANNELS), (window, IMU_CHANNELS)):
+        raise TrainError(f"{path}: imu_l0 shape {imu.shape}, expected (N, {window}, {IMU_UP_CHANNELS}) "
+                         f"(or (N, {window}, {IMU_CHANNELS}) from an older build_windows)")
+    if imu.shape[2] < channels:
+        raise TrainError(f"{path}: imu_l0 has {imu.shape[2]} channels (acc, gyro) but a {channels}-channel model "
+                         f"needs the up_imu channels 6:9; rebuild the windows with mosaic_export.data.build_windows "
+                         f"or train with --in-ch {imu.shape[2]}")
+    imu = imu[..., :channels]
     if vel.shape != (n, window, 3):
         raise TrainError(f"{path}: vel_l0 shape {vel.shape}, expected ({n}, {window}, 3)")
     for name, a in (("carrier", car), ("weight", wt), ("seq", seq)):
@@ -129,17 +145,21 @@ def load_windows(path: Path, window: int = 500) -> WindowSet:
                      seq.astype(str))
 
 
-def synthetic_windows(n: int, seed: int, window: int = 500, rate_hz: float = 200.0) -> dict:
+def synthetic_windows(n: int, seed: int, window: int = 500, rate_hz: float = 200.0,
+                      channels: int = IMU_UP_CHANNELS) -> dict:
     """Physically consistent synthetic windows (for tests and timing only, not for a real model).
 
     Velocity in L0 is a smooth random curve with a carrier-dependent speed and bandwidth;
-    acc = dv/dt + [0, 0, 9.81] (specific force, level body), gyro = yaw rate of the heading + noise.
+    acc = dv/dt + [0, 0, 9.81] (specific force, level body), gyro = yaw rate of the heading + noise,
+    and (channels = 9) up_imu = [0, 0, 1], the level body's view of world up.
     """
     rng = np.random.default_rng(seed)
     t = np.arange(window) / rate_hz
     speed = {0: 10.0, 1: 1.4, 2: 0.8, 3: 2.0}
     freq = {0: 0.1, 1: 1.8, 2: 2.5, 3: 0.5}
-    imu = np.zeros((n, window, 6), np.float32)
+    imu = np.zeros((n, window, channels), np.float32)
+    if channels == IMU_UP_CHANNELS:
+        imu[:, :, 8] = 1.0  # level body: world z is body z
     vel = np.zeros((n, window, 3), np.float32)
     car = rng.integers(0, K, size=n).astype(np.int64)
     for i in range(n):
@@ -210,7 +230,9 @@ def augment(imu: torch.Tensor, vel: torch.Tensor, gen: torch.Generator, acc_sigm
     """Random yaw rotation about L0 z of IMU and labels together (uniform over `yaw_range_rad`
     centred on 0; the full circle by default; a tensor gives each window its own width), then with
     probability `lowpass_prob` per window a low-pass of the IMU with a cutoff uniform in
-    `lowpass_hz`, then Gaussian IMU noise."""
+    `lowpass_hz`, then Gaussian IMU noise. All three act on acc and gyro (channels 0:6) only; the
+    up_imu channels (6:9, when present) pass through unchanged: a rotation about world z leaves the
+    world z axis seen from the body as it is."""
     b = imu.shape[0]
     width = torch.as_tensor(yaw_range_rad, dtype=torch.float32).expand(b)
     psi = torch.rand(b, generator=gen) * width
@@ -231,7 +253,35 @@ def augment(imu: torch.Tensor, vel: torch.Tensor, gen: torch.Generator, acc_sigm
             acc, gyr = both[..., 0:3], both[..., 3:6]
     acc = acc + acc_sigma * torch.randn(acc.shape, generator=gen)
     gyr = gyr + gyro_sigma * torch.randn(gyr.shape, generator=gen)
-    return torch.cat([acc, gyr], dim=2), v
+    return torch.cat([acc, gyr, imu[:, :, 6:]], dim=2), v
+
+
+def random_rotations(b: int, gen: torch.Generator, sigma_rad: torch.Tensor) -> torch.Tensor:
+    """(b, 3, 3) random rotations: uniform over SO(3) where `sigma_rad` (b,) is infinite, otherwise
+    a rotation vector with independent N(0, sigma^2) components."""
+    q_uniform = torch.randn(b, 4, generator=gen)
+    half = 0.5 * sigma_rad.clamp(max=1e3)[:, None] * torch.randn(b, 3, generator=gen)
+    q_small = torch.cat([torch.ones(b, 1), half], dim=1)  # first order in the half angle, renormalised
+    q = torch.where(torch.isinf(sigma_rad)[:, None], q_uniform, q_small)
+    w, x, y, z = (q / q.norm(dim=1, keepdim=True)).unbind(1)
+    return torch.stack([
+        torch.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], dim=1),
+        torch.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], dim=1),
+        torch.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], dim=1),
+    ], dim=1)
+
+
+def augment_mounting(imu: torch.Tensor, gen: torch.Generator, sigma_rad: torch.Tensor) -> torch.Tensor:
+    """Re-mounts the device of each window: rotates its up_imu channels (6:9) by one random
+    rotation per window (`random_rotations`; infinite sigma: any orientation, as a hand-held phone
+    can have). Acc and gyro in L0 do not depend on the mounting apart from the yaw of the first
+    sample, which the yaw augmentation covers. Windows without up_imu are returned unchanged."""
+    if imu.shape[2] <= IMU_CHANNELS:
+        return imu
+    r = random_rotations(imu.shape[0], gen, sigma_rad)
+    up = torch.einsum("bji,btj->bti", r, imu[:, :, 6:9])  # R^T up: the up vector in the new IMU frame
+    up = up / up.norm(dim=2, keepdim=True).clamp(min=1e-6)
+    return torch.cat([imu[:, :, :6], up], dim=2)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -382,14 +432,15 @@ def training_report(state: dict, best: dict, wall_s: float, manifest_hint: dict)
     lines = [
         f"# Training report: {manifest_hint.get('name', 'bundle')}",
         "",
-        f"- variant: `{state['model_config']['variant']}`; base parameters {manifest_hint.get('params')}",
+        f"- variant: `{state['model_config']['variant']}`; base parameters {manifest_hint.get('params')}; "
+        f"input channels {state['model_config'].get('in_ch', 6)}",
         f"- epochs run: {len(hist)} of {args['epochs']} planned; exported checkpoint: epoch {best['epoch']} "
         f"(lowest validation loss {best['val']['loss']:.4f})",
         f"- wall time: {wall_s / 60:.1f} min in all ({sum(h['epoch_s'] for h in hist) / max(1, len(hist)):.1f} s per epoch), "
-        f"device `{args['device']}`, {torch.get_num_threads()} CPU threads",
+        f"device `{args['device']}`, {args.get('threads', torch.get_num_threads())} CPU threads",
         f"- optimiser: Adam lr {args['lr']} cosine to {args['lr_min']}, weight decay {args['weight_decay']}, "
         f"batch {args['batch']}; lambda_orth {args['lambda_orth']}, lambda_car {args['lambda_car']}; "
-        f"augmentation: yaw rotation over {args.get('yaw_aug_deg', '360')} deg, IMU noise acc {args['acc_noise']} m/s^2, gyro {args['gyro_noise']} rad/s, low-pass on {args.get('lowpass_prob', 0.0):g} of the windows",
+        f"augmentation: yaw rotation over {args.get('yaw_aug_deg', '360')} deg, IMU noise acc {args['acc_noise']} m/s^2, gyro {args['gyro_noise']} rad/s, low-pass on {args.get('lowpass_prob', 0.0):g} of the windows; up_imu re-mounted: any orientation for {', '.join(args.get('any_mounting', [])) or 'none'}, {args.get('mount_jitter_deg', 0.0):g} deg for the others",
         f"- seed {args['seed']}; command: `{state.get('command', '')}`",
         f"- data: {state['training_data']}",
         "",
@@ -436,6 +487,8 @@ def parse_args(argv):
     ap.add_argument("--windows", type=Path, required=True, help="folder with train.npz and val.npz")
     ap.add_argument("--out", type=Path, required=True, help="run folder (checkpoints, history, plots)")
     ap.add_argument("--variant", choices=VARIANTS, default="mosaic")
+    ap.add_argument("--in-ch", type=int, choices=INPUT_CHANNELS, default=IMU_UP_CHANNELS,
+                    help="network input channels: 9 (acc, gyro, up_imu: world z in the IMU frame) or 6 (acc, gyro)")
     ap.add_argument("--epochs", type=int, default=100)
     ap.add_argument("--max-minutes", type=float, default=None, help="stop after the epoch that passes this wall time")
     ap.add_argument("--resume", action="store_true")
@@ -455,6 +508,11 @@ def parse_args(argv):
     ap.add_argument("--lowpass-prob", type=float, default=0.0,
                     help="fraction of training windows low-passed at a random 20-60 Hz cutoff (sensors that "
                          "sample slower than 200 Hz; 0: none)")
+    ap.add_argument("--any-mounting", default="pedestrian", type=lambda v: [c for c in v.split(",") if c],
+                    help="carriers whose device may sit in any orientation: their up_imu channels are rotated "
+                         "by a uniformly random rotation per window (comma-separated; '' for none)")
+    ap.add_argument("--mount-jitter-deg", type=float, default=3.0,
+                    help="std of the random mounting rotation of up_imu for the other carriers, degrees per axis")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--mse-norm", choices=("none", "carrier"), default="none",
                     help="carrier: divide the velocity MSE by each carrier's mean squared label speed")
@@ -475,8 +533,8 @@ def run(argv: list[str] | None = None) -> dict:
     if args.device == "cuda" and not torch.cuda.is_available():
         raise TrainError("--device cuda: no CUDA device available")
     device = torch.device(args.device)
-    train = load_windows(args.windows / "train.npz")
-    val = load_windows(args.windows / "val.npz")
+    train = load_windows(args.windows / "train.npz", channels=args.in_ch)
+    val = load_windows(args.windows / "val.npz", channels=args.in_ch)
     args.out.mkdir(parents=True, exist_ok=True)
     last_path, best_path = args.out / "last.pt", args.out / "best.pt"
 
@@ -488,7 +546,7 @@ def run(argv: list[str] | None = None) -> dict:
         training_data += "; " + desc_path.read_text().strip().splitlines()[0][:200]
 
     scale = HARD_EXPORT_SCALE if args.variant in ("onehot", "single_carrier") else 1.0
-    cfg = ModelConfig(variant=args.variant, export_logit_scale=scale)
+    cfg = ModelConfig(variant=args.variant, in_ch=args.in_ch, export_logit_scale=scale)
     torch.manual_seed(args.seed)
     net = MosaicNet(cfg).to(device)
     opt = torch.optim.Adam(net.parameters(), lr=args.lr, weight_decay=args.weight_decay)
@@ -502,7 +560,8 @@ def run(argv: list[str] | None = None) -> dict:
             raise TrainError(f"--resume: {last_path} not found")
         ck = torch.load(last_path, map_location="cpu", weights_only=False)
         if ck["model_config"] != cfg.to_dict():
-            raise TrainError(f"--resume: {last_path} was trained as {ck['model_config']['variant']} with another config")
+            raise TrainError(f"--resume: {last_path} was trained as {ck['model_config']['variant']} "
+                             f"(in_ch {ck['model_config'].get('in_ch')}) with another config")
         net.load_state_dict(ck["model"])
         opt.load_state_dict(ck["optimizer"])
         gen.set_state(ck["generator"])
@@ -519,12 +578,19 @@ def run(argv: list[str] | None = None) -> dict:
                   "torch": torch.__version__, "variant": args.variant}
     command = "python -m mosaic_export.train " + " ".join(sys.argv[1:] if argv is None else argv)
     mix = {"train": train.mix(), "val": val.mix()}
-    print(f"training {args.variant}: {count_params(net)} parameters, {len(train)} train / {len(val)} val windows, "
+    print(f"training {args.variant} ({args.in_ch} input channels): {count_params(net)} parameters, "
+          f"{len(train)} train / {len(val)} val windows, "
           f"batch {args.batch}, epochs {start_epoch}..{args.epochs}, device {device}")
     t_start = time.time()
     n = len(train)
     mse_scale = carrier_mse_scale(train) if args.mse_norm == "carrier" else None
     yaw_width_rad = torch.tensor([math.radians(w) for w in parse_yaw_aug(args.yaw_aug_deg)])
+    mount_sigma_rad = torch.tensor([math.inf if c in args.any_mounting else math.radians(args.mount_jitter_deg)
+                                    for c in CARRIERS])
+    if cfg.in_ch == IMU_UP_CHANNELS:
+        print("mounting augmentation of up_imu: " + ", ".join(
+            f"{c}={'any orientation' if math.isinf(float(m)) else f'{args.mount_jitter_deg:g} deg'}"
+            for c, m in zip(CARRIERS, mount_sigma_rad)))
     print("yaw augmentation width per carrier (deg): "
           + ", ".join(f"{c}={math.degrees(float(w)):g}" for c, w in zip(CARRIERS, yaw_width_rad)))
     if mse_scale is not None:
@@ -543,6 +609,7 @@ def run(argv: list[str] | None = None) -> dict:
             car, wt = train.carrier[idx], train.weight[idx]
             imu, vel = augment(train.imu_l0[idx], train.vel_l0[idx], gen, args.acc_noise, args.gyro_noise,
                                yaw_width_rad[car], args.lowpass_prob)
+            imu = augment_mounting(imu, gen, mount_sigma_rad[car])
             if float(wt.sum()) <= 0:
                 continue
             loss, _, _, _ = batch_loss(net, imu.to(device), vel.to(device), car.to(device), wt.to(device),

@@ -9,7 +9,9 @@ from pathlib import Path
 import numpy as np
 
 from mosaic_export import CARRIERS
-from mosaic_export.anchors import ANCHOR_FILE, choose, write_anchors
+import pytest
+
+from mosaic_export.anchors import ANCHOR_FILE, bundle_channels, choose, write_anchors
 
 ROOT = Path(__file__).resolve().parents[2]
 BUNDLE = ROOT / "models" / "mosaic-v1"
@@ -27,23 +29,33 @@ def test_choose_spreads_over_sequences_and_carriers():
     assert choose(carrier, seq, 10, 0).count(ids[3]) == 1 and len(choose(carrier, seq, 10, 0)) == 6 + 3 + 10
 
 
-def test_write_anchors_records_file_hash_and_provenance(tmp_path):
+@pytest.mark.parametrize("channels", [6, 9])
+def test_write_anchors_records_file_hash_and_provenance(tmp_path, channels):
     bundle = tmp_path / "bundle"
     bundle.mkdir()
-    shutil.copy(BUNDLE / "manifest.json", bundle / "manifest.json")
-    t = json.loads((bundle / "manifest.json").read_text())["window"]
+    m = json.loads((BUNDLE / "manifest.json").read_text())
+    m["graphs"]["encoder"]["inputs"][0]["shape"][2] = channels  # a C-channel bundle
+    (bundle / "manifest.json").write_text(json.dumps(m))
+    t = m["window"]
     rng = np.random.default_rng(1)
     n = 24
     win = tmp_path / "val.npz"
-    np.savez(win, imu_l0=rng.normal(size=(n, t, 6)).astype(np.float32), carrier=np.arange(n) % 4,
-             seq=np.array([f"s{i % 5}" for i in range(n)]))
+    imu = rng.normal(size=(n, t, 9)).astype(np.float32)  # windows files hold 9 channels
+    np.savez(win, imu_l0=imu, carrier=np.arange(n) % 4, seq=np.array([f"s{i % 5}" for i in range(n)]))
     info = write_anchors(bundle, win, per_carrier=2, seed=0)
     m = json.loads((bundle / "manifest.json").read_text())
     data = (bundle / ANCHOR_FILE).read_bytes()
-    assert len(data) == info["windows"] * t * 6 * 4 == 8 * t * 6 * 4
+    assert len(data) == info["windows"] * t * channels * 4 == 8 * t * channels * 4
+    assert m["anchors"]["channels"] == channels
+    ids = choose(np.arange(n) % 4, np.array([f"s{i % 5}" for i in range(n)]), 2, 0)
+    assert np.array_equal(np.frombuffer(data, dtype="<f4").reshape(8, t, channels), imu[ids][..., :channels])
     assert m["files"][ANCHOR_FILE] == hashlib.sha256(data).hexdigest()
     assert m["anchors"]["carrier"] == [0, 0, 1, 1, 2, 2, 3, 3]
     assert "validation" in m["anchors"]["source"]
+    if channels == 9:  # an old 6-channel windows file cannot feed a 9-channel bundle
+        np.savez(win, imu_l0=imu[..., :6], carrier=np.arange(n) % 4, seq=np.array([f"s{i % 5}" for i in range(n)]))
+        with pytest.raises(ValueError, match="lack the up_imu channels"):
+            write_anchors(bundle, win, per_carrier=2, seed=0)
 
 
 def test_shipped_anchors_never_come_from_evaluation_sequences():
@@ -51,7 +63,9 @@ def test_shipped_anchors_never_come_from_evaluation_sequences():
     a = m["anchors"]
     data = (BUNDLE / a["file"]).read_bytes()
     assert hashlib.sha256(data).hexdigest() == m["files"][a["file"]]
-    assert len(data) == a["windows"] * m["window"] * 6 * 4
+    c = bundle_channels(m)
+    assert c in (6, 9) and a.get("channels", c) == c
+    assert len(data) == a["windows"] * m["window"] * c * 4
     assert sorted(set(a["carrier"])) == list(range(len(CARRIERS)))
     eval_names = {p.name for p in (ROOT / "data" / "eval").iterdir() if p.is_dir()}
     for s in a["sequence"]:

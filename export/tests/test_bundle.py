@@ -119,6 +119,53 @@ def test_cache_len_disagreement(bundle):
         verify_bundle(bundle)
 
 
+def test_input_channel_disagreements_are_named(bundle):
+    m = verify_bundle(bundle)
+    assert m["graphs"]["encoder"]["inputs"][0]["shape"] == [1, m["window"], 9]
+    mc_path = bundle / "model_config.json"
+    mc = json.loads(mc_path.read_text())
+    assert mc["model"]["in_ch"] == 9 and len(mc["normalisation"]["offset"]) == 9
+
+    def rewrite_model_config(fn):
+        d = json.loads(mc_path.read_text())
+        fn(d)
+        mc_path.write_text(json.dumps(d))
+        _edit_manifest(bundle, lambda m: m["files"].__setitem__("model_config.json", sha256_file(mc_path)))
+
+    rewrite_model_config(lambda d: d["model"].__setitem__("in_ch", 6))
+    with pytest.raises(BundleError, match=r"model_config\.json: model in_ch 6 != the encoder input's 9 channels"):
+        verify_bundle(bundle)
+    rewrite_model_config(lambda d: (d["model"].__setitem__("in_ch", 9), d["normalisation"]["scale"].pop()))
+    with pytest.raises(BundleError, match=r"model_config\.json: normalisation scale has 8 entries"):
+        verify_bundle(bundle)
+
+
+def test_encoder_input_shape_disagreement_is_named(bundle):
+    def edit(m):
+        m["graphs"]["encoder"]["inputs"][0]["shape"] = [1, m["window"], 7]
+    _edit_manifest(bundle, edit)
+    with pytest.raises(BundleError, match=r"encoder\.onnx: input imu_l0 has shape \[1, 500, 9\], manifest says \[1, 500, 7\]"):
+        verify_bundle(bundle)
+
+
+def test_anchor_file_size_follows_the_channels(bundle):
+    import numpy as np
+
+    m = verify_bundle(bundle)
+    data = np.zeros((2, m["window"], 6), "<f4").tobytes()  # 6-channel anchors in a 9-channel bundle
+    (bundle / "anchors_imu_l0.f32").write_bytes(data)
+
+    def edit(m):
+        m["anchors"] = {"file": "anchors_imu_l0.f32", "windows": 2, "window": m["window"], "channels": 9}
+        m["files"]["anchors_imu_l0.f32"] = sha256_file(bundle / "anchors_imu_l0.f32")
+    _edit_manifest(bundle, edit)
+    with pytest.raises(BundleError, match=r"anchors_imu_l0\.f32: .* bytes, 2 anchor windows of \[500, 9\] need"):
+        verify_bundle(bundle)
+    _edit_manifest(bundle, lambda m: m["anchors"].__setitem__("channels", 6))
+    with pytest.raises(BundleError, match=r"anchors channels 6 != the encoder input's 9"):
+        verify_bundle(bundle)
+
+
 def test_committed_bundle_verifies():
     m = verify_bundle(REPO / "models" / "mosaic-v1")
     assert m["name"] == "mosaic-v1"

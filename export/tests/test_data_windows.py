@@ -73,7 +73,7 @@ def test_window_labels_are_in_l0():
     seq = simulate_sequence("vehicle", 60.0, seed=3)
     starts = np.array([1000, 5000, 9000])
     x, v = make_windows(seq, starts)
-    assert x.shape == (3, WINDOW, 6) and v.shape == (3, WINDOW, 3)
+    assert x.shape == (3, WINDOW, 9) and v.shape == (3, WINDOW, 3)
     assert x.dtype == np.float32 and v.dtype == np.float32
     r = quat_to_rotmat(seq.q_wxyz)
     for i, s in enumerate(starts):
@@ -82,6 +82,8 @@ def test_window_labels_are_in_l0():
         assert np.allclose(v[i], expect_v, atol=1e-4)
         expect_acc = np.einsum("ij,tjk,tk->ti", r_l0, r[s:s + WINDOW], seq.acc_mps2[s:s + WINDOW])
         assert np.allclose(x[i, :, :3], expect_acc, atol=1e-4)
+        # up_imu: world z in the body frame (third row of R_B^W), from the same attitude
+        assert np.array_equal(x[i, :, 6:9], r[s:s + WINDOW, 2, :].astype(np.float32))
         # the first sample of each window has zero heading in L0 and gravity on +z
         assert abs(yaw_of(r_l0 @ r[s])) < 1e-9
         assert x[i, :, 2].mean() == pytest.approx(9.81, abs=1.0)
@@ -107,7 +109,8 @@ def test_collector_keeps_carriers_and_names():
         counts = coll.add(simulate_sequence(c, 30.0 + 10 * seed, seed=100 + seed, name=f"s_{c}"))
         assert counts["train"] > 0
     tr = coll.finish("train")
-    assert tr.imu_l0.shape == (tr.n, WINDOW, 6) and tr.vel_l0.shape == (tr.n, WINDOW, 3)
+    assert tr.imu_l0.shape == (tr.n, WINDOW, 9) and tr.vel_l0.shape == (tr.n, WINDOW, 3)
+    assert WindowCollector().finish("val").imu_l0.shape == (0, WINDOW, 9)
     assert set(tr.seq) == {f"s_{c}" for c in CARRIERS}
     for i, c in enumerate(CARRIERS):
         assert set(tr.seq[tr.carrier == i]) == {f"s_{c}"}
@@ -131,7 +134,8 @@ def test_build_windows_end_to_end(tmp_path):
         with np.load(tmp_path / f"{split}.npz") as z:
             n = z["carrier"].shape[0]
             assert n == summary[split]["windows"] > 0
-            assert z["imu_l0"].shape == (n, 500, 6) and z["imu_l0"].dtype == np.float32
+            assert z["imu_l0"].shape == (n, 500, 9) and z["imu_l0"].dtype == np.float32
+            assert np.allclose(np.linalg.norm(z["imu_l0"][..., 6:9], axis=-1), 1.0, atol=1e-6)
             assert z["vel_l0"].shape == (n, 500, 3) and z["vel_l0"].dtype == np.float32
             assert z["carrier"].dtype == np.int64 and z["weight"].dtype == np.float32
             assert z["seq"].shape == (n,) and z["seq"].dtype.kind == "U"

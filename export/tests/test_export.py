@@ -88,6 +88,16 @@ def test_graphs_match_torch_on_real_windows(built, windows):
     assert _maxdiff(adapter.router_delta(fe, theta), adapter.router_delta(fe, theta_alt)) > 1e-3
 
 
+def test_input_windows_carry_the_model_channels(built, windows):
+    bundle, net, _, m, _ = built
+    assert net.cfg.in_ch == 9 and m["graphs"]["encoder"]["inputs"][0]["shape"] == [1, 500, 9]
+    assert read_fixture(bundle)["imu_l0"].shape[-1] == 9
+    assert all(w.imu_l0.shape == (500, 9) for w in windows)
+    ws6, _ = real_windows(6, channels=6)  # a 6-channel model's windows: the first six channels
+    assert [w.source for w in ws6] == [w.source for w in windows]
+    assert all(np.array_equal(a.imu_l0, b.imu_l0[:, :6]) for a, b in zip(ws6, windows))
+
+
 def test_graph_structure_opset_domain_and_io_limits(built):
     bundle, _, _, m, _ = built
     for g in GRAPHS:

@@ -18,6 +18,7 @@ from mosaic_export.model import (
     interp_matrix,
     kl_to_prior,
     nll_vel_terms,
+    norm_offset_scale,
     prototype_orth,
 )
 
@@ -31,7 +32,7 @@ def net():
 def test_shapes_lengths_and_cache_dims(net):
     cfg = net.cfg
     assert cfg.lengths() == (250, 125, 63)
-    x = torch.randn(2, 500, 6)
+    x = torch.randn(2, 500, net.cfg.in_ch)
     with torch.no_grad():
         f, u1, u2, lg = net.encode(x)
         v, s, fm = net.head(f, u1, u2, torch.softmax(lg, dim=1))
@@ -42,6 +43,24 @@ def test_shapes_lengths_and_cache_dims(net):
     assert cd["len"] == 96 * 63 + 48 * 250 + 64 * 125 + 4
 
 
+def test_input_channels_and_their_normalisation():
+    assert ModelConfig().in_ch == 9, "new models take acc, gyro and up_imu"
+    off9, sc9 = norm_offset_scale(9)
+    assert off9[6:] == [0.0, 0.0, 0.0] and sc9[6:] == [1.0, 1.0, 1.0], "up_imu is not normalised"
+    assert norm_offset_scale(6) == (off9[:6], sc9[:6]) and off9[2] == 9.81
+    for c in (6, 9):
+        torch.manual_seed(0)
+        n = MosaicNet(ModelConfig(in_ch=c)).eval()
+        assert n.encoder.stem.conv.weight.shape[1] == c
+        assert n.norm_offset.flatten().tolist() == pytest.approx(norm_offset_scale(c)[0])
+        assert n.norm_scale.flatten().tolist() == pytest.approx(norm_offset_scale(c)[1])
+        with torch.no_grad():
+            f, _, _, lg = n.encode(torch.randn(1, 500, c))
+        assert f.shape == (1, 96, 63) and lg.shape == (1, 4)
+    with pytest.raises(ValueError, match="in_ch"):
+        MosaicNet(ModelConfig(in_ch=7))
+
+
 def test_parameter_budget(net):
     base = count_params(net)
     assert 300_000 <= base <= 600_000, base
@@ -50,7 +69,7 @@ def test_parameter_budget(net):
 
 
 def test_router_logits_bounded_by_gamma_over_tau(net):
-    x = torch.randn(3, 500, 6) * 3
+    x = torch.randn(3, 500, net.cfg.in_ch) * 3
     with torch.no_grad():
         _, _, _, lg = net.encode(x)
     bound = abs(float(net.router.gamma)) / net.cfg.tau
@@ -65,7 +84,7 @@ def test_router_logits_bounded_by_gamma_over_tau(net):
 
 def test_batch_independence(net):
     # GroupNorm, no BatchNorm: a window's output does not depend on its batch mates
-    x = torch.randn(3, 500, 6)
+    x = torch.randn(3, 500, net.cfg.in_ch)
     with torch.no_grad():
         v_all, _, _, _ = net(x)
         v_one, _, _, _ = net(x[1:2])
@@ -74,7 +93,7 @@ def test_batch_independence(net):
 
 def test_experts_are_independent(net):
     # perturbing expert 2's weights changes the output only through w_2
-    x = torch.randn(1, 500, 6)
+    x = torch.randn(1, 500, net.cfg.in_ch)
     with torch.no_grad():
         f, u1, u2, _ = net.encode(x)
         w = torch.tensor([[1.0, 0.0, 0.0, 0.0]])
@@ -118,7 +137,7 @@ def test_adapter_starts_near_identity(net):
     cfg = net.cfg
     ad = Adapter(cfg)
     theta = adapter_init_theta(cfg, ad.acfg, seed=3)
-    x = torch.randn(2, 500, 6)
+    x = torch.randn(2, 500, net.cfg.in_ch)
     with torch.no_grad():
         f, u1, u2, lg = net.encode(x)
         v_b, s_b, _ = net.head(f, u1, u2, torch.softmax(lg, dim=1))
@@ -175,7 +194,7 @@ def test_prototype_orth():
 def test_single_expert_variant_ignores_weights():
     torch.manual_seed(0)
     net = MosaicNet(ModelConfig(variant="single_expert")).eval()
-    x = torch.randn(1, 500, 6)
+    x = torch.randn(1, 500, net.cfg.in_ch)
     with torch.no_grad():
         f, u1, u2, _ = net.encode(x)
         a, _, _ = net.head(f, u1, u2, torch.tensor([[1.0, 0.0, 0.0, 0.0]]))

@@ -13,6 +13,7 @@ from mosaic_export.model import ModelConfig, MosaicNet
 from mosaic_export.train import (
     TrainError,
     augment,
+    augment_mounting,
     batch_loss,
     cosine_lr,
     load_windows,
@@ -51,6 +52,28 @@ def test_load_windows_rejects_bad_files(tmp_path):
         load_windows(tmp_path / "missing.npz")
 
 
+def test_load_windows_channel_counts(tmp_path):
+    good = synthetic_windows(4, 0)
+    assert good["imu_l0"].shape == (4, 500, 9)
+    np.savez(tmp_path / "nine.npz", **good)
+    ws = load_windows(tmp_path / "nine.npz")
+    assert ws.imu_l0.shape == (4, 500, 9) and torch.equal(ws.imu_l0, torch.from_numpy(good["imu_l0"]))
+    ws6 = load_windows(tmp_path / "nine.npz", channels=6)  # a 6-channel model: the first six channels
+    assert ws6.imu_l0.shape == (4, 500, 6) and torch.equal(ws6.imu_l0, ws.imu_l0[..., :6])
+    old = dict(good, imu_l0=good["imu_l0"][..., :6])  # a windows file from before up_imu
+    np.savez(tmp_path / "six.npz", **old)
+    assert load_windows(tmp_path / "six.npz", channels=6).imu_l0.shape == (4, 500, 6)
+    with pytest.raises(TrainError, match=r"has 6 channels .* 9-channel model needs the up_imu channels .* --in-ch 6"):
+        load_windows(tmp_path / "six.npz")
+    for c in (3, 7, 12):
+        bad = dict(good, imu_l0=np.zeros((4, 500, c), np.float32))
+        np.savez(tmp_path / f"c{c}.npz", **bad)
+        with pytest.raises(TrainError, match=rf"imu_l0 shape \(4, 500, {c}\), expected \(N, 500, 9\)"):
+            load_windows(tmp_path / f"c{c}.npz")
+    with pytest.raises(TrainError, match="input channels"):
+        load_windows(tmp_path / "nine.npz", channels=8)
+
+
 def test_augment_rotates_window_and_labels_together():
     d = synthetic_windows(3, 1)
     imu, vel = torch.from_numpy(d["imu_l0"]), torch.from_numpy(d["vel_l0"])
@@ -66,7 +89,22 @@ def test_augment_rotates_window_and_labels_together():
     assert not torch.allclose(av, vel)  # it did rotate
     ni, _ = augment(imu, vel, torch.Generator().manual_seed(0), 0.1, 0.01)
     noise = (ni - ai)
-    assert 0.05 < float(noise[..., :3].std()) < 0.2 and 0.005 < float(noise[..., 3:].std()) < 0.02
+    assert 0.05 < float(noise[..., :3].std()) < 0.2 and 0.005 < float(noise[..., 3:6].std()) < 0.02
+
+
+def test_augment_passes_the_up_channels_through_bit_identical():
+    d = synthetic_windows(32, 4)
+    imu, vel = torch.from_numpy(d["imu_l0"]), torch.from_numpy(d["vel_l0"])
+    # tilted bodies: any unit up vector (the synthetic windows are level)
+    up = torch.randn(32, 500, 3, generator=torch.Generator().manual_seed(2))
+    imu[..., 6:9] = up / up.norm(dim=-1, keepdim=True)
+    ai, av = augment(imu, vel, torch.Generator().manual_seed(0), 0.1, 0.01, lowpass_prob=1.0)
+    assert ai.shape == imu.shape
+    assert torch.equal(ai[..., 6:9], imu[..., 6:9]), "yaw, noise and low-pass leave up_imu alone"
+    assert not torch.allclose(ai[..., 0:6], imu[..., 0:6], atol=1e-2) and not torch.allclose(av, vel)
+    # a 6-channel batch stays 6 channels, with the same acc/gyro as the 9-channel one
+    a6, v6 = augment(imu[..., :6].contiguous(), vel, torch.Generator().manual_seed(0), 0.1, 0.01, lowpass_prob=1.0)
+    assert a6.shape == (32, 500, 6) and torch.allclose(a6, ai[..., :6], atol=1e-5) and torch.equal(v6, av)
 
 
 def test_augment_yaw_range_limits_the_rotation():
@@ -121,6 +159,25 @@ def test_lowpass_keeps_motion_and_removes_vibration():
     some, v1 = augment(imu, vel, torch.Generator().manual_seed(5), 0.0, 0.0, 0.0, lowpass_prob=1.0)
     assert torch.allclose(none, imu, atol=1e-5) and torch.equal(v0, v1)
     assert not torch.allclose(some, imu, atol=1e-4)
+
+
+def test_mounting_augmentation_rotates_only_up_imu():
+    d = synthetic_windows(400, 4)
+    imu = torch.from_numpy(d["imu_l0"])
+    gen = torch.Generator().manual_seed(7)
+    same = augment_mounting(imu, gen, torch.zeros(400))
+    assert torch.allclose(same, imu, atol=1e-6), "zero sigma keeps the mounting"
+    any_ = augment_mounting(imu, gen, torch.full((400,), math.inf))
+    assert torch.equal(any_[:, :, :6], imu[:, :, :6]), "acc and gyro untouched"
+    up = any_[:, :, 6:9]
+    assert torch.allclose(up.norm(dim=2), torch.ones(400, 500), atol=1e-5)
+    assert torch.allclose(up[:, 0], up[:, -1]), "one rotation per window"
+    assert float(up[:, 0].mean(0).norm()) < 0.15 and float(up[:, 0, 2].min()) < -0.9, "any orientation"
+    small = augment_mounting(imu, gen, torch.full((400,), math.radians(3.0)))
+    ang = torch.rad2deg(torch.acos(small[:, 0, 8].clamp(-1, 1)))  # level body: up was [0, 0, 1]
+    assert 1.0 < float(ang.mean()) < 8.0 and float(ang.max()) < 20.0
+    six = imu[:, :, :6]
+    assert augment_mounting(six, gen, torch.full((400,), math.inf)) is six
 
 
 def test_variant_routing_semantics():
@@ -189,6 +246,10 @@ def test_train_resume_and_export(tmp_path):
     assert hist[-1]["train_loss"] < hist[0]["train_loss"]
     assert set(hist[-1]["val"]["vel_rmse_mps"]) <= {"vehicle", "pedestrian", "quadruped", "drone"}
     m = verify_bundle(bundle)
+    enc_in = m["graphs"]["encoder"]["inputs"][0]
+    assert enc_in["shape"] == [1, 500, 9] and "up_imu" in enc_in["units"] and enc_in["frame"] == "L0"
+    assert "imu_l0 [1, 500, 9]" in (bundle / "README.md").read_text()
+    assert json.loads((bundle / "model_config.json").read_text())["model"]["in_ch"] == 9
     assert "training_report.md" in m["files"] and "loss_curve.png" in m["files"]
     report = (bundle / "training_report.md").read_text()
     assert "velocity RMSE" in report and "Data mix" in report and m["provenance"]["git_commit"]
@@ -196,8 +257,33 @@ def test_train_resume_and_export(tmp_path):
     assert m["params"]["base"] < 300_000  # one expert instead of four
     with pytest.raises(TrainError, match="trained as single_expert"):
         run(common[:-2] + ["--epochs", "3", "--resume", "--variant", "onehot"])
+    with pytest.raises(TrainError, match=r"in_ch 9\) with another config"):
+        run(common + ["--epochs", "3", "--resume", "--in-ch", "6"])
     # the export command on a checkpoint goes through the same export_checkpoint; a bad path is an error
     from mosaic_export.export_onnx import main as export_main
 
     assert export_main(["--checkpoint", str(tmp_path / "nope.pt"), "--out", str(tmp_path / "b3")]) == 2
     assert not (tmp_path / "b3").exists()
+
+
+def test_six_channel_model_trains_and_exports_from_nine_channel_windows(tmp_path):
+    from mosaic_export.fixture import read_fixture
+
+    win = tmp_path / "windows"
+    write_synthetic_dir(win, 16, 4, seed=5)
+    with np.load(win / "train.npz") as z:
+        assert z["imu_l0"].shape[2] == 9
+    out, bundle = tmp_path / "run6", tmp_path / "bundle6"
+    r = run(["--windows", str(win), "--out", str(out), "--batch", "8", "--epochs", "1", "--in-ch", "6",
+             "--export", str(bundle)])
+    assert len(r["history"]) == 1
+    ck = torch.load(out / "best.pt", map_location="cpu", weights_only=False)
+    assert ck["model_config"]["in_ch"] == 6
+    m = verify_bundle(bundle)
+    enc_in = m["graphs"]["encoder"]["inputs"][0]
+    assert enc_in["shape"] == [1, 500, 6] and "up_imu" not in enc_in["units"]
+    mc = json.loads((bundle / "model_config.json").read_text())
+    assert mc["model"]["in_ch"] == 6 and len(mc["normalisation"]["offset"]) == 6 == len(mc["normalisation"]["scale"])
+    assert read_fixture(bundle)["imu_l0"].shape[-1] == 6
+    assert "imu_l0 [1, 500, 6]" in (bundle / "README.md").read_text()
+    assert "input channels 6" in (bundle / "training_report.md").read_text()

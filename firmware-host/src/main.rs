@@ -150,7 +150,18 @@ fn default_ablations(model: &std::path::Path) -> Vec<(String, PathBuf)> {
     v
 }
 
+/// A closed stdout (`mosaic info | head`) ends the process quietly, as for other command-line
+/// tools, instead of panicking inside `println!`.
+#[allow(unsafe_code)]
+fn default_sigpipe() {
+    // SAFETY: restores the default disposition of SIGPIPE before any thread exists.
+    unsafe {
+        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+    }
+}
+
 fn main() -> Result<()> {
+    default_sigpipe();
     let cli = Cli::parse();
     let interactive = std::io::IsTerminal::is_terminal(&std::io::stderr());
     match cli.command {
@@ -160,6 +171,11 @@ fn main() -> Result<()> {
             let m = &b.manifest;
             println!("bundle {} ({}), format {}", m.name, model.display(), m.format_version);
             println!("window {} samples, stride {}, {} Hz; carriers {:?}", m.window, m.stride, m.rate_hz, m.carriers);
+            let layout = match b.imu_channels() {
+                mosaic_runtime::ring::IMU_UP_CHANNELS => "acc, gyro in L0 + up_imu (world z in the IMU frame)",
+                _ => "acc, gyro in L0",
+            };
+            println!("network input: {} channels per sample ({layout})", b.imu_channels());
             for (name, g) in &m.graphs {
                 let ins: Vec<String> = g.inputs.iter().map(|t| format!("{}{:?}", t.name, t.shape)).collect();
                 let outs: Vec<String> = g.outputs.iter().map(|t| format!("{}{:?}", t.name, t.shape)).collect();

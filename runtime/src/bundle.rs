@@ -12,6 +12,7 @@ use std::path::{Path, PathBuf};
 use serde::Deserialize;
 use sha2::{Digest, Sha256};
 
+use crate::ring::{IMU_CHANNELS, IMU_UP_CHANNELS};
 use crate::Error;
 
 /// Manifest format this runtime reads.
@@ -118,7 +119,7 @@ pub struct Manifest {
     #[serde(default)]
     pub ekf: serde_json::Value,
     /// Source-domain anchor windows for adaptation (`python -m mosaic_export.anchors`): `file`
-    /// (raw f32 `[N, T, 6]`, IMU in L0), `windows` N, `carrier` (N carrier indices), provenance.
+    /// (raw f32 `[N, T, C]`, the encoder input layout), `windows` N, `carrier` (N carrier indices), provenance.
     #[serde(default)]
     pub anchors: serde_json::Value,
 }
@@ -126,7 +127,8 @@ pub struct Manifest {
 /// Source-domain windows shipped with a bundle (see [`Manifest::anchors`]).
 #[derive(Debug, Clone, PartialEq)]
 pub struct AnchorWindows {
-    /// `[N, T, 6]` row-major: acc m/s^2 then gyro rad/s, frame L0 of each window.
+    /// `[N, T, C]` row-major in the encoder input layout (C = [`Bundle::imu_channels`]): acc
+    /// m/s^2, gyro rad/s in the L0 frame of each window, then `up_imu` when C = 9.
     pub imu_l0: Vec<f32>,
     /// Carrier index of each window.
     pub carrier: Vec<usize>,
@@ -220,11 +222,15 @@ impl Bundle {
             }
         }
         let enc = self.graph("encoder")?;
-        let want = [1, m.window, 6];
-        if enc.inputs[0].shape != want {
+        let shape = &enc.inputs[0].shape;
+        let channels_ok = matches!(shape.get(2).copied(), Some(IMU_CHANNELS) | Some(IMU_UP_CHANNELS));
+        if shape.len() != 3 || shape[0] != 1 || shape[1] != m.window || !channels_ok {
             return Err(Error::file(
                 self.dir.join(&enc.file),
-                format!("imu_l0 shape {:?}, manifest window says {want:?}", enc.inputs[0].shape),
+                format!(
+                    "imu_l0 shape {shape:?}, manifest window says [1, {}, {IMU_CHANNELS} or {IMU_UP_CHANNELS}]",
+                    m.window
+                ),
             ));
         }
         let c = &m.cache;
@@ -258,6 +264,17 @@ impl Bundle {
             .graphs
             .get(name)
             .ok_or_else(|| Error::file(self.dir.join("manifest.json"), format!("graph `{name}` missing")))
+    }
+
+    /// Channels per sample of the network input `imu_l0` (checked when the bundle was opened):
+    /// [`IMU_CHANNELS`] (acc and gyro in L0) or [`IMU_UP_CHANNELS`] (plus `up_imu`).
+    pub fn imu_channels(&self) -> usize {
+        self.manifest
+            .graphs
+            .get("encoder")
+            .and_then(|g| g.inputs.first())
+            .and_then(|t| t.shape.get(2).copied())
+            .unwrap_or(IMU_CHANNELS)
     }
 
     /// True when the adapter graphs (router and residual) are present.
@@ -316,7 +333,7 @@ impl Bundle {
         if carrier.len() != n || n == 0 {
             return Err(bad(&format!("{} carrier entries for {n} windows", carrier.len())));
         }
-        let imu_l0 = read_f32_file(&self.path(file), Some(n * self.manifest.window * 6))?;
+        let imu_l0 = read_f32_file(&self.path(file), Some(n * self.manifest.window * self.imu_channels()))?;
         if imu_l0.iter().any(|v| !v.is_finite()) {
             return Err(Error::file(self.path(file), "non-finite values"));
         }

@@ -53,6 +53,7 @@ use std::thread::JoinHandle;
 
 use crate::model::{MosaicModel, K};
 use crate::pipeline::Pipeline;
+use crate::ring::{IMU_CHANNELS, IMU_UP_CHANNELS};
 use crate::Error;
 
 /// What [`InferenceWorker::submit`] did.
@@ -210,7 +211,8 @@ impl InferenceWorker {
     {
         let t = model.window();
         let input_len = model.input_mut()?.len();
-        if input_len != t * 6 || model.vel_l0().len() != t * 3 || model.var_l0().len() != t * 3 {
+        let channels_ok = input_len == t * IMU_CHANNELS || input_len == t * IMU_UP_CHANNELS;
+        if !channels_ok || model.vel_l0().len() != t * 3 || model.var_l0().len() != t * 3 {
             return Err(Error::Contract(format!("model buffers do not match window {t}")));
         }
         let shared = Arc::new(Shared {
@@ -218,7 +220,7 @@ impl InferenceWorker {
                 state: State::Starting,
                 stop: false,
                 start_index: 0,
-                input: vec![0.0; t * 6],
+                input: vec![0.0; input_len],
                 vel: vec![0.0; t * 3],
                 var: vec![0.0; t * 3],
                 weights: [0.0; K],
@@ -247,7 +249,7 @@ impl InferenceWorker {
         Ok(Self {
             shared,
             thread: Some(thread),
-            staging: vec![0.0; t * 6],
+            staging: vec![0.0; input_len],
             staged: None,
             last_seen: None,
             submitted: 0,

@@ -186,7 +186,8 @@ impl MosaicModel {
         self.window
     }
 
-    /// The encoder input `imu_l0` ([T, 6] row-major, f32) to fill before [`MosaicModel::infer`].
+    /// The encoder input `imu_l0` ([T, C] row-major, f32, C = [`Bundle::imu_channels`]) to fill
+    /// before [`MosaicModel::infer`]; `SampleRing::fill_window_l0` writes that layout.
     pub fn input_mut(&mut self) -> Result<&mut [f32], Error> {
         self.encoder.input_mut(0)
     }

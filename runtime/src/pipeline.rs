@@ -545,7 +545,7 @@ impl<const N: usize> Pipeline<N> {
         })
     }
 
-    /// Writes the pending window's IMU in its L0 frame into `out` (`[T, 6]` row-major f32, the
+    /// Writes the pending window's IMU in its L0 frame into `out` (`[T, C]` row-major f32, the
     /// network input, exactly as the synchronous path fills it) and returns its psi0 (rad).
     ///
     /// Call it at the sample that made the window due: once another sample has been pushed the

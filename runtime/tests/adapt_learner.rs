@@ -163,10 +163,35 @@ fn adapt_rounds_lower_the_loss_and_the_mismatch() {
     );
 }
 
+/// Like `learner_with_fixture_rows`, but the rows that go to training carry targets 20 m/s off
+/// while the held-back copies keep the true ones: any real step on them harms the held-back loss.
+fn learner_with_poisoned_training_rows(cfg: LearnerConfig) -> Learner {
+    let rt = rt();
+    let b = bundle();
+    let mut l = Learner::new(rt, &b, cfg).expect("learner");
+    let cache = fixture("train_step/cache");
+    let target = fixture("train_step/target_vel");
+    for k in 0..cache.shape[0] {
+        let poisoned: Vec<f32> = target.row(k).iter().map(|v| v + 20.0).collect();
+        for _ in 0..2 {
+            // Which buffer the next row joins is fixed by the ingest count (held_back_every).
+            let held_before = l.buffer().held_len();
+            let probe = l.buffer().train_len() + held_before;
+            let to_held = probe % 2 == 1;
+            let row: &[f32] = if to_held { target.row(k) } else { &poisoned };
+            l.ingest(cache.row(k), row, k as i64, 0.5).expect("ingest");
+            assert_eq!(l.buffer().held_len() > held_before, to_held, "row {k} joined the expected buffer");
+        }
+    }
+    assert_eq!((l.buffer().train_len(), l.buffer().held_len()), (8, 8));
+    l
+}
+
 #[test]
 fn adapt_guard_restores_theta_after_a_harmful_round() {
-    // A learning rate of 50 throws theta far away: the held-back loss explodes (or goes
-    // non-finite) and the guard must restore the previous theta, moments and step exactly.
+    // Training rows with wrong targets and a learning rate of 50 throw theta far from what the
+    // held-back rows need: their loss rises (or goes non-finite) and the guard must restore the
+    // previous theta, moments and step exactly.
     let cfg = LearnerConfig {
         carrier: 0,
         held_back_every: 2,
@@ -175,7 +200,7 @@ fn adapt_guard_restores_theta_after_a_harmful_round() {
         lr: 50.0,
         ..LearnerConfig::default()
     };
-    let mut l = learner_with_fixture_rows(cfg);
+    let mut l = learner_with_poisoned_training_rows(cfg);
     let theta0 = l.theta().to_vec();
     let rep = l.round().expect("round");
     assert!(matches!(rep.guard, GuardOutcome::Rejected | GuardOutcome::RejectedNonFinite), "{rep:?}");
@@ -222,7 +247,7 @@ fn adapt_anchors_are_the_base_models_own_predictions() {
     }
     // Each row is the frozen base model on that window: the first window of each carrier.
     let mut model = MosaicModel::new(rt, &b, ModelOptions { adapter: false, theta: None }).expect("model");
-    let t6 = b.manifest.window * 6;
+    let t6 = b.manifest.window * b.imu_channels();
     let mut cache = vec![0f32; model.cache_len()];
     for &(c, first, _) in groups {
         let i = windows.carrier.iter().position(|&x| x == c).expect("window of the carrier");

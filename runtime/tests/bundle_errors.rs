@@ -116,6 +116,19 @@ fn bundle_shape_mismatch_between_manifest_and_graph_is_reported_precisely() {
     write_manifest(&d, &m);
     let e = load_err(&d);
     assert!(e.contains("encoder") && e.contains("features") && e.contains("contract"), "{e}");
+    // The input layout is 6 or 9 channels; anything else is named with both layouts.
+    let mut m = manifest(&d);
+    m["graphs"]["encoder"]["outputs"][0]["name"] = serde_json::json!("feat");
+    let channels = m["graphs"]["encoder"]["inputs"][0]["shape"][2].as_u64().expect("channels");
+    m["graphs"]["encoder"]["inputs"][0]["shape"] = serde_json::json!([1, 500, 7]);
+    write_manifest(&d, &m);
+    let e = load_err(&d);
+    assert!(e.contains("encoder.onnx") && e.contains("[1, 500, 7]") && e.contains("6 or 9"), "{e}");
+    // A manifest that declares the other valid layout disagrees with the graph itself.
+    m["graphs"]["encoder"]["inputs"][0]["shape"] = serde_json::json!([1, 500, if channels == 6 { 9 } else { 6 }]);
+    write_manifest(&d, &m);
+    let e = open_err(&d, ModelOptions::default());
+    assert!(e.contains("encoder.onnx") && e.contains("imu_l0"), "{e}");
     let _ = std::fs::remove_dir_all(&d);
 }
 

@@ -34,7 +34,7 @@ fn window_parity_rust_ring_matches_python_window_l0() {
         for i in start..start + 500 {
             ring.push(seq.imu[i], gt[i].q_wb);
         }
-        let mut out = vec![0f32; 500 * 6];
+        let mut out = vec![0f32; imu.row(w).len()]; // the bundle's layout: 6 or 9 channels
         ring.fill_window_l0(&mut out).expect("window");
         let d = common::max_abs_diff(&out, imu.row(w));
         worst = worst.max(d);

@@ -6,9 +6,10 @@
 Sources: every non-evaluation real recording in shared/data (loaders registry; the evaluation
 sequences never enter) plus `--sim-hours` of simulated data per carrier (the only quadruped source),
 cut into trajectories of `--sim-trajectory-min` minutes with seeds derived from `--seed` (disjoint
-from the evaluation seeds). Writes `train.npz` and `val.npz` (imu_l0 (N,500,6) f32, vel_l0
-(N,500,3) f32, carrier (N,) int64 index into CARRIERS, weight (N,) f32, seq (N,) str, start (N,)
-int64 window start sample) and `summary.json` (windows and hours per carrier and source).
+from the evaluation seeds). Writes `train.npz` and `val.npz` (imu_l0 (N,500,9) f32: acc m/s^2 and
+gyro rad/s in L0, up_imu unitless, see data/windows.py; vel_l0 (N,500,3) f32, carrier (N,) int64
+index into CARRIERS, weight (N,) f32, seq (N,) str, start (N,) int64 window start sample) and
+`summary.json` (windows and hours per carrier and source).
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import CARRIERS
+from ..frames import IMU_UP_CHANNELS
 from .convert_eval import EVAL_SIM_SEEDS
 from .errors import DataError
 from .loaders import list_recordings
@@ -98,7 +100,8 @@ def build(out: Path, sim_hours: float, trajectory_min: float, use_real: bool, da
         log(f"simulated {seq.name} ({dur:.0f} s, {time.perf_counter() - t0:.1f} s)")
     out.mkdir(parents=True, exist_ok=True)
     summary = {
-        "window": WINDOW, "stride": STRIDE, "margin": WINDOW, "val_head": VAL_HEAD, "val_tail": VAL_TAIL,
+        "window": WINDOW, "channels": IMU_UP_CHANNELS,
+        "stride": STRIDE, "margin": WINDOW, "val_head": VAL_HEAD, "val_tail": VAL_TAIL,
         "rate_hz": 200, "carriers": list(CARRIERS), "sim_hours_per_carrier": sim_hours,
         "sim_trajectory_min": trajectory_min, "seed": seed, "real_data": use_real,
         "excluded_eval_recordings": excluded,

@@ -23,7 +23,8 @@ Carriers (body frame x forward, y left, z up):
              0.8-2.5 m/s^2, braking 1-3.5 m/s^2), curvature segments (straights, curves of radius
              40-600 m, intersection turns of radius 8-15 m) limited to 3.5 m/s^2 lateral
              acceleration, road grade and bank, suspension pitch/roll from longitudinal and
-             lateral acceleration, road heave (speed-dependent) and engine vibration (28-85 Hz).
+             lateral acceleration, body bounce, pitch and roll on the suspension (~1-2 Hz) and
+             road heave (both speed-dependent), engine vibration (28-85 Hz).
   pedestrian walking person with a hand-held device (tilted 20-60 deg, hand sway) or a body-worn
              one (waist/chest, upright, any yaw): speed 0.8-1.6 m/s with stops, step frequency
              1.5-2.2 Hz with vertical bounce, lateral sway at half the step frequency, heel-strike
@@ -332,18 +333,27 @@ def _vehicle(n: int, dt: float, rng: np.random.Generator, static_s: float, vib: 
     a_eng = vib * rng.uniform(0.08, 0.3)  # m/s^2
     amp, amp1, amp2 = smooth(a_eng / (2 * math.pi * f_eng) ** 2, 1.0, dt)
     ez, ez1, ez2 = _modulate(amp, amp1, amp2, *_osc(pe, pe1, pe2, [(1.0, 1.0, 0.0), (2.0, 0.3, 1.0)]))
+    # body bounce on the suspension (~1-2 Hz), growing with speed: highway ride vibration of a
+    # passenger car is a few tenths of m/s^2 RMS vertically (ISO 2631 ride-comfort surveys)
+    bounce_rms_acc = vib * (0.03 + 0.012 * v)  # m/s^2
+    sb = 0.1 / dt
+    bounce_rms = bounce_rms_acc * math.sqrt(float(np.sum(_gauss_kernel(sb, 0) ** 2)) / float(np.sum((_gauss_kernel(sb, 2) / dt ** 2) ** 2)))
+    bz, bz1, bz2 = _noise(rng, n, dt, 0.1, bounce_rms)
     u = np.zeros((n, 3))
     u1 = np.zeros((n, 3))
     u[:, 0], u1[:, 0] = v, v1
-    u[:, 2], u1[:, 2] = hz1 + ez1, hz2 + ez2
+    u[:, 2], u1[:, 2] = hz1 + ez1 + bz1, hz2 + ez2 + bz2
 
     # suspension: dive/squat pitch and body roll; engine rocking
     k_pitch, k_roll = rng.uniform(0.004, 0.009), rng.uniform(0.006, 0.012)  # rad per m/s^2
     a_lat, a_lat1 = v * r, v1 * r + v * r1
     rock_amp = vib * rng.uniform(0.003, 0.015) / (2 * math.pi * 40.0)  # rad (rate amplitude / omega)
     rk, rk1, _ = _osc(pe, pe1, pe2, [(1.0, rock_amp, 0.5)])
-    o_th, o_th1 = -k_pitch * v1, -k_pitch * v2
-    o_ph, o_ph1 = k_roll * a_lat + rk, k_roll * a_lat1 + rk1
+    # body pitch and roll on the suspension over road unevenness (~1-2 Hz), growing with speed
+    bp, bp1 = _noise(rng, n, dt, 0.1, vib * (0.0004 + 0.00008 * v), (0, 1))  # rad
+    br, br1 = _noise(rng, n, dt, 0.1, vib * (0.0003 + 0.00005 * v), (0, 1))  # rad
+    o_th, o_th1 = -k_pitch * v1 + bp, -k_pitch * v2 + bp1
+    o_ph, o_ph1 = k_roll * a_lat + rk + br, k_roll * a_lat1 + rk1 + br1
     zero = np.zeros(n)
     p, vw, aw, rb, wb = _compose(dt, (psi, th, ph), (r, th1, ph1), u, u1,
                                  (zero, o_th, o_ph), (zero, o_th1, o_ph1))

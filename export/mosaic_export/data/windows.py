@@ -1,8 +1,9 @@
 """Training windows (paper appendix "Multi-Carrier IMU Training Datasets", docs/contracts.md).
 
-- windows of T = 500 samples at 200 Hz with stride S = 250; input rows in the window's local
-  gravity-aligned frame L0 and velocity labels R_L0 v^W, both from `frames.window_l0` with the
-  ground-truth attitude;
+- windows of T = 500 samples at 200 Hz with stride S = 250; input rows of 9 channels from
+  `frames.window_l0` with the ground-truth attitude: acc m/s^2 (0:3) and gyro rad/s (3:6) in the
+  window's local gravity-aligned frame L0, and up_imu (6:9), the world z axis in the IMU frame
+  (unitless); velocity labels R_L0 v^W. A 6-channel model takes the first six channels;
 - splits by whole trajectory before windowing: per training trajectory the first 5 % and the last
   15 % (of its time span) are validation, the middle 80 % training. Windows are cut separately inside
   each segment, so none crosses a boundary, and a margin of `margin` samples (default one window
@@ -21,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .. import CARRIERS
-from ..frames import quat_to_rotmat, window_l0
+from ..frames import IMU_UP_CHANNELS, quat_to_rotmat, window_l0
 from .canonical import Sequence
 from .errors import DataError
 
@@ -83,14 +84,14 @@ def window_starts(seg: Segment, window: int = WINDOW, stride: int = STRIDE) -> n
 
 
 def make_windows(seq: Sequence, starts: np.ndarray, window: int = WINDOW) -> tuple[np.ndarray, np.ndarray]:
-    """(imu_l0 (K, T, 6) float32, vel_l0 (K, T, 3) float32) for the given window starts."""
+    """(imu_l0 (K, T, 9) float32, vel_l0 (K, T, 3) float32) for the given window starts."""
     if not seq.has_ground_truth:
         raise DataError(f"{seq.name}: training windows need ground truth")
     starts = np.asarray(starts, dtype=np.int64)
     if starts.size and (starts.min() < 0 or starts.max() + window > seq.n):
         raise DataError(f"{seq.name}: window start out of range")
     r = quat_to_rotmat(seq.q_wxyz)
-    x = np.empty((starts.shape[0], window, 6), dtype=np.float32)
+    x = np.empty((starts.shape[0], window, IMU_UP_CHANNELS), dtype=np.float32)
     v = np.empty((starts.shape[0], window, 3), dtype=np.float32)
     for i, s in enumerate(starts):
         sl = slice(int(s), int(s) + window)
@@ -142,7 +143,8 @@ class WindowCollector:
         parts = self._parts[split]
         if not parts:
             z = np.zeros(0, dtype=np.int64)
-            return WindowSet(np.zeros((0, self.window, 6), np.float32), np.zeros((0, self.window, 3), np.float32),
+            return WindowSet(np.zeros((0, self.window, IMU_UP_CHANNELS), np.float32),
+                             np.zeros((0, self.window, 3), np.float32),
                              z, np.zeros(0, dtype=str), z, np.zeros(0, np.float32))
         x = np.concatenate([p[0] for p in parts])
         v = np.concatenate([p[1] for p in parts])

@@ -50,7 +50,8 @@ impl AnchorSet {
         let mut order: Vec<usize> = (0..n).collect();
         order.sort_by_key(|&i| w.carrier[i]);
         for (row, &i) in order.iter().enumerate() {
-            model.input_mut()?.copy_from_slice(&w.imu_l0[i * t * 6..(i + 1) * t * 6]);
+            let per = t * bundle.imu_channels();
+            model.input_mut()?.copy_from_slice(&w.imu_l0[i * per..(i + 1) * per]);
             model.infer()?;
             model.write_cache_row(&mut set.cache[row * d..(row + 1) * d])?;
             let v = model.vel_l0();

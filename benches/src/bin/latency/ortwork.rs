@@ -87,9 +87,10 @@ pub fn fixture_windows(bundle: &Bundle) -> Result<Vec<Vec<f32>>> {
         .collect();
     let file = dir.join(entry["file"].as_str().context("imu_l0 file")?);
     let data = read_f32_file(&file, Some(shape.iter().product()))?;
-    let per = bundle.manifest.window * 6;
+    let c = bundle.imu_channels();
+    let per = bundle.manifest.window * c;
     if data.is_empty() || data.len() % per != 0 {
-        bail!("{}: {} values are not whole [{}, 6] windows", file.display(), data.len(), bundle.manifest.window);
+        bail!("{}: {} values are not whole [{}, {c}] windows", file.display(), data.len(), bundle.manifest.window);
     }
     Ok(data.chunks(per).map(<[f32]>::to_vec).collect())
 }
@@ -342,12 +343,17 @@ fn build_buffer(rt: &OrtRuntime, bundle: &Bundle, seq: &Sequence, distinct: usiz
         let s0 = (k * step) % (span + 1);
         let r_l0 = rz(yaw_of_quat(&gt[s0].q_wb)).transpose();
         let input = model.input_mut()?;
+        let c = input.len() / w;
         for t in 0..w {
-            let r = r_l0 * gt[s0 + t].q_wb.to_rotation_matrix().matrix();
+            let r_wb = gt[s0 + t].q_wb.to_rotation_matrix();
+            let r = r_l0 * r_wb.matrix();
             let a = r * seq.imu[s0 + t].acc();
             let g = r * seq.imu[s0 + t].gyro();
-            input[t * 6..t * 6 + 6]
-                .copy_from_slice(&[a.x as f32, a.y as f32, a.z as f32, g.x as f32, g.y as f32, g.z as f32]);
+            let up = r_wb.matrix().row(2); // world z in the IMU frame (used by 9-channel bundles)
+            let row = [a.x, a.y, a.z, g.x, g.y, g.z, up[0], up[1], up[2]];
+            for (dst, v) in input[t * c..(t + 1) * c].iter_mut().zip(row) {
+                *dst = v as f32;
+            }
             let v = r_l0 * gt[s0 + t].v_w_mps;
             targets[(k * w + t) * 3..(k * w + t) * 3 + 3].copy_from_slice(&[v.x as f32, v.y as f32, v.z as f32]);
         }

@@ -68,7 +68,7 @@ pub fn load_sequence(opts: &Opts) -> Result<Sequence> {
     Ok(seq)
 }
 
-/// The bundle fixture's input windows (`imu_l0`, [T, 6] each): the same windows the Python and
+/// The bundle fixture's input windows (`imu_l0`, [T, C] each, C = 6 or 9): the same windows the Python and
 /// PyTorch peers time.
 pub fn fixture_windows(bundle: &Bundle) -> Result<Vec<Vec<f32>>> {
     let dir = bundle.path("fixture");

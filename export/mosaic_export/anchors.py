@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from mosaic_export import CARRIERS
+from mosaic_export.bundle import bundle_channels
 
 ANCHOR_FILE = "anchors_imu_l0.f32"
 
@@ -53,12 +54,6 @@ def choose(carrier: np.ndarray, seq: np.ndarray, per_carrier: int, seed: int) ->
                     picked.append(int(pool.pop()))
         out.extend(sorted(picked))
     return out
-
-
-def bundle_channels(manifest: dict) -> int:
-    """C of the bundle's encoder input `imu_l0 [1, T, C]`."""
-    spec = next(t for t in manifest["graphs"]["encoder"]["inputs"] if t["name"] == "imu_l0")
-    return int(spec["shape"][2])
 
 
 def write_anchors(bundle: Path, windows: Path, per_carrier: int = 8, seed: int = 0) -> dict:

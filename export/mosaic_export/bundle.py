@@ -148,6 +148,12 @@ def _check_graph(bundle_dir: Path, gname: str, g: dict, opset: int) -> None:
                     raise BundleError(f"manifest.json: {gname} {kind[:-1]} {a['name']} lacks {key}")
 
 
+def bundle_channels(manifest: dict) -> int:
+    """C of the bundle's encoder input `imu_l0 [1, T, C]`."""
+    spec = next(t for t in manifest["graphs"]["encoder"]["inputs"] if t["name"] == "imu_l0")
+    return int(spec["shape"][2])
+
+
 def _listed_json(bundle_dir: Path, files: dict, name: str) -> dict | None:
     """The parsed JSON file `name` of the bundle, None when the manifest does not list it."""
     if name not in files:

@@ -23,7 +23,7 @@ import numpy as np
 import onnxruntime as ort
 
 from mosaic_export import CARRIERS
-from mosaic_export.anchors import bundle_channels
+from mosaic_export.bundle import bundle_channels
 
 CHI2_1_MEDIAN = 0.454936
 

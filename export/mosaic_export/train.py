@@ -524,7 +524,7 @@ def parse_args(argv):
 
 def run(argv: list[str] | None = None) -> dict:
     args = parse_args(argv)
-    parse_yaw_aug(args.yaw_aug_deg)  # a malformed width fails before any data is read
+    yaw_widths_deg = parse_yaw_aug(args.yaw_aug_deg)  # a malformed width fails before any data is read
     torch.set_num_threads(args.threads)
     if args.make_synthetic is not None:
         write_synthetic_dir(args.windows, args.make_synthetic, max(4, args.make_synthetic // 4), args.seed)
@@ -584,7 +584,7 @@ def run(argv: list[str] | None = None) -> dict:
     t_start = time.time()
     n = len(train)
     mse_scale = carrier_mse_scale(train) if args.mse_norm == "carrier" else None
-    yaw_width_rad = torch.tensor([math.radians(w) for w in parse_yaw_aug(args.yaw_aug_deg)])
+    yaw_width_rad = torch.tensor([math.radians(w) for w in yaw_widths_deg])
     mount_sigma_rad = torch.tensor([math.inf if c in args.any_mounting else math.radians(args.mount_jitter_deg)
                                     for c in CARRIERS])
     if cfg.in_ch == IMU_UP_CHANNELS:

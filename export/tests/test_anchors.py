@@ -11,7 +11,8 @@ import numpy as np
 from mosaic_export import CARRIERS
 import pytest
 
-from mosaic_export.anchors import ANCHOR_FILE, bundle_channels, choose, write_anchors
+from mosaic_export.anchors import ANCHOR_FILE, choose, write_anchors
+from mosaic_export.bundle import bundle_channels
 
 ROOT = Path(__file__).resolve().parents[2]
 BUNDLE = ROOT / "models" / "mosaic-v1"

@@ -287,3 +287,4 @@ def test_six_channel_model_trains_and_exports_from_nine_channel_windows(tmp_path
     assert read_fixture(bundle)["imu_l0"].shape[-1] == 6
     assert "imu_l0 [1, 500, 6]" in (bundle / "README.md").read_text()
     assert "input channels 6" in (bundle / "training_report.md").read_text()
+

@@ -101,14 +101,34 @@ fn adapt_scorer_matches_the_composed_models_routing() {
 /// A learner whose held-back rows are copies of its train rows (every window ingested twice,
 /// every second ingest held back): training on the rows must lower the held-back loss.
 fn learner_with_fixture_rows(cfg: LearnerConfig) -> Learner {
+    learner_with_rows(cfg, 0.0)
+}
+
+/// Like `learner_with_fixture_rows`, but the rows that go to training carry targets 20 m/s off
+/// while the held-back copies keep the true ones: any real step on them harms the held-back loss.
+fn learner_with_poisoned_training_rows(cfg: LearnerConfig) -> Learner {
+    learner_with_rows(cfg, 20.0)
+}
+
+/// A learner fed every fixture cache row twice (one copy to training, one held back), the
+/// training copy's targets shifted by `train_offset_mps`.
+fn learner_with_rows(cfg: LearnerConfig, train_offset_mps: f32) -> Learner {
     let rt = rt();
     let b = bundle();
     let mut l = Learner::new(rt, &b, cfg).expect("learner");
     let cache = fixture("train_step/cache");
     let target = fixture("train_step/target_vel");
     for k in 0..cache.shape[0] {
+        let shifted: Vec<f32> = target.row(k).iter().map(|v| v + train_offset_mps).collect();
         for _ in 0..2 {
-            l.ingest(cache.row(k), target.row(k), k as i64, 0.5).expect("ingest");
+            // Which buffer the next row joins is fixed by the ingest count (held_back_every).
+            let held_before = l.buffer().held_len();
+            let to_held = (l.buffer().train_len() + held_before) % 2 == 1;
+            let row: &[f32] = if to_held { target.row(k) } else { &shifted };
+            l.ingest(cache.row(k), row, k as i64, 0.5).expect("ingest");
+            if train_offset_mps != 0.0 {
+                assert_eq!(l.buffer().held_len() > held_before, to_held, "row {k} joined the expected buffer");
+            }
         }
     }
     assert_eq!((l.buffer().train_len(), l.buffer().held_len()), (8, 8));
@@ -161,30 +181,6 @@ fn adapt_rounds_lower_the_loss_and_the_mismatch() {
         l.train_step().step(),
         u64::from(reports.iter().filter(|r| r.guard.kept()).map(|r| r.steps).sum::<u32>())
     );
-}
-
-/// Like `learner_with_fixture_rows`, but the rows that go to training carry targets 20 m/s off
-/// while the held-back copies keep the true ones: any real step on them harms the held-back loss.
-fn learner_with_poisoned_training_rows(cfg: LearnerConfig) -> Learner {
-    let rt = rt();
-    let b = bundle();
-    let mut l = Learner::new(rt, &b, cfg).expect("learner");
-    let cache = fixture("train_step/cache");
-    let target = fixture("train_step/target_vel");
-    for k in 0..cache.shape[0] {
-        let poisoned: Vec<f32> = target.row(k).iter().map(|v| v + 20.0).collect();
-        for _ in 0..2 {
-            // Which buffer the next row joins is fixed by the ingest count (held_back_every).
-            let held_before = l.buffer().held_len();
-            let probe = l.buffer().train_len() + held_before;
-            let to_held = probe % 2 == 1;
-            let row: &[f32] = if to_held { target.row(k) } else { &poisoned };
-            l.ingest(cache.row(k), row, k as i64, 0.5).expect("ingest");
-            assert_eq!(l.buffer().held_len() > held_before, to_held, "row {k} joined the expected buffer");
-        }
-    }
-    assert_eq!((l.buffer().train_len(), l.buffer().held_len()), (8, 8));
-    l
 }
 
 #[test]

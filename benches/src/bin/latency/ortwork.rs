@@ -16,12 +16,13 @@ use mosaic_benches::report::{AdaptSection, AllocRow, DeadlineRow, PipelineRow};
 use mosaic_benches::sysinfo::LowPriority;
 use mosaic_benches::{count_over, elapsed_ns, percentiles, percentiles_of, split_samples, sysinfo, traj, Percentiles};
 use mosaic_runtime::bundle::{read_f32_file, Bundle};
-use mosaic_runtime::geometry::{rz, yaw_of_quat};
+use mosaic_runtime::geometry::rz;
 use mosaic_runtime::imu::ImuSample;
 use mosaic_runtime::inference_worker::{InferenceWorker, Submit};
 use mosaic_runtime::model::{softmax, ModelOptions, MosaicModel, K};
 use mosaic_runtime::onnx::{GraphRunner, OrtConfig, OrtRuntime};
-use mosaic_runtime::pipeline::{Phase, Pipeline, PipelineConfig};
+use mosaic_runtime::pipeline::{Phase, Pipeline, PipelineConfig, RING_CAP};
+use mosaic_runtime::ring::SampleRing;
 use mosaic_runtime::sequence::{InitMode, Sequence};
 use serde::{Deserialize, Serialize};
 
@@ -339,21 +340,17 @@ fn build_buffer(rt: &OrtRuntime, bundle: &Bundle, seq: &Sequence, distinct: usiz
     let step = (span / distinct).max(1);
     let mut cache = vec![0f32; BUFFER_WINDOWS * d];
     let mut targets = vec![0f32; BUFFER_WINDOWS * w * 3];
+    // The ring writes the window in the bundle's layout, exactly as the pipeline does; pushing a
+    // whole window makes the ring's current window those samples.
+    let mut ring = SampleRing::<RING_CAP>::new(w, w).map_err(|e| anyhow!("window ring: {e}"))?;
     for k in 0..distinct {
         let s0 = (k * step) % (span + 1);
-        let r_l0 = rz(yaw_of_quat(&gt[s0].q_wb)).transpose();
-        let input = model.input_mut()?;
-        let c = input.len() / w;
         for t in 0..w {
-            let r_wb = gt[s0 + t].q_wb.to_rotation_matrix();
-            let r = r_l0 * r_wb.matrix();
-            let a = r * seq.imu[s0 + t].acc();
-            let g = r * seq.imu[s0 + t].gyro();
-            let up = r_wb.matrix().row(2); // world z in the IMU frame (used by 9-channel bundles)
-            let row = [a.x, a.y, a.z, g.x, g.y, g.z, up[0], up[1], up[2]];
-            for (dst, v) in input[t * c..(t + 1) * c].iter_mut().zip(row) {
-                *dst = v as f32;
-            }
+            ring.push(seq.imu[s0 + t], gt[s0 + t].q_wb);
+        }
+        let psi0 = ring.fill_window_l0(model.input_mut()?).map_err(|e| anyhow!("window {k}: {e}"))?;
+        let r_l0 = rz(psi0).transpose();
+        for t in 0..w {
             let v = r_l0 * gt[s0 + t].v_w_mps;
             targets[(k * w + t) * 3..(k * w + t) * 3 + 3].copy_from_slice(&[v.x as f32, v.y as f32, v.z as f32]);
         }

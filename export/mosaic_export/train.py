@@ -482,6 +482,15 @@ def cosine_lr(epoch: int, epochs: int, lr: float, lr_min: float) -> float:
     return lr_min + 0.5 * (lr - lr_min) * (1.0 + math.cos(math.pi * (epoch - 1) / (epochs - 1)))
 
 
+def _carrier_list(value: str) -> list[str]:
+    """Comma-separated carrier names ('' for none); an unknown name is an argument error."""
+    names = [c.strip() for c in value.split(",") if c.strip()]
+    unknown = [c for c in names if c not in CARRIERS]
+    if unknown:
+        raise argparse.ArgumentTypeError(f"unknown carrier(s) {unknown}; expected some of {list(CARRIERS)}")
+    return names
+
+
 def parse_args(argv):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--windows", type=Path, required=True, help="folder with train.npz and val.npz")
@@ -508,7 +517,7 @@ def parse_args(argv):
     ap.add_argument("--lowpass-prob", type=float, default=0.0,
                     help="fraction of training windows low-passed at a random 20-60 Hz cutoff (sensors that "
                          "sample slower than 200 Hz; 0: none)")
-    ap.add_argument("--any-mounting", default="pedestrian", type=lambda v: [c for c in v.split(",") if c],
+    ap.add_argument("--any-mounting", default="pedestrian", type=_carrier_list,
                     help="carriers whose device may sit in any orientation: their up_imu channels are rotated "
                          "by a uniformly random rotation per window (comma-separated; '' for none)")
     ap.add_argument("--mount-jitter-deg", type=float, default=3.0,

@@ -288,3 +288,13 @@ def test_six_channel_model_trains_and_exports_from_nine_channel_windows(tmp_path
     assert "imu_l0 [1, 500, 6]" in (bundle / "README.md").read_text()
     assert "input channels 6" in (bundle / "training_report.md").read_text()
 
+
+def test_any_mounting_names_carriers():
+    from mosaic_export.train import parse_args
+
+    base = ["--windows", "w", "--out", "o"]
+    assert parse_args(base).any_mounting == ["pedestrian"]
+    assert parse_args(base + ["--any-mounting", "pedestrian,quadruped"]).any_mounting == ["pedestrian", "quadruped"]
+    assert parse_args(base + ["--any-mounting", ""]).any_mounting == []
+    with pytest.raises(SystemExit):
+        parse_args(base + ["--any-mounting", "pedestrain"])  # a typo must not silently disable it

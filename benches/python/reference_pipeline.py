@@ -10,9 +10,12 @@ Same equations as the Rust filter (the Rust code is the specification):
   Sigma_cc <- A Sigma_cc A^T (symmetrised) + B W B^T + G Q G^T dt, Sigma_c,clones <- A Sigma_c,clones;
 - clones copy (R, p); the oldest is marginalised when N are held;
 - segment update h = R_z(psi_i)^T (p_j - p_i) / dt_ij with the yaw Jacobian, N = Lambda^2 var + N0,
-  chi-square gate after the warm-up, Joseph-form covariance update, injection into the state and
-  every clone, Cholesky check of the covariance after every accepted update;
-- health checks and the covariance-reset recovery, static initialisation over the last 200 samples.
+  chi-square gate after the warm-up with noise inflation up to 100x before a rejection, Joseph-form
+  covariance update, injection into the state and every clone, Cholesky check of the covariance
+  after every accepted update;
+- health checks and the covariance-reset recovery, static initialisation over the last 100 samples
+  (gyro-bias sigma 0.001 rad/s after it, 0.005 rad/s from a reference state), and the restart
+  after 8 consecutive updates over the gate (rejected or inflated).
 
 The one deliberate difference is storage: the covariance is one dense NumPy matrix (the Rust filter
 keeps blocks and defers the cross-block products), which is how this filter is usually written in
@@ -146,13 +149,15 @@ class EkfConfig:
         self.init_sigma_yaw_rad = math.radians(0.1)
         self.init_sigma_vel_mps = 1.0
         self.init_sigma_pos_m = 1e-3
-        self.init_sigma_gyro_bias_rps = 1e-3
+        self.init_sigma_gyro_bias_rps = 5e-3  # pipeline::default_filter_config
         self.init_sigma_acc_bias_mps2 = 0.02
         self.static_init_sigma_vel_mps = 0.05
+        self.static_init_sigma_gyro_bias_rps = 1e-3
         self.gravity_mps2 = gravity_mps2
         self.n0_floor = np.array([1e-4, 1e-4, 1e-4])
         self.lam = np.ones((4, 3))
         self.chi2_gate = 11.345
+        self.gate_max_inflation = 100.0  # pipeline::default_filter_config
         self.gate_warmup_s = 10.0
         self.max_gap_s = 0.1
         self.max_abs_acc = 1000.0
@@ -210,6 +215,7 @@ class Ekf:
     def init_static(self, est):
         self.init_from_state(est["t_ns"], est["q"], np.zeros(3), np.zeros(3), est["bg"], np.zeros(3))
         self.init_var[3:6] = self.cfg.static_init_sigma_vel_mps ** 2
+        self.init_var[9:12] = self.cfg.static_init_sigma_gyro_bias_rps ** 2
         self.reset_covariance()
 
     def reset_covariance(self):
@@ -362,7 +368,7 @@ class Ekf:
 
     # -- segment update
     def update_segment(self, tag_i, tag_j, z, var, carrier):
-        """-> 'accepted' | 'gate' | 'invalid' | 'fault' | 'error'."""
+        """-> 'accepted' | 'inflated' | 'gate' | 'invalid' | 'fault' | 'error'."""
         if not self.running or not 0 <= carrier < 4:
             return "error"
         i, j = self.clone_index(tag_i), self.clone_index(tag_j)
@@ -405,8 +411,14 @@ class Ekf:
         if not math.isfinite(nis):
             return "invalid"
         elapsed = (self.t_ns - self.t_init_ns) * 1e-9
+        inflated = False
         if elapsed >= self.cfg.gate_warmup_s and nis > self.cfg.chi2_gate:
-            return "gate"
+            found = inflate_to_gate(s - np.diag(n_diag), n_diag, r, self.cfg.chi2_gate, self.cfg.gate_max_inflation)
+            if found is None:
+                return "gate"
+            s = found
+            s_inv = np.linalg.inv(s)
+            inflated = True
         k = m @ s_inv
         self.P = self.P - k @ m.T - m @ k.T + k @ s @ k.T
         self.P = 0.5 * (self.P + self.P.T)
@@ -424,13 +436,48 @@ class Ekf:
             c["p"] = c["p"] + d[3:6]
         if self.check_full() != OK:
             return "fault"
-        return "accepted"
+        return "inflated" if inflated else "accepted"
+
+
+def inflate_to_gate(hph, n_diag, r, gate, max_factor):
+    """S(f) = HPH^T + f diag(n) for the smallest f in [1, max_factor] whose NIS is at or below the
+    gate, or None (bisection on ln f, as runtime/src/ekf/measurement.rs::inflate_to_gate)."""
+    def nis_at(f):
+        s = hph + np.diag(n_diag * f)
+        try:
+            np.linalg.cholesky(s)
+        except np.linalg.LinAlgError:
+            return None, s
+        return float(r @ np.linalg.solve(s, r)), s
+    if not (math.isfinite(max_factor) and max_factor >= 1.0 and gate > 0.0):
+        return None
+    nis1, s1 = nis_at(1.0)
+    if nis1 is None:
+        return None
+    if nis1 <= gate:
+        return s1
+    nis_max, s_hi = nis_at(max_factor)
+    if nis_max is None or nis_max > gate:
+        return None
+    lo, hi = 0.0, math.log(max_factor)
+    for _ in range(48):
+        mid = 0.5 * (lo + hi)
+        nis, s = nis_at(math.exp(mid))
+        if nis is None:
+            return None
+        if nis > gate:
+            lo = mid
+        else:
+            hi, s_hi = mid, s
+        if hi - lo < 1e-6:
+            break
+    return s_hi
 
 
 class StaticInit:
     """Last `cap` samples; roll/pitch from the mean specific force, gyro bias from the mean rate."""
 
-    def __init__(self, cap=200, max_acc_std=0.5, max_gyro_std=0.1, gravity_tol=1.5):
+    def __init__(self, cap=100, max_acc_std=0.5, max_gyro_std=0.1, gravity_tol=1.5):
         self.buf = collections.deque(maxlen=cap)
         self.cap = cap
         self.max_acc_std, self.max_gyro_std, self.gravity_tol = max_acc_std, max_gyro_std, gravity_tol
@@ -523,6 +570,7 @@ class Model:
 # The pipeline (runtime/src/pipeline.rs)
 
 RING_CAP = 1024
+MAX_CONSECUTIVE_REJECTIONS = 8  # PipelineConfig::max_consecutive_rejections
 
 
 class Pipeline:
@@ -544,6 +592,7 @@ class Pipeline:
         self.epoch_start = 0
         self.next_index = 0
         self.last_t = None
+        self.consecutive_rejections = 0
         self.c = collections.Counter()
         # ring: samples and the filter attitude at each
         self.r_acc = np.zeros((RING_CAP, 3))
@@ -682,15 +731,29 @@ class Pipeline:
             s, c = math.sin(d), math.cos(d)
             var_li = np.array([c * c * v_l0[0] + s * s * v_l0[1], s * s * v_l0[0] + c * c * v_l0[1], v_l0[2]])
             out = self.ekf.update_segment(ti, tj, z_li, var_li, self.carrier)
-            if out == "accepted":
+            if out in ("accepted", "inflated"):
                 self.c["updates_accepted"] += 1
                 any_ok = True
+                if out == "accepted":
+                    self.consecutive_rejections = 0
+                    continue
+                self.c["updates_inflated"] += 1
             elif out == "gate":
                 self.c["updates_rejected_gate"] += 1
             elif out == "fault":
                 self.c["filter_faults"] += 1
+                continue
             else:
                 self.c["updates_rejected_invalid"] += 1
+                continue
+            # over the gate (rejected or inflated): pipeline.rs re-initialises the covariance around
+            # the state after a run of them and drops the rest of the window
+            self.consecutive_rejections += 1
+            if self.consecutive_rejections >= MAX_CONSECUTIVE_REJECTIONS:
+                self.consecutive_rejections = 0
+                self.c["rejection_resets"] += 1
+                self.restart_filter(self.last_t)
+                return any_ok
         return any_ok
 
 
@@ -876,8 +939,9 @@ def main(argv=None):
         ekf = [run_ekf_bench(seq, n, args.ekf_passes) for n in (4, 8, 16)]
     counters = {k: int(p.c.get(k, 0)) for k in (
         "samples_in", "samples_used", "dropped_non_finite", "dropped_time_not_advancing", "gaps",
-        "filter_rejected_samples", "filter_restarts", "windows", "updates_accepted", "updates_rejected_gate",
-        "updates_rejected_invalid", "segments_missing_clone", "filter_faults")}
+        "filter_rejected_samples", "filter_restarts", "windows", "updates_accepted", "updates_inflated",
+        "updates_rejected_gate", "updates_rejected_invalid", "segments_missing_clone", "filter_faults",
+        "rejection_resets")}
     t = seq["t"]
     out = {
         "versions": {"python": platform.python_version(), "numpy": np.__version__, "onnxruntime": ort.__version__},

@@ -32,6 +32,14 @@ pub(crate) mod fm {
     pub fn atan2(y: f64, x: f64) -> f64 {
         RealField::atan2(y, x)
     }
+    #[inline]
+    pub fn ln(x: f64) -> f64 {
+        ComplexField::ln(x)
+    }
+    #[inline]
+    pub fn exp(x: f64) -> f64 {
+        ComplexField::exp(x)
+    }
 }
 
 /// Angles below this (radians) use Taylor series in [`so3_exp`], [`so3_log`] and

@@ -27,8 +27,10 @@ use crate::Error;
 
 /// Ring capacity (samples): at least the model's window.
 pub const RING_CAP: usize = 1024;
-/// Static-initialisation accumulator capacity (samples).
-pub const STATIC_CAP: usize = 200;
+/// Static-initialisation accumulator capacity (samples): a still half-second at 200 Hz. (A full
+/// second missed the foot-mounted walk's only still period, half a second before the first
+/// step, and the relaxed start from a walking second's mean tilted the filter.)
+pub const STATIC_CAP: usize = 100;
 /// Gravity tolerance of the relaxed static initialisation (m/s^2): the mean specific force of a
 /// moving IMU is gravity plus its mean acceleration.
 const RELAXED_GRAVITY_TOLERANCE_MPS2: f64 = 5.0;
@@ -57,21 +59,40 @@ pub struct PipelineConfig {
     pub acc_saturation_mps2: f64,
     /// Saturation threshold of the gyroscope (rad/s; 2000 deg/s parts clip at ~34.9).
     pub gyro_saturation_rps: f64,
-    /// After this many consecutive segment updates rejected by the gate, the filter's
-    /// covariance is re-initialised around its current state (e.g. after a bias jump).
+    /// After this many consecutive segment updates over the gate (rejected, or accepted only with
+    /// inflated noise), the filter's covariance is re-initialised around its current state: a
+    /// run of them means the filter itself is inconsistent (e.g. after a bias jump).
     pub max_consecutive_rejections: u32,
-    /// Static initialisation waits this long for a still second before it relaxes (s).
+    /// Static initialisation waits this long for a still half-second before it relaxes (s).
     pub static_init_timeout_s: f64,
 }
 
-/// Filter tuning used by the pipeline: the EKF defaults with a per-sample accelerometer noise
-/// of 0.3 m/s^2. Datasheet white noise (ADIS16448: 0.0283 m/s^2 per sample at 200 Hz) leaves out
-/// vibration (rotors, engines, footfalls) and integration error; with it the filter becomes
-/// overconfident and its chi-square gate rejects even ground-truth segment velocities on EuRoC
-/// V1_01 (measured: 19 of 226 accepted, ATE 982 m), while 0.3 m/s^2 accepts all 226 and tracks
-/// to 0.09 m ATE over 58 m (`tests/pipeline_oracle.rs`).
+/// Filter tuning used by the pipeline: the EKF defaults with
+/// - a per-sample accelerometer noise of 0.3 m/s^2. Datasheet white noise (ADIS16448:
+///   0.0283 m/s^2 per sample at 200 Hz) leaves out vibration (rotors, engines, footfalls) and
+///   integration error; with it the filter becomes overconfident and its chi-square gate rejects
+///   even ground-truth segment velocities on EuRoC V1_01 (measured: 19 of 226 accepted, ATE
+///   982 m), while 0.3 m/s^2 accepts all 226 and tracks to 0.09 m ATE over 58 m
+///   (`tests/pipeline_oracle.rs`);
+/// - an unknown-bias gyroscope sigma of 0.005 rad/s (0.29 deg/s, the order of a consumer MEMS
+///   gyroscope's turn-on bias) for starts in motion, and 0.001 rad/s after a bias measured still;
+/// - robust gating by noise inflation up to 100x (sigma x10) instead of rejection.
+///
+/// The last two were chosen on the filter-tuning suite (training recordings and simulation,
+/// `convert_eval --set tune`; never the evaluation sequences), network in the loop, mean ATE /
+/// distance before -> after: quadrotor flights 90 % -> 11.7 % (the 0.001 rad/s bias sigma left
+/// the filter unable to absorb the flight IMU's bias; its gate then rejected a third of the
+/// updates and the state ran free between them), hand-held trials 41 % -> 29 %. A rejected
+/// segment leaves the velocity to IMU integration alone, which costs more than a down-weighted
+/// one; inflation never needed more than 10x there.
 pub fn default_filter_config() -> EkfConfig {
-    EkfConfig { acc_noise_mps2: 0.3, ..EkfConfig::default() }
+    EkfConfig {
+        acc_noise_mps2: 0.3,
+        init_sigma_gyro_bias_rps: 5e-3,
+        static_init_sigma_gyro_bias_rps: 1e-3,
+        gate_max_inflation: 100.0,
+        ..EkfConfig::default()
+    }
 }
 
 impl PipelineConfig {
@@ -138,6 +159,9 @@ pub struct PipelineCounters {
     pub filter_restarts: u64,
     pub windows: u64,
     pub updates_accepted: u64,
+    /// Accepted updates whose measurement noise was inflated to pass the gate (counted in
+    /// `updates_accepted` too).
+    pub updates_inflated: u64,
     pub updates_rejected_gate: u64,
     pub updates_rejected_invalid: u64,
     pub segments_missing_clone: u64,
@@ -162,9 +186,10 @@ pub enum EventKind {
     FilterRestart,
     /// A saturated reading was seen: windows containing it are not used for updates.
     Saturated,
-    /// Too many consecutive gate rejections: covariance re-initialised around the state.
+    /// Too many consecutive updates over the gate (rejected or inflated): covariance
+    /// re-initialised around the state.
     RejectionReset,
-    /// No still second within `static_init_timeout_s`: initialised from the last second's mean
+    /// No still half-second within `static_init_timeout_s`: initialised from the last half-second's mean
     /// specific force anyway (roll/pitch less accurate; gyro bias left to the filter).
     StaticInitRelaxed,
     /// The filter detected a health fault and applied its recovery policy.
@@ -394,11 +419,12 @@ impl<const N: usize> Pipeline<N> {
         let est = match self.static_init.estimate(g) {
             Ok(est) => est,
             Err(_) if (s.t_ns - first) as f64 * 1e-9 >= self.cfg.static_init_timeout_s => {
-                // Never still (e.g. a foot-mounted IMU): gravity from the mean of the last
-                // second; the gyro bias is not trusted and starts at zero.
+                // Never still (e.g. a start in motion): gravity from the mean of the last
+                // half-second; the gyro bias is not trusted, starts at zero with the unknown-bias sigma.
                 match self.static_init.estimate_with(g, f64::INFINITY, f64::INFINITY, RELAXED_GRAVITY_TOLERANCE_MPS2) {
                     Ok(mut est) => {
                         est.bg_rps = Vector3::zeros();
+                        est.bias_from_still = false;
                         self.event(s.t_ns, EventKind::StaticInitRelaxed);
                         est
                     }
@@ -596,29 +622,46 @@ impl<const N: usize> Pipeline<N> {
                 self.counters.segments_missing_clone += 1;
                 continue;
             };
-            match self.ekf.update_segment(tag_i, tag_j, z_li, var_li, self.cfg.carrier) {
-                Ok(UpdateOutcome::Accepted { .. }) => {
+            let over_gate = match self.ekf.update_segment(tag_i, tag_j, z_li, var_li, self.cfg.carrier) {
+                Ok(UpdateOutcome::Accepted { inflation, .. }) => {
                     self.counters.updates_accepted += 1;
-                    self.consecutive_rejections = 0;
                     any = true;
+                    if inflation > 1.0 {
+                        self.counters.updates_inflated += 1;
+                    }
+                    inflation > 1.0
                 }
                 Ok(UpdateOutcome::RejectedByGate { .. }) => {
                     self.counters.updates_rejected_gate += 1;
-                    self.consecutive_rejections += 1;
-                    if self.consecutive_rejections >= self.cfg.max_consecutive_rejections {
-                        self.consecutive_rejections = 0;
-                        self.counters.rejection_resets += 1;
-                        let t = self.last_t_ns.unwrap_or(0);
-                        self.event(t, EventKind::RejectionReset);
-                        if self.restart_filter(t).is_err() {
-                            self.counters.filter_faults += 1;
-                        }
-                        return any;
-                    }
+                    true
                 }
-                Ok(UpdateOutcome::RejectedInvalid) => self.counters.updates_rejected_invalid += 1,
-                Err(EkfError::Fault(_)) => self.counters.filter_faults += 1,
-                Err(_) => self.counters.updates_rejected_invalid += 1,
+                Ok(UpdateOutcome::RejectedInvalid) => {
+                    self.counters.updates_rejected_invalid += 1;
+                    continue;
+                }
+                Err(EkfError::Fault(_)) => {
+                    self.counters.filter_faults += 1;
+                    continue;
+                }
+                Err(_) => {
+                    self.counters.updates_rejected_invalid += 1;
+                    continue;
+                }
+            };
+            if !over_gate {
+                self.consecutive_rejections = 0;
+                continue;
+            }
+            self.consecutive_rejections += 1;
+            if self.consecutive_rejections >= self.cfg.max_consecutive_rejections {
+                self.consecutive_rejections = 0;
+                self.counters.rejection_resets += 1;
+                let t = self.last_t_ns.unwrap_or(0);
+                self.event(t, EventKind::RejectionReset);
+                if self.restart_filter(t).is_err() {
+                    self.counters.filter_faults += 1;
+                }
+                return any;
             }
         }
         any

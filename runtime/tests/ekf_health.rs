@@ -4,12 +4,12 @@
 mod ekf_common;
 
 use ekf_common::{gauss3, run, RunSpec, DT_NS};
-use mosaic_runtime::ekf::measurement::{aggregate_uniform, l0_to_li, var_l0_to_li};
+use mosaic_runtime::ekf::measurement::{aggregate_uniform, inflate_to_gate, l0_to_li, var_l0_to_li};
 use mosaic_runtime::ekf::{
     Ekf, EkfConfig, EkfError, HealthKind, Recovery, RecoveryPolicy, StaticInit, StaticInitProblem, UpdateOutcome,
 };
 use mosaic_runtime::geometry::{rz, yaw_of_quat};
-use nalgebra::{DMatrix, UnitQuaternion, Vector3};
+use nalgebra::{DMatrix, Matrix3, UnitQuaternion, Vector3};
 use rand::rngs::StdRng;
 use rand::SeedableRng;
 
@@ -50,6 +50,9 @@ fn ekf_config_validation_rejects_bad_values() {
         EkfConfig { lambda: [[1.0, -1.0, 1.0]; 4], ..EkfConfig::default() },
         EkfConfig { n0_floor_mps2: [1e-4, f64::INFINITY, 1e-4], ..EkfConfig::default() },
         EkfConfig { chi2_gate: 0.0, ..EkfConfig::default() },
+        EkfConfig { gate_max_inflation: 0.5, ..EkfConfig::default() },
+        EkfConfig { gate_max_inflation: f64::INFINITY, ..EkfConfig::default() },
+        EkfConfig { static_init_sigma_gyro_bias_rps: 0.0, ..EkfConfig::default() },
     ];
     for cfg in bad {
         assert!(matches!(Ekf::<4>::new(cfg), Err(EkfError::InvalidConfig(_))), "{cfg:?}");
@@ -296,6 +299,88 @@ fn ekf_chi2_gate_applies_after_warmup_only() {
         UpdateOutcome::Accepted { .. }
     ));
     let _ = k;
+}
+
+fn nis_of(s: &Matrix3<f64>, r: &Vector3<f64>) -> f64 {
+    r.dot(&s.cholesky().unwrap().solve(r))
+}
+
+#[test]
+fn inflate_to_gate_finds_the_smallest_factor_that_passes() {
+    let hph = Matrix3::new(0.02, 0.005, 0.0, 0.005, 0.03, 0.001, 0.0, 0.001, 0.01);
+    let n = Vector3::new(0.01, 0.02, 0.005);
+    let gate = 11.345;
+    // Inside the gate: factor 1, S unchanged.
+    let small = Vector3::new(0.05, -0.02, 0.01);
+    let (f, s) = inflate_to_gate(&hph, &n, &small, gate, 100.0).unwrap();
+    assert_eq!(f, 1.0);
+    assert!((s - (hph + Matrix3::from_diagonal(&n))).abs().max() < 1e-15);
+    // Above it: NIS(f) sits on the gate and a slightly smaller factor does not pass.
+    let r = Vector3::new(1.0, -0.5, 0.4);
+    assert!(nis_of(&(hph + Matrix3::from_diagonal(&n)), &r) > gate);
+    let (f, s) = inflate_to_gate(&hph, &n, &r, gate, 1e4).unwrap();
+    assert!(f > 1.0 && f < 1e4, "{f}");
+    assert!((s - (hph + Matrix3::from_diagonal(&(n * f)))).abs().max() < 1e-12);
+    let nis = nis_of(&s, &r);
+    assert!(nis <= gate && nis > gate * (1.0 - 1e-4), "NIS {nis} at factor {f}");
+    assert!(nis_of(&(hph + Matrix3::from_diagonal(&(n * f * 0.999))), &r) > gate);
+    // A cap below the needed factor rejects; so do a cap below 1 and a non-finite one.
+    assert!(inflate_to_gate(&hph, &n, &r, gate, f * 0.9).is_none());
+    assert!(inflate_to_gate(&hph, &n, &r, gate, 0.5).is_none());
+    assert!(inflate_to_gate(&hph, &n, &r, gate, f64::NAN).is_none());
+    // The filter's own share alone exceeds the gate: no noise factor can help within the cap.
+    let huge = Vector3::new(50.0, 0.0, 0.0);
+    assert!(inflate_to_gate(&hph, &n, &huge, gate, 1e4).is_none());
+}
+
+/// A filter still for 2 s with 4 consistent zero-velocity updates (gate warm-up 2 s, so the next
+/// update is gated), its last clone `tag` and sample index `k`.
+fn warmed_up(cfg: EkfConfig) -> (Ekf<4>, u64, i64) {
+    let mut ekf = started(EkfConfig { gate_warmup_s: 2.0, ..cfg });
+    let var = Vector3::repeat(1e-4);
+    let (mut k, mut tag) = (0i64, 0u64);
+    run_still(&mut ekf, k, 1);
+    ekf.clone_pose(tag).unwrap();
+    k += 1;
+    for _ in 0..5 {
+        run_still(&mut ekf, k, 100);
+        k += 100;
+        tag += 1;
+        ekf.clone_pose(tag).unwrap();
+        if tag < 5 {
+            assert!(matches!(ekf.update_segment(tag - 1, tag, Vector3::zeros(), var, 0).unwrap(), UpdateOutcome::Accepted { .. }));
+        }
+    }
+    (ekf, tag, k)
+}
+
+#[test]
+fn ekf_gate_inflation_down_weights_outliers_and_rejects_beyond_its_cap() {
+    let var = Vector3::repeat(1e-4);
+    let z = Vector3::new(0.1, 0.0, 0.0);
+    // Plain gate: rejected, state kept.
+    let (mut plain, tag, _) = warmed_up(EkfConfig::default());
+    let before = *plain.state();
+    assert!(matches!(plain.update_segment(tag - 1, tag, z, var, 0).unwrap(), UpdateOutcome::RejectedByGate { .. }));
+    assert_eq!(*plain.state(), before);
+    // Gate switched off: the full update.
+    let (mut open, tag, _) = warmed_up(EkfConfig { chi2_gate: 1e12, ..EkfConfig::default() });
+    assert!(matches!(open.update_segment(tag - 1, tag, z, var, 0).unwrap(), UpdateOutcome::Accepted { inflation, .. } if inflation == 1.0));
+    let full_dv = open.state().v_w_mps.x - before.v_w_mps.x;
+    // Inflation: accepted with a factor above 1, counted, and a smaller correction.
+    let (mut robust, tag, _) = warmed_up(EkfConfig { gate_max_inflation: 100.0, ..EkfConfig::default() });
+    let out = robust.update_segment(tag - 1, tag, z, var, 0).unwrap();
+    let UpdateOutcome::Accepted { nis, inflation } = out else { panic!("not accepted: {out:?}") };
+    assert!(nis > robust.config().chi2_gate && inflation > 1.0 && inflation < 100.0, "{out:?}");
+    assert_eq!(robust.counters().inflated, 1);
+    assert_eq!(robust.counters().accepted, 5);
+    let dv = robust.state().v_w_mps.x - before.v_w_mps.x;
+    assert!(dv > 0.0 && dv < 0.9 * full_dv, "inflated correction {dv} vs full {full_dv}");
+    // An outlier that would need more than the cap is still rejected.
+    let (mut capped, tag, _) = warmed_up(EkfConfig { gate_max_inflation: 100.0, ..EkfConfig::default() });
+    let out = capped.update_segment(tag - 1, tag, Vector3::new(5.0, 0.0, 0.0), var, 0).unwrap();
+    assert!(matches!(out, UpdateOutcome::RejectedByGate { .. }), "{out:?}");
+    assert_eq!((capped.counters().rejected_gate, capped.counters().inflated), (1, 0));
 }
 
 #[test]

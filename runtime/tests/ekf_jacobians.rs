@@ -350,7 +350,7 @@ fn ekf_joseph_update_equals_dense_formula() {
     let dx = &k * &r;
 
     let out = ekf.update_segment(1, 3, z, var, carrier).unwrap();
-    let UpdateOutcome::Accepted { nis } = out else { panic!("update not accepted: {out:?}") };
+    let UpdateOutcome::Accepted { nis, .. } = out else { panic!("update not accepted: {out:?}") };
     assert!((nis - nis_expected).abs() < 1e-9 * nis_expected, "NIS {nis} vs {nis_expected}");
     let after = dense(&ekf);
     let err = max_abs(&(&after - &expected)) / max_abs(&expected);
@@ -404,7 +404,7 @@ fn ekf_filter_update_invariant_to_global_yaw_property() {
                     a.update_segment(tag - 1, tag, z, var, 0).unwrap(),
                     b.update_segment(tag - 1, tag, z, var, 0).unwrap(),
                 );
-                let (UpdateOutcome::Accepted { nis: na }, UpdateOutcome::Accepted { nis: nb }) = (oa, ob) else {
+                let (UpdateOutcome::Accepted { nis: na, .. }, UpdateOutcome::Accepted { nis: nb, .. }) = (oa, ob) else {
                     panic!("{oa:?} {ob:?}")
                 };
                 assert!(

@@ -67,7 +67,7 @@ fn ort_malloc_per_window_within_budget() {
     }
     // Interposition works: a plain allocation is seen.
     COUNT.store(true, Ordering::SeqCst);
-    let probe = vec![0u8; 1 << 16];
+    let probe = std::hint::black_box(vec![0u8; 1 << 16]);
     COUNT.store(false, Ordering::SeqCst);
     drop(probe);
     assert!(CALLS.swap(0, Ordering::SeqCst) >= 1, "malloc interposition is active");

@@ -64,3 +64,17 @@ fn pipeline_oracle_velocities_track_euroc_far_better_than_dead_reckoning() {
     assert!(m.ate_m < 0.01 * m.path_length_m, "oracle ATE {} m over {} m", m.ate_m, m.path_length_m);
     assert!(m.ate_m * 10.0 < dr.ate_m, "oracle {} vs dead reckoning {}", m.ate_m, dr.ate_m);
 }
+
+/// The foot-mounted walk is still for only its first half-second before the first step: the
+/// static initialisation must catch it (a relaxed start from a walking second's mean specific
+/// force tilts the filter, and even perfect velocities then gave 33 m ATE over 42 m).
+#[test]
+fn pipeline_oracle_velocities_track_the_foot_mounted_walk_from_its_short_still_start() {
+    let seq = Sequence::load(common::repo().join("data/eval/gaitmap_walk_left"), None).expect("sequence");
+    assert_eq!(seq.init, InitMode::Static);
+    let (m, accepted) = run(&seq, true);
+    eprintln!("oracle: {m:?} accepted {accepted}");
+    assert!(accepted > 30, "most of the ~50 segments accepted: {accepted}");
+    // Measured 6.2 m over 43.9 m; with a one-second static window, 98 m.
+    assert!(m.ate_m < 0.25 * m.path_length_m, "oracle ATE {} m over {} m", m.ate_m, m.path_length_m);
+}

@@ -1,6 +1,12 @@
 """Regenerates the committed evaluation sequences `data/eval/<name>/` (deterministic).
 
     python -m mosaic_export.data.convert_eval --out data/eval [--only NAME ...] [--data-root DIR]
+    python -m mosaic_export.data.convert_eval --set tune --out out/tune
+
+`--set tune` writes the filter-tuning suite instead: training recordings (never evaluation ones)
+and simulated sequences with their own seeds, used to choose filter settings such as the gate
+policy without looking at the evaluation sequences. The network has seen the training part of
+each recording, so its errors there are smaller than on unseen data.
 
 Real sequences come from shared/data through the loaders; the simulated ones from
 `mosaic_export.data.sim` with fixed seeds. Running it twice gives byte-identical files.
@@ -94,14 +100,36 @@ def eval_items(root=None) -> list[EvalItem]:
     return items
 
 
+TUNE_SIM_SEEDS = {"quadruped": 920_001, "vehicle": 920_002, "pedestrian": 920_003, "drone": 920_004}
+"""Seeds of the simulated filter-tuning sequences (neither training nor evaluation seeds)."""
+
+
+def tune_items(root=None) -> list[EvalItem]:
+    """The filter-tuning suite: training flights and trials, and simulation with tuning seeds."""
+    items = []
+    for kind, num in (("h", 3), ("h", 7), ("h", 11), ("v", 4), ("v", 9)):
+        name = f"ansfl_{kind}{num}"
+        items.append(EvalItem(name, _real(lambda k=kind, n=num: load_ansfl(k, n, 1, root), name,
+                                          "IMU_1 of the four DOTs.")))
+    for trial in (2, 7, 10):
+        name = f"broad_trial{trial:02d}"
+        items.append(EvalItem(name, _real(lambda t=trial: load_broad(t, root), name, window=_broad_window)))
+    for carrier in ("vehicle", "pedestrian", "quadruped", "drone"):
+        name = f"sim_{carrier}_tune"
+        items.append(EvalItem(name, _sim(carrier, TUNE_SIM_SEEDS[carrier], 60.0, name)))
+    return items
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", required=True, help="output folder (data/eval)")
+    ap.add_argument("--set", choices=("eval", "tune"), default="eval",
+                    help="eval: the evaluation sequences (default); tune: the filter-tuning suite")
     ap.add_argument("--only", nargs="*", default=None, help="names to (re)generate; default all")
     ap.add_argument("--data-root", default=None, help="shared data folder (default $MOSAIC_DATA_ROOT, else shared/data beside the checkout)")
     args = ap.parse_args(argv)
     out = Path(args.out)
-    items = eval_items(args.data_root)
+    items = eval_items(args.data_root) if args.set == "eval" else tune_items(args.data_root)
     known = {it.name for it in items}
     if args.only:
         unknown = sorted(set(args.only) - known)

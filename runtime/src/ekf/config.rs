@@ -67,12 +67,16 @@ pub struct EkfConfig {
     pub init_sigma_vel_mps: f64,
     /// Initial position sigma, m (each world axis). Must be > 0 so the covariance is definite.
     pub init_sigma_pos_m: f64,
-    /// Initial gyroscope-bias sigma, rad/s.
+    /// Initial gyroscope-bias sigma when the bias is unknown (a start in motion from a reference
+    /// state, or a static initialisation that never found a still period), rad/s.
     pub init_sigma_gyro_bias_rps: f64,
     /// Initial accelerometer-bias sigma, m/s^2.
     pub init_sigma_acc_bias_mps2: f64,
     /// Velocity sigma used by the static initialisation (the body is still), m/s.
     pub static_init_sigma_vel_mps: f64,
+    /// Gyroscope-bias sigma after a static initialisation that measured the bias as the still
+    /// period's mean rate, rad/s.
+    pub static_init_sigma_gyro_bias_rps: f64,
     /// Gravity magnitude, m/s^2; the world gravity vector is `[0, 0, -gravity_mps2]`.
     pub gravity_mps2: f64,
     /// Covariance floor `N_0` of the segment measurement (diagonal, frame L_i), (m/s)^2.
@@ -82,6 +86,11 @@ pub struct EkfConfig {
     pub lambda: [[f64; 3]; CARRIERS],
     /// Chi-square gate on the normalised innovation squared (3 dof; 11.345 = 99%).
     pub chi2_gate: f64,
+    /// Robust gating: an update whose NIS exceeds `chi2_gate` has its measurement noise `N`
+    /// inflated by the smallest factor in `[1, gate_max_inflation]` that brings the NIS down to
+    /// the gate, and is applied with it; only when even this factor is not enough is it rejected.
+    /// 1.0 is the plain gate (reject every update above it). Dimensionless, >= 1.
+    pub gate_max_inflation: f64,
     /// The gate applies only once the filter has run this long since initialisation, s.
     pub gate_warmup_s: f64,
     /// Largest accepted gap between IMU samples, s; a longer gap is an error.
@@ -122,10 +131,12 @@ impl Default for EkfConfig {
             init_sigma_gyro_bias_rps: 1e-3,
             init_sigma_acc_bias_mps2: 0.02,
             static_init_sigma_vel_mps: 0.05,
+            static_init_sigma_gyro_bias_rps: 1e-3,
             gravity_mps2: 9.81,
             n0_floor_mps2: [1e-4; 3],
             lambda: [[1.0; 3]; CARRIERS],
             chi2_gate: 11.345,
+            gate_max_inflation: 1.0,
             gate_warmup_s: 10.0,
             max_gap_s: 0.1,
             max_abs_acc_mps2: 1000.0,
@@ -153,7 +164,7 @@ impl EkfConfig {
     pub fn validate(&self) -> Result<(), EkfError> {
         let pos = |v: f64| v.is_finite() && v > 0.0;
         let nonneg = |v: f64| v.is_finite() && v >= 0.0;
-        let checks: [(bool, &'static str); 20] = [
+        let checks: [(bool, &'static str); 22] = [
             (pos(self.imu_rate_hz), "imu_rate_hz must be > 0"),
             (nonneg(self.gyro_noise_rps), "gyro_noise_rps must be finite and >= 0"),
             (nonneg(self.acc_noise_mps2), "acc_noise_mps2 must be finite and >= 0"),
@@ -166,10 +177,15 @@ impl EkfConfig {
             (pos(self.init_sigma_gyro_bias_rps), "init_sigma_gyro_bias_rps must be > 0"),
             (pos(self.init_sigma_acc_bias_mps2), "init_sigma_acc_bias_mps2 must be > 0"),
             (pos(self.static_init_sigma_vel_mps), "static_init_sigma_vel_mps must be > 0"),
+            (pos(self.static_init_sigma_gyro_bias_rps), "static_init_sigma_gyro_bias_rps must be > 0"),
             (pos(self.gravity_mps2), "gravity_mps2 must be > 0"),
             (self.n0_floor_mps2.iter().all(|&v| nonneg(v)), "n0_floor_mps2 must be finite and >= 0"),
             (self.lambda.iter().flatten().all(|&v| pos(v)), "lambda entries must be finite and > 0"),
             (pos(self.chi2_gate), "chi2_gate must be > 0"),
+            (
+                self.gate_max_inflation.is_finite() && self.gate_max_inflation >= 1.0,
+                "gate_max_inflation must be finite and >= 1",
+            ),
             (nonneg(self.gate_warmup_s), "gate_warmup_s must be finite and >= 0"),
             (pos(self.max_gap_s) && self.max_gap_s < 9.0e9, "max_gap_s must be > 0 (and below 9e9)"),
             (

@@ -10,7 +10,7 @@ use nalgebra::{Cholesky, Matrix3, Matrix6, SMatrix, UnitQuaternion, Vector3};
 
 use super::config::{EkfConfig, RecoveryPolicy, CARRIERS};
 use super::health::{cholesky_in_place, HealthEvent, HealthKind, Recovery};
-use super::measurement::{l0_to_li, segment_model_fej, segment_noise, var_l0_to_li};
+use super::measurement::{inflate_to_gate, l0_to_li, segment_model_fej, segment_noise, var_l0_to_li};
 use super::propagation::{
     nominal_step, Matrix15, Matrix15x6, NavState, Transition, Vector15, BA, BG, CUR, POS, THETA, VEL,
 };
@@ -66,8 +66,10 @@ impl Slot {
 /// Result of [`Ekf::update_segment`].
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum UpdateOutcome {
-    /// The update was applied; `nis` is the normalised innovation squared `r^T S^-1 r`.
-    Accepted { nis: f64 },
+    /// The update was applied; `nis` is the normalised innovation squared `r^T S^-1 r` before any
+    /// inflation, `inflation` the factor its measurement noise was multiplied by to pass the gate
+    /// (1.0: not inflated; see [`EkfConfig::gate_max_inflation`]).
+    Accepted { nis: f64, inflation: f64 },
     /// The chi-square gate rejected it (state unchanged).
     RejectedByGate { nis: f64 },
     /// The measurement was unusable (non-finite or negative values, yaw undefined at clone i,
@@ -90,6 +92,8 @@ pub struct Counters {
     pub accepted: u64,
     /// Segment updates rejected by the chi-square gate.
     pub rejected_gate: u64,
+    /// Accepted segment updates whose measurement noise was inflated to pass the gate.
+    pub inflated: u64,
     /// Segment updates rejected as invalid (non-finite, negative variance, degenerate).
     pub rejected_invalid: u64,
     /// Health faults over the filter's lifetime.
@@ -246,12 +250,17 @@ impl<const N: usize> Ekf<N> {
     }
 
     /// Starts the filter from a static initialisation (velocity 0 with the configured static
-    /// velocity sigma, position 0, yaw 0, accelerometer bias 0).
+    /// velocity sigma, position 0, yaw 0, accelerometer bias 0; gyroscope bias from the still
+    /// period with `static_init_sigma_gyro_bias_rps` when `est.bias_from_still`).
     pub fn init_static(&mut self, est: &StaticEstimate) -> Result<(), EkfError> {
         self.init_from_state(est.t_ns, est.r_wb, Vector3::zeros(), Vector3::zeros(), est.bg_rps, Vector3::zeros())?;
         let s2 = self.cfg.static_init_sigma_vel_mps * self.cfg.static_init_sigma_vel_mps;
+        let bg2 = self.cfg.static_init_sigma_gyro_bias_rps * self.cfg.static_init_sigma_gyro_bias_rps;
         for k in 0..3 {
             self.init_var[VEL + k] = s2;
+            if est.bias_from_still {
+                self.init_var[BG + k] = bg2;
+            }
         }
         self.reset_covariance();
         Ok(())
@@ -563,9 +572,27 @@ impl<const N: usize> Ekf<N> {
         self.last_residual = r;
         self.last_s = s_mat;
         let elapsed_s = self.t_ns.saturating_sub(self.t_init_ns) as f64 * 1e-9;
+        let mut inflation = 1.0;
+        let mut s_inv = s_inv;
         if elapsed_s >= self.cfg.gate_warmup_s && nis > self.cfg.chi2_gate {
-            self.counters.rejected_gate += 1;
-            return Ok(UpdateOutcome::RejectedByGate { nis });
+            let hph = s_mat - Matrix3::from_diagonal(&n_diag);
+            let inflated = if self.cfg.gate_max_inflation > 1.0 {
+                inflate_to_gate(&hph, &n_diag, &r, self.cfg.chi2_gate, self.cfg.gate_max_inflation)
+            } else {
+                None
+            };
+            let Some((f, s_f)) = inflated else {
+                self.counters.rejected_gate += 1;
+                return Ok(UpdateOutcome::RejectedByGate { nis });
+            };
+            let Some(chol_f) = Cholesky::new(s_f) else {
+                self.counters.rejected_gate += 1;
+                return Ok(UpdateOutcome::RejectedByGate { nis });
+            };
+            inflation = f;
+            s_mat = s_f;
+            s_inv = chol_f.inverse();
+            self.counters.inflated += 1;
         }
 
         // Gains K = M S^-1 and K S.
@@ -623,7 +650,7 @@ impl<const N: usize> Ekf<N> {
         } else {
             self.check_cheap()?;
         }
-        Ok(UpdateOutcome::Accepted { nis })
+        Ok(UpdateOutcome::Accepted { nis, inflation })
     }
 
     /// Rotates a network output from the window frame `L0` (yaw `psi0_rad` of the window's first

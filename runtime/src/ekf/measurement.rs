@@ -22,7 +22,7 @@
 
 use core::ops::Range;
 
-use nalgebra::{Matrix3, Vector3};
+use nalgebra::{Cholesky, Matrix3, Vector3};
 
 use super::EkfError;
 use crate::geometry::{fm, rz, skew, yaw_jacobian_left, yaw_of};
@@ -85,6 +85,57 @@ pub fn segment_noise(var_li_mps2: &Vector3<f64>, lambda: &[f64; 3], n0_mps2: &[f
         lambda[1] * lambda[1] * var_li_mps2.y + n0_mps2[1],
         lambda[2] * lambda[2] * var_li_mps2.z + n0_mps2[2],
     )
+}
+
+/// Robust gating by noise inflation: the smallest factor `f` in `[1, max_factor]` for which the
+/// innovation `r` with covariance `S(f) = HPH^T + f diag(n)` has a normalised innovation squared
+/// `r^T S(f)^-1 r` at or below `gate`, with that `S(f)`. `None` when even `max_factor` leaves it
+/// above the gate (or `S` is not positive definite).
+///
+/// `hph` is the filter's share of the innovation covariance ((m/s)^2), `n_diag` the measurement
+/// noise diagonal ((m/s)^2). The NIS decreases monotonically in `f` (S grows in the positive
+/// semi-definite order), so a bisection on `ln f` finds `f` to a relative 1e-6 in 48 steps of a
+/// 3x3 Cholesky factorisation; no allocation.
+pub fn inflate_to_gate(
+    hph: &Matrix3<f64>,
+    n_diag: &Vector3<f64>,
+    r: &Vector3<f64>,
+    gate: f64,
+    max_factor: f64,
+) -> Option<(f64, Matrix3<f64>)> {
+    let nis_at = |f: f64| -> Option<(f64, Matrix3<f64>)> {
+        let s = hph + Matrix3::from_diagonal(&(n_diag * f));
+        let chol = Cholesky::new(s)?;
+        let nis = r.dot(&chol.solve(r));
+        nis.is_finite().then_some((nis, s))
+    };
+    if !(max_factor.is_finite() && max_factor >= 1.0 && gate > 0.0) {
+        return None;
+    }
+    let (nis1, s1) = nis_at(1.0)?;
+    if nis1 <= gate {
+        return Some((1.0, s1));
+    }
+    let (nis_max, s_max) = nis_at(max_factor)?;
+    if nis_max > gate {
+        return None;
+    }
+    // Invariant: NIS(exp(lo)) > gate >= NIS(exp(hi)).
+    let (mut lo, mut hi, mut s_hi) = (0.0_f64, fm::ln(max_factor), s_max);
+    for _ in 0..48 {
+        let mid = 0.5 * (lo + hi);
+        let (nis, s) = nis_at(fm::exp(mid))?;
+        if nis > gate {
+            lo = mid;
+        } else {
+            hi = mid;
+            s_hi = s;
+        }
+        if hi - lo < 1e-6 {
+            break;
+        }
+    }
+    Some((fm::exp(hi), s_hi))
 }
 
 /// Re-expresses a velocity from the window frame `L0` (yaw `psi0_rad`) in clone i's frame `L_i`

@@ -53,6 +53,10 @@ pub struct StaticEstimate {
     pub r_wb: UnitQuaternion<f64>,
     /// Gyroscope bias, body frame, rad/s.
     pub bg_rps: Vector3<f64>,
+    /// `bg_rps` is the mean rate of a still period (true from [`StaticInit::estimate`]); false
+    /// when the caller could not trust it (e.g. never still) and the filter should start with
+    /// the unknown-bias sigma.
+    pub bias_from_still: bool,
     /// Mean specific force, body frame, m/s^2.
     pub mean_acc_mps2: Vector3<f64>,
     /// Largest per-axis accelerometer standard deviation over the period, m/s^2.
@@ -168,6 +172,7 @@ impl<const M: usize> StaticInit<M> {
             t_ns: self.t_last_ns,
             r_wb: UnitQuaternion::from_euler_angles(roll, pitch, 0.0),
             bg_rps: Vector3::new(mean[3], mean[4], mean[5]),
+            bias_from_still: true,
             mean_acc_mps2: f,
             acc_std_mps2: acc_std,
             gyro_std_rps: gyro_std,

@@ -260,7 +260,7 @@ pub fn run<const N: usize>(cfg: &EkfConfig, spec: &RunSpec) -> RunResult {
                         gauss(&mut rng) * n_sigma[2],
                     );
                 match ekf.update_segment(tag_i, tag, z, Vector3::from(spec.var_li), spec.carrier).expect("update") {
-                    UpdateOutcome::Accepted { nis } => out.nis.push(nis),
+                    UpdateOutcome::Accepted { nis, .. } => out.nis.push(nis),
                     UpdateOutcome::RejectedByGate { nis } => out.nis.push(nis),
                     UpdateOutcome::RejectedInvalid => {}
                 }

@@ -185,14 +185,16 @@ pub fn run_torch(opts: &Opts, sizes: &Sizes) -> Result<TorchResult, String> {
 }
 
 /// Counters both pipelines must agree on for the comparison to be like for like.
-pub const COMPARED_COUNTERS: [&str; 7] = [
+pub const COMPARED_COUNTERS: [&str; 9] = [
     "samples_used",
     "windows",
     "updates_accepted",
+    "updates_inflated",
     "updates_rejected_gate",
     "updates_rejected_invalid",
     "segments_missing_clone",
     "filter_faults",
+    "rejection_resets",
 ];
 
 /// True when every compared counter is present in both and equal.
@@ -210,7 +212,7 @@ mod tests {
 
     #[test]
     fn counters_compare_all_keys() {
-        let a = serde_json::json!({"samples_used": 10, "windows": 2, "updates_accepted": 3, "updates_rejected_gate": 1, "updates_rejected_invalid": 0, "segments_missing_clone": 0, "filter_faults": 0, "gaps": 5});
+        let a = serde_json::json!({"samples_used": 10, "windows": 2, "updates_accepted": 3, "updates_inflated": 1, "updates_rejected_gate": 1, "updates_rejected_invalid": 0, "segments_missing_clone": 0, "filter_faults": 0, "rejection_resets": 0, "gaps": 5});
         let mut b = a.clone();
         b["gaps"] = serde_json::json!(0);
         assert!(counters_agree(&a, &b));

@@ -186,3 +186,25 @@ def test_convert_eval_regenerates_the_committed_files(tmp_path):
         for f in ("imu.csv", "gt.csv", "meta.json"):
             assert (tmp_path / name / f).read_bytes() == (EVAL / name / f).read_bytes(), (name, f)
     assert main(["--out", str(tmp_path), "--only", "no_such_sequence"]) == 2
+
+
+def test_filter_tuning_suite_never_uses_an_evaluation_recording():
+    from mosaic_export.data.convert_eval import EVAL_SIM_SEEDS, TUNE_SIM_SEEDS, eval_items, tune_items
+    from mosaic_export.data.loaders import list_recordings
+
+    tune = {it.name for it in tune_items()}
+    assert len(tune) == 12
+    assert not tune & {it.name for it in eval_items()}
+    eval_trajectories = {s.trajectory for s in list_recordings() if s.is_eval}
+    assert not tune & eval_trajectories
+    assert not set(TUNE_SIM_SEEDS.values()) & set(EVAL_SIM_SEEDS.values())
+
+
+def test_convert_eval_writes_the_tuning_suite(tmp_path):
+    from mosaic_export.data.convert_eval import main
+
+    assert main(["--set", "tune", "--out", str(tmp_path), "--only", "sim_quadruped_tune"]) == 0
+    meta = json.loads((tmp_path / "sim_quadruped_tune" / "meta.json").read_text())
+    assert meta["carrier"] == "quadruped" and meta["duration_s"] == pytest.approx(60.0, abs=0.01)
+    # an evaluation name is not part of the tuning set
+    assert main(["--set", "tune", "--out", str(tmp_path), "--only", "sim_quadruped_eval"]) == 2

@@ -1,6 +1,8 @@
 """Simulator: IMU exactly consistent with the trajectory (strapdown reproduces it), determinism,
 carrier-specific motion facts, sensor-model statistics and the domain-shift option."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -9,7 +11,10 @@ from mosaic_export import CARRIERS
 from mosaic_export.data.canonical import RATE_HZ
 from mosaic_export.data.errors import DataError
 from mosaic_export.data.sensor_model import PROFILES, TriadErrors, _triad, get_profile
-from mosaic_export.data.sim import G_W, euler_zyx_body_rates, euler_zyx_matrix, simulate, simulate_sequence, smooth
+from mosaic_export.data.sim import (FOOT_PROFILES, G_W, euler_zyx_body_rates, euler_zyx_matrix, simulate,
+                                    simulate_sequence, smooth)
+
+EVAL_DIR = Path(__file__).resolve().parents[2] / "data" / "eval"
 
 
 def strapdown(res, k0, seconds):
@@ -221,3 +226,131 @@ def test_bad_arguments():
         simulate("drone", 10.0, seed=1, mount_r_bi=np.diag([1.0, 1.0, -1.0]))
     seq = simulate_sequence("drone", 10.0, seed=1)
     assert seq.n == 10 * RATE_HZ + 1 and seq.carrier == "drone"
+
+
+# ------------------------------------------------------------------- foot-mounted pedestrian
+def _foot(seed, duration_s=240.0, **kw):
+    res = simulate("pedestrian", duration_s, seed=seed, foot_prob=1.0, **kw)
+    assert res.info["mode"] == "foot"
+    return res
+
+
+def _walking_strides(res, margin_s=1.5, min_s=8.0):
+    """(slice, leg speed m/s, step Hz) of the middle of each walking leg, cut to whole strides."""
+    out = []
+    for start, dur, v, f_step in res.info["legs"]:
+        if v == 0.0 or dur < min_s:
+            continue
+        i0 = int(round((start + margin_s) * res.rate_hz))
+        stride_n = 2.0 / f_step * res.rate_hz
+        k = int((dur - 2 * margin_s) * res.rate_hz / stride_n)
+        i1 = i0 + int(round(k * stride_n))
+        if k >= 3 and i1 <= res.t_s.shape[0]:
+            out.append((slice(i0, i1), v, f_step))
+    assert out, "no long walking leg"
+    return out
+
+
+def _period_s(x, rate, lo_s=0.5, hi_s=2.0):
+    """Lag of the autocorrelation maximum within [lo_s, hi_s]."""
+    x = x - x.mean()
+    spec = np.fft.rfft(x, 2 * x.size)
+    ac = np.fft.irfft(spec * np.conj(spec))[: x.size]
+    lags = np.arange(x.size) / rate
+    band = (lags >= lo_s) & (lags <= hi_s)
+    return lags[band][np.argmax(ac[band])]
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_foot_stance_swing_speed_and_stride_frequency(seed):
+    res = _foot(seed)
+    speed = np.linalg.norm(res.v_w_mps, axis=1)
+    speed_h = np.linalg.norm(res.v_w_mps[:, :2], axis=1)
+    gyro_b = res.gyro_true_rps @ res.mount_r_bi.T
+    legs = _walking_strides(res)
+    still_all = []
+    for seg, v, f_step in legs:
+        still = speed[seg] < 0.15
+        still_all.append(still)
+        assert still.mean() >= 0.45, (v, still.mean())  # the foot stands during stance (~55 %)
+        # the stride mean is the walking speed: exactly so horizontally (S has mean 1), a few %
+        # more in 3-D from the clearance motion
+        assert speed_h[seg].mean() == pytest.approx(v, rel=0.03), (v, speed_h[seg].mean())
+        assert speed[seg].mean() == pytest.approx(v, rel=0.10), (v, speed[seg].mean())
+        assert 2.0 <= speed[seg].max() / v <= 4.5, speed[seg].max() / v  # swing peak
+        # stride frequency = half the step frequency, seen in the pitch rate (body y)
+        f_stride = 1.0 / _period_s(gyro_b[seg, 1], res.rate_hz)
+        assert 0.7 <= f_stride <= 1.15, f_stride
+        assert f_stride == pytest.approx(0.5 * f_step, rel=0.05), (f_stride, f_step)
+    assert np.concatenate(still_all).mean() >= 0.5
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3, 4])
+def test_foot_imu_peaks_attitude_and_no_clipping(seed):
+    res = _foot(seed)
+    gyro_peak = np.linalg.norm(res.gyro_true_rps, axis=1).max()
+    acc_peak = np.linalg.norm(res.acc_true_mps2, axis=1).max()
+    assert 3.0 <= gyro_peak <= 12.0, gyro_peak
+    assert 20.0 <= acc_peak <= 160.0, acc_peak
+    prof = get_profile(res.profile)
+    assert res.profile in FOOT_PROFILES
+    assert prof.gyro.range >= np.radians(2000.0) - 1e-9 and prof.acc.range >= 16 * 9.80665 - 1e-9
+    # clipping pins a reading at +-range: none in normal walking
+    assert np.abs(res.gyro_rps).max() < prof.gyro.range and np.abs(res.acc_mps2).max() < prof.acc.range
+    # foot pitch (ZYX, positive = toes down): toe-off plantarflexion, heel-strike dorsiflexion
+    r_wb = res.r_wi @ res.mount_r_bi.T
+    pitch = np.degrees(np.arcsin(np.clip(-r_wb[:, 2, 0], -1, 1)))
+    assert 25.0 <= pitch.max() <= 60.0 and -32.0 <= pitch.min() <= -10.0, (pitch.max(), pitch.min())
+
+
+def test_foot_strapdown_reproduces_trajectory():
+    # 1 kHz resolves the swing and the heel-strike pulses: same bounds as the other carriers
+    res = _foot(5, 25.0, rate_hz=1000.0)
+    assert np.linalg.norm(res.p_w_m[20000] - res.p_w_m[10000]) > 5.0
+    pos, vel, att = strapdown(res, 10000, 10.0)
+    assert pos < 0.01 and vel < 0.003 and att < 0.005, (pos, vel, att)
+    # at 200 Hz the test's second-order strapdown leaves coning/sculling error from the 5-10 rad/s
+    # pitch swings (it shrinks as dt^2: ~1 cm at 500 Hz, ~2 mm at 1 kHz); seeds 1-5 give
+    # 4-17 cm, 1-4 cm/s and 0.02-0.035 deg over 10 s
+    for seed in (1, 5):
+        res = _foot(seed, 40.0)
+        pos, vel, att = strapdown(res, 3200, 10.0)
+        assert pos < 0.3 and vel < 0.06 and att < 0.06, (seed, pos, vel, att)
+
+
+def test_foot_static_start_is_still():
+    seq = simulate_sequence("pedestrian", 30.0, seed=41, foot_prob=1.0)
+    assert seq.init == "static" and "(foot)" in seq.notes and "foot_prob=1" in seq.source["conversion"]
+    assert np.linalg.norm(seq.v_w_mps[:400], axis=1).max() < 0.1
+
+
+def test_foot_prob_zero_changes_nothing(tmp_path):
+    for seed in range(4):
+        a = simulate("pedestrian", 30.0, seed=seed)
+        b = simulate("pedestrian", 30.0, seed=seed, foot_prob=0.0)
+        assert a.info["mode"] in ("handheld", "body-worn") and a.profile == b.profile
+        for k in ("p_w_m", "v_w_mps", "r_wi", "acc_mps2", "gyro_rps", "mount_r_bi"):
+            assert np.array_equal(getattr(a, k), getattr(b, k)), k
+    s1 = simulate_sequence("pedestrian", 20.0, seed=7)
+    s2 = simulate_sequence("pedestrian", 20.0, seed=7, foot_prob=0.0)
+    assert np.array_equal(s1.acc_mps2, s2.acc_mps2) and s1.notes == s2.notes and s1.source == s2.source
+    # as before the option existed: the committed evaluation sequence regenerates byte for byte
+    from mosaic_export.data.convert_eval import main
+
+    assert main(["--out", str(tmp_path), "--only", "sim_pedestrian_eval"]) == 0
+    for f in ("imu.csv", "gt.csv", "meta.json"):
+        assert (tmp_path / "sim_pedestrian_eval" / f).read_bytes() == (EVAL_DIR / "sim_pedestrian_eval" / f).read_bytes(), f
+
+
+def test_foot_deterministic_and_mixed():
+    a, b, c = _foot(3, 30.0), _foot(3, 30.0), _foot(4, 30.0)
+    assert np.array_equal(a.acc_mps2, b.acc_mps2) and np.array_equal(a.p_w_m, b.p_w_m)
+    assert np.array_equal(a.gyro_rps, b.gyro_rps) and a.info["legs"] == b.info["legs"]
+    assert not np.allclose(a.p_w_m, c.p_w_m)
+    modes = [simulate("pedestrian", 10.0, seed=s, foot_prob=0.5).info["mode"] for s in range(40)]
+    assert 10 <= modes.count("foot") <= 30 and set(modes) - {"foot"}  # both kinds occur
+    with pytest.raises(DataError):
+        simulate("vehicle", 10.0, seed=1, foot_prob=0.5)
+    with pytest.raises(DataError):
+        simulate("pedestrian", 10.0, seed=1, foot_prob=1.5)
+    assert simulate("drone", 10.0, seed=1, foot_prob=0.0).info["mode"] == "flight"

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from mosaic_export import CARRIERS
-from mosaic_export.data.build_windows import build, sim_plan
+from mosaic_export.data.build_windows import build, foot_mounted, sim_plan
 from mosaic_export.data.canonical import DT_NS
 from mosaic_export.data.convert_eval import EVAL_SIM_SEEDS
 from mosaic_export.data.errors import DataError
@@ -151,3 +151,24 @@ def test_build_windows_end_to_end(tmp_path):
             b = va["start"][va["seq"] == name]
             if b.size:
                 assert np.min(np.abs(a[:, None] - b[None, :])) >= 2 * WINDOW + WINDOW
+
+
+def test_foot_mounted_allocation_and_build_flag(tmp_path):
+    assert [i for i in range(12) if foot_mounted(i, 0.33)] == [1, 4, 7, 10]
+    assert sum(foot_mounted(i, 0.33) for i in range(6)) == 2  # the default 1 h of 10-min trajectories
+    assert not any(foot_mounted(i, 0.0) for i in range(20)) and all(foot_mounted(i, 1.0) for i in range(20))
+    with pytest.raises(DataError):
+        foot_mounted(0, 1.2)
+    lines = []
+    summary = build(tmp_path, sim_hours=2.0 / 60, trajectory_min=1.0, use_real=False, data_root=None,
+                    seed=78, log=lines.append, foot_prob=0.5)
+    assert summary["sim_foot_prob"] == 0.5
+    modes = {s["seq"]: s["mode"] for s in summary["sources"]}
+    ped = [s for s in summary["sources"] if s["carrier"] == "pedestrian"]
+    assert ped[0]["mode"] == "foot" and ped[1]["mode"] in ("handheld", "body-worn")  # p = 0.5: indices 0, 2, ..
+    assert all(m != "foot" for name, m in modes.items() if not name.startswith("sim_pedestrian"))
+    assert any("(foot, " in line for line in lines)
+    assert json.loads((tmp_path / "summary.json").read_text())["sim_foot_prob"] == 0.5
+    with pytest.raises(DataError):
+        build(tmp_path, sim_hours=0.0, trajectory_min=1.0, use_real=False, data_root=None, seed=78,
+              log=lambda *_: None, foot_prob=-0.1)

@@ -1,15 +1,20 @@
 """Builds the training and validation windows.
 
     python -m mosaic_export.data.build_windows --out export/.cache/windows [--sim-hours H]
-        [--sim-trajectory-min M] [--no-real] [--data-root DIR] [--seed S]
+        [--sim-trajectory-min M] [--foot-prob P] [--no-real] [--data-root DIR] [--seed S]
 
 Sources: every non-evaluation real recording in shared/data (loaders registry; the evaluation
 sequences never enter) plus `--sim-hours` of simulated data per carrier (the only quadruped source),
 cut into trajectories of `--sim-trajectory-min` minutes with seeds derived from `--seed` (disjoint
-from the evaluation seeds). Writes `train.npz` and `val.npz` (imu_l0 (N,500,9) f32: acc m/s^2 and
-gyro rad/s in L0, up_imu unitless, see data/windows.py; vel_l0 (N,500,3) f32, carrier (N,) int64
-index into CARRIERS, weight (N,) f32, seq (N,) str, start (N,) int64 window start sample) and
-`summary.json` (windows and hours per carrier and source).
+from the evaluation seeds). A fraction `--foot-prob` (default 0.33) of the simulated pedestrian
+trajectories is foot-mounted (IMU on the shoe; sim.py `_foot`), one mode per trajectory, chosen
+deterministically by trajectory index (`foot_mounted`: round(k p) of k trajectories, 2 of the 6 at
+the defaults) rather than drawn, so the mix does not depend on luck and the other pedestrian
+trajectories are the same as in a build without the option. Writes `train.npz` and `val.npz`
+(imu_l0 (N,500,9) f32: acc m/s^2 and gyro rad/s in L0, up_imu unitless, see data/windows.py;
+vel_l0 (N,500,3) f32, carrier (N,) int64 index into CARRIERS, weight (N,) f32, seq (N,) str,
+start (N,) int64 window start sample) and `summary.json` (windows and hours per carrier and
+source, `sim_foot_prob`, and each simulated trajectory's motion mode).
 """
 
 from __future__ import annotations
@@ -17,6 +22,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import re
 import sys
 import time
 from collections import defaultdict
@@ -34,6 +40,23 @@ from .sim import simulate_sequence
 from .windows import STRIDE, VAL_HEAD, VAL_TAIL, WINDOW, WindowCollector
 
 DEFAULT_SEED = 20_240_001
+DEFAULT_FOOT_PROB = 0.33
+_SIM_MODE = re.compile(r"^Simulated \w+ \(([^)]*)\)")
+
+
+def foot_mounted(index: int, foot_prob: float) -> bool:
+    """Whether the index-th (0-based) simulated pedestrian trajectory is foot-mounted: trajectory i
+    is when round((i + 1) p) > round(i p), so the first k trajectories hold round(k p) foot-mounted
+    ones, spread evenly (p = 0.33: indices 1, 4, 7, 10, ...)."""
+    if not 0.0 <= foot_prob <= 1.0:
+        raise DataError(f"foot_prob must be within [0, 1], got {foot_prob}")
+    return math.floor((index + 1) * foot_prob + 0.5) > math.floor(index * foot_prob + 0.5)
+
+
+def sim_mode(seq) -> str:
+    """The simulated motion mode ("foot", "handheld", "urban", ...) recorded in a simulated Sequence's notes."""
+    m = _SIM_MODE.match(seq.notes or "")
+    return m.group(1) if m else ""
 
 
 def sim_plan(hours_per_carrier: float, trajectory_min: float, seed: int) -> list[tuple[str, int, float, float]]:
@@ -57,7 +80,8 @@ def sim_plan(hours_per_carrier: float, trajectory_min: float, seed: int) -> list
 
 
 def build(out: Path, sim_hours: float, trajectory_min: float, use_real: bool, data_root, seed: int,
-          log=print) -> dict:
+          log=print, foot_prob: float = DEFAULT_FOOT_PROB) -> dict:
+    foot_mounted(0, foot_prob)  # validates foot_prob before any work
     coll = WindowCollector(WINDOW, STRIDE)
     stats = {"train": defaultdict(lambda: defaultdict(int)), "val": defaultdict(lambda: defaultdict(int))}
     hours = defaultdict(lambda: defaultdict(float))
@@ -88,22 +112,30 @@ def build(out: Path, sim_hours: float, trajectory_min: float, use_real: bool, da
                 hours[seq.carrier][src] += seq.duration_s / 3600.0
                 sources.append({"seq": seq.name, "carrier": seq.carrier, "trajectory": traj,
                                 "duration_s": round(seq.duration_s, 2), "train": c["train"], "val": c["val"]})
+    n_ped = 0
     for carrier, s, dur, static_s in sim_plan(sim_hours, trajectory_min, seed):
         t0 = time.perf_counter()
-        seq = simulate_sequence(carrier, dur, s, name=f"sim_{carrier}_{s}", static_s=static_s)
+        kw = {}
+        if carrier == "pedestrian":
+            # one mode per trajectory: foot_prob 1 forces the foot-mounted mode, 0 leaves the
+            # hand-held/body-worn draw exactly as without the option
+            kw["foot_prob"] = 1.0 if foot_mounted(n_ped, foot_prob) else 0.0
+            n_ped += 1
+        seq = simulate_sequence(carrier, dur, s, name=f"sim_{carrier}_{s}", static_s=static_s, **kw)
+        mode = sim_mode(seq)
         c = coll.add(seq)
         for split, k in c.items():
             stats[split][carrier]["sim"] += k
         hours[carrier]["sim"] += seq.duration_s / 3600.0
-        sources.append({"seq": seq.name, "carrier": carrier, "trajectory": seq.name,
+        sources.append({"seq": seq.name, "carrier": carrier, "trajectory": seq.name, "mode": mode,
                         "duration_s": round(seq.duration_s, 2), "train": c["train"], "val": c["val"]})
-        log(f"simulated {seq.name} ({dur:.0f} s, {time.perf_counter() - t0:.1f} s)")
+        log(f"simulated {seq.name} ({mode}, {dur:.0f} s, {time.perf_counter() - t0:.1f} s)")
     out.mkdir(parents=True, exist_ok=True)
     summary = {
         "window": WINDOW, "channels": IMU_UP_CHANNELS,
         "stride": STRIDE, "margin": WINDOW, "val_head": VAL_HEAD, "val_tail": VAL_TAIL,
         "rate_hz": 200, "carriers": list(CARRIERS), "sim_hours_per_carrier": sim_hours,
-        "sim_trajectory_min": trajectory_min, "seed": seed, "real_data": use_real,
+        "sim_trajectory_min": trajectory_min, "sim_foot_prob": foot_prob, "seed": seed, "real_data": use_real,
         "excluded_eval_recordings": excluded,
     }
     for split in ("train", "val"):
@@ -132,12 +164,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", required=True, help="output folder (export/.cache/windows)")
     ap.add_argument("--sim-hours", type=float, default=1.0, help="simulated hours per carrier (default 1)")
     ap.add_argument("--sim-trajectory-min", type=float, default=10.0, help="minutes per simulated trajectory")
+    ap.add_argument("--foot-prob", type=float, default=DEFAULT_FOOT_PROB,
+                    help="fraction of the simulated pedestrian trajectories that are foot-mounted "
+                         f"(default {DEFAULT_FOOT_PROB}; 0 = none)")
     ap.add_argument("--no-real", action="store_true", help="simulation only")
     ap.add_argument("--data-root", default=None, help="shared data folder (default $MOSAIC_DATA_ROOT, else shared/data beside the checkout)")
     ap.add_argument("--seed", type=int, default=DEFAULT_SEED)
     args = ap.parse_args(argv)
     try:
-        build(Path(args.out), args.sim_hours, args.sim_trajectory_min, not args.no_real, args.data_root, args.seed)
+        build(Path(args.out), args.sim_hours, args.sim_trajectory_min, not args.no_real, args.data_root, args.seed,
+              foot_prob=args.foot_prob)
     except DataError as e:
         print(f"error: {e}", file=sys.stderr)
         return 1

@@ -29,7 +29,15 @@ Carriers (body frame x forward, y left, z up):
              one (waist/chest, upright, any yaw): speed 0.8-1.6 m/s with stops, step frequency
              1.5-2.2 Hz with vertical bounce, lateral sway at half the step frequency, heel-strike
              harmonics, trunk yaw/roll/pitch oscillation, turns of 20-180 deg, stair flights
-             (+-0.2-0.35 m/s vertical).
+             (+-0.2-0.35 m/s vertical). With `foot_prob` > 0 the person instead wears the IMU on
+             the shoe instep with that probability (`_foot`, mode "foot"; no stairs): the stride
+             frequency is half the step frequency, the foot stands still ~55 % of each stride and
+             swings at up to 3.3-3.8 times the walking speed (the stride mean is the walking
+             speed), lifts 6-15 cm, pitches toes-down 30-55 deg around toe-off and toes-up 15-30 deg
+             at heel strike (gyro peaks ~6-12 rad/s), turns mostly while swinging, and lands with a
+             3-8 g heel-strike impact (a 0.5-3 mm Gaussian displacement dip, sigma 4-6 ms;
+             accelerometer peaks ~60-130 m/s^2). Foot sequences draw their sensor profile among
+             the +-2000 deg/s, >= +-16 g parts (`FOOT_PROFILES`) so normal walking is not clipped.
   quadruped  legged robot: stand, walk (0.2-0.6 m/s, 2-3 Hz) and trot (0.5-1.5 m/s, 2.5-4 Hz)
              gaits with body bounce, diagonal roll, pitch and sharp foot-impact harmonics, lateral
              stepping, turning in place (0.4-1.0 rad/s), motor vibration, gentle terrain slope.
@@ -54,7 +62,7 @@ from .. import CARRIERS
 from .align import wxyz_from_rot
 from .canonical import DT_NS, RATE_HZ, Sequence
 from .errors import DataError
-from .sensor_model import NOMINAL_PROFILES, SHIFTED_PROFILE, apply_errors, get_profile
+from .sensor_model import NOMINAL_PROFILES, PROFILES, SHIFTED_PROFILE, apply_errors, get_profile
 
 GRAVITY_MPS2 = 9.81
 G_W = np.array([0.0, 0.0, -GRAVITY_MPS2])
@@ -361,7 +369,11 @@ def _vehicle(n: int, dt: float, rng: np.random.Generator, static_s: float, vib: 
 
 
 # ----------------------------------------------------------------------------- pedestrian
-def _pedestrian(n: int, dt: float, rng: np.random.Generator, static_s: float, vib: float) -> Truth:
+def _pedestrian(n: int, dt: float, rng: np.random.Generator, static_s: float, vib: float,
+                foot_prob: float = 0.0) -> Truth:
+    # with foot_prob == 0 no extra number is drawn, so every earlier sequence is unchanged
+    if foot_prob > 0.0 and rng.random() < foot_prob:
+        return _foot(n, dt, rng, static_s, vib)
     t = np.arange(n) * dt
     total = n * dt
     handheld = rng.random() < 0.5
@@ -433,6 +445,153 @@ def _pedestrian(n: int, dt: float, rng: np.random.Generator, static_s: float, vi
     zero = np.zeros(n)
     p, vw, aw, rb, wb = _compose(dt, (psi, zero, zero), (r, zero, zero), u, u1, eo, eo1)
     return Truth(t, p, vw, aw, rb, wb, {"mode": "handheld" if handheld else "body-worn"})
+
+
+# ----------------------------------------------------------------------------- foot-mounted IMU
+def _swing_bump(y: np.ndarray, a: float, power: int = 2) -> tuple[np.ndarray, ...]:
+    """Periodic bump B = exp(-a (1 - cos y)^power) of a phase y (1 at y = 0) and its first two
+    derivatives in y. power 1 is a von Mises bump; power 2 is flatter-topped with steeper flanks
+    (a = 4-6: B < 0.05 for |y| > 0.5 pi)."""
+    c, s = np.cos(y), np.sin(y)
+    q = 1.0 - c
+    if power == 1:
+        b, h, h1 = np.exp(-a * q), -a * s, -a * c  # h = d ln(B) / dy, h1 = dh / dy
+    elif power == 2:
+        b, h, h1 = np.exp(-a * q * q), -2.0 * a * q * s, -2.0 * a * (s * s + q * c)
+    else:
+        raise DataError(f"swing bump power {power} not supported")
+    return b, h * b, (h * h + h1) * b
+
+
+def _skew_bump(y: np.ndarray, k: float, lam: float) -> tuple[np.ndarray, np.ndarray]:
+    """Skewed von Mises bump V = exp(k (cos w - 1)), w = y + lam (1 - cos y) (|lam| < 1 keeps w
+    monotonic; lam > 0 makes it rise slowly for y < 0 and fall fast for y > 0), and dV/dy."""
+    w = y + lam * (1.0 - np.cos(y))
+    v = np.exp(k * (np.cos(w) - 1.0))
+    return v, -k * np.sin(w) * (1.0 + lam * np.sin(y)) * v
+
+
+def _bump_mean(a: float) -> float:
+    """Mean of `_swing_bump` over a period (periodic trapezoid: exact to rounding for a smooth bump)."""
+    y = np.linspace(-math.pi, math.pi, 4096, endpoint=False)
+    return float(np.mean(_swing_bump(y, a)[0]))
+
+
+_FOOT_MIN_GYRO_RANGE = math.radians(2000.0)
+_FOOT_MIN_ACC_RANGE = 16.0 * 9.80665
+FOOT_PROFILES = tuple(p for p in NOMINAL_PROFILES if PROFILES[p].gyro.range >= _FOOT_MIN_GYRO_RANGE - 1e-9
+                      and PROFILES[p].acc.range >= _FOOT_MIN_ACC_RANGE - 1e-9)
+"""Nominal profiles a foot-mounted sequence draws from: ranges of at least +-2000 deg/s and +-16 g
+(Bosch BMI088: +-2000 deg/s, +-24 g; TDK ICM-42688-P: +-2000 deg/s, +-16 g; see `sensor_model`)."""
+
+
+def _foot(n: int, dt: float, rng: np.random.Generator, static_s: float, vib: float) -> Truth:
+    """Walking person with the IMU on the shoe (body x along the foot, y left, z up).
+
+    A stride phase x (stride frequency = half the step frequency) drives everything; x = 0 is mid
+    swing, toe-off is near x = -0.4 pi and heel strike near x = +0.4 pi (swing ~40 % of the stride).
+    Forward velocity along the path heading u_x = v S(x), S = B(x; a) / mean(B) (`_swing_bump`):
+    mean 1 over a stride, ~0 in stance, peak 3.3-3.8 v in swing; the heading turns mostly while the
+    foot swings (psi' = r (0.4 + 0.6 S)). Foot clearance (6-15 cm) and lateral swing are swing bumps of
+    displacement in the heading frame. Pitch (skewed von Mises bumps, `_skew_bump`): heel-off and
+    toe-off plantarflexion (+30..+55 deg, toes down, positive in ZYX), fast return in early swing,
+    dorsiflexion (-15..-30 deg) at heel strike and back to flat within ~10 % of the stride; roll and
+    yaw swings of 2-6 deg; a constant toe-out yaw of 3-12 deg. Left or right foot (mirrored roll,
+    yaw and lateral swing). Heel strikes while walking add a narrow Gaussian displacement pulse
+    (world frame: a 0.5-3 mm downward dip plus a smaller forward part, sigma 4-6 ms, 3-8 g peak
+    acceleration at 1.2 m/s) centred on the nearest sample, through `smooth` so that position,
+    velocity and acceleration stay exact. There is no vibration source: `vib` is ignored, as for
+    the other pedestrian modes. Truth.info: mode "foot" and legs [(start_s, duration_s, speed_mps,
+    step_hz)].
+    """
+    t = np.arange(n) * dt
+    total = n * dt
+
+    def leg(rng, tt):
+        if tt < static_s:
+            return static_s, {"v": 0.0, "walk": 0.0, "f": 1.8}
+        if rng.random() < 0.15:
+            return rng.uniform(1.5, 10.0), {"v": 0.0, "walk": 0.0, "f": 1.8}
+        vv = rng.uniform(0.8, 1.6)
+        return rng.uniform(5.0, 40.0), {"v": vv, "walk": 1.0,
+                                        "f": float(np.clip(1.5 + 0.7 * (vv - 0.8) / 0.8, 1.5, 2.2)
+                                                   + rng.normal(0, 0.05))}
+
+    legs = _segments(rng, total, leg)
+    v, v1, _ = smooth(_hold(t, legs, "v"), 0.35, dt)  # up to speed within a stride or two
+    walk = _hold(t, legs, "walk")
+    gg, gg1, gg2 = smooth(walk, 0.35, dt)
+    f, f1 = smooth(_hold(t, legs, "f", 1.8), 1.0, dt, (0, 1))
+    x, x1, x2 = _phase(0.5 * f, 0.5 * f1, dt, rng.uniform(0, 2 * math.pi))  # stride phase
+
+    # forward velocity profile: stance ~0, swing bump, stride mean exactly 1
+    a_s = rng.uniform(4.0, 6.0)
+    sb, sb1, _ = _swing_bump(x, a_s)
+    norm = _bump_mean(a_s)
+    s0, s1 = sb / norm, sb1 / norm * x1  # S and dS/dt
+
+    # turns (yaw-rate pulses while walking, slow wander): the foot turns mostly while it swings,
+    # partly pivoting on the ground
+    def turn(rng, _t):
+        if rng.random() < 0.6:
+            return rng.uniform(2.0, 15.0), {"r": 0.0}
+        rate = rng.choice([-1, 1]) * rng.uniform(0.8, 2.0)
+        return math.radians(rng.uniform(20, 180)) / abs(rate), {"r": rate}
+
+    r_cmd = _hold(t, _segments(rng, total, turn), "r") * walk
+    r, r1 = smooth(r_cmd + walk * _noise(rng, n, dt, 2.0, 0.05, (0,))[0], 0.25, dt, (0, 1))
+    psi_rate, psi_rate1 = r * (0.4 + 0.6 * s0), r1 * (0.4 + 0.6 * s0) + r * 0.6 * s1
+    psi = integrate(psi_rate, psi_rate1, dt, rng.uniform(-math.pi, math.pi))
+
+    # clearance (vertical) and lateral swing of the foot: displacement bumps in the heading frame
+    side = rng.choice([-1.0, 1.0])  # +1 left foot, -1 right foot
+    h_z = rng.uniform(0.06, 0.15)
+    zb = _swing_bump(x + 0.1 * math.pi, rng.uniform(4.0, 6.0), power=1)  # peaks early in swing
+    zb = (zb[0], zb[1] * x1, zb[2] * x1 * x1 + zb[1] * x2)
+    dz = _modulate(gg, gg1, gg2, *(h_z * b for b in zb))
+    w_y = side * rng.uniform(0.01, 0.03)
+    yb = _swing_bump(x, rng.uniform(5.0, 8.0))
+    yb = (yb[0], yb[1] * x1, yb[2] * x1 * x1 + yb[1] * x2)
+    dy = _modulate(gg, gg1, gg2, *(w_y * b for b in yb))
+    u = np.stack([v * s0, dy[1], dz[1]], axis=1)
+    u1 = np.stack([v1 * s0 + v * s1, dy[2], dz[2]], axis=1)
+
+    # heel-strike impacts: a narrow Gaussian displacement pulse at each heel strike while walking
+    # (downward dip plus a smaller forward-backward part), peak acceleration ~ depth / sigma^2
+    x_hs = 0.4 * math.pi
+    cycle = np.floor((x - x_hs) / (2 * math.pi))
+    hs = np.flatnonzero(np.diff(cycle) > 0) + 1
+    hs = hs[gg[hs] > 0.05]
+    sig = rng.uniform(0.004, 0.006)  # s; >= 0.8 sample at 200 Hz, so the samples stay consistent
+    peak = rng.uniform(3.0, 8.0) * GRAVITY_MPS2  # m/s^2 at 1.2 m/s
+    amp = peak * sig * sig * gg[hs] * np.clip(v[hs] / 1.2, 0.6, 1.25) * rng.uniform(0.85, 1.15, hs.size)
+    fwd = rng.uniform(0.15, 0.35) * rng.uniform(0.8, 1.2, hs.size)
+    imp = np.zeros((n, 3))
+    imp[hs, 0] = amp * fwd * np.cos(psi[hs])
+    imp[hs, 1] = amp * fwd * np.sin(psi[hs])
+    imp[hs, 2] = -amp
+    g0 = _gauss_kernel(max(sig / dt, 0.5), 0)
+    imp /= g0[(g0.shape[0] - 1) // 2]  # the pulse at its sample equals amp exactly
+    d = tuple(smooth(imp, sig, dt))
+
+    # foot attitude: pitch events of the stride, small roll and yaw swings, toe-out
+    a_to, a_hs = math.radians(rng.uniform(30.0, 55.0)), math.radians(rng.uniform(15.0, 30.0))
+    to_v, to_v1 = _skew_bump(x + 0.37 * math.pi, rng.uniform(5.0, 7.0), 0.35)  # peak just after toe-off
+    hs_v, hs_v1 = _skew_bump(x - 0.39 * math.pi, rng.uniform(8.0, 11.0), 0.4)  # peak at heel strike
+    pitch = a_to * to_v - a_hs * hs_v
+    pitch1 = (a_to * to_v1 - a_hs * hs_v1) * x1
+    a_roll = side * math.radians(rng.uniform(2.0, 6.0))
+    a_yaw = side * math.radians(rng.uniform(2.0, 6.0))
+    ro_v, ro_v1 = _skew_bump(x + 0.1 * math.pi, 4.0, 0.0)
+    yo_v, yo_v1 = _skew_bump(x - 0.1 * math.pi, 4.0, 0.0)
+    toe_out = side * math.radians(rng.uniform(3.0, 12.0))
+    eo = (toe_out + gg * a_yaw * yo_v, gg * pitch, gg * a_roll * ro_v)
+    eo1 = (gg1 * a_yaw * yo_v + gg * a_yaw * yo_v1 * x1, gg1 * pitch + gg * pitch1,
+           gg1 * a_roll * ro_v + gg * a_roll * ro_v1 * x1)
+    zero = np.zeros(n)
+    p, vw, aw, rb, wb = _compose(dt, (psi, zero, zero), (psi_rate, zero, zero), u, u1, eo, eo1, extra_disp=d)
+    plan = [(round(s, 3), round(du, 3), round(pay["v"], 4), round(pay["f"], 4)) for s, du, pay in legs]
+    return Truth(t, p, vw, aw, rb, wb, {"mode": "foot", "legs": plan})
 
 
 # ----------------------------------------------------------------------------- quadruped
@@ -653,12 +812,17 @@ def draw_mounting(carrier: str, domain: str, rng: np.random.Generator) -> np.nda
 
 def simulate(carrier: str, duration_s: float, seed: int, rate_hz: float = RATE_HZ, profile: str | None = None,
              domain: str = "nominal", static_s: float = 3.0, mount_r_bi: np.ndarray | None = None,
-             vibration: float = 1.0) -> SimResult:
+             vibration: float = 1.0, foot_prob: float = 0.0) -> SimResult:
     """Simulates one sequence of a carrier. Deterministic for a given argument set.
 
     profile: a `sensor_model.PROFILES` name (default: drawn among the nominal ones, or the low-cost
     one for domain='shifted'); static_s: seconds standing still at the start (0: starts moving);
-    vibration: scale of the engine/road/motor/rotor vibration (0 turns it off).
+    vibration: scale of the engine/road/motor/rotor vibration (0 turns it off); foot_prob
+    (pedestrian only, 0..1; a nonzero value for another carrier is a DataError): probability that
+    the pedestrian carries a foot-mounted IMU instead of a hand-held/body-worn one. 0 draws no extra
+    random number, so sequences are the same as without the option. A foot-mounted sequence whose
+    profile is not given draws among the nominal profiles with +-2000 deg/s and >= +-16 g
+    (`FOOT_PROFILES`), since a foot's gyro peaks exceed the MTi-30's +-450 deg/s.
     """
     if carrier not in CARRIERS:
         raise DataError(f"unknown carrier {carrier!r}; expected one of {CARRIERS}")
@@ -668,13 +832,19 @@ def simulate(carrier: str, duration_s: float, seed: int, rate_hz: float = RATE_H
         raise DataError(f"duration_s {duration_s} and rate_hz {rate_hz} give too few samples")
     if static_s < 0:
         raise DataError("static_s must be >= 0")
+    if not 0.0 <= foot_prob <= 1.0:
+        raise DataError(f"foot_prob must be within [0, 1], got {foot_prob}")
+    if foot_prob > 0.0 and carrier != "pedestrian":
+        raise DataError(f"foot_prob applies to the pedestrian only, not {carrier!r}")
     ss = np.random.SeedSequence([int(seed), CARRIERS.index(carrier)])
     r_traj, r_mount, r_sensor = (np.random.default_rng(s) for s in ss.spawn(3))
     n = int(round(duration_s * rate_hz)) + 1
     dt = 1.0 / rate_hz
-    truth = _GENERATORS[carrier](n, dt, r_traj, static_s, float(vibration))
+    kw = {"foot_prob": float(foot_prob)} if carrier == "pedestrian" else {}
+    truth = _GENERATORS[carrier](n, dt, r_traj, static_s, float(vibration), **kw)
     if profile is None:
-        profile = SHIFTED_PROFILE if domain == "shifted" else NOMINAL_PROFILES[int(r_sensor.integers(len(NOMINAL_PROFILES)))]
+        choices = FOOT_PROFILES if truth.info.get("mode") == "foot" else NOMINAL_PROFILES
+        profile = SHIFTED_PROFILE if domain == "shifted" else choices[int(r_sensor.integers(len(choices)))]
     prof = get_profile(profile)
     r_bi = draw_mounting(carrier, domain, r_mount) if mount_r_bi is None else np.asarray(mount_r_bi, dtype=np.float64)
     if r_bi.shape != (3, 3) or not np.allclose(r_bi @ r_bi.T, np.eye(3), atol=1e-9) or np.linalg.det(r_bi) < 0:
@@ -691,9 +861,11 @@ def simulate(carrier: str, duration_s: float, seed: int, rate_hz: float = RATE_H
 
 
 def simulate_sequence(carrier: str, duration_s: float, seed: int, name: str | None = None,
-                      profile: str | None = None, domain: str = "nominal", static_s: float = 3.0) -> Sequence:
+                      profile: str | None = None, domain: str = "nominal", static_s: float = 3.0,
+                      foot_prob: float = 0.0) -> Sequence:
     """simulate() at 200 Hz packed as a canonical Sequence (init 'static' when static_s >= 1 s)."""
-    res = simulate(carrier, duration_s, seed, RATE_HZ, profile, domain, static_s)
+    res = simulate(carrier, duration_s, seed, RATE_HZ, profile, domain, static_s, foot_prob=foot_prob)
+    fp = f", foot_prob={foot_prob:g}" if foot_prob else ""  # absent at 0: earlier sources unchanged
     name = name or f"sim_{carrier}_{seed}"
     m = res.mount_r_bi
     return Sequence(
@@ -711,7 +883,7 @@ def simulate_sequence(carrier: str, duration_s: float, seed: int, name: str | No
             "files": [],
             "license": SIM_LICENSE,
             "conversion": (f"simulate_sequence(carrier={carrier!r}, duration_s={duration_s:g}, seed={seed}, "
-                           f"profile={res.profile!r}, domain={domain!r}, static_s={static_s:g}); generated "
+                           f"profile={res.profile!r}, domain={domain!r}, static_s={static_s:g}{fp}); generated "
                            f"directly at 200 Hz."),
         },
         notes=(f"Simulated {carrier} ({res.info.get('mode', '')}), IMU error profile {res.profile} "

@@ -107,11 +107,11 @@ pub fn markdown(rep: &EvalReport) -> String {
             r.realtime_factor.map_or("–".into(), |v| format!("{v:.0}x")),
         ));
     }
-    s.push_str("\nPer sequence (MosaicIMU):\n\n| sequence | carrier | duration [s] | distance [m] | ATE [m] | RTE-10s [m] | dead reckoning ATE [m] | updates accepted / rejected |\n|---|---|---:|---:|---:|---:|---:|---:|\n");
+    s.push_str("\nPer sequence (MosaicIMU):\n\n| sequence | carrier | duration [s] | distance [m] | ATE [m] | RTE-10s [m] | dead reckoning ATE [m] | updates accepted (inflated) / rejected |\n|---|---|---:|---:|---:|---:|---:|---:|\n");
     for r in &rep.sequences {
         let o = |v: Option<f64>| v.map_or("–".into(), f);
         s.push_str(&format!(
-            "| {} | {} | {:.1} | {} | {} | {} | {} | {} / {} |\n",
+            "| {} | {} | {:.1} | {} | {} | {} | {} | {} ({}) / {} |\n",
             r.sequence,
             r.carrier,
             r.duration_s,
@@ -120,6 +120,7 @@ pub fn markdown(rep: &EvalReport) -> String {
             o(r.rte_10s_m),
             o(r.dead_reckoning_ate_m),
             r.updates_accepted,
+            r.counters.updates_inflated,
             r.updates_rejected
         ));
     }

@@ -265,7 +265,10 @@ pub fn print_summary(r: &ReplayReport) {
     println!("ATE             {} m   (dead reckoning {} m)", f(r.ate_m), f(r.dead_reckoning_ate_m));
     println!("RTE-10s         {} m   (dead reckoning {} m)", f(r.rte_10s_m), f(r.dead_reckoning_rte_10s_m));
     println!("z-drift         {} m", f(r.z_drift_m));
-    println!("windows         {}   updates accepted {} rejected {}", r.windows, r.updates_accepted, r.updates_rejected);
+    println!(
+        "windows         {}   updates accepted {} (inflated {}) rejected {}",
+        r.windows, r.updates_accepted, r.counters.updates_inflated, r.updates_rejected
+    );
     println!(
         "routing (mean)  veh {:.2} ped {:.2} quad {:.2} drone {:.2}",
         r.mean_routing_weights[0], r.mean_routing_weights[1], r.mean_routing_weights[2], r.mean_routing_weights[3]

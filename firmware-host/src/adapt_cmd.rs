@@ -85,6 +85,10 @@ pub struct AnchorArgs {
     /// The guard rejects a round whose anchor loss exceeds its first-round value by more than this.
     #[arg(long, default_value_t = 0.6)]
     anchor_tolerance: f32,
+    /// Apply the anchor tolerance to each source carrier's anchors alone as well (stricter: keeps
+    /// fewer rounds, protects every source carrier, not only their mean).
+    #[arg(long)]
+    anchor_per_carrier: bool,
 }
 
 /// `mosaic adapt`: offline fine-tuning of the adapter on target-domain sequences.
@@ -173,6 +177,7 @@ pub fn run_adapt(a: &AdaptArgs) -> Result<()> {
         seed: a.seed,
         anchor_every: a.anchors.anchor_every,
         anchor_tolerance: a.anchors.anchor_tolerance,
+        anchor_per_carrier: a.anchors.anchor_per_carrier,
         ..LearnerConfig::default()
     };
     let mut learner = Learner::new(&rt, &bundle, cfg)?;
@@ -757,6 +762,7 @@ pub fn run_demo(a: &DemoArgs) -> Result<()> {
             seed: a.seed,
             anchor_every: a.anchors.anchor_every,
             anchor_tolerance: a.anchors.anchor_tolerance,
+            anchor_per_carrier: a.anchors.anchor_per_carrier,
             ..LearnerConfig::default()
         },
         anchors: !a.anchors.no_anchors,
@@ -931,7 +937,7 @@ pub fn run_demo(a: &DemoArgs) -> Result<()> {
             "ref_yaw_noise_deg": a.ref_yaw_noise_deg, "top_m": a.top_m, "epochs_per_round": a.epochs_per_round, "lr": a.lr,
             "mismatch_threshold": a.mismatch_threshold, "round_interval_s": a.round_interval_s, "guard_tolerance": a.guard_tolerance, "seed": a.seed, "resume": a.resume, "slots": cfg.slots,
             "buffer_capacity": cfg.learner.capacity, "held_back": cfg.learner.held_back, "held_back_every": cfg.learner.held_back_every,
-            "anchors": !a.anchors.no_anchors, "anchor_every": a.anchors.anchor_every, "anchor_tolerance": a.anchors.anchor_tolerance,
+            "anchors": !a.anchors.no_anchors, "anchor_every": a.anchors.anchor_every, "anchor_tolerance": a.anchors.anchor_tolerance, "anchor_per_carrier": a.anchors.anchor_per_carrier,
             "time_stretch": a.time_stretch, "vibration_scale": a.vibration_scale,
             "ort_threads": a.ort.threads,
         }),

@@ -302,3 +302,38 @@ fn adapt_anchor_steps_and_source_guard() {
     assert_eq!(rehearse.train_step().step(), 2);
     assert!(rr.anchor_loss_after.is_some_and(f32::is_finite), "{rr:?}");
 }
+
+#[test]
+fn adapt_per_carrier_anchor_limit_rejects_a_round_the_mean_lets_through() {
+    // The same harmful round as above: find a tolerance between the mean anchor-loss rise and the
+    // largest single carrier's rise; the mean-only guard keeps the round, the per-carrier one does not.
+    let base = LearnerConfig {
+        carrier: 3,
+        held_back_every: 2,
+        held_back: 8,
+        capacity: 32,
+        lr: 3e-3,
+        anchor_every: 0,
+        anchor_tolerance: 1e6,
+        ..LearnerConfig::default()
+    };
+    let mut probe = anchored(base.clone());
+    let mut ref_groups = [f32::NAN; 4];
+    let ref_mean = probe.anchor_losses(&mut ref_groups).expect("anchor loss").expect("anchors");
+    // 8 anchors per carrier and batch 8: the mean is the mean of the four carriers' losses.
+    assert!((ref_groups.iter().sum::<f32>() / 4.0 - ref_mean).abs() < 1e-5 * ref_mean.abs().max(1.0), "{ref_groups:?} {ref_mean}");
+    assert_eq!(probe.round().expect("round").guard, GuardOutcome::Accepted);
+    let mut after_groups = [f32::NAN; 4];
+    let after_mean = probe.anchor_losses(&mut after_groups).expect("anchor loss").expect("anchors");
+    let mean_rise = after_mean - ref_mean;
+    let max_rise = ref_groups.iter().zip(after_groups.iter()).map(|(r, a)| a - r).fold(f32::MIN, f32::max);
+    eprintln!("anchor loss {ref_groups:?} -> {after_groups:?}; rise mean {mean_rise}, max {max_rise}");
+    assert!(max_rise > mean_rise && mean_rise > 0.0, "one carrier moves more than the mean");
+    let tol = 0.5 * (mean_rise + max_rise);
+    let mut mean_only = anchored(LearnerConfig { anchor_tolerance: tol, ..base.clone() });
+    assert_eq!(mean_only.round().expect("round").guard, GuardOutcome::Accepted);
+    let mut per_carrier = anchored(LearnerConfig { anchor_tolerance: tol, anchor_per_carrier: true, ..base });
+    let theta0 = per_carrier.theta().to_vec();
+    assert_eq!(per_carrier.round().expect("round").guard, GuardOutcome::RejectedSource);
+    assert_eq!(per_carrier.theta(), theta0.as_slice(), "theta restored");
+}

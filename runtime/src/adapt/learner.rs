@@ -72,6 +72,11 @@ pub struct LearnerConfig {
     /// anchor loss at the first round (loss units of the train-step graph: NLL + MSE in (m/s)^2
     /// + 0.1 KL per window; the base model's own output scores the minimum).
     pub anchor_tolerance: f32,
+    /// With anchors: apply `anchor_tolerance` to each carrier's anchors alone as well, so a round
+    /// that harms one source carrier while the mean holds is rejected too. Off by default: on the
+    /// adaptation demonstration it kept 5 rounds instead of 8, the target gain fell from -35.7 %
+    /// to -10.1 % and the source change from +8.5 % (median +19 %) to +1.9 % (median +9 %).
+    pub anchor_per_carrier: bool,
 }
 
 impl Default for LearnerConfig {
@@ -92,6 +97,7 @@ impl Default for LearnerConfig {
             seed: 1,
             anchor_every: 1,
             anchor_tolerance: 0.6,
+            anchor_per_carrier: false,
         }
     }
 }
@@ -187,6 +193,9 @@ pub struct Learner {
     anchors: Option<AnchorSet>,
     anchor_next: usize,
     anchor_ref: Option<f32>,
+    /// Per anchor group (carrier): loss at the first round, and scratch for the latest one.
+    anchor_ref_groups: [f32; K],
+    anchor_groups: [f32; K],
 }
 
 impl Learner {
@@ -232,6 +241,8 @@ impl Learner {
             anchors: None,
             anchor_next: 0,
             anchor_ref: None,
+            anchor_ref_groups: [f32::NAN; K],
+            anchor_groups: [f32::NAN; K],
             cfg,
             ts,
             scorer,
@@ -282,6 +293,7 @@ impl Learner {
         }
         self.anchors = (!anchors.is_empty()).then_some(anchors);
         self.anchor_ref = None;
+        self.anchor_ref_groups = [f32::NAN; K];
         Ok(())
     }
     /// Attaches the bundle's anchors when it has them ([`AnchorSet::from_bundle`]); returns how
@@ -327,17 +339,34 @@ impl Learner {
     /// Mean loss over every anchor row (each carrier's batches with its own prior) at the current
     /// theta; `None` without anchors.
     pub fn anchor_loss(&mut self) -> Result<Option<f32>, Error> {
+        let mut per_group = [f32::NAN; K];
+        self.anchor_losses(&mut per_group)
+    }
+
+    /// [`Self::anchor_loss`], and each anchor group's (carrier's) mean batch loss in `per_group`
+    /// (NaN for groups that do not exist).
+    pub fn anchor_losses(&mut self, per_group: &mut [f32; K]) -> Result<Option<f32>, Error> {
+        per_group.fill(f32::NAN);
         let Some(a) = self.anchors.as_ref() else { return Ok(None) };
         // A copy on the stack (at most K entries): the loop below needs `self` mutably.
         let groups: heapless::Vec<(usize, usize, usize), K> = a.groups().iter().copied().collect();
         let b = self.ts.batch();
         let (mut sum, mut count) = (0f64, 0u32);
         for (gi, &(_, _, n)) in groups.iter().enumerate() {
+            let (mut g_sum, mut g_count) = (0f64, 0u32);
             for batch in 0..n.div_ceil(b) {
                 self.load_anchor_batch(gi + batch * groups.len())?;
-                sum += f64::from(self.ts.evaluate()?);
-                count += 1;
+                let l = f64::from(self.ts.evaluate()?);
+                g_sum += l;
+                g_count += 1;
             }
+            if let Some(slot) = per_group.get_mut(gi) {
+                if g_count > 0 {
+                    *slot = (g_sum / f64::from(g_count)) as f32;
+                }
+            }
+            sum += g_sum;
+            count += g_count;
         }
         self.restore_prior()?;
         Ok((count > 0).then(|| (sum / f64::from(count)) as f32))
@@ -471,7 +500,9 @@ impl Learner {
         let snap_step = self.ts.step();
         rep.held_loss_before = self.held_back_loss()?;
         if self.anchor_ref.is_none() {
-            self.anchor_ref = self.anchor_loss()?;
+            let mut per_group = [f32::NAN; K];
+            self.anchor_ref = self.anchor_losses(&mut per_group)?;
+            self.anchor_ref_groups = per_group;
         }
         rep.anchor_loss_ref = self.anchor_ref;
         let mut guard_time = t_guard.elapsed().as_secs_f64();
@@ -520,9 +551,17 @@ impl Learner {
             GuardOutcome::RejectedNonFinite
         } else {
             rep.held_loss_after = self.held_back_loss()?;
-            rep.anchor_loss_after = self.anchor_loss()?;
+            let mut per_group = self.anchor_groups;
+            rep.anchor_loss_after = self.anchor_losses(&mut per_group)?;
+            self.anchor_groups = per_group;
+            let tol = self.cfg.anchor_tolerance;
+            let groups_ok = self
+                .anchor_ref_groups
+                .iter()
+                .zip(per_group.iter())
+                .all(|(r, a)| !self.cfg.anchor_per_carrier || r.is_nan() || (a.is_finite() && *a <= r + tol));
             let source_ok = match (self.anchor_ref, rep.anchor_loss_after) {
-                (Some(r), Some(after)) => after.is_finite() && after <= r + self.cfg.anchor_tolerance,
+                (Some(r), Some(after)) => after.is_finite() && after <= r + tol && groups_ok,
                 _ => true,
             };
             let target = match (rep.held_loss_before, rep.held_loss_after) {

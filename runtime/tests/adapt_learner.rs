@@ -264,12 +264,10 @@ fn anchored(cfg: LearnerConfig) -> Learner {
     l
 }
 
-#[test]
-fn adapt_anchor_steps_and_source_guard() {
-    // Fixture rows whose labels disagree with the base model pull the adapter away from it; with
-    // no rehearsal and no tolerance the anchors' loss rises and the source guard must restore the
-    // previous state exactly, while a loose tolerance keeps the same round.
-    let base = LearnerConfig {
+/// Fixture rows, no rehearsal, a learning rate at which one round of the drone prior moves the
+/// anchors' outputs.
+fn harmful_round_config() -> LearnerConfig {
+    LearnerConfig {
         carrier: 3,
         held_back_every: 2,
         held_back: 8,
@@ -277,7 +275,15 @@ fn adapt_anchor_steps_and_source_guard() {
         lr: 3e-3,
         anchor_every: 0,
         ..LearnerConfig::default()
-    };
+    }
+}
+
+#[test]
+fn adapt_anchor_steps_and_source_guard() {
+    // Fixture rows whose labels disagree with the base model pull the adapter away from it; with
+    // no rehearsal and no tolerance the anchors' loss rises and the source guard must restore the
+    // previous state exactly, while a loose tolerance keeps the same round.
+    let base = harmful_round_config();
     let mut strict = anchored(LearnerConfig { anchor_tolerance: 0.0, ..base.clone() });
     assert_eq!(strict.anchor_count(), 32);
     let theta0 = strict.theta().to_vec();
@@ -307,16 +313,7 @@ fn adapt_anchor_steps_and_source_guard() {
 fn adapt_per_carrier_anchor_limit_rejects_a_round_the_mean_lets_through() {
     // The same harmful round as above: find a tolerance between the mean anchor-loss rise and the
     // largest single carrier's rise; the mean-only guard keeps the round, the per-carrier one does not.
-    let base = LearnerConfig {
-        carrier: 3,
-        held_back_every: 2,
-        held_back: 8,
-        capacity: 32,
-        lr: 3e-3,
-        anchor_every: 0,
-        anchor_tolerance: 1e6,
-        ..LearnerConfig::default()
-    };
+    let base = LearnerConfig { anchor_tolerance: 1e6, ..harmful_round_config() };
     let mut probe = anchored(base.clone());
     let mut ref_groups = [f32::NAN; 4];
     let ref_mean = probe.anchor_losses(&mut ref_groups).expect("anchor loss").expect("anchors");

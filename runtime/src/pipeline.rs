@@ -82,9 +82,9 @@ pub struct PipelineConfig {
 /// `convert_eval --set tune`; never the evaluation sequences), network in the loop, mean ATE /
 /// distance before -> after: quadrotor flights 90 % -> 11.7 % (the 0.001 rad/s bias sigma left
 /// the filter unable to absorb the flight IMU's bias; its gate then rejected a third of the
-/// updates and the state ran free between them), hand-held trials 41 % -> 29 %. A rejected
+/// updates and the state ran free between them), hand-held trials 41 % -> 25 %. A rejected
 /// segment leaves the velocity to IMU integration alone, which costs more than a down-weighted
-/// one; inflation never needed more than 10x there.
+/// one; a cap of 10x instead of 100x changed only two updates there.
 pub fn default_filter_config() -> EkfConfig {
     EkfConfig {
         acc_noise_mps2: 0.3,

@@ -193,9 +193,8 @@ pub struct Learner {
     anchors: Option<AnchorSet>,
     anchor_next: usize,
     anchor_ref: Option<f32>,
-    /// Per anchor group (carrier): loss at the first round, and scratch for the latest one.
+    /// Per anchor group (carrier): loss at the first round (NaN: no such group).
     anchor_ref_groups: [f32; K],
-    anchor_groups: [f32; K],
 }
 
 impl Learner {
@@ -242,7 +241,6 @@ impl Learner {
             anchor_next: 0,
             anchor_ref: None,
             anchor_ref_groups: [f32::NAN; K],
-            anchor_groups: [f32::NAN; K],
             cfg,
             ts,
             scorer,
@@ -551,9 +549,8 @@ impl Learner {
             GuardOutcome::RejectedNonFinite
         } else {
             rep.held_loss_after = self.held_back_loss()?;
-            let mut per_group = self.anchor_groups;
+            let mut per_group = [f32::NAN; K];
             rep.anchor_loss_after = self.anchor_losses(&mut per_group)?;
-            self.anchor_groups = per_group;
             let tol = self.cfg.anchor_tolerance;
             let groups_ok = self
                 .anchor_ref_groups

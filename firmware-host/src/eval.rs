@@ -81,6 +81,28 @@ fn rows_for(method: &str, reports: &[ReplayReport], dead_reckoning: bool) -> Vec
         .collect()
 }
 
+/// Method names of the network-aided rows and the IMU-only baseline rows.
+const MOSAIC: &str = "MosaicIMU";
+const DEAD_RECKONING: &str = "IMU dead reckoning";
+
+/// One line: per carrier, mean dead-reckoning ATE over mean MosaicIMU ATE (how many times the
+/// network-aided filter beats IMU-only integration through the same filter).
+fn dead_reckoning_ratios(rows: &[Row]) -> String {
+    let mut parts = Vec::new();
+    for r in rows.iter().filter(|r| r.method == MOSAIC) {
+        let dr = rows.iter().find(|d| d.carrier == r.carrier && d.method == DEAD_RECKONING);
+        if let Some(d) = dr {
+            if r.ate_m > 0.0 && d.ate_m.is_finite() {
+                parts.push(format!("{} {:.1}x", r.carrier, d.ate_m / r.ate_m));
+            }
+        }
+    }
+    if parts.is_empty() {
+        return String::new();
+    }
+    format!("\nDead reckoning ATE / MosaicIMU ATE (carrier means): {}.\n", parts.join(", "))
+}
+
 /// Renders the table as Markdown.
 pub fn markdown(rep: &EvalReport) -> String {
     let f = |v: f64| if v.is_finite() { format!("{v:.2}") } else { "–".into() };
@@ -107,6 +129,7 @@ pub fn markdown(rep: &EvalReport) -> String {
             r.realtime_factor.map_or("–".into(), |v| format!("{v:.0}x")),
         ));
     }
+    s.push_str(&dead_reckoning_ratios(&rows));
     s.push_str("\nPer sequence (MosaicIMU):\n\n| sequence | carrier | duration [s] | distance [m] | ATE [m] | RTE-10s [m] | dead reckoning ATE [m] | updates accepted (inflated) / rejected |\n|---|---|---:|---:|---:|---:|---:|---:|\n");
     for r in &rep.sequences {
         let o = |v: Option<f64>| v.map_or("–".into(), f);
@@ -146,8 +169,8 @@ pub fn eval(
         reports.push(r);
         loaded.push(seq);
     }
-    let mut rows = rows_for("MosaicIMU", &reports, false);
-    rows.extend(rows_for("IMU dead reckoning", &reports, true));
+    let mut rows = rows_for(MOSAIC, &reports, false);
+    rows.extend(rows_for(DEAD_RECKONING, &reports, true));
     let mut abl = BTreeMap::new();
     for (name, dir) in ablations {
         let o = ReplayOptions { model_dir: dir.clone(), adapter: None, plot: false, ..opts.clone() };

@@ -120,5 +120,15 @@ fn eval_suite_writes_the_per_carrier_table() {
     }
     let j: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(d.join("eval.json")).unwrap()).unwrap();
     assert!(j["sequences"].as_array().unwrap().len() >= 10);
+    // The dead-reckoning ratio line agrees with the rows of eval.json.
+    let rows = j["rows"].as_array().unwrap();
+    let ate = |c: &str, m: &str| {
+        rows.iter().find(|r| r["carrier"] == c && r["method"] == m).and_then(|r| r["ate_m"].as_f64()).unwrap()
+    };
+    let line = md.lines().find(|l| l.starts_with("Dead reckoning ATE / MosaicIMU ATE")).expect("ratio line");
+    for c in ["vehicle", "pedestrian", "quadruped", "drone"] {
+        let ratio = ate(c, "IMU dead reckoning") / ate(c, "MosaicIMU");
+        assert!(line.contains(&format!("{c} {ratio:.1}x")), "{line} lacks {c} {ratio:.1}x");
+    }
     let _ = std::fs::remove_dir_all(&d);
 }

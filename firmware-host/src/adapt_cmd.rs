@@ -91,6 +91,18 @@ pub struct AnchorArgs {
     anchor_per_carrier: bool,
 }
 
+impl AnchorArgs {
+    /// The learner defaults with these anchor settings (rehearsal period, tolerance, per-carrier).
+    fn learner_defaults(&self) -> LearnerConfig {
+        LearnerConfig {
+            anchor_every: self.anchor_every,
+            anchor_tolerance: self.anchor_tolerance,
+            anchor_per_carrier: self.anchor_per_carrier,
+            ..LearnerConfig::default()
+        }
+    }
+}
+
 /// `mosaic adapt`: offline fine-tuning of the adapter on target-domain sequences.
 #[derive(Debug, Args)]
 pub struct AdaptArgs {
@@ -175,10 +187,7 @@ pub fn run_adapt(a: &AdaptArgs) -> Result<()> {
         held_back: (a.capacity / a.held_back_every.max(2)).max(8),
         held_back_every: a.held_back_every,
         seed: a.seed,
-        anchor_every: a.anchors.anchor_every,
-        anchor_tolerance: a.anchors.anchor_tolerance,
-        anchor_per_carrier: a.anchors.anchor_per_carrier,
-        ..LearnerConfig::default()
+        ..a.anchors.learner_defaults()
     };
     let mut learner = Learner::new(&rt, &bundle, cfg)?;
     if !a.anchors.no_anchors {
@@ -760,10 +769,7 @@ pub fn run_demo(a: &DemoArgs) -> Result<()> {
             mismatch_threshold: a.mismatch_threshold,
             guard_tolerance: a.guard_tolerance,
             seed: a.seed,
-            anchor_every: a.anchors.anchor_every,
-            anchor_tolerance: a.anchors.anchor_tolerance,
-            anchor_per_carrier: a.anchors.anchor_per_carrier,
-            ..LearnerConfig::default()
+            ..a.anchors.learner_defaults()
         },
         anchors: !a.anchors.no_anchors,
         slots: 16,

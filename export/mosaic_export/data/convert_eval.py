@@ -75,6 +75,18 @@ class EvalItem:
     build: Callable[[], Sequence]
 
 
+def _ansfl_item(kind: str, num: int, root) -> EvalItem:
+    """An ANSFL flight with its first DOT IMU, named `ansfl_<kind><num>`."""
+    name = f"ansfl_{kind}{num}"
+    return EvalItem(name, _real(lambda: load_ansfl(kind, num, 1, root), name, "IMU_1 of the four DOTs."))
+
+
+def _broad_item(trial: int, root) -> EvalItem:
+    """A BROAD trial's movement phase, named `broad_trial<NN>`."""
+    name = f"broad_trial{trial:02d}"
+    return EvalItem(name, _real(lambda: load_broad(trial, root), name, window=_broad_window))
+
+
 EVAL_SIM_SEEDS = {"quadruped": 910_001, "vehicle": 910_002, "pedestrian": 910_003, "drone": 910_004}
 """Seeds of the simulated evaluation sequences (training simulation uses other seeds)."""
 
@@ -82,16 +94,13 @@ EVAL_SIM_SEEDS = {"quadruped": 910_001, "vehicle": 910_002, "pedestrian": 910_00
 def eval_items(root=None) -> list[EvalItem]:
     """The evaluation sequences in generation order (EuRoC first)."""
     items = [EvalItem("euroc_V1_01_easy", _real(lambda: load_euroc(root), "euroc_V1_01_easy"))]
-    for kind, num in (("h", 13), ("h", 14), ("h", 15), ("v", 12), ("v", 13), ("v", 14)):
-        name = f"ansfl_{kind}{num}"
-        items.append(EvalItem(name, _real(lambda k=kind, n=num: load_ansfl(k, n, 1, root), name,
-                                          "IMU_1 of the four DOTs.")))
+    items += [_ansfl_item(kind, num, root) for kind, num in
+              (("h", 13), ("h", 14), ("h", 15), ("v", 12), ("v", 13), ("v", 14))]
     items.append(EvalItem("comma2k19_example1", _real(lambda: load_comma(root), "comma2k19_example1")))
     for foot in ("left", "right"):
         name = f"gaitmap_walk_{foot}"
         items.append(EvalItem(name, _real(lambda f=foot: load_gaitmap(f, root), name)))
-    items.append(EvalItem("broad_trial15", _real(lambda: load_broad(15, root), "broad_trial15",
-                                                 window=_broad_window)))
+    items.append(_broad_item(15, root))
     items.append(EvalItem("sim_quadruped_eval", _sim("quadruped", EVAL_SIM_SEEDS["quadruped"], 150.0,
                                                      "sim_quadruped_eval")))
     for carrier in ("vehicle", "pedestrian", "drone"):
@@ -106,14 +115,8 @@ TUNE_SIM_SEEDS = {"quadruped": 920_001, "vehicle": 920_002, "pedestrian": 920_00
 
 def tune_items(root=None) -> list[EvalItem]:
     """The filter-tuning suite: training flights and trials, and simulation with tuning seeds."""
-    items = []
-    for kind, num in (("h", 3), ("h", 7), ("h", 11), ("v", 4), ("v", 9)):
-        name = f"ansfl_{kind}{num}"
-        items.append(EvalItem(name, _real(lambda k=kind, n=num: load_ansfl(k, n, 1, root), name,
-                                          "IMU_1 of the four DOTs.")))
-    for trial in (2, 7, 10):
-        name = f"broad_trial{trial:02d}"
-        items.append(EvalItem(name, _real(lambda t=trial: load_broad(t, root), name, window=_broad_window)))
+    items = [_ansfl_item(kind, num, root) for kind, num in (("h", 3), ("h", 7), ("h", 11), ("v", 4), ("v", 9))]
+    items += [_broad_item(trial, root) for trial in (2, 7, 10)]
     for carrier in ("vehicle", "pedestrian", "quadruped", "drone"):
         name = f"sim_{carrier}_tune"
         items.append(EvalItem(name, _sim(carrier, TUNE_SIM_SEEDS[carrier], 60.0, name)))

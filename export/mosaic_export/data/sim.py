@@ -369,6 +369,20 @@ def _vehicle(n: int, dt: float, rng: np.random.Generator, static_s: float, vib: 
 
 
 # ----------------------------------------------------------------------------- pedestrian
+def _step_hz(speed_mps: float, rng: np.random.Generator) -> float:
+    """Step frequency of a walker (Hz): 1.5 at 0.8 m/s to 2.2 at 1.6 m/s, plus 0.05 Hz jitter."""
+    return float(np.clip(1.5 + 0.7 * (speed_mps - 0.8) / 0.8, 1.5, 2.2) + rng.normal(0, 0.05))
+
+
+def _walker_turn(rng: np.random.Generator, _t: float) -> tuple[float, dict]:
+    """One leg of a walker's turn plan (for `_segments`): straight for 2-15 s, or a turn of
+    20-180 deg at 0.8-2.0 rad/s either way; payload {"r": yaw rate rad/s}."""
+    if rng.random() < 0.6:
+        return rng.uniform(2.0, 15.0), {"r": 0.0}
+    rate = rng.choice([-1, 1]) * rng.uniform(0.8, 2.0)
+    return math.radians(rng.uniform(20, 180)) / abs(rate), {"r": rate}
+
+
 def _pedestrian(n: int, dt: float, rng: np.random.Generator, static_s: float, vib: float,
                 foot_prob: float = 0.0) -> Truth:
     # with foot_prob == 0 no extra number is drawn, so every earlier sequence is unchanged
@@ -391,8 +405,7 @@ def _pedestrian(n: int, dt: float, rng: np.random.Generator, static_s: float, vi
                                              "walk": 1.0, "f": rng.uniform(1.5, 1.75)}
         vv = rng.uniform(0.8, 1.6)
         return rng.uniform(5.0, 40.0), {"v": vv, "vz": 0.0, "walk": 1.0,
-                                        "f": float(np.clip(1.5 + 0.7 * (vv - 0.8) / 0.8, 1.5, 2.2)
-                                                   + rng.normal(0, 0.05))}
+                                        "f": _step_hz(vv, rng)}
 
     legs = _segments(rng, total, leg)
     v, v1, _ = smooth(_hold(t, legs, "v"), 0.5, dt)
@@ -403,13 +416,7 @@ def _pedestrian(n: int, dt: float, rng: np.random.Generator, static_s: float, vi
     ph_s, ph_s1, ph_s2 = _phase(f, f1, dt, rng.uniform(0, 2 * math.pi))
 
     # turns: yaw-rate pulses, mostly while walking, plus slow wander
-    def turn(rng, _t):
-        if rng.random() < 0.6:
-            return rng.uniform(2.0, 15.0), {"r": 0.0}
-        rate = rng.choice([-1, 1]) * rng.uniform(0.8, 2.0)
-        return math.radians(rng.uniform(20, 180)) / abs(rate), {"r": rate}
-
-    r_cmd = _hold(t, _segments(rng, total, turn), "r") * np.maximum(walk, 0.3)
+    r_cmd = _hold(t, _segments(rng, total, _walker_turn), "r") * np.maximum(walk, 0.3)
     r_cmd[t < static_s] = 0.0
     r, r1 = smooth(r_cmd + walk * _noise(rng, n, dt, 2.0, 0.05, (0,))[0], 0.25, dt, (0, 1))
     psi = integrate(r, r1, dt, rng.uniform(-math.pi, math.pi))
@@ -514,8 +521,7 @@ def _foot(n: int, dt: float, rng: np.random.Generator, static_s: float, vib: flo
             return rng.uniform(1.5, 10.0), {"v": 0.0, "walk": 0.0, "f": 1.8}
         vv = rng.uniform(0.8, 1.6)
         return rng.uniform(5.0, 40.0), {"v": vv, "walk": 1.0,
-                                        "f": float(np.clip(1.5 + 0.7 * (vv - 0.8) / 0.8, 1.5, 2.2)
-                                                   + rng.normal(0, 0.05))}
+                                        "f": _step_hz(vv, rng)}
 
     legs = _segments(rng, total, leg)
     v, v1, _ = smooth(_hold(t, legs, "v"), 0.35, dt)  # up to speed within a stride or two
@@ -532,13 +538,7 @@ def _foot(n: int, dt: float, rng: np.random.Generator, static_s: float, vib: flo
 
     # turns (yaw-rate pulses while walking, slow wander): the foot turns mostly while it swings,
     # partly pivoting on the ground
-    def turn(rng, _t):
-        if rng.random() < 0.6:
-            return rng.uniform(2.0, 15.0), {"r": 0.0}
-        rate = rng.choice([-1, 1]) * rng.uniform(0.8, 2.0)
-        return math.radians(rng.uniform(20, 180)) / abs(rate), {"r": rate}
-
-    r_cmd = _hold(t, _segments(rng, total, turn), "r") * walk
+    r_cmd = _hold(t, _segments(rng, total, _walker_turn), "r") * walk
     r, r1 = smooth(r_cmd + walk * _noise(rng, n, dt, 2.0, 0.05, (0,))[0], 0.25, dt, (0, 1))
     psi_rate, psi_rate1 = r * (0.4 + 0.6 * s0), r1 * (0.4 + 0.6 * s0) + r * 0.6 * s1
     psi = integrate(psi_rate, psi_rate1, dt, rng.uniform(-math.pi, math.pi))

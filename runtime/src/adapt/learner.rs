@@ -354,14 +354,11 @@ impl Learner {
             let (mut g_sum, mut g_count) = (0f64, 0u32);
             for batch in 0..n.div_ceil(b) {
                 self.load_anchor_batch(gi + batch * groups.len())?;
-                let l = f64::from(self.ts.evaluate()?);
-                g_sum += l;
+                g_sum += f64::from(self.ts.evaluate()?);
                 g_count += 1;
             }
-            if let Some(slot) = per_group.get_mut(gi) {
-                if g_count > 0 {
-                    *slot = (g_sum / f64::from(g_count)) as f32;
-                }
+            if let (Some(slot), true) = (per_group.get_mut(gi), g_count > 0) {
+                *slot = (g_sum / f64::from(g_count)) as f32;
             }
             sum += g_sum;
             count += g_count;

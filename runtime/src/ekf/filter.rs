@@ -575,12 +575,9 @@ impl<const N: usize> Ekf<N> {
         let mut inflation = 1.0;
         let mut s_inv = s_inv;
         if elapsed_s >= self.cfg.gate_warmup_s && nis > self.cfg.chi2_gate {
+            // A cap of 1 (the plain gate) finds no factor: NIS(1) is above the gate.
             let hph = s_mat - Matrix3::from_diagonal(&n_diag);
-            let inflated = if self.cfg.gate_max_inflation > 1.0 {
-                inflate_to_gate(&hph, &n_diag, &r, self.cfg.chi2_gate, self.cfg.gate_max_inflation)
-            } else {
-                None
-            };
+            let inflated = inflate_to_gate(&hph, &n_diag, &r, self.cfg.chi2_gate, self.cfg.gate_max_inflation);
             let Some((f, s_f)) = inflated else {
                 self.counters.rejected_gate += 1;
                 return Ok(UpdateOutcome::RejectedByGate { nis });

@@ -318,7 +318,10 @@ fn adapt_per_carrier_anchor_limit_rejects_a_round_the_mean_lets_through() {
     let mut ref_groups = [f32::NAN; 4];
     let ref_mean = probe.anchor_losses(&mut ref_groups).expect("anchor loss").expect("anchors");
     // 8 anchors per carrier and batch 8: the mean is the mean of the four carriers' losses.
-    assert!((ref_groups.iter().sum::<f32>() / 4.0 - ref_mean).abs() < 1e-5 * ref_mean.abs().max(1.0), "{ref_groups:?} {ref_mean}");
+    assert!(
+        (ref_groups.iter().sum::<f32>() / 4.0 - ref_mean).abs() < 1e-5 * ref_mean.abs().max(1.0),
+        "{ref_groups:?} {ref_mean}"
+    );
     assert_eq!(probe.round().expect("round").guard, GuardOutcome::Accepted);
     let mut after_groups = [f32::NAN; 4];
     let after_mean = probe.anchor_losses(&mut after_groups).expect("anchor loss").expect("anchors");

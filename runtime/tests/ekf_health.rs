@@ -348,7 +348,10 @@ fn warmed_up(cfg: EkfConfig) -> (Ekf<4>, u64, i64) {
         tag += 1;
         ekf.clone_pose(tag).unwrap();
         if tag < 5 {
-            assert!(matches!(ekf.update_segment(tag - 1, tag, Vector3::zeros(), var, 0).unwrap(), UpdateOutcome::Accepted { .. }));
+            assert!(matches!(
+                ekf.update_segment(tag - 1, tag, Vector3::zeros(), var, 0).unwrap(),
+                UpdateOutcome::Accepted { .. }
+            ));
         }
     }
     (ekf, tag, k)
@@ -365,7 +368,9 @@ fn ekf_gate_inflation_down_weights_outliers_and_rejects_beyond_its_cap() {
     assert_eq!(*plain.state(), before);
     // Gate switched off: the full update.
     let (mut open, tag, _) = warmed_up(EkfConfig { chi2_gate: 1e12, ..EkfConfig::default() });
-    assert!(matches!(open.update_segment(tag - 1, tag, z, var, 0).unwrap(), UpdateOutcome::Accepted { inflation, .. } if inflation == 1.0));
+    assert!(
+        matches!(open.update_segment(tag - 1, tag, z, var, 0).unwrap(), UpdateOutcome::Accepted { inflation, .. } if inflation == 1.0)
+    );
     let full_dv = open.state().v_w_mps.x - before.v_w_mps.x;
     // Inflation: accepted with a factor above 1, counted, and a smaller correction.
     let (mut robust, tag, _) = warmed_up(EkfConfig { gate_max_inflation: 100.0, ..EkfConfig::default() });

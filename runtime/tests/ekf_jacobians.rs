@@ -404,7 +404,8 @@ fn ekf_filter_update_invariant_to_global_yaw_property() {
                     a.update_segment(tag - 1, tag, z, var, 0).unwrap(),
                     b.update_segment(tag - 1, tag, z, var, 0).unwrap(),
                 );
-                let (UpdateOutcome::Accepted { nis: na, .. }, UpdateOutcome::Accepted { nis: nb, .. }) = (oa, ob) else {
+                let (UpdateOutcome::Accepted { nis: na, .. }, UpdateOutcome::Accepted { nis: nb, .. }) = (oa, ob)
+                else {
                     panic!("{oa:?} {ob:?}")
                 };
                 assert!(

@@ -491,13 +491,7 @@ fn evaluate(
     seq: &Sequence,
     carrier: usize,
 ) -> Result<(Run, Option<Metrics>)> {
-    let opts = ReplayOptions {
-        model_dir: model_dir.to_path_buf(),
-        adapter: adapter.map(Path::to_path_buf),
-        carrier: None,
-        progress: false,
-        plot: false,
-    };
+    let opts = ReplayOptions::quiet(model_dir, adapter);
     let (b, model) = replay::open_model(rt, &opts)?;
     let run = replay::run_pipeline(seq, Some(model), pipeline_config(carrier, seq, &b), false)?;
     let m = replay::metrics_of(&run, seq);

@@ -42,29 +42,42 @@ fn mean(v: &[f64]) -> f64 {
     }
 }
 
-fn rows_for(method: &str, reports: &[ReplayReport], dead_reckoning: bool) -> Vec<Row> {
+/// Which run of a [`ReplayReport`] a row summarises.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Which {
+    /// The network-aided filter (or an ablation bundle's).
+    Main,
+    /// IMU-only dead reckoning through the same filter.
+    DeadReckoning,
+    /// Ground-truth velocities on all axes through the same filter (the floor).
+    Oracle,
+}
+
+fn rows_for(method: &str, reports: &[ReplayReport], which: Which) -> Vec<Row> {
+    let pick = |r: &ReplayReport| match which {
+        Which::Main => (r.ate_m, r.rte_10s_m),
+        Which::DeadReckoning => (r.dead_reckoning_ate_m, r.dead_reckoning_rte_10s_m),
+        Which::Oracle => (r.oracle_ate_m, r.oracle_rte_10s_m),
+    };
     let mut by: BTreeMap<String, Vec<&ReplayReport>> = BTreeMap::new();
-    for r in reports.iter().filter(|r| r.ate_m.is_some()) {
+    for r in reports.iter().filter(|r| r.ate_m.is_some() && pick(r).0.is_some()) {
         by.entry(r.carrier.clone()).or_default().push(r);
     }
     by.into_iter()
         .map(|(carrier, rs)| {
-            let ate: Vec<f64> =
-                rs.iter().filter_map(|r| if dead_reckoning { r.dead_reckoning_ate_m } else { r.ate_m }).collect();
-            let rte: Vec<f64> = rs
-                .iter()
-                .filter_map(|r| if dead_reckoning { r.dead_reckoning_rte_10s_m } else { r.rte_10s_m })
-                .collect();
+            let ate: Vec<f64> = rs.iter().filter_map(|r| pick(r).0).collect();
+            let rte: Vec<f64> = rs.iter().filter_map(|r| pick(r).1).collect();
             let dist: Vec<f64> = rs.iter().filter_map(|r| r.path_length_m).collect();
             let z: Vec<f64> = rs.iter().filter_map(|r| r.z_drift_m).collect();
             let pct: Vec<f64> = rs
                 .iter()
                 .filter_map(|r| {
-                    let a = if dead_reckoning { r.dead_reckoning_ate_m } else { r.ate_m }?;
+                    let a = pick(r).0?;
                     let d = r.path_length_m?;
                     (d > 0.0).then_some(100.0 * a / d)
                 })
                 .collect();
+            let main = which == Which::Main;
             Row {
                 carrier,
                 method: method.to_string(),
@@ -73,9 +86,8 @@ fn rows_for(method: &str, reports: &[ReplayReport], dead_reckoning: bool) -> Vec
                 ate_m: mean(&ate),
                 ate_percent_of_distance: mean(&pct),
                 rte_10s_m: (!rte.is_empty()).then(|| mean(&rte)),
-                z_drift_m: if dead_reckoning { f64::NAN } else { mean(&z) },
-                realtime_factor: (!dead_reckoning)
-                    .then(|| mean(&rs.iter().map(|r| r.realtime_factor).collect::<Vec<_>>())),
+                z_drift_m: if main { mean(&z) } else { f64::NAN },
+                realtime_factor: main.then(|| mean(&rs.iter().map(|r| r.realtime_factor).collect::<Vec<_>>())),
             }
         })
         .collect()
@@ -84,6 +96,7 @@ fn rows_for(method: &str, reports: &[ReplayReport], dead_reckoning: bool) -> Vec
 /// Method names of the network-aided rows and the IMU-only baseline rows.
 const MOSAIC: &str = "MosaicIMU";
 const DEAD_RECKONING: &str = "IMU dead reckoning";
+const ORACLE: &str = "ground-truth velocities (floor)";
 
 /// One line: per carrier, mean dead-reckoning ATE over mean MosaicIMU ATE (how many times the
 /// network-aided filter beats IMU-only integration through the same filter).
@@ -130,11 +143,11 @@ pub fn markdown(rep: &EvalReport) -> String {
         ));
     }
     s.push_str(&dead_reckoning_ratios(&rows));
-    s.push_str("\nPer sequence (MosaicIMU):\n\n| sequence | carrier | duration [s] | distance [m] | ATE [m] | RTE-10s [m] | dead reckoning ATE [m] | updates accepted (inflated) / rejected |\n|---|---|---:|---:|---:|---:|---:|---:|\n");
+    s.push_str("\nPer sequence (MosaicIMU; ATE floor: the same filter fed ground-truth velocities instead of the network's, `mosaic replay --oracle xyz`):\n\n| sequence | carrier | duration [s] | distance [m] | ATE [m] | RTE-10s [m] | dead reckoning ATE [m] | ATE floor [m] | updates accepted (inflated) / rejected |\n|---|---|---:|---:|---:|---:|---:|---:|---:|\n");
     for r in &rep.sequences {
         let o = |v: Option<f64>| v.map_or("–".into(), f);
         s.push_str(&format!(
-            "| {} | {} | {:.1} | {} | {} | {} | {} | {} ({}) / {} |\n",
+            "| {} | {} | {:.1} | {} | {} | {} | {} | {} | {} ({}) / {} |\n",
             r.sequence,
             r.carrier,
             r.duration_s,
@@ -142,6 +155,7 @@ pub fn markdown(rep: &EvalReport) -> String {
             o(r.ate_m),
             o(r.rte_10s_m),
             o(r.dead_reckoning_ate_m),
+            o(r.oracle_ate_m),
             r.updates_accepted,
             r.counters.updates_inflated,
             r.updates_rejected
@@ -169,17 +183,18 @@ pub fn eval(
         reports.push(r);
         loaded.push(seq);
     }
-    let mut rows = rows_for(MOSAIC, &reports, false);
-    rows.extend(rows_for(DEAD_RECKONING, &reports, true));
+    let mut rows = rows_for(MOSAIC, &reports, Which::Main);
+    rows.extend(rows_for(DEAD_RECKONING, &reports, Which::DeadReckoning));
+    rows.extend(rows_for(ORACLE, &reports, Which::Oracle));
     let mut abl = BTreeMap::new();
     for (name, dir) in ablations {
-        let o = ReplayOptions { model_dir: dir.clone(), adapter: None, plot: false, ..opts.clone() };
+        let o = ReplayOptions { model_dir: dir.clone(), adapter: None, plot: false, floor: false, ..opts.clone() };
         let mut rs = Vec::new();
         for seq in &loaded {
             eprintln!("[eval] ablation {name}: {}", seq.name);
             rs.push(replay(rt, &o, seq, &out.join("ablations").join(name).join(&seq.name))?);
         }
-        rows.extend(rows_for(name, &rs, false));
+        rows.extend(rows_for(name, &rs, Which::Main));
         abl.insert(name.clone(), rs);
     }
     let rep = EvalReport {

@@ -80,6 +80,10 @@ enum Command {
         /// Expected carrier (vehicle, pedestrian, quadruped, drone); default: the sequence's.
         #[arg(long)]
         carrier: Option<String>,
+        /// Ground-truth velocities on these L0 axes in place of the network (`xyz`: the filter's
+        /// floor; `yz` on a car: lateral and vertical velocity known, the speed not).
+        #[arg(long)]
+        oracle: Option<replay::OracleAxes>,
         #[command(flatten)]
         ort: OrtArgs,
     },
@@ -190,10 +194,18 @@ fn main() -> Result<()> {
             println!("sessions opened on {} (adapter {})", rt.library().display(), model.adapter_enabled());
             Ok(())
         }
-        Command::Replay { model, seq, out, adapter, carrier, ort } => {
+        Command::Replay { model, seq, out, adapter, carrier, oracle, ort } => {
             let rt = ort.runtime()?;
             let s = mosaic_runtime::sequence::Sequence::load(&seq, None)?;
-            let opts = replay::ReplayOptions { model_dir: model, adapter, carrier, progress: interactive, plot: true };
+            let opts = replay::ReplayOptions {
+                model_dir: model,
+                adapter,
+                carrier,
+                progress: interactive,
+                plot: true,
+                oracle,
+                floor: oracle.is_none(),
+            };
             let r = replay::replay(&rt, &opts, &s, &out)?;
             replay::print_summary(&r);
             println!("wrote {}/{{trajectory.tum, dead_reckoning.tum, metrics.json, trajectory.png}}", out.display());
@@ -218,6 +230,8 @@ fn main() -> Result<()> {
                 carrier: None,
                 progress: interactive,
                 plot: !no_plots,
+                oracle: None,
+                floor: true,
             };
             let rep = eval::eval(&rt, &opts, &suite, &out, &abl)?;
             println!("{}", eval::markdown(&rep));
@@ -247,6 +261,8 @@ fn main() -> Result<()> {
                 carrier: None,
                 progress: interactive,
                 plot: true,
+                oracle: None,
+                floor: true,
             };
             println!("MosaicIMU Edge demo: replaying {} with models/mosaic-v1", seq.display());
             let r = replay::replay(&rt, &opts, &s, &out)?;

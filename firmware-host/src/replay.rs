@@ -7,10 +7,11 @@ use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
 use mosaic_runtime::bundle::{Bundle, CARRIERS};
+use mosaic_runtime::geometry::rz;
 use mosaic_runtime::metrics::{self, Metrics, TrajPoint};
 use mosaic_runtime::model::{ModelOptions, MosaicModel};
 use mosaic_runtime::onnx::OrtRuntime;
-use mosaic_runtime::pipeline::{Pipeline, PipelineConfig, PipelineCounters};
+use mosaic_runtime::pipeline::{default_filter_config, Pipeline, PipelineConfig, PipelineCounters};
 use mosaic_runtime::sequence::{GtState, InitMode, Sequence};
 use serde::Serialize;
 
@@ -24,7 +25,84 @@ pub struct ReplayOptions {
     pub carrier: Option<String>,
     pub progress: bool,
     pub plot: bool,
+    /// Ground-truth velocities on these L0 axes in place of the network (`None`: the network).
+    pub oracle: Option<OracleAxes>,
+    /// Also run the filter on ground-truth velocities on all axes (the floor under the
+    /// network-aided ATE) when the sequence has ground truth.
+    pub floor: bool,
 }
+
+impl ReplayOptions {
+    /// The network of `model_dir` (with `adapter`), no plots, no progress, no oracle run.
+    pub fn quiet(model_dir: &Path, adapter: Option<&Path>) -> Self {
+        Self {
+            model_dir: model_dir.to_path_buf(),
+            adapter: adapter.map(Path::to_path_buf),
+            carrier: None,
+            progress: false,
+            plot: false,
+            oracle: None,
+            floor: false,
+        }
+    }
+}
+
+/// Ground-truth velocities in place of the network ("oracle") on a subset of the window's L0
+/// axes (x: the IMU's heading at the window start, y: left of it, z: up).
+///
+/// With all three axes it measures what the filter makes of a perfect network: the floor under
+/// the network-aided ATE, set by the reference's own quality, by heading drift (velocities in
+/// the heading frame leave yaw unobserved) and by the filter. With some axes it measures what
+/// partial knowledge is worth, e.g. `yz` on a car: lateral and vertical velocity known, the
+/// speed not.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct OracleAxes {
+    /// Whether L0 axis x, y, z carries the ground truth; the others carry no information.
+    pub known: [bool; 3],
+}
+
+impl OracleAxes {
+    /// Every axis.
+    pub const ALL: Self = Self { known: [true; 3] };
+
+    /// The axis letters, e.g. `xyz` or `yz`.
+    pub fn label(&self) -> String {
+        ['x', 'y', 'z'].iter().zip(self.known).filter(|(_, k)| *k).map(|(c, _)| *c).collect()
+    }
+}
+
+impl std::str::FromStr for OracleAxes {
+    type Err = anyhow::Error;
+
+    fn from_str(s: &str) -> Result<Self> {
+        let mut known = [false; 3];
+        for ch in s.chars() {
+            let i = match ch {
+                'x' => 0,
+                'y' => 1,
+                'z' => 2,
+                _ => bail!("oracle axes `{s}`: use the L0 axis letters x, y, z (e.g. `xyz`, `yz`)"),
+            };
+            if known[i] {
+                bail!("oracle axes `{s}`: `{ch}` is given twice");
+            }
+            known[i] = true;
+        }
+        if !known.contains(&true) {
+            bail!("oracle axes: give at least one of x, y, z");
+        }
+        Ok(Self { known })
+    }
+}
+
+/// Per-sample variance of a ground-truth velocity axis ((m/s)^2). A 125-sample segment
+/// aggregates it to 0.09 m/s (1-sigma), the order of the references' own velocity error (10 Hz
+/// RTK, mocap and fused poses, differentiated): a tighter value makes the gate fight the
+/// reference's noise instead of measuring the filter.
+pub const ORACLE_VAR_M2PS2: f32 = 1.0;
+
+/// Per-sample variance of an axis without information ((m/s)^2; 89 m/s per segment).
+pub const ORACLE_UNKNOWN_VAR_M2PS2: f32 = 1e6;
 
 /// Everything `metrics.json` holds.
 #[derive(Debug, Clone, Serialize)]
@@ -38,6 +116,11 @@ pub struct ReplayReport {
     pub z_drift_m: Option<f64>,
     pub dead_reckoning_ate_m: Option<f64>,
     pub dead_reckoning_rte_10s_m: Option<f64>,
+    /// ATE (m) with ground-truth velocities on all axes instead of the network: the filter's
+    /// floor (`None` without ground truth or when not asked for).
+    pub oracle_ate_m: Option<f64>,
+    /// RTE over 10 s (m) of the same run.
+    pub oracle_rte_10s_m: Option<f64>,
     pub realtime_factor: f64,
     pub updates_accepted: u64,
     pub updates_rejected: u64,
@@ -45,6 +128,8 @@ pub struct ReplayReport {
     pub init: String,
     pub model: String,
     pub adapter: Option<String>,
+    /// Where the velocities of the main run came from: `network`, or `ground truth (<axes>)`.
+    pub velocities: String,
     pub counters: PipelineCounters,
     pub mean_routing_weights: [f64; 4],
 }
@@ -59,6 +144,55 @@ pub struct Run {
 
 /// Streams `seq` through a pipeline, sample by sample.
 pub fn run_pipeline(seq: &Sequence, model: Option<MosaicModel>, cfg: PipelineConfig, progress: bool) -> Result<Run> {
+    run_with(seq, model, cfg, progress, None)
+}
+
+/// Streams `seq` through a pipeline whose windows get the ground-truth velocities on `axes`
+/// (rotated into each window's L0 frame) instead of a network's; the filter keeps `cfg`'s
+/// settings except Lambda_c, which is the uncalibrated default (the calibration describes a
+/// network's variances, not these).
+pub fn run_oracle(seq: &Sequence, mut cfg: PipelineConfig, axes: OracleAxes, progress: bool) -> Result<Run> {
+    if seq.gt.is_none() {
+        bail!("{}: ground-truth velocities need a sequence with ground truth", seq.name);
+    }
+    cfg.updates = true;
+    cfg.external_velocity = true;
+    cfg.ekf.lambda = default_filter_config().lambda;
+    run_with(seq, None, cfg, progress, Some(axes))
+}
+
+/// Fills `vel`/`var` (`[T, 3]`) for the pending window `w` from the ground truth: the IMU index of
+/// ring sample k is `points[k].0` (the pipeline emits one pose per sample it rings).
+fn fill_oracle(
+    w: &mosaic_runtime::pipeline::PendingWindow,
+    points: &[(usize, TrajPoint)],
+    gt: &[GtState],
+    r_fw_gw: &nalgebra::Matrix3<f64>,
+    axes: OracleAxes,
+    vel: &mut [f32],
+    var: &mut [f32],
+) {
+    let r_l0 = rz(w.psi0_rad).transpose() * r_fw_gw;
+    for k in 0..w.len {
+        let truth = points.get(w.start_index as usize + k).and_then(|(i, _)| gt.get(*i)).map(|g| r_l0 * g.v_w_mps);
+        for ax in 0..3 {
+            let (v, s2) = match truth {
+                Some(v) if axes.known[ax] => (v[ax] as f32, ORACLE_VAR_M2PS2),
+                _ => (0.0, ORACLE_UNKNOWN_VAR_M2PS2),
+            };
+            vel[3 * k + ax] = v;
+            var[3 * k + ax] = s2;
+        }
+    }
+}
+
+fn run_with(
+    seq: &Sequence,
+    model: Option<MosaicModel>,
+    cfg: PipelineConfig,
+    progress: bool,
+    oracle: Option<OracleAxes>,
+) -> Result<Run> {
     let mut p: Pipeline = Pipeline::new(model, cfg)?;
     if seq.init == InitMode::Reference {
         let gt = seq.gt.as_ref().and_then(|g| g.first()).context("reference initialisation needs ground truth")?;
@@ -80,10 +214,23 @@ pub fn run_pipeline(seq: &Sequence, model: Option<MosaicModel>, cfg: PipelineCon
     let mut wsum = [0f64; 4];
     let mut wn = 0u64;
     let mut last_windows = 0;
+    let gt = seq.gt.as_deref().unwrap_or(&[]);
+    let (mut vel, mut var) = (vec![0f32; p.window_len() * 3], vec![0f32; p.window_len() * 3]);
+    // The filter's world frame differs from the reference's by a yaw (a static start begins at
+    // yaw 0): ground-truth velocities are rotated into the filter's world frame.
+    let mut r_fw_gw = None;
     let t0 = Instant::now();
     for (i, s) in seq.imu.iter().enumerate() {
         if let Some(pose) = p.push(s) {
+            if r_fw_gw.is_none() {
+                r_fw_gw = gt.get(i).map(|g| rz(metrics::yaw(&pose.q_wb) - metrics::yaw(&g.q_wb)));
+            }
             points.push((i, TrajPoint { t_ns: pose.t_ns, p_w_m: pose.p_w_m, q_wb: pose.q_wb }));
+        }
+        if let (Some(axes), Some(w)) = (oracle, p.pending_window()) {
+            let r = r_fw_gw.unwrap_or_else(nalgebra::Matrix3::identity);
+            fill_oracle(&w, &points, gt, &r, axes, &mut vel, &mut var);
+            p.apply_window(&vel, &var)?;
         }
         let c = p.counters().windows;
         if c != last_windows {
@@ -191,7 +338,14 @@ pub fn replay(rt: &OrtRuntime, opts: &ReplayOptions, seq: &Sequence, out: &Path)
     let carrier = carrier_index(opts, seq)?;
     let mut cfg = PipelineConfig { carrier, ..PipelineConfig::default() }.with_bundle_calibration(&bundle);
     cfg.ekf.gravity_mps2 = seq.gravity_mps2;
-    let run = run_pipeline(seq, Some(model), cfg.clone(), opts.progress)?;
+    let (run, velocities) = match opts.oracle {
+        Some(axes) => (run_oracle(seq, cfg.clone(), axes, opts.progress)?, format!("ground truth ({})", axes.label())),
+        None => (run_pipeline(seq, Some(model), cfg.clone(), opts.progress)?, "network".to_string()),
+    };
+    let floor = match (opts.floor, &seq.gt) {
+        (true, Some(_)) => metrics_of(&run_oracle(seq, cfg.clone(), OracleAxes::ALL, false)?, seq),
+        _ => None,
+    };
     let dr = run_pipeline(seq, None, PipelineConfig { updates: false, ..cfg }, false)?;
     write_tum(&out.join("trajectory.tum"), &run.points)?;
     write_tum(&out.join("dead_reckoning.tum"), &dr.points)?;
@@ -208,6 +362,8 @@ pub fn replay(rt: &OrtRuntime, opts: &ReplayOptions, seq: &Sequence, out: &Path)
         z_drift_m: m.map(|m| m.z_drift_m),
         dead_reckoning_ate_m: mdr.map(|m| m.ate_m),
         dead_reckoning_rte_10s_m: mdr.and_then(|m| m.rte_10s_m),
+        oracle_ate_m: floor.map(|m| m.ate_m),
+        oracle_rte_10s_m: floor.and_then(|m| m.rte_10s_m),
         realtime_factor: if run.wall_s > 0.0 { seq.duration_s() / run.wall_s } else { f64::INFINITY },
         updates_accepted: c.updates_accepted,
         updates_rejected: c.updates_rejected_gate + c.updates_rejected_invalid,
@@ -215,18 +371,20 @@ pub fn replay(rt: &OrtRuntime, opts: &ReplayOptions, seq: &Sequence, out: &Path)
         init: format!("{:?}", seq.init).to_lowercase(),
         model: opts.model_dir.display().to_string(),
         adapter: opts.adapter.as_ref().map(|p| p.display().to_string()),
+        velocities,
         counters: c,
         mean_routing_weights: run.mean_weights,
     };
     let json = serde_json::to_string_pretty(&report)?;
     std::fs::write(out.join("metrics.json"), json + "\n")?;
     if opts.plot {
-        plot_run(out, seq, &run, &dr)?;
+        let label = if opts.oracle.is_some() { "ground-truth velocities + EKF" } else { "MosaicIMU + EKF" };
+        plot_run(out, seq, &run, &dr, label)?;
     }
     Ok(report)
 }
 
-fn plot_run(out: &Path, seq: &Sequence, run: &Run, dr: &Run) -> Result<()> {
+fn plot_run(out: &Path, seq: &Sequence, run: &Run, dr: &Run, label: &'static str) -> Result<()> {
     use plotters::style::RGBColor;
     let t0 = seq.imu.first().map_or(0, |s| s.t_ns);
     // Start-aligned onto the ground truth when there is one, as the metrics are.
@@ -251,7 +409,7 @@ fn plot_run(out: &Path, seq: &Sequence, run: &Run, dr: &Run) -> Result<()> {
         tracks.push(crate::plot::Track { label: "ground truth", color: RGBColor(40, 40, 40), points: &gtp });
     }
     range_from.push(tracks.len());
-    tracks.push(crate::plot::Track { label: "MosaicIMU + EKF", color: RGBColor(220, 60, 30), points: &est });
+    tracks.push(crate::plot::Track { label, color: RGBColor(220, 60, 30), points: &est });
     tracks.push(crate::plot::Track { label: "IMU dead reckoning", color: RGBColor(60, 120, 220), points: &drp });
     let title = format!("{} ({}), start-aligned", seq.name, seq.carrier_name());
     crate::plot::trajectory_png(&out.join("trajectory.png"), &title, &tracks, &range_from)
@@ -261,9 +419,16 @@ fn plot_run(out: &Path, seq: &Sequence, run: &Run, dr: &Run) -> Result<()> {
 pub fn print_summary(r: &ReplayReport) {
     let f = |v: Option<f64>| v.map_or("n/a".to_string(), |x| format!("{x:.3}"));
     println!("sequence        {} ({}, {:.1} s, init {})", r.sequence, r.carrier, r.duration_s, r.init);
+    println!("velocities      {}", r.velocities);
     println!("path length     {} m", f(r.path_length_m));
     println!("ATE             {} m   (dead reckoning {} m)", f(r.ate_m), f(r.dead_reckoning_ate_m));
     println!("RTE-10s         {} m   (dead reckoning {} m)", f(r.rte_10s_m), f(r.dead_reckoning_rte_10s_m));
+    if r.oracle_ate_m.is_some() {
+        println!(
+            "ATE floor       {} m   (ground-truth velocities on all axes through the same filter)",
+            f(r.oracle_ate_m)
+        );
+    }
     println!("z-drift         {} m", f(r.z_drift_m));
     println!(
         "windows         {}   updates accepted {} (inflated {}) rejected {}",
@@ -288,4 +453,59 @@ pub fn suite_sequences(dir: &Path) -> Result<Vec<PathBuf>> {
         bail!("{}: no sequences (folders with imu.csv) found", dir.display());
     }
     Ok(v)
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used, clippy::expect_used)]
+mod tests {
+    use super::*;
+    use mosaic_runtime::pipeline::PendingWindow;
+    use nalgebra::{UnitQuaternion, Vector3};
+
+    #[test]
+    fn oracle_axes_parse_and_reject_what_is_not_an_axis() {
+        let a: OracleAxes = "yz".parse().unwrap();
+        assert_eq!(a.known, [false, true, true]);
+        assert_eq!(a.label(), "yz");
+        assert_eq!("zyx".parse::<OracleAxes>().unwrap(), OracleAxes::ALL);
+        for bad in ["", "xw", "xx", "X"] {
+            assert!(bad.parse::<OracleAxes>().is_err(), "`{bad}` accepted");
+        }
+    }
+
+    /// Ground truth reaches the window in its L0 frame, on the known axes only; samples without
+    /// ground truth and unknown axes carry no information.
+    #[test]
+    fn oracle_window_holds_the_ground_truth_in_l0_on_the_known_axes() {
+        let len = 4;
+        let gt: Vec<GtState> = (0..3)
+            .map(|i| GtState {
+                t_ns: i,
+                p_w_m: Vector3::zeros(),
+                q_wb: UnitQuaternion::identity(),
+                v_w_mps: Vector3::new(2.0, 0.0, 0.5),
+            })
+            .collect();
+        // Ring samples 0..4 are IMU samples 0, 1, 2 and 7 (no ground truth for the last one).
+        let points: Vec<(usize, TrajPoint)> = [0usize, 1, 2, 7]
+            .iter()
+            .map(|&i| (i, TrajPoint { t_ns: i as i64, p_w_m: Vector3::zeros(), q_wb: UnitQuaternion::identity() }))
+            .collect();
+        let w = PendingWindow { start_index: 0, len, psi0_rad: std::f64::consts::FRAC_PI_2 };
+        let (mut vel, mut var) = (vec![f32::NAN; len * 3], vec![f32::NAN; len * 3]);
+        let axes: OracleAxes = "xz".parse().unwrap();
+        fill_oracle(&w, &points, &gt, &nalgebra::Matrix3::identity(), axes, &mut vel, &mut var);
+        for k in 0..3 {
+            // World (2, 0, 0.5) seen from a heading of +90 deg: (0, -2, 0.5); y is unknown.
+            assert!(vel[3 * k].abs() < 1e-6, "x {}", vel[3 * k]);
+            assert_eq!(var[3 * k], ORACLE_VAR_M2PS2);
+            assert_eq!((vel[3 * k + 1], var[3 * k + 1]), (0.0, ORACLE_UNKNOWN_VAR_M2PS2));
+            assert!((vel[3 * k + 2] - 0.5).abs() < 1e-6);
+            assert_eq!(var[3 * k + 2], ORACLE_VAR_M2PS2);
+        }
+        assert_eq!(&var[9..12], &[ORACLE_UNKNOWN_VAR_M2PS2; 3], "a sample without ground truth");
+        // The full set of axes on the same window: y now carries -2 m/s.
+        fill_oracle(&w, &points, &gt, &nalgebra::Matrix3::identity(), OracleAxes::ALL, &mut vel, &mut var);
+        assert!((vel[1] + 2.0).abs() < 1e-6 && var[1] == ORACLE_VAR_M2PS2);
+    }
 }

@@ -91,13 +91,7 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
         .iter()
         .position(|c| *c == args.carrier)
         .with_context(|| format!("unknown carrier `{}`", args.carrier))?;
-    let opts = ReplayOptions {
-        model_dir: args.model.clone(),
-        adapter: args.adapter.clone(),
-        carrier: None,
-        progress: false,
-        plot: false,
-    };
+    let opts = ReplayOptions::quiet(&args.model, args.adapter.as_deref());
     let (bundle, model) = open_model(rt, &opts)?;
     let cfg = PipelineConfig { carrier, ..PipelineConfig::default() }.with_bundle_calibration(&bundle);
     let mut pipe: Pipeline = Pipeline::new(Some(model), cfg)?;

@@ -173,8 +173,7 @@ pub fn run(args: &SoakArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<Soa
     std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
     let carrier =
         mosaic_runtime::bundle::CARRIERS.iter().position(|c| *c == args.carrier).context("unknown carrier")?;
-    let opts =
-        ReplayOptions { model_dir: args.model.clone(), adapter: None, carrier: None, progress: false, plot: false };
+    let opts = ReplayOptions::quiet(&args.model, None);
     let (bundle, model) = open_model(rt, &opts)?;
     let cfg = PipelineConfig { carrier, ..PipelineConfig::default() }.with_bundle_calibration(&bundle);
     let mut pipe: Pipeline = Pipeline::new(Some(model), cfg)?;

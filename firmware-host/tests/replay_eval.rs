@@ -117,9 +117,16 @@ fn eval_suite_writes_the_per_carrier_table() {
     for c in ["vehicle", "pedestrian", "quadruped", "drone"] {
         assert!(md.contains(&format!("| {c} | MosaicIMU")), "table row for {c}");
         assert!(md.contains(&format!("| {c} | IMU dead reckoning")), "baseline row for {c}");
+        assert!(md.contains(&format!("| {c} | ground-truth velocities (floor)")), "floor row for {c}");
     }
     let j: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(d.join("eval.json")).unwrap()).unwrap();
-    assert!(j["sequences"].as_array().unwrap().len() >= 10);
+    let seqs = j["sequences"].as_array().unwrap();
+    assert!(seqs.len() >= 10);
+    // Every sequence with ground truth has its floor (the same filter on ground-truth velocities).
+    for s in seqs.iter().filter(|s| s["ate_m"].is_number()) {
+        let floor = s["oracle_ate_m"].as_f64().unwrap_or_else(|| panic!("no floor for {}", s["sequence"]));
+        assert!(floor.is_finite() && floor >= 0.0);
+    }
     // The dead-reckoning ratio line agrees with the rows of eval.json.
     let rows = j["rows"].as_array().unwrap();
     let ate = |c: &str, m: &str| {
@@ -130,5 +137,53 @@ fn eval_suite_writes_the_per_carrier_table() {
         let ratio = ate(c, "IMU dead reckoning") / ate(c, "MosaicIMU");
         assert!(line.contains(&format!("{c} {ratio:.1}x")), "{line} lacks {c} {ratio:.1}x");
     }
+    let _ = std::fs::remove_dir_all(&d);
+}
+
+/// `--oracle`: ground-truth velocities through the same filter. On all axes they track EuRoC to
+/// well under 1 % of the distance (the floor the replay and eval report); with the speed axis
+/// alone missing on the car, the run is reported as such and is far worse than the full oracle.
+#[test]
+fn replay_with_ground_truth_velocities_reports_the_filter_floor() {
+    let d = tmp("oracle");
+    let read = |dir: &Path| -> serde_json::Value {
+        serde_json::from_str(&std::fs::read_to_string(dir.join("metrics.json")).unwrap()).unwrap()
+    };
+    let euroc = repo().join("data/eval/euroc_V1_01_easy");
+    let st = mosaic()
+        .args(["replay", "--oracle", "xyz", "--seq"])
+        .arg(&euroc)
+        .arg("--out")
+        .arg(d.join("euroc"))
+        .stdout(Stdio::null())
+        .status()
+        .unwrap();
+    assert!(st.success());
+    let m = read(&d.join("euroc"));
+    assert_eq!(m["velocities"], "ground truth (xyz)");
+    let (ate, dist) = (m["ate_m"].as_f64().unwrap(), m["path_length_m"].as_f64().unwrap());
+    assert!(ate < 0.01 * dist, "oracle ATE {ate} m over {dist} m");
+    // The network replay reports the same floor next to its own ATE.
+    replay(&euroc, &d.join("net"));
+    let n = read(&d.join("net"));
+    assert_eq!(n["velocities"], "network");
+    assert!((n["oracle_ate_m"].as_f64().unwrap() - ate).abs() <= 1e-9 * ate.max(1.0), "{n}");
+    let comma = repo().join("data/eval/comma2k19_example1");
+    for axes in ["xyz", "yz"] {
+        let st = mosaic()
+            .args(["replay", "--oracle", axes, "--seq"])
+            .arg(&comma)
+            .arg("--out")
+            .arg(d.join(axes))
+            .stdout(Stdio::null())
+            .status()
+            .unwrap();
+        assert!(st.success());
+    }
+    let (full, no_speed) =
+        (read(&d.join("xyz"))["ate_m"].as_f64().unwrap(), read(&d.join("yz"))["ate_m"].as_f64().unwrap());
+    assert!(full * 10.0 < no_speed, "car: all axes {full} m, speed unknown {no_speed} m");
+    let bad = mosaic().args(["replay", "--oracle", "xw", "--seq"]).arg(&comma).output().unwrap();
+    assert!(!bad.status.success() && String::from_utf8_lossy(&bad.stderr).contains("axis letters"));
     let _ = std::fs::remove_dir_all(&d);
 }

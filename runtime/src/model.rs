@@ -65,7 +65,7 @@ pub(crate) fn open_graph(rt: &OrtRuntime, bundle: &Bundle, name: &str) -> Result
     let runner = GraphRunner::new(rt, name, &path, &shapes(&spec.inputs), &shapes(&spec.outputs))?;
     let (ins, outs) = runner.session_signature();
     let check = |kind: &str,
-                 got: &[(String, Vec<i64>, bool)],
+                 got: &[crate::onnx::DeclaredTensor],
                  want: &[crate::bundle::TensorSpec]|
      -> Result<(), Error> {
         if got.len() != want.len() {

@@ -218,6 +218,10 @@ fn provider_dispatch(p: Provider) -> Option<ort::ep::ExecutionProviderDispatch> 
     }
 }
 
+/// One tensor as the ONNX graph declares it: (name, shape with -1 for a dynamic axis,
+/// element type is float32).
+pub type DeclaredTensor = (String, Vec<i64>, bool);
+
 /// A graph with its input tensors and preallocated outputs, all created once.
 ///
 /// [`GraphRunner::run`] writes nothing but the tensors' contents: the steady state makes no Rust
@@ -352,8 +356,8 @@ impl GraphRunner {
     pub fn output_names(&self) -> &[String] {
         &self.output_names
     }
-    /// Declared input/output metadata of the ONNX session itself: (name, shape, is_f32) lists.
-    pub fn session_signature(&self) -> (Vec<(String, Vec<i64>, bool)>, Vec<(String, Vec<i64>, bool)>) {
+    /// Declared input/output metadata of the ONNX session itself, inputs first, in graph order.
+    pub fn session_signature(&self) -> (Vec<DeclaredTensor>, Vec<DeclaredTensor>) {
         fn sig(dtype: &ort::value::ValueType) -> (Vec<i64>, bool) {
             let shape = dtype.tensor_shape().map(|s| s.iter().copied().collect()).unwrap_or_default();
             let is_f32 = matches!(dtype.tensor_type(), Some(ort::value::TensorElementType::Float32));

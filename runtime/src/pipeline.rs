@@ -281,7 +281,7 @@ impl<const N: usize> Pipeline<N> {
             return Err(Error::Config(format!("carrier index {} out of range 0..4", cfg.carrier)));
         }
         let ring = SampleRing::new(window, stride).map_err(|e| Error::Config(e.to_string()))?;
-        let ekf = Ekf::new(cfg.ekf.clone()).map_err(Error::Filter)?;
+        let ekf = Ekf::new(cfg.ekf).map_err(Error::Filter)?;
         Ok(Self {
             model,
             ekf,
@@ -473,10 +473,11 @@ impl<const N: usize> Pipeline<N> {
         let due = self.ring.push(*s, self.ekf.attitude());
         // Clone at segment boundaries: every seg_len samples from epoch_start + T/4.
         let rel = index.saturating_sub(self.epoch_start);
-        if rel >= self.quarter as u64 && (rel - self.quarter as u64) % self.seg_len as u64 == 0 {
-            if self.ekf.clone_pose(index).is_err() {
-                self.counters.filter_faults += 1;
-            }
+        if rel >= self.quarter as u64
+            && (rel - self.quarter as u64) % self.seg_len as u64 == 0
+            && self.ekf.clone_pose(index).is_err()
+        {
+            self.counters.filter_faults += 1;
         }
         let mut updated = false;
         if due {

@@ -15,6 +15,7 @@ from mosaic_export.data.canonical import (
 )
 from mosaic_export.data.errors import FormatError
 from mosaic_export.frames import quat_to_rotmat
+from seqfiles import sequence_difference
 
 REPO = Path(__file__).resolve().parents[2]
 EVAL = REPO / "data" / "eval"
@@ -183,9 +184,35 @@ def test_convert_eval_regenerates_the_committed_files(tmp_path):
         names.append("euroc_V1_01_easy")
     assert main(["--out", str(tmp_path), "--only", *names]) == 0
     for name in names:
-        for f in ("imu.csv", "gt.csv", "meta.json"):
-            assert (tmp_path / name / f).read_bytes() == (EVAL / name / f).read_bytes(), (name, f)
+        assert sequence_difference(tmp_path / name, EVAL / name) is None, name
     assert main(["--out", str(tmp_path), "--only", "no_such_sequence"]) == 2
+
+
+def test_sequence_comparison_ignores_last_bit_rounding_and_catches_real_changes(tmp_path):
+    import shutil
+
+    src = EVAL / "sim_vehicle_eval"
+    assert sequence_difference(src, src) is None
+
+    def edited(name: str, f: str, edit) -> Path:
+        d = tmp_path / name
+        shutil.copytree(src, d)
+        (d / f).write_text(edit((d / f).read_text()))
+        return d
+
+    def bump_first_value(text: str, by: float) -> str:
+        lines = text.splitlines(keepends=True)
+        cells = lines[1].rstrip("\n").split(",")
+        cells[1] = repr(float(cells[1]) + by)
+        lines[1] = ",".join(cells) + "\n"
+        return "".join(lines)
+
+    assert sequence_difference(edited("rounding", "imu.csv", lambda t: bump_first_value(t, 1e-11)), src) is None
+    assert "imu.csv: row 1 column 1" in sequence_difference(edited("bias", "imu.csv", lambda t: bump_first_value(t, 1e-6)), src)
+    dropped = edited("dropped", "gt.csv", lambda t: "".join(t.splitlines(keepends=True)[:-1]))
+    assert "gt.csv" in sequence_difference(dropped, src)
+    relabelled = edited("relabelled", "meta.json", lambda t: t.replace('"vehicle"', '"drone"', 1))
+    assert "meta.json.carrier" in sequence_difference(relabelled, src)
 
 
 def test_filter_tuning_suite_never_uses_an_evaluation_recording():

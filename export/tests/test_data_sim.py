@@ -13,6 +13,7 @@ from mosaic_export.data.errors import DataError
 from mosaic_export.data.sensor_model import PROFILES, TriadErrors, _triad, get_profile
 from mosaic_export.data.sim import (FOOT_PROFILES, G_W, euler_zyx_body_rates, euler_zyx_matrix, simulate,
                                     simulate_sequence, smooth)
+from seqfiles import sequence_difference
 
 EVAL_DIR = Path(__file__).resolve().parents[2] / "data" / "eval"
 
@@ -334,12 +335,12 @@ def test_foot_prob_zero_changes_nothing(tmp_path):
     s1 = simulate_sequence("pedestrian", 20.0, seed=7)
     s2 = simulate_sequence("pedestrian", 20.0, seed=7, foot_prob=0.0)
     assert np.array_equal(s1.acc_mps2, s2.acc_mps2) and s1.notes == s2.notes and s1.source == s2.source
-    # as before the option existed: the committed evaluation sequence regenerates byte for byte
+    # as before the option existed: the committed evaluation sequence regenerates value for value
     from mosaic_export.data.convert_eval import main
 
     assert main(["--out", str(tmp_path), "--only", "sim_pedestrian_eval"]) == 0
-    for f in ("imu.csv", "gt.csv", "meta.json"):
-        assert (tmp_path / "sim_pedestrian_eval" / f).read_bytes() == (EVAL_DIR / "sim_pedestrian_eval" / f).read_bytes(), f
+    diff = sequence_difference(tmp_path / "sim_pedestrian_eval", EVAL_DIR / "sim_pedestrian_eval")
+    assert diff is None, diff
 
 
 def test_foot_deterministic_and_mixed():

@@ -158,10 +158,11 @@ pub fn child_main(opts: &Opts) -> Result<()> {
         peak_rss_kib: None,
         notes: Vec::new(),
     };
+    let work = Workload { rt: &rt, bundle: &bundle, seq: &seq, carrier, fixture: &fixture };
     if single {
         say(&format!("[1 thread] whole pipeline, {} samples of {}", seq.imu.len(), seq.name));
         let traj_path = opts.work.join("rust_traj.csv");
-        let (row, a) = pipeline_replay(&rt, &bundle, &seq, carrier, &fixture, &traj_path)?;
+        let (row, a) = pipeline_replay(work, &traj_path)?;
         allocations.push(a);
         result.pipeline = Some(row);
         result.trajectory_csv = Some(traj_path.display().to_string());
@@ -202,9 +203,8 @@ pub fn child_main(opts: &Opts) -> Result<()> {
             for (what, rounds, inference) in scenarios {
                 say(&format!("[1 thread] deadline, {pol}: {:.0} s paced at 200 Hz, {what}", opts.deadline_s));
                 let background = if rounds { Some(&mut state) } else { None };
-                result.deadline.push(deadline_run(
-                    &rt, &bundle, &seq, carrier, &fixture, opts, fifo, background, main_cpu, bg_cpu, inference,
-                )?);
+                let scenario = DeadlineScenario { fifo, background, main_cpu, bg_cpu, inference };
+                result.deadline.push(deadline_run(work, opts, scenario)?);
             }
         }
     }
@@ -263,14 +263,8 @@ fn init_reference(p: &mut Pipeline, seq: &Sequence) -> Result<()> {
 }
 
 /// The whole sequence through the pipeline (base model, as `mosaic replay`), every push timed.
-fn pipeline_replay(
-    rt: &OrtRuntime,
-    bundle: &Bundle,
-    seq: &Sequence,
-    carrier: usize,
-    fixture: &[Vec<f32>],
-    traj_path: &Path,
-) -> Result<(PipelineRow, AllocRow)> {
+fn pipeline_replay(work: Workload<'_>, traj_path: &Path) -> Result<(PipelineRow, AllocRow)> {
+    let Workload { rt, bundle, seq, carrier, fixture } = work;
     let mut model = MosaicModel::new(rt, bundle, ModelOptions::default())?;
     for w in fixture.iter().cycle().take(5) {
         model.input_mut()?.copy_from_slice(w);
@@ -614,6 +608,27 @@ fn warm_up(p: &mut Pipeline, worker: Option<&mut InferenceWorker>, seq: &Sequenc
     Ok((k, t_ns))
 }
 
+/// What every pipeline run of the benchmark shares: the runtime, the bundle, the replayed sequence
+/// (its carrier index) and the bundle's fixture windows for warming the sessions up.
+#[derive(Clone, Copy)]
+struct Workload<'a> {
+    rt: &'a OrtRuntime,
+    bundle: &'a Bundle,
+    seq: &'a Sequence,
+    carrier: usize,
+    fixture: &'a [Vec<f32>],
+}
+
+/// One deadline row's conditions: scheduling policy of the paced thread, the optional background
+/// adaptation rounds, CPU pinning of the paced and background threads, and where the network runs.
+struct DeadlineScenario<'a> {
+    fifo: bool,
+    background: Option<&'a mut AdaptState>,
+    main_cpu: Option<usize>,
+    bg_cpu: Option<usize>,
+    inference: Inference,
+}
+
 /// One paced run at 200 Hz through the pipeline with the adapted model.
 ///
 /// Sample k is released at `t0 + k * 5 ms`; the thread sleeps until then, applies a finished
@@ -621,23 +636,12 @@ fn warm_up(p: &mut Pipeline, worker: Option<&mut InferenceWorker>, seq: &Sequenc
 /// takes the time. A response miss is a sample finished later than release + 5 ms; a processing
 /// miss is a sample whose own work took longer than 5 ms. With [`Inference::Worker`] the network
 /// runs on an [`InferenceWorker`] thread pinned to the paced thread's CPU at a lower priority;
-/// with [`Inference::Inline`] the window-boundary sample runs it itself. With `background`,
+/// with [`Inference::Inline`] the window-boundary sample runs it itself. With a `background` state,
 /// update rounds run back to back on the second CPU and each finished round's theta goes to the
 /// model between windows (the worker's mailbox, or a mailbox the paced thread only `try_lock`s).
-#[allow(clippy::too_many_arguments)]
-fn deadline_run(
-    rt: &OrtRuntime,
-    bundle: &Bundle,
-    seq: &Sequence,
-    carrier: usize,
-    fixture: &[Vec<f32>],
-    opts: &Opts,
-    fifo: bool,
-    background: Option<&mut AdaptState>,
-    main_cpu: Option<usize>,
-    bg_cpu: Option<usize>,
-    inference: Inference,
-) -> Result<DeadlineRow> {
+fn deadline_run(work: Workload<'_>, opts: &Opts, scenario: DeadlineScenario<'_>) -> Result<DeadlineRow> {
+    let Workload { rt, bundle, seq, carrier, fixture } = work;
+    let DeadlineScenario { fifo, background, main_cpu, bg_cpu, inference } = scenario;
     let mut model = MosaicModel::new(rt, bundle, ModelOptions { adapter: true, theta: None })?;
     for w in fixture.iter().cycle().take(5) {
         model.input_mut()?.copy_from_slice(w);

@@ -34,6 +34,12 @@ Per epoch: a checkpoint (`last.pt`, and `best.pt` for the lowest validation loss
 (losses, per-carrier validation velocity RMSE, routing accuracy, ETA), `history.json` and
 `loss_curve.png`. `--resume` continues from `last.pt`. At the end the best checkpoint is exported
 as a bundle with `training_report.md`.
+
+Weight averaging (`--ema-decay D`, off by default): an exponential moving average of the weights,
+updated after every optimiser step (decay min(D, (1 + step) / (10 + step)), so early steps are not
+dominated by the random initialisation). When it is on, validation, `best.pt` and the export use the
+averaged weights; the checkpoints keep the raw weights too (`train_model`) so that `--resume`
+continues the same optimisation.
 """
 
 from __future__ import annotations
@@ -303,6 +309,27 @@ def routing_weights(net: MosaicNet, logits: torch.Tensor, carrier: torch.Tensor,
     return torch.full_like(logits, 1.0 / K)  # single_expert: weights do not matter
 
 
+SIM_PREFIX = "sim_"
+"""Simulated sequences are named sim_<carrier>_<seed> by build_windows; every other name is a recording."""
+
+
+def reweight_recordings(data: "WindowSet", factor: float) -> torch.Tensor:
+    """Per-window loss weights with each recorded (non-simulated) window's weight multiplied by
+    `factor`, then every carrier rescaled to its original total: the carriers stay balanced and
+    only the share of real data within a carrier changes. factor 1 returns the weights unchanged."""
+    if not (factor > 0 and math.isfinite(factor)):
+        raise TrainError(f"--real-weight must be a positive number, got {factor}")
+    real = torch.tensor([not str(n).startswith(SIM_PREFIX) for n in data.seq], dtype=torch.bool)
+    w = data.weight.clone()
+    w[real] *= factor
+    for k in range(K):
+        sel = data.carrier == k
+        total, now = float(data.weight[sel].sum()), float(w[sel].sum())
+        if now > 0:
+            w[sel] *= total / now
+    return w
+
+
 def carrier_mse_scale(data: "WindowSet") -> torch.Tensor:
     """Per-carrier mean squared speed of the labels ((m/s)^2, at least 1): `--mse-norm carrier`
     divides each window's velocity MSE by its carrier's value, so a 25 m/s car and a 1 m/s walker
@@ -384,6 +411,28 @@ def _sha256(path: Path) -> str:
     return h.hexdigest()
 
 
+class WeightAverage:
+    """Exponential moving average of a network's parameters (GroupNorm only: no buffers to re-estimate)."""
+
+    def __init__(self, net: torch.nn.Module, decay: float):
+        if not 0.0 < decay < 1.0:
+            raise TrainError(f"--ema-decay must be in (0, 1), got {decay}")
+        self.decay = decay
+        self.steps = 0
+        self.net = copy.deepcopy(net)
+        for p in self.net.parameters():
+            p.requires_grad_(False)
+
+    @torch.no_grad()
+    def update(self, net: torch.nn.Module) -> None:
+        d = min(self.decay, (1.0 + self.steps) / (10.0 + self.steps))
+        for avg, cur in zip(self.net.parameters(), net.parameters()):
+            avg.mul_(d).add_(cur.detach(), alpha=1.0 - d)
+        for avg, cur in zip(self.net.buffers(), net.buffers()):
+            avg.copy_(cur)
+        self.steps += 1
+
+
 def save_checkpoint(path: Path, state: dict) -> None:
     tmp = path.with_suffix(".tmp")
     torch.save(state, tmp)
@@ -440,6 +489,8 @@ def training_report(state: dict, best: dict, wall_s: float, manifest_hint: dict)
         f"device `{args['device']}`, {args.get('threads', torch.get_num_threads())} CPU threads",
         f"- optimiser: Adam lr {args['lr']} cosine to {args['lr_min']}, weight decay {args['weight_decay']}, "
         f"batch {args['batch']}; lambda_orth {args['lambda_orth']}, lambda_car {args['lambda_car']}; "
+        f"recorded windows' weight x{args.get('real_weight', 1.0):g} within their carrier; "
+        f"weights: {'moving average, decay ' + str(args['ema_decay']) if args.get('ema_decay') else 'as trained (no averaging)'}; "
         f"augmentation: yaw rotation over {args.get('yaw_aug_deg', '360')} deg, IMU noise acc {args['acc_noise']} m/s^2, gyro {args['gyro_noise']} rad/s, low-pass on {args.get('lowpass_prob', 0.0):g} of the windows; up_imu re-mounted: any orientation for {', '.join(args.get('any_mounting', [])) or 'none'}, {args.get('mount_jitter_deg', 0.0):g} deg for the others",
         f"- seed {args['seed']}; command: `{state.get('command', '')}`",
         f"- data: {state['training_data']}",
@@ -523,6 +574,12 @@ def parse_args(argv):
     ap.add_argument("--mount-jitter-deg", type=float, default=3.0,
                     help="std of the random mounting rotation of up_imu for the other carriers, degrees per axis")
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--real-weight", type=float, default=1.0,
+                    help="multiply the loss weight of recorded (non-simulated) windows by this within their "
+                         "carrier; carrier totals are kept (default 1: as the windows file gives)")
+    ap.add_argument("--ema-decay", type=float, default=0.0,
+                    help="exponential moving average of the weights, per step (e.g. 0.998); validation, "
+                         "best.pt and the export use the average; 0 = off (default)")
     ap.add_argument("--mse-norm", choices=("none", "carrier"), default="none",
                     help="carrier: divide the velocity MSE by each carrier's mean squared label speed")
     ap.add_argument("--export", type=Path, default=None, help="bundle folder to export to at the end, e.g. models/mosaic-v1")
@@ -543,6 +600,8 @@ def run(argv: list[str] | None = None) -> dict:
         raise TrainError("--device cuda: no CUDA device available")
     device = torch.device(args.device)
     train = load_windows(args.windows / "train.npz", channels=args.in_ch)
+    if args.real_weight != 1.0:
+        train.weight = reweight_recordings(train, args.real_weight)
     val = load_windows(args.windows / "val.npz", channels=args.in_ch)
     args.out.mkdir(parents=True, exist_ok=True)
     last_path, best_path = args.out / "last.pt", args.out / "best.pt"
@@ -559,6 +618,7 @@ def run(argv: list[str] | None = None) -> dict:
     torch.manual_seed(args.seed)
     net = MosaicNet(cfg).to(device)
     opt = torch.optim.Adam(net.parameters(), lr=args.lr, weight_decay=args.weight_decay)
+    ema = WeightAverage(net, args.ema_decay) if args.ema_decay != 0 else None
     gen = torch.Generator().manual_seed(args.seed + 17)
     history: list[dict] = []
     best = None
@@ -571,7 +631,13 @@ def run(argv: list[str] | None = None) -> dict:
         if ck["model_config"] != cfg.to_dict():
             raise TrainError(f"--resume: {last_path} was trained as {ck['model_config']['variant']} "
                              f"(in_ch {ck['model_config'].get('in_ch')}) with another config")
-        net.load_state_dict(ck["model"])
+        if (ema is not None) != ("train_model" in ck):
+            raise TrainError(f"--resume: {last_path} was trained {'with' if 'train_model' in ck else 'without'} "
+                             f"--ema-decay; resume it the same way")
+        net.load_state_dict(ck["train_model"] if ema is not None else ck["model"])
+        if ema is not None:
+            ema.net.load_state_dict(ck["model"])
+            ema.steps = int(ck["ema_steps"])
         opt.load_state_dict(ck["optimizer"])
         gen.set_state(ck["generator"])
         torch.set_rng_state(ck["torch_rng"])
@@ -629,21 +695,27 @@ def run(argv: list[str] | None = None) -> dict:
             loss.backward()
             torch.nn.utils.clip_grad_norm_(net.parameters(), 10.0)
             opt.step()
+            if ema is not None:
+                ema.update(net)
             run_loss += float(loss) * float(wt.sum())
             run_w += float(wt.sum())
-        v = evaluate(net, val, 2 * args.batch, device, args.lambda_orth, args.lambda_car)
+        eval_net = net if ema is None else ema.net
+        v = evaluate(eval_net, val, 2 * args.batch, device, args.lambda_orth, args.lambda_car)
         epoch_s = time.time() - t0
         rec = {"epoch": epoch, "lr": lr, "train_loss": run_loss / max(run_w, 1e-12), "val": v, "epoch_s": epoch_s,
                "epoch_cpu_s": time.process_time() - c0}
         history.append(rec)
         wall = wall_before + time.time() - t_start
         state = {
-            "model_config": cfg.to_dict(), "model": net.state_dict(), "optimizer": opt.state_dict(),
+            "model_config": cfg.to_dict(), "model": eval_net.state_dict(), "optimizer": opt.state_dict(),
             "generator": gen.get_state(), "torch_rng": torch.get_rng_state(),
             "epoch": epoch, "history": history, "args": {k: (str(x) if isinstance(x, Path) else x) for k, x in vars(args).items()},
             "training_data": training_data, "data_mix": mix, "provenance": provenance, "wall_s": wall,
             "command": command,
         }
+        if ema is not None:
+            state["train_model"] = net.state_dict()
+            state["ema_steps"] = ema.steps
         if best is None or v["loss"] < best["val"]["loss"]:
             best = {"epoch": epoch, "val": v}
             save_checkpoint(best_path, state)

@@ -298,3 +298,67 @@ def test_any_mounting_names_carriers():
     assert parse_args(base + ["--any-mounting", ""]).any_mounting == []
     with pytest.raises(SystemExit):
         parse_args(base + ["--any-mounting", "pedestrain"])  # a typo must not silently disable it
+
+
+def test_weight_average_follows_the_weights_and_resumes(tmp_path):
+    from mosaic_export.train import WeightAverage
+
+    torch.manual_seed(0)
+    net = MosaicNet(ModelConfig())
+    avg = WeightAverage(net, 0.9)
+    first = [p.detach().clone() for p in net.parameters()]
+    with torch.no_grad():
+        for p in net.parameters():
+            p.add_(1.0)
+    for _ in range(200):
+        avg.update(net)
+    # after many updates at fixed weights the average has converged onto them ...
+    for a, p in zip(avg.net.parameters(), net.parameters()):
+        assert torch.allclose(a, p, atol=1e-6)
+    # ... and a single update moves it only part of the way (here by 1 - 0.9 of the gap)
+    avg2 = WeightAverage(net, 0.9)
+    avg2.steps = 1000
+    with torch.no_grad():
+        for p in net.parameters():
+            p.add_(1.0)
+    avg2.update(net)
+    for a, p0 in zip(avg2.net.parameters(), first):
+        assert torch.allclose(a, p0 + 1.1, atol=1e-5)
+    with pytest.raises(TrainError, match="ema-decay"):
+        WeightAverage(net, 1.0)
+
+    win = tmp_path / "windows"
+    write_synthetic_dir(win, 24, 8, seed=3)
+    out = tmp_path / "run"
+    common = ["--windows", str(win), "--out", str(out), "--batch", "8", "--seed", "2", "--ema-decay", "0.9"]
+    run(common + ["--epochs", "2", "--max-minutes", "0"])
+    ck = torch.load(out / "last.pt", map_location="cpu", weights_only=False)
+    assert ck["ema_steps"] == 3  # 24 windows, batch 8
+    # the exported / validated weights are the average, not the raw weights
+    assert any(not torch.equal(ck["model"][k], ck["train_model"][k]) for k in ck["model"])
+    with pytest.raises(TrainError, match="with --ema-decay"):
+        run(common[:-2] + ["--epochs", "2", "--resume"])
+    bundle = tmp_path / "bundle"
+    run(common + ["--epochs", "2", "--resume", "--export", str(bundle)])
+    ck = torch.load(out / "last.pt", map_location="cpu", weights_only=False)
+    assert ck["ema_steps"] == 6 and ck["epoch"] == 2
+    assert "moving average, decay 0.9" in (bundle / "training_report.md").read_text()
+    verify_bundle(bundle)
+
+
+def test_reweight_recordings_shifts_the_real_share_and_keeps_the_carriers_balanced():
+    from mosaic_export.train import WindowSet, reweight_recordings
+
+    # drone: 2 recorded + 2 simulated windows; pedestrian: 1 simulated window only
+    seq = np.array(["ansfl_h1", "euroc_x", "sim_drone_1", "sim_drone_2", "sim_pedestrian_1"])
+    car = torch.tensor([3, 3, 3, 3, 1])
+    data = WindowSet(torch.zeros(5, 500, 9), torch.zeros(5, 500, 3), car,
+                     torch.tensor([1.0, 1.0, 1.0, 1.0, 4.0]), seq)
+    w = reweight_recordings(data, 3.0)
+    assert float(w[car == 3].sum()) == pytest.approx(4.0) and float(w[4]) == pytest.approx(4.0)
+    assert w[:2].tolist() == pytest.approx([1.5, 1.5]) and w[2:4].tolist() == pytest.approx([0.5, 0.5])
+    assert torch.equal(reweight_recordings(data, 1.0), data.weight)
+    assert torch.equal(data.weight, torch.tensor([1.0, 1.0, 1.0, 1.0, 4.0]))  # the input is not modified
+    for bad in (0.0, -1.0, float("nan"), float("inf")):
+        with pytest.raises(TrainError, match="real-weight"):
+            reweight_recordings(data, bad)

@@ -3,6 +3,7 @@
     python -m mosaic_export.train --windows <dir with train.npz, val.npz> --out <run dir>
         [--variant mosaic|single_expert|onehot|single_carrier] [--epochs N] [--max-minutes M]
         [--resume] [--seed S] [--device cpu|cuda] [--batch B] [--in-ch 9|6] [--export models/<name>]
+        [--ema-decay D] [--real-weight F]
 
 Windows files (from `python -m mosaic_export.data.build_windows`): `imu_l0 (N,500,9) f32` (acc m/s^2
 0:3 and gyro rad/s 3:6 in frame L0, up_imu 6:9: the world z axis in the IMU frame, unitless),
@@ -40,6 +41,10 @@ updated after every optimiser step (decay min(D, (1 + step) / (10 + step)), so e
 dominated by the random initialisation). When it is on, validation, `best.pt` and the export use the
 averaged weights; the checkpoints keep the raw weights too (`train_model`) so that `--resume`
 continues the same optimisation.
+
+Recorded windows' share (`--real-weight F`, default 1): each window of a recording (any sequence
+not named sim_*) has its loss weight multiplied by F, then every carrier is rescaled to its previous
+total, so the carriers stay balanced and only the real-to-simulated mix within a carrier moves.
 """
 
 from __future__ import annotations

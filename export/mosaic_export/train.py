@@ -314,17 +314,15 @@ def routing_weights(net: MosaicNet, logits: torch.Tensor, carrier: torch.Tensor,
     return torch.full_like(logits, 1.0 / K)  # single_expert: weights do not matter
 
 
-SIM_PREFIX = "sim_"
-"""Simulated sequences are named sim_<carrier>_<seed> by build_windows; every other name is a recording."""
-
-
 def reweight_recordings(data: "WindowSet", factor: float) -> torch.Tensor:
     """Per-window loss weights with each recorded (non-simulated) window's weight multiplied by
     `factor`, then every carrier rescaled to its original total: the carriers stay balanced and
     only the share of real data within a carrier changes. factor 1 returns the weights unchanged."""
     if not (factor > 0 and math.isfinite(factor)):
         raise TrainError(f"--real-weight must be a positive number, got {factor}")
-    real = torch.tensor([not str(n).startswith(SIM_PREFIX) for n in data.seq], dtype=torch.bool)
+    from mosaic_export.data.sim import SIM_NAME_PREFIX
+
+    real = torch.from_numpy(~np.char.startswith(data.seq.astype(str), SIM_NAME_PREFIX))
     w = data.weight.clone()
     w[real] *= factor
     for k in range(K):

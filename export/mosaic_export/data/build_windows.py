@@ -121,7 +121,7 @@ def build(out: Path, sim_hours: float, trajectory_min: float, use_real: bool, da
             # hand-held/body-worn draw exactly as without the option
             kw["foot_prob"] = 1.0 if foot_mounted(n_ped, foot_prob) else 0.0
             n_ped += 1
-        seq = simulate_sequence(carrier, dur, s, name=f"sim_{carrier}_{s}", static_s=static_s, **kw)
+        seq = simulate_sequence(carrier, dur, s, static_s=static_s, **kw)  # named sim_<carrier>_<seed>
         mode = sim_mode(seq)
         c = coll.add(seq)
         for split, k in c.items():

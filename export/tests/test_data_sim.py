@@ -355,3 +355,82 @@ def test_foot_deterministic_and_mixed():
     with pytest.raises(DataError):
         simulate("pedestrian", 10.0, seed=1, foot_prob=1.5)
     assert simulate("drone", 10.0, seed=1, foot_prob=0.0).info["mode"] == "flight"
+
+
+# ------------------------------------------------------------------- vehicle ride models
+def test_road_profile_ride_strapdown_reproduces_trajectory_at_1khz():
+    res = simulate("vehicle", 25.0, seed=5, rate_hz=1000.0, vehicle_ride="road-profile")
+    assert np.linalg.norm(res.p_w_m[20000] - res.p_w_m[10000]) > 1.0
+    pos, vel, att = strapdown(res, 10000, 10.0)
+    assert pos < 0.01 and vel < 0.003 and att < 0.005, (pos, vel, att)
+
+
+def test_road_profile_matches_its_iso_8608_class():
+    # Welch estimate of the one-sided displacement PSD over distance, against Gd(n) = gd0 (n/n0)^-2
+    from scipy.signal import welch
+
+    from mosaic_export.data.sim import _ROAD_DS_M, ROAD_PSD_N0_CPM, _road_profile
+
+    gd0 = 64e-6  # ISO 8608 class B
+    _, z = _road_profile(np.random.default_rng(3), 20_000.0, gd0)
+    n, pxx = welch(z, fs=1.0 / _ROAD_DS_M, nperseg=8192)
+    for n_cpm in (0.1, 0.3, 0.6):
+        i = int(np.argmin(np.abs(n - n_cpm)))
+        band = slice(i - 3, i + 4)
+        ratio = float(np.mean(pxx[band] / (gd0 * (ROAD_PSD_N0_CPM / n[band]) ** 2)))
+        assert 0.7 < ratio < 1.3, (n_cpm, ratio)
+
+
+def _band_rms(x, lo_hz, hi_hz, rate_hz=RATE_HZ):
+    from scipy.signal import butter, sosfiltfilt
+
+    return sosfiltfilt(butter(4, [lo_hz, hi_hz], btype="band", fs=rate_hz, output="sos"), x)
+
+
+def test_road_profile_ride_keeps_the_trajectory_and_unties_amplitude_from_speed():
+    # The same seed drives the same route; only the vibration differs. Under "speed-scaled" the
+    # body's 0.5-3 Hz vertical vibration is a fixed function of speed, so at 12-20 m/s it has about
+    # the same level in every car; over road sections of ISO classes A-C it spreads by a factor > 2.
+    levels = {"speed-scaled": [], "road-profile": []}
+    for seed in range(6):
+        runs = {ride: simulate("vehicle", 600.0, seed=seed, vehicle_ride=ride, vibration=1.0)
+                for ride in levels}
+        a, b = runs["speed-scaled"], runs["road-profile"]
+        np.testing.assert_allclose(np.linalg.norm(a.v_w_mps[:, :2], axis=1),
+                                   np.linalg.norm(b.v_w_mps[:, :2], axis=1), atol=0.02)
+        assert np.max(np.abs(a.p_w_m[:, :2] - b.p_w_m[:, :2])) < 1.0
+        for ride, res in runs.items():
+            speed = np.linalg.norm(res.v_w_mps, axis=1)
+            m = (speed > 12.0) & (speed < 20.0)
+            if m.sum() > 20 * RATE_HZ:
+                levels[ride].append(float(np.sqrt(np.mean(_band_rms(res.a_w_mps2[:, 2], 0.5, 3.0)[m] ** 2))))
+    assert len(levels["road-profile"]) >= 3
+    spread = {ride: max(v) / min(v) for ride, v in levels.items()}
+    assert spread["speed-scaled"] < 1.5 and spread["road-profile"] > 2.0, (spread, levels)
+
+
+def test_road_profile_ride_is_still_when_stopped_and_engine_frequency_is_a_sawtooth():
+    from mosaic_export.data.sim import _engine_hz, _road_ride
+
+    dt = 1.0 / RATE_HZ
+    t = np.arange(int(20.0 * RATE_HZ)) * dt
+    v = np.where(t < 5.0, 0.0, 10.0)  # parked, then rolling at 10 m/s (a step is enough here)
+    heave, pitch, roll = _road_ride(np.random.default_rng(2), t, dt, v, np.zeros_like(v), 1.0)
+    still, rolling = t < 4.0, t > 6.0  # 0.1 s smoothing reaches 0.8 s
+    for rate in (heave[1], heave[2], pitch[1], roll[1]):
+        assert np.max(np.abs(rate[still])) < 1e-12
+        assert np.sqrt(np.mean(rate[rolling] ** 2)) > 1e-4
+    f = _engine_hz(np.linspace(0.0, 35.0, 3501), np.random.default_rng(0))
+    assert np.all(f >= 22.0) and np.all(f <= 90.0)
+    assert np.sum(np.diff(f) < -5.0) >= 3  # drops at each upshift
+    assert f[0] == f[10] and f[-1] > f[0]  # idle at a standstill
+
+
+def test_vehicle_ride_arguments():
+    with pytest.raises(DataError, match="unknown vehicle_ride"):
+        simulate("vehicle", 10.0, seed=1, vehicle_ride="bumpy")
+    with pytest.raises(DataError, match="vehicle only"):
+        simulate("drone", 10.0, seed=1, vehicle_ride="road-profile")
+    seq = simulate_sequence("vehicle", 10.0, seed=1, vehicle_ride="road-profile")
+    assert "vehicle_ride='road-profile'" in seq.source["conversion"]
+    assert "vehicle_ride" not in simulate_sequence("vehicle", 10.0, seed=1).source["conversion"]

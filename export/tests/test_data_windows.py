@@ -172,3 +172,20 @@ def test_foot_mounted_allocation_and_build_flag(tmp_path):
     with pytest.raises(DataError):
         build(tmp_path, sim_hours=0.0, trajectory_min=1.0, use_real=False, data_root=None, seed=78,
               log=lambda *_: None, foot_prob=-0.1)
+
+
+def test_vehicle_ride_build_flag(tmp_path):
+    with pytest.raises(DataError, match="vehicle ride model"):
+        build(tmp_path / "bad", sim_hours=1.0 / 60, trajectory_min=1.0, use_real=False, data_root=None,
+              seed=79, log=lambda *_: None, vehicle_ride="bumpy")
+    windows = {}
+    for ride in ("speed-scaled", "road-profile"):
+        summary = build(tmp_path / ride, sim_hours=2.0 / 60, trajectory_min=2.0, use_real=False, data_root=None,
+                        seed=79, log=lambda *_: None, vehicle_ride=ride)
+        assert summary["sim_vehicle_ride"] == ride
+        with np.load(tmp_path / ride / "train.npz") as z:
+            windows[ride] = {c: z["imu_l0"][z["carrier"] == CARRIERS.index(c)] for c in ("vehicle", "drone")}
+    # only the car's IMU changes; every other carrier's windows are the same
+    assert np.array_equal(windows["speed-scaled"]["drone"], windows["road-profile"]["drone"])
+    assert windows["speed-scaled"]["vehicle"].shape == windows["road-profile"]["vehicle"].shape
+    assert not np.allclose(windows["speed-scaled"]["vehicle"], windows["road-profile"]["vehicle"], atol=1e-3)

@@ -1,7 +1,8 @@
 """Builds the training and validation windows.
 
     python -m mosaic_export.data.build_windows --out export/.cache/windows [--sim-hours H]
-        [--sim-trajectory-min M] [--foot-prob P] [--no-real] [--data-root DIR] [--seed S]
+        [--sim-trajectory-min M] [--foot-prob P] [--vehicle-ride MODEL] [--no-real] [--data-root DIR]
+        [--seed S]
 
 Sources: every non-evaluation real recording in shared/data (loaders registry; the evaluation
 sequences never enter) plus `--sim-hours` of simulated data per carrier (the only quadruped source),
@@ -10,11 +11,12 @@ from the evaluation seeds). A fraction `--foot-prob` (default 0.33) of the simul
 trajectories is foot-mounted (IMU on the shoe; sim.py `_foot`), one mode per trajectory, chosen
 deterministically by trajectory index (`foot_mounted`: round(k p) of k trajectories, 2 of the 6 at
 the defaults) rather than drawn, so the mix does not depend on luck and the other pedestrian
-trajectories are the same as in a build without the option. Writes `train.npz` and `val.npz`
+trajectories are the same as in a build without the option. `--vehicle-ride` picks the simulated
+car's ride-vibration model (sim.py `VEHICLE_RIDES`; the trajectories are the same under both). Writes `train.npz` and `val.npz`
 (imu_l0 (N,500,9) f32: acc m/s^2 and gyro rad/s in L0, up_imu unitless, see data/windows.py;
 vel_l0 (N,500,3) f32, carrier (N,) int64 index into CARRIERS, weight (N,) f32, seq (N,) str,
 start (N,) int64 window start sample) and `summary.json` (windows and hours per carrier and
-source, `sim_foot_prob`, and each simulated trajectory's motion mode).
+source, `sim_foot_prob`, `sim_vehicle_ride`, and each simulated trajectory's motion mode).
 """
 
 from __future__ import annotations
@@ -36,7 +38,7 @@ from .convert_eval import EVAL_SIM_SEEDS
 from .errors import DataError
 from .loaders import list_recordings
 from .resample import to_canonical
-from .sim import simulate_sequence
+from .sim import VEHICLE_RIDES, simulate_sequence
 from .windows import STRIDE, VAL_HEAD, VAL_TAIL, WINDOW, WindowCollector
 
 DEFAULT_SEED = 20_240_001
@@ -80,8 +82,10 @@ def sim_plan(hours_per_carrier: float, trajectory_min: float, seed: int) -> list
 
 
 def build(out: Path, sim_hours: float, trajectory_min: float, use_real: bool, data_root, seed: int,
-          log=print, foot_prob: float = DEFAULT_FOOT_PROB) -> dict:
+          log=print, foot_prob: float = DEFAULT_FOOT_PROB, vehicle_ride: str = VEHICLE_RIDES[0]) -> dict:
     foot_mounted(0, foot_prob)  # validates foot_prob before any work
+    if vehicle_ride not in VEHICLE_RIDES:
+        raise DataError(f"unknown vehicle ride model {vehicle_ride!r}; expected one of {VEHICLE_RIDES}")
     coll = WindowCollector(WINDOW, STRIDE)
     stats = {"train": defaultdict(lambda: defaultdict(int)), "val": defaultdict(lambda: defaultdict(int))}
     hours = defaultdict(lambda: defaultdict(float))
@@ -121,6 +125,8 @@ def build(out: Path, sim_hours: float, trajectory_min: float, use_real: bool, da
             # hand-held/body-worn draw exactly as without the option
             kw["foot_prob"] = 1.0 if foot_mounted(n_ped, foot_prob) else 0.0
             n_ped += 1
+        elif carrier == "vehicle":
+            kw["vehicle_ride"] = vehicle_ride
         seq = simulate_sequence(carrier, dur, s, static_s=static_s, **kw)  # named sim_<carrier>_<seed>
         mode = sim_mode(seq)
         c = coll.add(seq)
@@ -135,7 +141,8 @@ def build(out: Path, sim_hours: float, trajectory_min: float, use_real: bool, da
         "window": WINDOW, "channels": IMU_UP_CHANNELS,
         "stride": STRIDE, "margin": WINDOW, "val_head": VAL_HEAD, "val_tail": VAL_TAIL,
         "rate_hz": 200, "carriers": list(CARRIERS), "sim_hours_per_carrier": sim_hours,
-        "sim_trajectory_min": trajectory_min, "sim_foot_prob": foot_prob, "seed": seed, "real_data": use_real,
+        "sim_trajectory_min": trajectory_min, "sim_foot_prob": foot_prob,
+        "sim_vehicle_ride": vehicle_ride, "seed": seed, "real_data": use_real,
         "excluded_eval_recordings": excluded,
     }
     for split in ("train", "val"):
@@ -167,13 +174,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--foot-prob", type=float, default=DEFAULT_FOOT_PROB,
                     help="fraction of the simulated pedestrian trajectories that are foot-mounted "
                          f"(default {DEFAULT_FOOT_PROB}; 0 = none)")
+    ap.add_argument("--vehicle-ride", choices=VEHICLE_RIDES, default=VEHICLE_RIDES[0],
+                    help=f"ride-vibration model of the simulated car (default {VEHICLE_RIDES[0]})")
     ap.add_argument("--no-real", action="store_true", help="simulation only")
     ap.add_argument("--data-root", default=None, help="shared data folder (default $MOSAIC_DATA_ROOT, else shared/data beside the checkout)")
     ap.add_argument("--seed", type=int, default=DEFAULT_SEED)
     args = ap.parse_args(argv)
     try:
         build(Path(args.out), args.sim_hours, args.sim_trajectory_min, not args.no_real, args.data_root, args.seed,
-              foot_prob=args.foot_prob)
+              foot_prob=args.foot_prob, vehicle_ride=args.vehicle_ride)
     except DataError as e:
         print(f"error: {e}", file=sys.stderr)
         return 1

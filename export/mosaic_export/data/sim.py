@@ -24,7 +24,10 @@ Carriers (body frame x forward, y left, z up):
              40-600 m, intersection turns of radius 8-15 m) limited to 3.5 m/s^2 lateral
              acceleration, road grade and bank, suspension pitch/roll from longitudinal and
              lateral acceleration, body bounce, pitch and roll on the suspension (~1-2 Hz) and
-             road heave (both speed-dependent), engine vibration (28-85 Hz).
+             road heave (both speed-dependent), engine vibration (28-85 Hz). With
+             `vehicle_ride="road-profile"` the ride comes instead from ISO 8608 road sections
+             (classes A-C) under the front and rear wheels, a wheel non-uniformity once per
+             revolution and an engine behind a six-speed gearbox (`_road_ride`, `_engine_hz`).
   pedestrian walking person with a hand-held device (tilted 20-60 deg, hand sway) or a body-worn
              one (waist/chest, upright, any yaw): speed 0.8-1.6 m/s with stops, step frequency
              1.5-2.2 Hz with vertical bounce, lateral sway at half the step frequency, heel-strike
@@ -289,8 +292,91 @@ def _noise(rng, n, dt, sigma_s, rms, orders=(0, 1, 2)):
     return [oaconvolve(w, _gauss_kernel(sigma_n, o) / dt ** o, mode="valid") for o in orders]
 
 
+# ----------------------------------------------------------------------------- vehicle ride
+VEHICLE_RIDES = ("speed-scaled", "road-profile")
+"""Ride-vibration models of the simulated car (`simulate(vehicle_ride=...)`): "speed-scaled" sets the
+amplitudes of road heave, body bounce, pitch and roll as fixed linear functions of the speed and the
+engine frequency as 28 + 1.6 v Hz; "road-profile" drives the wheels over a random road surface and
+lets the speed set the spectrum the way it does on a road (`_road_ride`)."""
+
+ROAD_PSD_N0_CPM = 0.1
+"""Reference spatial frequency of the ISO 8608 road roughness classes, cycles/m."""
+ROAD_PSD_RANGE_M3 = (8e-6, 256e-6)
+"""Range of the displacement PSD at n0 drawn per road section (m^3 = m^2 per cycle/m): from the
+middle of ISO 8608 class A (16e-6 is its geometric mean) to that of class C (256e-6)."""
+_ROAD_DS_M = 0.05
+
+
+def _road_profile(rng, s_end_m: float, gd0_m3: float) -> tuple[np.ndarray, np.ndarray]:
+    """A road height profile (m) on a grid of distance (m) from -10 m to s_end_m + 10 m, with the
+    ISO 8608 displacement PSD Gd(n) = gd0 (n / n0)^-2: a random walk in distance, whose one-sided
+    PSD is 2 sigma^2 / (ds (2 pi n)^2), less its 30 m Gaussian trend (grade is modelled apart)
+    and smoothed over 0.15 m (the tyre's contact patch)."""
+    s = np.arange(-10.0, s_end_m + 10.0 + _ROAD_DS_M, _ROAD_DS_M)
+    sigma = math.sqrt(gd0_m3 * ROAD_PSD_N0_CPM ** 2 * _ROAD_DS_M * (2 * math.pi) ** 2 / 2.0)
+    z = np.cumsum(rng.normal(0.0, sigma, s.shape[0]))
+    z = z - smooth(z, 30.0, _ROAD_DS_M, (0,))[0]
+    return s, smooth(z, 0.15, _ROAD_DS_M, (0,))[0]
+
+
+def _road_ride(rng, t: np.ndarray, dt: float, v: np.ndarray, v1: np.ndarray, vib: float):
+    """Body heave (m, with rates), pitch and roll (rad, with rates) of a car driven at speed v over
+    random road sections (ISO 8608 classes A to C, one drawn per 0.3-3 km), wheelbase 2.5-3.0 m and
+    track 1.5-1.65 m, plus a once-per-revolution wheel non-uniformity. The body follows the mean of
+    its wheels through a ~1.3 Hz low-pass (the sprung mass on the suspension, gain 1-2) and a
+    fraction 3-12 % of the wheels' motion up to ~13 Hz passes through (harshness, wheel hop). The
+    rear wheels see the front wheels' road wheelbase / v later, so the speed shapes the spectrum
+    and the heave/pitch relation; the road class, not the speed, sets the amplitude."""
+    n = t.shape[0]
+    s = integrate(v, v1, dt)
+    s_end = float(s[-1])
+    # road sections: piecewise-constant roughness over distance
+    cuts, gd = [0.0], []
+    while cuts[-1] <= s_end + 20.0:
+        gd.append(math.exp(rng.uniform(*np.log(ROAD_PSD_RANGE_M3))))
+        cuts.append(cuts[-1] + rng.uniform(300.0, 3000.0))
+    grid, zc = _road_profile(rng, s_end, 1.0)
+    _, zd = _road_profile(rng, s_end, 0.25)  # left-right difference: a quarter of the PSD
+    amp = np.sqrt(np.asarray(gd))[np.clip(np.searchsorted(np.asarray(cuts), grid, side="right") - 1, 0, len(gd) - 1)]
+    zc, zd = vib * amp * zc, vib * amp * zd
+    wheelbase, track = rng.uniform(2.5, 3.0), rng.uniform(1.5, 1.65)
+    front, rear = np.interp(s, grid, zc), np.interp(s - wheelbase, grid, zc)
+    diff = 0.5 * (np.interp(s, grid, zd) + np.interp(s - wheelbase, grid, zd))
+    g_body, g_harsh = rng.uniform(1.0, 2.0), rng.uniform(0.03, 0.12)
+    mean = 0.5 * (front + rear)
+    hb = smooth(mean, 0.1, dt)
+    hh = smooth(mean, 0.012, dt)
+    # wheel non-uniformity: a constant transmitted displacement once (and twice) per revolution
+    r_wheel = rng.uniform(0.29, 0.35)
+    d_wheel = vib * rng.uniform(0.002e-3, 0.015e-3)  # m
+    f_w = v / (2 * math.pi * r_wheel)
+    pw, pw1, pw2 = _phase(f_w, v1 / (2 * math.pi * r_wheel), dt, rng.uniform(0, 2 * math.pi))
+    wz = _osc(pw, pw1, pw2, [(1.0, d_wheel, 0.0), (2.0, 0.3 * d_wheel, rng.uniform(0, 6.3))])
+    heave = tuple(g_body * b + g_harsh * h + w for b, h, w in zip(hb, hh, wz))
+    pitch = smooth((rear - front) / wheelbase, 0.1, dt, (0, 1))  # nose down (+) when the front drops
+    roll = smooth(2.0 * diff / track * g_body, 0.1, dt, (0, 1))
+    return heave, pitch, roll
+
+
+def _engine_hz(v_mps: np.ndarray, rng) -> np.ndarray:
+    """Firing frequency (Hz) of an engine behind a six-speed gearbox: idle 22-30 Hz, gears a ratio
+    1.25-1.5 apart, sixth gear giving 40-70 Hz at 30 m/s, and always the lowest gear that keeps it
+    under the shift point (55-90 Hz); so the frequency is a sawtooth in speed whose scale differs
+    from car to car."""
+    idle = rng.uniform(22.0, 30.0)
+    step = rng.uniform(1.25, 1.5)
+    k_top = rng.uniform(40.0, 70.0) / 30.0  # Hz per m/s in sixth gear
+    shift = rng.uniform(55.0, 90.0)
+    ks = k_top * step ** np.arange(5, -1, -1)  # first .. sixth gear
+    f = v_mps[:, None] * ks[None, :]
+    ok = f <= shift
+    gear = np.where(ok.any(axis=1), np.argmax(ok, axis=1), 5)
+    return np.maximum(idle, f[np.arange(v_mps.shape[0]), gear])
+
+
 # ----------------------------------------------------------------------------- vehicle
-def _vehicle(n: int, dt: float, rng: np.random.Generator, static_s: float, vib: float) -> Truth:
+def _vehicle(n: int, dt: float, rng: np.random.Generator, static_s: float, vib: float,
+             vehicle_ride: str = "speed-scaled") -> Truth:
     t = np.arange(n) * dt
     total = n * dt
     highway = rng.random() < 0.4
@@ -333,36 +419,46 @@ def _vehicle(n: int, dt: float, rng: np.random.Generator, static_s: float, vib: 
     th, th1 = _noise(rng, n, dt, 20.0, math.radians(1.2), (0, 1))   # road grade
     ph, ph1 = _noise(rng, n, dt, 10.0, math.radians(1.0), (0, 1))   # road bank
 
-    # road heave (m) in the path frame, growing with speed; engine vibration
-    heave_rms_acc = vib * (0.05 + 0.03 * v)  # m/s^2 of vertical acceleration
-    k0 = _gauss_kernel(max(0.012 / dt, 0.5), 0)
-    k2 = _gauss_kernel(max(0.012 / dt, 0.5), 2) / dt ** 2
-    heave_rms = heave_rms_acc * math.sqrt(float(np.sum(k0 * k0)) / float(np.sum(k2 * k2)))
-    hz, hz1, hz2 = _noise(rng, n, dt, 0.012, heave_rms)
-    f_eng, f_eng1 = smooth(np.clip(28.0 + 1.6 * v_cmd, 28.0, 85.0), 1.0, dt, (0, 1))
+    road = vehicle_ride == "road-profile"
+    if not road:
+        # road heave (m) in the path frame, growing with speed
+        heave_rms_acc = vib * (0.05 + 0.03 * v)  # m/s^2 of vertical acceleration
+        k0 = _gauss_kernel(max(0.012 / dt, 0.5), 0)
+        k2 = _gauss_kernel(max(0.012 / dt, 0.5), 2) / dt ** 2
+        heave_rms = heave_rms_acc * math.sqrt(float(np.sum(k0 * k0)) / float(np.sum(k2 * k2)))
+        hz, hz1, hz2 = _noise(rng, n, dt, 0.012, heave_rms)
+    # engine vibration
+    f_cmd = _engine_hz(v_cmd, rng) if road else np.clip(28.0 + 1.6 * v_cmd, 28.0, 85.0)
+    f_eng, f_eng1 = smooth(f_cmd, 1.0, dt, (0, 1))
     pe, pe1, pe2 = _phase(f_eng, f_eng1, dt, rng.uniform(0, 2 * math.pi))
     a_eng = vib * rng.uniform(0.08, 0.3)  # m/s^2
     amp, amp1, amp2 = smooth(a_eng / (2 * math.pi * f_eng) ** 2, 1.0, dt)
     ez, ez1, ez2 = _modulate(amp, amp1, amp2, *_osc(pe, pe1, pe2, [(1.0, 1.0, 0.0), (2.0, 0.3, 1.0)]))
-    # body bounce on the suspension (~1-2 Hz), growing with speed: highway ride vibration of a
-    # passenger car is a few tenths of m/s^2 RMS vertically (ISO 2631 ride-comfort surveys)
-    bounce_rms_acc = vib * (0.03 + 0.012 * v)  # m/s^2
-    sb = 0.1 / dt
-    bounce_rms = bounce_rms_acc * math.sqrt(float(np.sum(_gauss_kernel(sb, 0) ** 2)) / float(np.sum((_gauss_kernel(sb, 2) / dt ** 2) ** 2)))
-    bz, bz1, bz2 = _noise(rng, n, dt, 0.1, bounce_rms)
+    if road:
+        (_, hz1, hz2), (bp, bp1), (br, br1) = _road_ride(rng, t, dt, v, v1, vib)
+        vz1, vz2 = hz1 + ez1, hz2 + ez2
+    else:
+        # body bounce on the suspension (~1-2 Hz), growing with speed: highway ride vibration of a
+        # passenger car is a few tenths of m/s^2 RMS vertically (ISO 2631 ride-comfort surveys)
+        bounce_rms_acc = vib * (0.03 + 0.012 * v)  # m/s^2
+        sb = 0.1 / dt
+        bounce_rms = bounce_rms_acc * math.sqrt(float(np.sum(_gauss_kernel(sb, 0) ** 2)) / float(np.sum((_gauss_kernel(sb, 2) / dt ** 2) ** 2)))
+        bz, bz1, bz2 = _noise(rng, n, dt, 0.1, bounce_rms)
+        vz1, vz2 = hz1 + ez1 + bz1, hz2 + ez2 + bz2
     u = np.zeros((n, 3))
     u1 = np.zeros((n, 3))
     u[:, 0], u1[:, 0] = v, v1
-    u[:, 2], u1[:, 2] = hz1 + ez1 + bz1, hz2 + ez2 + bz2
+    u[:, 2], u1[:, 2] = vz1, vz2
 
     # suspension: dive/squat pitch and body roll; engine rocking
     k_pitch, k_roll = rng.uniform(0.004, 0.009), rng.uniform(0.006, 0.012)  # rad per m/s^2
     a_lat, a_lat1 = v * r, v1 * r + v * r1
     rock_amp = vib * rng.uniform(0.003, 0.015) / (2 * math.pi * 40.0)  # rad (rate amplitude / omega)
     rk, rk1, _ = _osc(pe, pe1, pe2, [(1.0, rock_amp, 0.5)])
-    # body pitch and roll on the suspension over road unevenness (~1-2 Hz), growing with speed
-    bp, bp1 = _noise(rng, n, dt, 0.1, vib * (0.0004 + 0.00008 * v), (0, 1))  # rad
-    br, br1 = _noise(rng, n, dt, 0.1, vib * (0.0003 + 0.00005 * v), (0, 1))  # rad
+    if not road:
+        # body pitch and roll on the suspension over road unevenness (~1-2 Hz), growing with speed
+        bp, bp1 = _noise(rng, n, dt, 0.1, vib * (0.0004 + 0.00008 * v), (0, 1))  # rad
+        br, br1 = _noise(rng, n, dt, 0.1, vib * (0.0003 + 0.00005 * v), (0, 1))  # rad
     o_th, o_th1 = -k_pitch * v1 + bp, -k_pitch * v2 + bp1
     o_ph, o_ph1 = k_roll * a_lat + rk + br, k_roll * a_lat1 + rk1 + br1
     zero = np.zeros(n)
@@ -815,7 +911,7 @@ def draw_mounting(carrier: str, domain: str, rng: np.random.Generator) -> np.nda
 
 def simulate(carrier: str, duration_s: float, seed: int, rate_hz: float = RATE_HZ, profile: str | None = None,
              domain: str = "nominal", static_s: float = 3.0, mount_r_bi: np.ndarray | None = None,
-             vibration: float = 1.0, foot_prob: float = 0.0) -> SimResult:
+             vibration: float = 1.0, foot_prob: float = 0.0, vehicle_ride: str = "speed-scaled") -> SimResult:
     """Simulates one sequence of a carrier. Deterministic for a given argument set.
 
     profile: a `sensor_model.PROFILES` name (default: drawn among the nominal ones, or the low-cost
@@ -826,6 +922,8 @@ def simulate(carrier: str, duration_s: float, seed: int, rate_hz: float = RATE_H
     random number, so sequences are the same as without the option. A foot-mounted sequence whose
     profile is not given draws among the nominal profiles with +-2000 deg/s and >= +-16 g
     (`FOOT_PROFILES`), since a foot's gyro peaks exceed the MTi-30's +-450 deg/s.
+    vehicle_ride (vehicle only; another carrier must leave the default): one of `VEHICLE_RIDES`.
+    Both draw the same trajectory for a seed; only the vibration differs.
     """
     if carrier not in CARRIERS:
         raise DataError(f"unknown carrier {carrier!r}; expected one of {CARRIERS}")
@@ -839,11 +937,17 @@ def simulate(carrier: str, duration_s: float, seed: int, rate_hz: float = RATE_H
         raise DataError(f"foot_prob must be within [0, 1], got {foot_prob}")
     if foot_prob > 0.0 and carrier != "pedestrian":
         raise DataError(f"foot_prob applies to the pedestrian only, not {carrier!r}")
+    if vehicle_ride not in VEHICLE_RIDES:
+        raise DataError(f"unknown vehicle_ride {vehicle_ride!r}; expected one of {VEHICLE_RIDES}")
+    if vehicle_ride != VEHICLE_RIDES[0] and carrier != "vehicle":
+        raise DataError(f"vehicle_ride applies to the vehicle only, not {carrier!r}")
     ss = np.random.SeedSequence([int(seed), CARRIERS.index(carrier)])
     r_traj, r_mount, r_sensor = (np.random.default_rng(s) for s in ss.spawn(3))
     n = int(round(duration_s * rate_hz)) + 1
     dt = 1.0 / rate_hz
     kw = {"foot_prob": float(foot_prob)} if carrier == "pedestrian" else {}
+    if carrier == "vehicle":
+        kw["vehicle_ride"] = vehicle_ride
     truth = _GENERATORS[carrier](n, dt, r_traj, static_s, float(vibration), **kw)
     if profile is None:
         choices = FOOT_PROFILES if truth.info.get("mode") == "foot" else NOMINAL_PROFILES
@@ -865,10 +969,14 @@ def simulate(carrier: str, duration_s: float, seed: int, rate_hz: float = RATE_H
 
 def simulate_sequence(carrier: str, duration_s: float, seed: int, name: str | None = None,
                       profile: str | None = None, domain: str = "nominal", static_s: float = 3.0,
-                      foot_prob: float = 0.0) -> Sequence:
+                      foot_prob: float = 0.0, vehicle_ride: str = VEHICLE_RIDES[0]) -> Sequence:
     """simulate() at 200 Hz packed as a canonical Sequence (init 'static' when static_s >= 1 s)."""
-    res = simulate(carrier, duration_s, seed, RATE_HZ, profile, domain, static_s, foot_prob=foot_prob)
-    fp = f", foot_prob={foot_prob:g}" if foot_prob else ""  # absent at 0: earlier sources unchanged
+    res = simulate(carrier, duration_s, seed, RATE_HZ, profile, domain, static_s, foot_prob=foot_prob,
+                   vehicle_ride=vehicle_ride)
+    # options at their defaults are left out of the conversion note: earlier sources unchanged
+    fp = f", foot_prob={foot_prob:g}" if foot_prob else ""
+    if vehicle_ride != VEHICLE_RIDES[0]:
+        fp += f", vehicle_ride={vehicle_ride!r}"
     name = name or f"{SIM_NAME_PREFIX}{carrier}_{seed}"
     m = res.mount_r_bi
     return Sequence(

@@ -358,8 +358,9 @@ def test_foot_deterministic_and_mixed():
 
 
 # ------------------------------------------------------------------- vehicle ride models
-def test_road_profile_ride_strapdown_reproduces_trajectory_at_1khz():
-    res = simulate("vehicle", 25.0, seed=5, rate_hz=1000.0, vehicle_ride="road-profile")
+@pytest.mark.parametrize("ride", ["road-profile", "road-profile-mount"])
+def test_road_profile_ride_strapdown_reproduces_trajectory_at_1khz(ride):
+    res = simulate("vehicle", 25.0, seed=5, rate_hz=1000.0, vehicle_ride=ride)
     assert np.linalg.norm(res.p_w_m[20000] - res.p_w_m[10000]) > 1.0
     pos, vel, att = strapdown(res, 10000, 10.0)
     assert pos < 0.01 and vel < 0.003 and att < 0.005, (pos, vel, att)
@@ -407,6 +408,26 @@ def test_road_profile_ride_keeps_the_trajectory_and_unties_amplitude_from_speed(
     assert len(levels["road-profile"]) >= 3
     spread = {ride: max(v) / min(v) for ride, v in levels.items()}
     assert spread["speed-scaled"] < 1.5 and spread["road-profile"] > 2.0, (spread, levels)
+
+
+def test_mount_gain_scales_the_road_profile_ride_and_keeps_the_drive():
+    # Same seed: the same drive, road and car as "road-profile", all vibration through one gain.
+    from mosaic_export.data.sim import ROAD_MOUNT_GAIN_RANGE
+
+    gains = []
+    for seed in range(4):
+        a = simulate("vehicle", 300.0, seed=seed, vehicle_ride="road-profile")
+        b = simulate("vehicle", 300.0, seed=seed, vehicle_ride="road-profile-mount")
+        # the vibration's vertical velocity, tilted by the road grade, reaches the horizontal
+        np.testing.assert_allclose(a.v_w_mps[:, :2], b.v_w_mps[:, :2], atol=0.005)
+        assert np.max(np.abs(a.p_w_m[:, :2] - b.p_w_m[:, :2])) < 0.05
+        ratios = [float(np.sqrt(np.mean(_band_rms(b.a_w_mps2[:, 2], lo, hi) ** 2)
+                                / np.mean(_band_rms(a.a_w_mps2[:, 2], lo, hi) ** 2)))
+                  for lo, hi in ((0.5, 3.0), (5.0, 50.0))]
+        assert abs(ratios[0] / ratios[1] - 1.0) < 0.05, ratios
+        assert ROAD_MOUNT_GAIN_RANGE[0] * 0.95 < ratios[0] < ROAD_MOUNT_GAIN_RANGE[1] * 1.05, ratios
+        gains.append(ratios[0])
+    assert max(gains) / min(gains) > 1.3, gains  # drawn per drive, not one constant
 
 
 def test_road_profile_ride_is_still_when_stopped_and_engine_frequency_is_a_sawtooth():

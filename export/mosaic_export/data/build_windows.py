@@ -12,7 +12,8 @@ trajectories is foot-mounted (IMU on the shoe; sim.py `_foot`), one mode per tra
 deterministically by trajectory index (`foot_mounted`: round(k p) of k trajectories, 2 of the 6 at
 the defaults) rather than drawn, so the mix does not depend on luck and the other pedestrian
 trajectories are the same as in a build without the option. `--vehicle-ride` picks the simulated
-car's ride-vibration model (sim.py `VEHICLE_RIDES`; the trajectories are the same under both). Writes `train.npz` and `val.npz`
+car's ride-vibration model (sim.py `VEHICLE_RIDES`; the trajectories are the same under each).
+Writes `train.npz` and `val.npz`
 (imu_l0 (N,500,9) f32: acc m/s^2 and gyro rad/s in L0, up_imu unitless, see data/windows.py;
 vel_l0 (N,500,3) f32, carrier (N,) int64 index into CARRIERS, weight (N,) f32, seq (N,) str,
 start (N,) int64 window start sample) and `summary.json` (windows and hours per carrier and

@@ -27,7 +27,8 @@ Carriers (body frame x forward, y left, z up):
              road heave (both speed-dependent), engine vibration (28-85 Hz). With
              `vehicle_ride="road-profile"` the ride comes instead from ISO 8608 road sections
              (classes A-C) under the front and rear wheels, a wheel non-uniformity once per
-             revolution and an engine behind a six-speed gearbox (`_road_ride`, `_engine_hz`).
+             revolution and an engine behind a six-speed gearbox (`_road_ride`, `_engine_hz`);
+             "road-profile-mount" adds a per-drive mounting gain of 0.5-4 on all that vibration.
   pedestrian walking person with a hand-held device (tilted 20-60 deg, hand sway) or a body-worn
              one (waist/chest, upright, any yaw): speed 0.8-1.6 m/s with stops, step frequency
              1.5-2.2 Hz with vertical bounce, lateral sway at half the step frequency, heel-strike
@@ -293,17 +294,25 @@ def _noise(rng, n, dt, sigma_s, rms, orders=(0, 1, 2)):
 
 
 # ----------------------------------------------------------------------------- vehicle ride
-VEHICLE_RIDES = ("speed-scaled", "road-profile")
+VEHICLE_RIDES = ("speed-scaled", "road-profile", "road-profile-mount")
 """Ride-vibration models of the simulated car (`simulate(vehicle_ride=...)`): "speed-scaled" sets the
 amplitudes of road heave, body bounce, pitch and roll as fixed linear functions of the speed and the
 engine frequency as 28 + 1.6 v Hz; "road-profile" drives the wheels over a random road surface and
-lets the speed set the spectrum the way it does on a road (`_road_ride`)."""
+lets the speed set the spectrum the way it does on a road (`_road_ride`); "road-profile-mount" is
+the same drive and road seen through a mounting whose transmissibility differs from car to car
+(`ROAD_MOUNT_GAIN_RANGE`), so the vibration's amplitude says even less about the speed."""
 
 ROAD_PSD_N0_CPM = 0.1
 """Reference spatial frequency of the ISO 8608 road roughness classes, cycles/m."""
 ROAD_PSD_RANGE_M3 = (8e-6, 256e-6)
 """Range of the displacement PSD at n0 drawn per road section (m^3 = m^2 per cycle/m): from the
 middle of ISO 8608 class A (16e-6 is its geometric mean) to that of class C (256e-6)."""
+ROAD_MOUNT_GAIN_RANGE = (0.5, 4.0)
+"""Range (log-uniform, one draw per drive) of the gain between the body's ride and engine vibration
+and what the IMU feels, in mode "road-profile-mount": from a module bolted to the body (0.5-1) to a
+phone in a windshield holder, whose arm resonates in the wheel-hop band and amplifies it several
+times. At 10-21 m/s comma2k19's phone reads 1.4-1.9x the vertical vibration of the median
+"road-profile" car at 0.5-3 Hz (0.21-0.30 m/s^2 RMS) and 2.3-5x at 5-40 Hz (0.30-0.64 m/s^2)."""
 _ROAD_DS_M = 0.05
 
 
@@ -419,7 +428,7 @@ def _vehicle(n: int, dt: float, rng: np.random.Generator, static_s: float, vib: 
     th, th1 = _noise(rng, n, dt, 20.0, math.radians(1.2), (0, 1))   # road grade
     ph, ph1 = _noise(rng, n, dt, 10.0, math.radians(1.0), (0, 1))   # road bank
 
-    road = vehicle_ride == "road-profile"
+    road = vehicle_ride in ("road-profile", "road-profile-mount")
     if not road:
         # road heave (m) in the path frame, growing with speed
         heave_rms_acc = vib * (0.05 + 0.03 * v)  # m/s^2 of vertical acceleration
@@ -459,6 +468,12 @@ def _vehicle(n: int, dt: float, rng: np.random.Generator, static_s: float, vib: 
         # body pitch and roll on the suspension over road unevenness (~1-2 Hz), growing with speed
         bp, bp1 = _noise(rng, n, dt, 0.1, vib * (0.0004 + 0.00008 * v), (0, 1))  # rad
         br, br1 = _noise(rng, n, dt, 0.1, vib * (0.0003 + 0.00005 * v), (0, 1))  # rad
+    if vehicle_ride == "road-profile-mount":
+        # drawn last, so the drive, road and car are those of "road-profile" with the same seed
+        g = math.exp(rng.uniform(*np.log(ROAD_MOUNT_GAIN_RANGE)))
+        vz1, vz2 = g * vz1, g * vz2
+        u[:, 2], u1[:, 2] = vz1, vz2
+        bp, bp1, br, br1, rk, rk1 = (g * x for x in (bp, bp1, br, br1, rk, rk1))
     o_th, o_th1 = -k_pitch * v1 + bp, -k_pitch * v2 + bp1
     o_ph, o_ph1 = k_roll * a_lat + rk + br, k_roll * a_lat1 + rk1 + br1
     zero = np.zeros(n)

@@ -428,7 +428,7 @@ def _vehicle(n: int, dt: float, rng: np.random.Generator, static_s: float, vib: 
     th, th1 = _noise(rng, n, dt, 20.0, math.radians(1.2), (0, 1))   # road grade
     ph, ph1 = _noise(rng, n, dt, 10.0, math.radians(1.0), (0, 1))   # road bank
 
-    road = vehicle_ride in ("road-profile", "road-profile-mount")
+    road = vehicle_ride != "speed-scaled"  # both road-profile models
     if not road:
         # road heave (m) in the path frame, growing with speed
         heave_rms_acc = vib * (0.05 + 0.03 * v)  # m/s^2 of vertical acceleration
@@ -471,8 +471,7 @@ def _vehicle(n: int, dt: float, rng: np.random.Generator, static_s: float, vib: 
     if vehicle_ride == "road-profile-mount":
         # drawn last, so the drive, road and car are those of "road-profile" with the same seed
         g = math.exp(rng.uniform(*np.log(ROAD_MOUNT_GAIN_RANGE)))
-        vz1, vz2 = g * vz1, g * vz2
-        u[:, 2], u1[:, 2] = vz1, vz2
+        u[:, 2], u1[:, 2] = g * vz1, g * vz2
         bp, bp1, br, br1, rk, rk1 = (g * x for x in (bp, bp1, br, br1, rk, rk1))
     o_th, o_th1 = -k_pitch * v1 + bp, -k_pitch * v2 + bp1
     o_ph, o_ph1 = k_roll * a_lat + rk + br, k_roll * a_lat1 + rk1 + br1
@@ -938,7 +937,7 @@ def simulate(carrier: str, duration_s: float, seed: int, rate_hz: float = RATE_H
     profile is not given draws among the nominal profiles with +-2000 deg/s and >= +-16 g
     (`FOOT_PROFILES`), since a foot's gyro peaks exceed the MTi-30's +-450 deg/s.
     vehicle_ride (vehicle only; another carrier must leave the default): one of `VEHICLE_RIDES`.
-    Both draw the same trajectory for a seed; only the vibration differs.
+    Each draws the same trajectory for a seed; only the vibration differs.
     """
     if carrier not in CARRIERS:
         raise DataError(f"unknown carrier {carrier!r}; expected one of {CARRIERS}")

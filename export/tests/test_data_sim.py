@@ -382,7 +382,7 @@ def test_road_profile_matches_its_iso_8608_class():
         assert 0.7 < ratio < 1.3, (n_cpm, ratio)
 
 
-def _band_rms(x, lo_hz, hi_hz, rate_hz=RATE_HZ):
+def _bandpass(x, lo_hz, hi_hz, rate_hz=RATE_HZ):
     from scipy.signal import butter, sosfiltfilt
 
     return sosfiltfilt(butter(4, [lo_hz, hi_hz], btype="band", fs=rate_hz, output="sos"), x)
@@ -404,7 +404,7 @@ def test_road_profile_ride_keeps_the_trajectory_and_unties_amplitude_from_speed(
             speed = np.linalg.norm(res.v_w_mps, axis=1)
             m = (speed > 12.0) & (speed < 20.0)
             if m.sum() > 20 * RATE_HZ:
-                levels[ride].append(float(np.sqrt(np.mean(_band_rms(res.a_w_mps2[:, 2], 0.5, 3.0)[m] ** 2))))
+                levels[ride].append(float(np.sqrt(np.mean(_bandpass(res.a_w_mps2[:, 2], 0.5, 3.0)[m] ** 2))))
     assert len(levels["road-profile"]) >= 3
     spread = {ride: max(v) / min(v) for ride, v in levels.items()}
     assert spread["speed-scaled"] < 1.5 and spread["road-profile"] > 2.0, (spread, levels)
@@ -421,8 +421,8 @@ def test_mount_gain_scales_the_road_profile_ride_and_keeps_the_drive():
         # the vibration's vertical velocity, tilted by the road grade, reaches the horizontal
         np.testing.assert_allclose(a.v_w_mps[:, :2], b.v_w_mps[:, :2], atol=0.005)
         assert np.max(np.abs(a.p_w_m[:, :2] - b.p_w_m[:, :2])) < 0.05
-        ratios = [float(np.sqrt(np.mean(_band_rms(b.a_w_mps2[:, 2], lo, hi) ** 2)
-                                / np.mean(_band_rms(a.a_w_mps2[:, 2], lo, hi) ** 2)))
+        ratios = [float(np.sqrt(np.mean(_bandpass(b.a_w_mps2[:, 2], lo, hi) ** 2)
+                                / np.mean(_bandpass(a.a_w_mps2[:, 2], lo, hi) ** 2)))
                   for lo, hi in ((0.5, 3.0), (5.0, 50.0))]
         assert abs(ratios[0] / ratios[1] - 1.0) < 0.05, ratios
         assert ROAD_MOUNT_GAIN_RANGE[0] * 0.95 < ratios[0] < ROAD_MOUNT_GAIN_RANGE[1] * 1.05, ratios
@@ -436,7 +436,7 @@ def test_road_profile_ride_is_still_when_stopped_and_engine_frequency_is_a_sawto
     dt = 1.0 / RATE_HZ
     t = np.arange(int(20.0 * RATE_HZ)) * dt
     v = np.where(t < 5.0, 0.0, 10.0)  # parked, then rolling at 10 m/s (a step is enough here)
-    heave, pitch, roll = _road_ride(np.random.default_rng(2), t, dt, v, np.zeros_like(v), 1.0)
+    heave, pitch, roll = _road_ride(np.random.default_rng(2), dt, v, np.zeros_like(v), 1.0)
     still, rolling = t < 4.0, t > 6.0  # 0.1 s smoothing reaches 0.8 s
     for rate in (heave[1], heave[2], pitch[1], roll[1]):
         assert np.max(np.abs(rate[still])) < 1e-12

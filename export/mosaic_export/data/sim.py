@@ -328,7 +328,7 @@ def _road_profile(rng, s_end_m: float, gd0_m3: float) -> tuple[np.ndarray, np.nd
     return s, smooth(z, 0.15, _ROAD_DS_M, (0,))[0]
 
 
-def _road_ride(rng, t: np.ndarray, dt: float, v: np.ndarray, v1: np.ndarray, vib: float):
+def _road_ride(rng, dt: float, v: np.ndarray, v1: np.ndarray, vib: float):
     """Body heave (m, with rates), pitch and roll (rad, with rates) of a car driven at speed v over
     random road sections (ISO 8608 classes A to C, one drawn per 0.3-3 km), wheelbase 2.5-3.0 m and
     track 1.5-1.65 m, plus a once-per-revolution wheel non-uniformity. The body follows the mean of
@@ -336,7 +336,6 @@ def _road_ride(rng, t: np.ndarray, dt: float, v: np.ndarray, v1: np.ndarray, vib
     fraction 3-12 % of the wheels' motion up to ~13 Hz passes through (harshness, wheel hop). The
     rear wheels see the front wheels' road wheelbase / v later, so the speed shapes the spectrum
     and the heave/pitch relation; the road class, not the speed, sets the amplitude."""
-    n = t.shape[0]
     s = integrate(v, v1, dt)
     s_end = float(s[-1])
     # road sections: piecewise-constant roughness over distance
@@ -385,7 +384,7 @@ def _engine_hz(v_mps: np.ndarray, rng) -> np.ndarray:
 
 # ----------------------------------------------------------------------------- vehicle
 def _vehicle(n: int, dt: float, rng: np.random.Generator, static_s: float, vib: float,
-             vehicle_ride: str = "speed-scaled") -> Truth:
+             vehicle_ride: str = VEHICLE_RIDES[0]) -> Truth:
     t = np.arange(n) * dt
     total = n * dt
     highway = rng.random() < 0.4
@@ -428,7 +427,7 @@ def _vehicle(n: int, dt: float, rng: np.random.Generator, static_s: float, vib: 
     th, th1 = _noise(rng, n, dt, 20.0, math.radians(1.2), (0, 1))   # road grade
     ph, ph1 = _noise(rng, n, dt, 10.0, math.radians(1.0), (0, 1))   # road bank
 
-    road = vehicle_ride != "speed-scaled"  # both road-profile models
+    road = vehicle_ride != VEHICLE_RIDES[0]  # both road-profile models
     if not road:
         # road heave (m) in the path frame, growing with speed
         heave_rms_acc = vib * (0.05 + 0.03 * v)  # m/s^2 of vertical acceleration
@@ -444,7 +443,7 @@ def _vehicle(n: int, dt: float, rng: np.random.Generator, static_s: float, vib: 
     amp, amp1, amp2 = smooth(a_eng / (2 * math.pi * f_eng) ** 2, 1.0, dt)
     ez, ez1, ez2 = _modulate(amp, amp1, amp2, *_osc(pe, pe1, pe2, [(1.0, 1.0, 0.0), (2.0, 0.3, 1.0)]))
     if road:
-        (_, hz1, hz2), (bp, bp1), (br, br1) = _road_ride(rng, t, dt, v, v1, vib)
+        (_, hz1, hz2), (bp, bp1), (br, br1) = _road_ride(rng, dt, v, v1, vib)
         vz1, vz2 = hz1 + ez1, hz2 + ez2
     else:
         # body bounce on the suspension (~1-2 Hz), growing with speed: highway ride vibration of a
@@ -925,7 +924,7 @@ def draw_mounting(carrier: str, domain: str, rng: np.random.Generator) -> np.nda
 
 def simulate(carrier: str, duration_s: float, seed: int, rate_hz: float = RATE_HZ, profile: str | None = None,
              domain: str = "nominal", static_s: float = 3.0, mount_r_bi: np.ndarray | None = None,
-             vibration: float = 1.0, foot_prob: float = 0.0, vehicle_ride: str = "speed-scaled") -> SimResult:
+             vibration: float = 1.0, foot_prob: float = 0.0, vehicle_ride: str = VEHICLE_RIDES[0]) -> SimResult:
     """Simulates one sequence of a carrier. Deterministic for a given argument set.
 
     profile: a `sensor_model.PROFILES` name (default: drawn among the nominal ones, or the low-cost

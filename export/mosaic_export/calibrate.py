@@ -20,40 +20,26 @@ import json
 from pathlib import Path
 
 import numpy as np
-import onnxruntime as ort
 
 from mosaic_export import CARRIERS
-from mosaic_export.bundle import bundle_channels
+from mosaic_export.speed_readout import BundleRunner
 
 CHI2_1_MEDIAN = 0.454936
 
 
-def softmax(x: np.ndarray) -> np.ndarray:
-    e = np.exp(x - x.max(axis=-1, keepdims=True))
-    return e / e.sum(axis=-1, keepdims=True)
-
-
 def calibrate(bundle: Path, windows: Path, max_windows: int = 4000) -> dict:
-    manifest = json.loads((bundle / "manifest.json").read_text())
-    opts = ort.SessionOptions()
-    opts.intra_op_num_threads = 2
-    enc = ort.InferenceSession(str(bundle / manifest["graphs"]["encoder"]["file"]), opts, providers=["CPUExecutionProvider"])
-    head = ort.InferenceSession(str(bundle / manifest["graphs"]["head"]["file"]), opts, providers=["CPUExecutionProvider"])
+    runner = BundleRunner(bundle)
     z = np.load(windows)
     imu, vel, car = z["imu_l0"], z["vel_l0"], z["carrier"]
     n = min(len(car), max_windows)
-    t = manifest["window"]
-    c = bundle_channels(manifest)
-    if imu.ndim != 3 or imu.shape[1] != t or imu.shape[2] < c:
-        raise ValueError(f"{windows}: imu_l0 windows of shape {imu.shape[1:]}, the bundle's encoder takes ({t}, {c})")
+    t = runner.window
+    runner.check_windows(imu, str(windows))
     q, h = t // 4, t // 2
     segs = [(q, h), (h, 3 * q)]
     ratios: dict[int, list[np.ndarray]] = {k: [] for k in range(len(CARRIERS))}
     for i in range(n):
-        feat, s1, s2, logits = enc.run(None, {"imu_l0": np.ascontiguousarray(imu[i : i + 1, :, :c])})
-        w = softmax(logits).astype(np.float32)
-        v, s, _ = head.run(None, {"feat": feat, "skip1": s1, "skip2": s2, "routing_weights": w})
-        v, s = v[0].astype(np.float64), s[0].astype(np.float64)
+        v, s, _ = runner.predict(imu[i])
+        v, s = v.astype(np.float64), s.astype(np.float64)
         for a, b in segs:
             m = b - a
             zp = v[a:b].mean(axis=0)

@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from mosaic_export import CARRIERS
-from mosaic_export.speed_readout import BundleRunner
+from mosaic_export.runner import BundleRunner
 
 CHI2_1_MEDIAN = 0.454936
 

@@ -2,7 +2,7 @@
 against the true one, summarised per carrier, data source and speed bin.
 
 The filter cannot undo a network that reads a consistent fraction of the true speed (a shrinkage
-toward the training mean, or a car read at a fifth of its speed), so this is the first thing to look
+toward the training mean, or a car read at a quarter of its speed), so this is the first thing to look
 at when a carrier's ATE is far above its floor. Speeds are the norms of the window-mean horizontal
 velocity (L0 x, y; m/s). The windows are built with the ground-truth attitude, as the training
 windows are: the runtime's own attitude error is not in these numbers.
@@ -27,49 +27,12 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import onnxruntime as ort
 
 from mosaic_export import CARRIERS
-from mosaic_export.bundle import bundle_channels
+from mosaic_export.runner import BundleRunner
 
 DEFAULT_EDGES_MPS = (0.0, 1.0, 2.0, 4.0, 6.0, 10.0, 20.0, 40.0)
 MIN_RATIO_SPEED_MPS = 0.1  # windows slower than this have no meaningful read / true ratio
-
-
-def softmax(x: np.ndarray) -> np.ndarray:
-    e = np.exp(x - x.max(axis=-1, keepdims=True))
-    return e / e.sum(axis=-1, keepdims=True)
-
-
-class BundleRunner:
-    """The base network of a bundle (encoder, softmax routing, head) on single windows."""
-
-    def __init__(self, bundle: Path, threads: int = 2):
-        self.manifest = json.loads((bundle / "manifest.json").read_text())
-        opts = ort.SessionOptions()
-        opts.intra_op_num_threads = threads
-        graphs = self.manifest["graphs"]
-        self.encoder = ort.InferenceSession(str(bundle / graphs["encoder"]["file"]), opts,
-                                            providers=["CPUExecutionProvider"])
-        self.head = ort.InferenceSession(str(bundle / graphs["head"]["file"]), opts,
-                                         providers=["CPUExecutionProvider"])
-        self.window = int(self.manifest["window"])
-        self.channels = bundle_channels(self.manifest)
-
-    def check_windows(self, imu_l0: np.ndarray, what: str) -> None:
-        """Raises ValueError unless imu_l0 is (N, window, >= channels)."""
-        if imu_l0.ndim != 3 or imu_l0.shape[1] != self.window or imu_l0.shape[2] < self.channels:
-            raise ValueError(f"{what}: imu_l0 windows of shape {imu_l0.shape[1:]}, the bundle's encoder "
-                             f"takes ({self.window}, {self.channels})")
-
-    def predict(self, imu_l0: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """One window (T, >= C) -> (velocity (T, 3) m/s in L0, variance (T, 3) (m/s)^2, routing
-        weights (4,)). Only the bundle's first C channels are fed."""
-        x = np.ascontiguousarray(imu_l0[None, :, : self.channels], dtype=np.float32)
-        feat, s1, s2, logits = self.encoder.run(None, {"imu_l0": x})
-        w = softmax(logits).astype(np.float32)
-        v, s, _ = self.head.run(None, {"feat": feat, "skip1": s1, "skip2": s2, "routing_weights": w})
-        return v[0], s[0], w[0]
 
 
 @dataclass
@@ -149,6 +112,9 @@ def from_windows_file(runner: BundleRunner, path: Path) -> Readout:
     missing = [k for k in ("imu_l0", "vel_l0", "carrier", "seq") if k not in z.files]
     if missing:
         raise ValueError(f"{path}: not a windows file (missing {', '.join(missing)})")
+    bad = [int(c) for c in z["carrier"] if not 0 <= int(c) < len(CARRIERS)]
+    if bad:
+        raise ValueError(f"{path}: carrier index {bad[0]} outside 0..{len(CARRIERS) - 1} ({', '.join(CARRIERS)})")
     car = np.array([CARRIERS[int(c)] for c in z["carrier"]])
     start = z["start"] if "start" in z.files else np.zeros(len(car), dtype=np.int64)
     return readout_windows(runner, z["imu_l0"], z["vel_l0"], car, z["seq"], start)

@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from mosaic_export.fixture import read_fixture
-from mosaic_export.speed_readout import BundleRunner, Readout, main, source_of, summarise
+from mosaic_export.runner import BundleRunner
+from mosaic_export.speed_readout import Readout, main, source_of, summarise
 
 ROOT = Path(__file__).resolve().parents[2]
 BUNDLE = ROOT / "models" / "mosaic-v1"
@@ -122,6 +123,11 @@ def test_command_rejects_bad_input_with_exit_code_2(tmp_path, capsys):
     np.savez(bad, imu_l0=np.zeros((1, 500, 9), dtype=np.float32))
     assert main(["--bundle", str(BUNDLE), "--windows", str(bad)]) == 2
     assert "not a windows file (missing vel_l0, carrier, seq)" in capsys.readouterr().err
+    odd = tmp_path / "odd.npz"
+    np.savez(odd, imu_l0=np.zeros((1, 500, 9), dtype=np.float32), vel_l0=np.zeros((1, 500, 3), dtype=np.float32),
+             carrier=np.array([7]), seq=np.array(["sim_a"]))
+    assert main(["--bundle", str(BUNDLE), "--windows", str(odd)]) == 2
+    assert "carrier index 7 outside 0..3" in capsys.readouterr().err
     empty = tmp_path / "empty"
     empty.mkdir()
     assert main(["--bundle", str(BUNDLE), "--sequences", str(empty)]) == 2

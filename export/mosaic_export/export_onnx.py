@@ -194,20 +194,12 @@ def git_commit() -> str:
         return "unknown"
 
 
-def _ort_session(path: Path):
-    import onnxruntime as ort
-
-    so = ort.SessionOptions()
-    so.intra_op_num_threads = 1
-    so.inter_op_num_threads = 1
-    return ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
-
-
 def parity_check(bundle_dir: Path, specs: dict) -> dict:
     """Runs every graph in ONNX Runtime on the fixture inputs; per graph output the max abs diff
     relative to the reference's scale, max |a - b| / max(1, max |b|) (an absolute difference for
     values up to 1; float32 engines agree to ~1e-6 of the magnitude, e.g. on a loss of ~100)."""
     from mosaic_export.fixture import read_fixture
+    from mosaic_export.runner import ort_session
 
     fx = read_fixture(bundle_dir)
     theta = np.fromfile(bundle_dir / "theta_init.f32", dtype="<f4")
@@ -218,7 +210,7 @@ def parity_check(bundle_dir: Path, specs: dict) -> dict:
         scale = max(1.0, float(np.max(np.abs(b)))) if b.size else 1.0
         worst[key] = max(worst.get(key, 0.0), float(np.max(np.abs(np.asarray(a) - b))) / scale)
 
-    sess = {g: _ort_session(bundle_dir / specs[g][0]) for g in specs}
+    sess = {g: ort_session(bundle_dir / specs[g][0]) for g in specs}
     for i in range(fx["imu_l0"].shape[0]):
         enc = sess["encoder"].run(None, {"imu_l0": fx["imu_l0"][i]})
         for name, val in zip(("feat", "skip1", "skip2", "router_logits"), enc):

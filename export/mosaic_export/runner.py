@@ -12,6 +12,14 @@ import onnxruntime as ort
 from mosaic_export.bundle import bundle_channels
 
 
+def ort_session(path: Path, threads: int = 1) -> ort.InferenceSession:
+    """A CPU ONNX Runtime session with `threads` intra-op threads, one inter-op thread."""
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = threads
+    so.inter_op_num_threads = 1
+    return ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+
+
 def softmax(x: np.ndarray) -> np.ndarray:
     e = np.exp(x - x.max(axis=-1, keepdims=True))
     return e / e.sum(axis=-1, keepdims=True)
@@ -22,13 +30,9 @@ class BundleRunner:
 
     def __init__(self, bundle: Path, threads: int = 2):
         self.manifest = json.loads((bundle / "manifest.json").read_text())
-        opts = ort.SessionOptions()
-        opts.intra_op_num_threads = threads
         graphs = self.manifest["graphs"]
-        self.encoder = ort.InferenceSession(str(bundle / graphs["encoder"]["file"]), opts,
-                                            providers=["CPUExecutionProvider"])
-        self.head = ort.InferenceSession(str(bundle / graphs["head"]["file"]), opts,
-                                         providers=["CPUExecutionProvider"])
+        self.encoder = ort_session(bundle / graphs["encoder"]["file"], threads)
+        self.head = ort_session(bundle / graphs["head"]["file"], threads)
         self.window = int(self.manifest["window"])
         self.channels = bundle_channels(self.manifest)
 

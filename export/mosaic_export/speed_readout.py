@@ -182,9 +182,10 @@ def write_outputs(r: Readout, rows: list[dict], out: Path, title: str) -> None:
         w = csv.writer(f)
         w.writerow(["carrier", "source", "seq", "start_sample", "true_vx_mps", "true_vy_mps", "read_vx_mps", "read_vy_mps",
                     "true_speed_mps", "read_speed_mps"])
+        ts, rs = r.true_speed, r.read_speed  # once: each property takes a norm over all windows
         for i in range(len(r.carrier)):
             w.writerow([r.carrier[i], r.source[i], r.seq[i], int(r.start[i]), *(f"{x:.4f}" for x in r.true_xy[i]),
-                        *(f"{x:.4f}" for x in r.read_xy[i]), f"{r.true_speed[i]:.4f}", f"{r.read_speed[i]:.4f}"])
+                        *(f"{x:.4f}" for x in r.read_xy[i]), f"{ts[i]:.4f}", f"{rs[i]:.4f}"])
     (out / "summary.json").write_text(json.dumps({"title": title, "rows": rows}, indent=1) + "\n")
     (out / "summary.md").write_text(markdown(rows, title))
     plot(r, out / "readout.png", title)

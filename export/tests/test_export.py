@@ -4,13 +4,13 @@ from pathlib import Path
 
 import numpy as np
 import onnx
-import onnxruntime as ort
 import pytest
 import torch
 
 from mosaic_export.bundle import verify_bundle
 from mosaic_export.fixture import read_fixture, real_windows, shared_test_bundle
 from mosaic_export.model import adapted_forward
+from mosaic_export.runner import ort_session
 
 TOL = 1e-4
 REPO = Path(__file__).resolve().parents[2]
@@ -18,17 +18,11 @@ COMMITTED = REPO / "models" / "mosaic-v1"
 GRAPHS = ("encoder", "head", "adapter_router", "adapter_residual", "adapter_train_step")
 
 
-def _sess(path):
-    so = ort.SessionOptions()
-    so.intra_op_num_threads = 1
-    return ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
-
-
 @pytest.fixture(scope="module")
 def built():
     bundle, net, adapter = shared_test_bundle()
     m = verify_bundle(bundle)
-    sessions = {g: _sess(bundle / m["graphs"][g]["file"]) for g in GRAPHS}
+    sessions = {g: ort_session(bundle / m["graphs"][g]["file"]) for g in GRAPHS}
     return bundle, net, adapter, m, sessions
 
 
@@ -128,7 +122,7 @@ def test_graph_structure_opset_domain_and_io_limits(built):
 def _fixture_replays(bundle: Path):
     m = verify_bundle(bundle)
     fx = read_fixture(bundle)
-    s = {g: _sess(bundle / m["graphs"][g]["file"]) for g in GRAPHS}
+    s = {g: ort_session(bundle / m["graphs"][g]["file"]) for g in GRAPHS}
     theta = np.fromfile(bundle / m["theta_init"], dtype="<f4")
     worst = 0.0
     for i in range(fx["imu_l0"].shape[0]):

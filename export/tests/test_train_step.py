@@ -1,13 +1,13 @@
 """The exported adapter train step against torch autograd and torch.optim.Adam."""
 
 import numpy as np
-import onnxruntime as ort
 import pytest
 import torch
 
 from mosaic_export.bundle import verify_bundle
 from mosaic_export.fixture import real_windows, shared_test_bundle
 from mosaic_export.model import carrier_prior
+from mosaic_export.runner import ort_session
 from mosaic_export.train_step import TrainStep, build_cache, split_cache
 
 
@@ -15,10 +15,7 @@ from mosaic_export.train_step import TrainStep, build_cache, split_cache
 def setup():
     bundle, net, adapter = shared_test_bundle()
     m = verify_bundle(bundle)
-    so = ort.SessionOptions()
-    so.intra_op_num_threads = 2
-    sess = ort.InferenceSession(str(bundle / m["graphs"]["adapter_train_step"]["file"]), so,
-                                providers=["CPUExecutionProvider"])
+    sess = ort_session(bundle / m["graphs"]["adapter_train_step"]["file"], threads=2)
     b = m["train_batch"]
     ws, _ = real_windows(2 * b)
     x = torch.from_numpy(np.stack([w.imu_l0 for w in ws]))

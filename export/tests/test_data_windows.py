@@ -189,3 +189,26 @@ def test_vehicle_ride_build_flag(tmp_path):
     assert np.array_equal(windows["speed-scaled"]["drone"], windows["road-profile"]["drone"])
     assert windows["speed-scaled"]["vehicle"].shape == windows["road-profile"]["vehicle"].shape
     assert not np.allclose(windows["speed-scaled"]["vehicle"], windows["road-profile"]["vehicle"], atol=1e-3)
+
+
+def test_drone_wind_build_flag(tmp_path):
+    with pytest.raises(DataError, match="sim-drone-wind"):
+        build(tmp_path / "bad", sim_hours=1.0 / 60, trajectory_min=1.0, use_real=False, data_root=None,
+              seed=80, log=lambda *_: None, drone_wind_mps=-2.0)
+    windows = {}
+    for wind in (0.0, 8.0):
+        summary = build(tmp_path / str(wind), sim_hours=2.0 / 60, trajectory_min=2.0, use_real=False,
+                        data_root=None, seed=80, log=lambda *_: None, drone_wind_mps=wind)
+        assert summary["sim_drone_wind_mps"] == wind
+        drones = [s["seq"] for s in summary["sources"] if s["carrier"] == "drone"]
+        assert drones
+        with np.load(tmp_path / str(wind) / "train.npz") as z:
+            windows[wind] = {c: (z["imu_l0"][z["carrier"] == CARRIERS.index(c)], z["vel_l0"][z["carrier"] == CARRIERS.index(c)])
+                             for c in ("vehicle", "drone")}
+    # the same flights (their labels differ only by the L0 heading, which the tilt into the wind
+    # moves), another drag on the IMU; the other carriers unchanged
+    assert np.array_equal(windows[0.0]["vehicle"][0], windows[8.0]["vehicle"][0])
+    calm_v, windy_v = windows[0.0]["drone"][1], windows[8.0]["drone"][1]
+    assert np.array_equal(calm_v[..., 2], windy_v[..., 2])
+    assert np.allclose(np.linalg.norm(calm_v, axis=2), np.linalg.norm(windy_v, axis=2), atol=1e-4)
+    assert not np.allclose(windows[0.0]["drone"][0], windows[8.0]["drone"][0], atol=1e-3)

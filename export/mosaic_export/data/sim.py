@@ -49,6 +49,7 @@ Carriers (body frame x forward, y left, z up):
              (1-8 m/s), aggressive legs (velocity steps up to 10 m/s, ~10 m/s^2), yaw changes,
              turbulence (a random path displacement), rotor vibration (60-95 Hz); attitude from the thrust direction
              (differential flatness: body z along a - g + k v with a linear rotor drag k, yaw free).
+             Calm air by default; with `drone_wind_mps` a constant wind w, so the drag is k (v - w).
 Sensor errors come from `sensor_model` profiles; `domain="shifted"` draws a different mounting
 (arbitrary orientation) and the low-cost error profile, for building an unseen target domain.
 """
@@ -772,7 +773,8 @@ def _quadruped(n: int, dt: float, rng: np.random.Generator, static_s: float, vib
 
 
 # ----------------------------------------------------------------------------- drone
-def _drone(n: int, dt: float, rng: np.random.Generator, static_s: float, vib: float) -> Truth:
+def _drone(n: int, dt: float, rng: np.random.Generator, static_s: float, vib: float,
+           wind_mps: float = 0.0) -> Truth:
     t = np.arange(n) * dt
     total = n * dt
     box = rng.uniform(15.0, 60.0)  # horizontal half-size of the flight area (m)
@@ -818,7 +820,7 @@ def _drone(n: int, dt: float, rng: np.random.Generator, static_s: float, vib: fl
             yaw_kt += [tt, tt + rng.uniform(1.0, 4.0)]
             yaw_kv += [yaw_kv[-1], yaw_kv[-1] + rng.uniform(-math.pi, math.pi)]
         tt += dur
-    flying, _ = smooth((t >= static_s).astype(float), 0.3, dt, (0, 1))
+    flying, flying1 = smooth((t >= static_s).astype(float), 0.3, dt, (0, 1))
     v, a, j = smooth(v_cmd, 0.3, dt)
     # turbulence: a random displacement of the flown path (rms 0.05-0.25 m), so it adds velocity
     # and acceleration without drifting away from the plan
@@ -848,6 +850,15 @@ def _drone(n: int, dt: float, rng: np.random.Generator, static_s: float, vib: fl
     k_drag = rng.uniform(0.15, 0.45)  # 1/s
     tw = a - G_W + k_drag * v
     j = j + k_drag * a
+    info = {"mode": "flight"}
+    if wind_mps > 0.0:
+        # a constant horizontal wind once airborne: the drag opposes the airspeed v - w, which is
+        # all an IMU can see of it (drawn only with the option, so calm flights stay as they were)
+        w_speed, w_dir = rng.uniform(0.0, wind_mps), rng.uniform(-math.pi, math.pi)
+        w_xy = np.array([w_speed * math.cos(w_dir), w_speed * math.sin(w_dir), 0.0])
+        tw = tw - k_drag * flying[:, None] * w_xy
+        j = j - k_drag * flying1[:, None] * w_xy
+        info["wind_mps"] = [round(float(x), 3) for x in w_xy[:2]]
     cps, sps = np.cos(psi), np.sin(psi)
     ay = cps * tw[:, 0] + sps * tw[:, 1]
     by = -sps * tw[:, 0] + cps * tw[:, 1]
@@ -867,7 +878,7 @@ def _drone(n: int, dt: float, rng: np.random.Generator, static_s: float, vib: fl
     eo1 = (psi1 + wob[0][1] * 0.3, theta1 + wob[1][1], phi1 + wob[2][1])
     zero = np.zeros(n)
     p, vw, aw, rb, wb = _compose(dt, (zero, zero, zero), (zero, zero, zero), v, a, eo, eo1, extra_disp=d)
-    return Truth(t, p, vw, aw, rb, wb, {"mode": "flight"})
+    return Truth(t, p, vw, aw, rb, wb, info)
 
 
 _GENERATORS = {"vehicle": _vehicle, "pedestrian": _pedestrian, "quadruped": _quadruped, "drone": _drone}
@@ -924,7 +935,8 @@ def draw_mounting(carrier: str, domain: str, rng: np.random.Generator) -> np.nda
 
 def simulate(carrier: str, duration_s: float, seed: int, rate_hz: float = RATE_HZ, profile: str | None = None,
              domain: str = "nominal", static_s: float = 3.0, mount_r_bi: np.ndarray | None = None,
-             vibration: float = 1.0, foot_prob: float = 0.0, vehicle_ride: str = VEHICLE_RIDES[0]) -> SimResult:
+             vibration: float = 1.0, foot_prob: float = 0.0, vehicle_ride: str = VEHICLE_RIDES[0],
+             drone_wind_mps: float = 0.0) -> SimResult:
     """Simulates one sequence of a carrier. Deterministic for a given argument set.
 
     profile: a `sensor_model.PROFILES` name (default: drawn among the nominal ones, or the low-cost
@@ -937,6 +949,9 @@ def simulate(carrier: str, duration_s: float, seed: int, rate_hz: float = RATE_H
     (`FOOT_PROFILES`), since a foot's gyro peaks exceed the MTi-30's +-450 deg/s.
     vehicle_ride (vehicle only; another carrier must leave the default): one of `VEHICLE_RIDES`.
     Each draws the same trajectory for a seed; only the vibration differs.
+    drone_wind_mps (drone only, >= 0): the flight has a constant horizontal wind of a speed drawn
+    in [0, drone_wind_mps] m/s and any direction, which its rotor drag opposes (f = -k (v - w));
+    0 draws nothing, so flights are as without the option. The same seed flies the same path.
     """
     if carrier not in CARRIERS:
         raise DataError(f"unknown carrier {carrier!r}; expected one of {CARRIERS}")
@@ -954,6 +969,10 @@ def simulate(carrier: str, duration_s: float, seed: int, rate_hz: float = RATE_H
         raise DataError(f"unknown vehicle_ride {vehicle_ride!r}; expected one of {VEHICLE_RIDES}")
     if vehicle_ride != VEHICLE_RIDES[0] and carrier != "vehicle":
         raise DataError(f"vehicle_ride applies to the vehicle only, not {carrier!r}")
+    if not (math.isfinite(drone_wind_mps) and drone_wind_mps >= 0.0):
+        raise DataError(f"drone_wind_mps must be >= 0, got {drone_wind_mps}")
+    if drone_wind_mps > 0.0 and carrier != "drone":
+        raise DataError(f"drone_wind_mps applies to the drone only, not {carrier!r}")
     ss = np.random.SeedSequence([int(seed), CARRIERS.index(carrier)])
     r_traj, r_mount, r_sensor = (np.random.default_rng(s) for s in ss.spawn(3))
     n = int(round(duration_s * rate_hz)) + 1
@@ -961,6 +980,8 @@ def simulate(carrier: str, duration_s: float, seed: int, rate_hz: float = RATE_H
     kw = {"foot_prob": float(foot_prob)} if carrier == "pedestrian" else {}
     if carrier == "vehicle":
         kw["vehicle_ride"] = vehicle_ride
+    if drone_wind_mps > 0.0:
+        kw["wind_mps"] = float(drone_wind_mps)
     truth = _GENERATORS[carrier](n, dt, r_traj, static_s, float(vibration), **kw)
     if profile is None:
         choices = FOOT_PROFILES if truth.info.get("mode") == "foot" else NOMINAL_PROFILES
@@ -982,14 +1003,17 @@ def simulate(carrier: str, duration_s: float, seed: int, rate_hz: float = RATE_H
 
 def simulate_sequence(carrier: str, duration_s: float, seed: int, name: str | None = None,
                       profile: str | None = None, domain: str = "nominal", static_s: float = 3.0,
-                      foot_prob: float = 0.0, vehicle_ride: str = VEHICLE_RIDES[0]) -> Sequence:
+                      foot_prob: float = 0.0, vehicle_ride: str = VEHICLE_RIDES[0],
+                      drone_wind_mps: float = 0.0) -> Sequence:
     """simulate() at 200 Hz packed as a canonical Sequence (init 'static' when static_s >= 1 s)."""
     res = simulate(carrier, duration_s, seed, RATE_HZ, profile, domain, static_s, foot_prob=foot_prob,
-                   vehicle_ride=vehicle_ride)
+                   vehicle_ride=vehicle_ride, drone_wind_mps=drone_wind_mps)
     # options at their defaults are left out of the conversion note: earlier sources unchanged
     fp = f", foot_prob={foot_prob:g}" if foot_prob else ""
     if vehicle_ride != VEHICLE_RIDES[0]:
         fp += f", vehicle_ride={vehicle_ride!r}"
+    if drone_wind_mps:
+        fp += f", drone_wind_mps={drone_wind_mps:g}"
     name = name or f"{SIM_NAME_PREFIX}{carrier}_{seed}"
     m = res.mount_r_bi
     return Sequence(
@@ -1012,5 +1036,6 @@ def simulate_sequence(carrier: str, duration_s: float, seed: int, name: str | No
         },
         notes=(f"Simulated {carrier} ({res.info.get('mode', '')}), IMU error profile {res.profile} "
                f"({get_profile(res.profile).part}), mounting R_bi rows "
-               f"{np.round(m, 3).tolist()}; starts with {static_s:g} s standing still."),
+               f"{np.round(m, 3).tolist()}; starts with {static_s:g} s standing still."
+               + (f" Wind {res.info['wind_mps']} m/s (world x, y) once airborne." if "wind_mps" in res.info else "")),
     )

@@ -11,7 +11,10 @@ f = a v + b with complex a, b (so a rotation between f and -v shows as an angle)
 w = -b / a. The same fit without wind (b = 0) is given beside it.
 
     python -m mosaic_export.drag_fit --sequences data/eval/ansfl_* data/eval/sim_drone_eval [--out DIR]
+    python -m mosaic_export.drag_fit --recordings ansfl_h2 ansfl_v1 [--data-root DIR]
 
+`--recordings` takes recording ids of the shared data (`data.loaders.list_recordings`; `all-drone`
+for every multirotor flight with its first IMU), loaded and resampled as for training.
 Prints a table; `--out` also writes drag_fit.json and drag_fit.md. Exit code 2 on bad input.
 """
 
@@ -109,21 +112,45 @@ def markdown(rows: list[DragFit]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _sequences(folders: list[Path], recordings: list[str], data_root):
+    """Canonical sequences from folders, then from recording ids of the shared data."""
+    for folder in folders:
+        yield read_sequence(folder)
+    if not recordings:
+        return
+    from mosaic_export.data.loaders import list_recordings
+    from mosaic_export.data.resample import to_canonical
+
+    specs = {s.rec_id: s for s in list_recordings(data_root)}
+    ids = []
+    for rid in recordings:
+        if rid == "all-drone":
+            ids += [s.rec_id for s in specs.values() if s.carrier == "drone" and s.rec_id == s.trajectory]
+        elif rid in specs:
+            ids.append(rid)
+        else:
+            raise DataError(f"no recording {rid!r} in the shared data (ids: {', '.join(sorted(specs)[:8])}, ...)")
+    for rid in ids:
+        yield to_canonical(specs[rid].load())
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--sequences", nargs="+", required=True, type=Path, help="canonical sequence folders (with ground truth)")
+    ap.add_argument("--sequences", nargs="+", default=[], type=Path, help="canonical sequence folders (with ground truth)")
+    ap.add_argument("--recordings", nargs="+", default=[],
+                    help="recording ids in the shared data (e.g. ansfl_h2), or all-drone")
+    ap.add_argument("--data-root", default=None, help="shared data folder (default $MOSAIC_DATA_ROOT, else shared/data beside the checkout)")
     ap.add_argument("--stride", type=int, default=DEFAULT_STRIDE, help="samples between window starts")
     ap.add_argument("--out", type=Path, default=None, help="folder for drag_fit.json and drag_fit.md")
     args = ap.parse_args(argv)
-    if args.stride < 1:
-        print("error: --stride must be >= 1", file=sys.stderr)
+    if args.stride < 1 or not (args.sequences or args.recordings):
+        print("error: give --sequences and/or --recordings, and --stride >= 1", file=sys.stderr)
         return 2
     rows = []
     try:
-        for folder in args.sequences:
-            seq = read_sequence(folder)
+        for seq in _sequences(args.sequences, args.recordings, args.data_root):
             if seq.carrier != "drone":
-                raise DataError(f"{folder}: a {seq.carrier} sequence; the rotor-drag model is a multirotor's")
+                raise DataError(f"{seq.name}: a {seq.carrier} sequence; the rotor-drag model is a multirotor's")
             rows.append(fit(seq.name, *window_means(seq, stride=args.stride)))
     except (DataError, ValueError, OSError) as e:
         print(f"error: {e}", file=sys.stderr)

@@ -101,3 +101,19 @@ def test_the_simulators_wind_is_what_the_fit_finds_and_keeps_the_path():
         simulate("vehicle", 20.0, seed=1, drone_wind_mps=3.0)
     with pytest.raises(DataError, match=">= 0"):
         simulate("drone", 20.0, seed=1, drone_wind_mps=-1.0)
+
+
+def test_recordings_of_the_shared_data_load_by_id(tmp_path, capsys):
+    from mosaic_export.data.loaders.common import data_root
+
+    assert main(["--recordings", "no_such_flight"]) == 2
+    assert "no recording 'no_such_flight'" in capsys.readouterr().err
+    assert main([]) == 2
+    if not (data_root() / "drone/ansfl_quadrotor_mimu").is_dir():
+        pytest.skip("shared data not found")
+    out = tmp_path / "fit"
+    assert main(["--recordings", "ansfl_h2", "--out", str(out)]) == 0
+    (row,) = json.loads((out / "drag_fit.json").read_text())
+    # a training flight of the recorded quadrotor, flown in a north-easterly wind
+    assert row["sequence"] == "ansfl_h2" and row["wind_mps"] > 4.0 and 0.0 < row["wind_toward_deg"] < 90.0
+    assert 0.1 < row["k_per_s"] < 0.5

@@ -5,10 +5,9 @@ the airframe's drag coefficient (1/s), v its ground velocity and w the wind, bot
 IMU shows the airspeed v - w, never the wind: a constant w is the same IMU reading as none. This
 fits k and a constant horizontal w per flight from window means (the specific force across the
 rotor axis, taken as the IMU axis nearest the mean specific force, turned into the world by the
-ground-truth attitude; windows of 500 samples every `stride`),
-with a least-squares fit in the world's horizontal plane:
-f = a v + b with complex a, b (so a rotation between f and -v shows as an angle), k = |a|,
-w = -b / a. The same fit without wind (b = 0) is given beside it.
+ground-truth attitude; windows of 500 samples every `stride`) with a least-squares fit in the
+world's horizontal plane: f = a v + b with complex a, b (so a rotation between f and -v shows as
+an angle), k = |a|, w = -b / a. The same fit without wind (b = 0) is given beside it.
 
     python -m mosaic_export.drag_fit --sequences data/eval/ansfl_* data/eval/sim_drone_eval [--out DIR]
     python -m mosaic_export.drag_fit --recordings ansfl_h2 ansfl_v1 [--data-root DIR]
@@ -39,6 +38,8 @@ MIN_WINDOWS = 4
 
 @dataclass(frozen=True)
 class DragFit:
+    """One flight's fit (world frame, z up; angles counter-clockwise from world x)."""
+
     sequence: str
     windows: int
     median_speed_mps: float  # window-mean horizontal ground speed

@@ -119,20 +119,16 @@ def _sequences(folders: list[Path], recordings: list[str], data_root):
         yield read_sequence(folder)
     if not recordings:
         return
-    from mosaic_export.data.loaders import list_recordings
+    from mosaic_export.data.loaders import list_recordings, load_recording
     from mosaic_export.data.resample import to_canonical
 
-    specs = {s.rec_id: s for s in list_recordings(data_root)}
-    ids = []
     for rid in recordings:
         if rid == "all-drone":
-            ids += [s.rec_id for s in specs.values() if s.carrier == "drone" and s.rec_id == s.trajectory]
-        elif rid in specs:
-            ids.append(rid)
+            for spec in list_recordings(data_root):
+                if spec.carrier == "drone" and spec.rec_id == spec.trajectory:
+                    yield to_canonical(spec.load())
         else:
-            raise DataError(f"no recording {rid!r} in the shared data (ids: {', '.join(sorted(specs)[:8])}, ...)")
-    for rid in ids:
-        yield to_canonical(specs[rid].load())
+            yield to_canonical(load_recording(rid, data_root))
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -84,6 +84,9 @@ enum Command {
         /// floor; `yz` on a car: lateral and vertical velocity known, the speed not).
         #[arg(long)]
         oracle: Option<replay::OracleAxes>,
+        /// Turn the zero-velocity updates off (on by default for pedestrians and quadrupeds).
+        #[arg(long)]
+        no_zupt: bool,
         #[command(flatten)]
         ort: OrtArgs,
     },
@@ -103,6 +106,9 @@ enum Command {
         /// Skip plots (faster).
         #[arg(long)]
         no_plots: bool,
+        /// Turn the zero-velocity updates off (on by default for pedestrians and quadrupeds).
+        #[arg(long)]
+        no_zupt: bool,
         #[command(flatten)]
         ort: OrtArgs,
     },
@@ -194,7 +200,7 @@ fn main() -> Result<()> {
             println!("sessions opened on {} (adapter {})", rt.library().display(), model.adapter_enabled());
             Ok(())
         }
-        Command::Replay { model, seq, out, adapter, carrier, oracle, ort } => {
+        Command::Replay { model, seq, out, adapter, carrier, oracle, no_zupt, ort } => {
             let rt = ort.runtime()?;
             let s = mosaic_runtime::sequence::Sequence::load(&seq, None)?;
             let opts = replay::ReplayOptions {
@@ -205,13 +211,14 @@ fn main() -> Result<()> {
                 plot: true,
                 oracle,
                 floor: oracle.is_none(),
+                zero_velocity: !no_zupt,
             };
             let r = replay::replay(&rt, &opts, &s, &out)?;
             replay::print_summary(&r);
             println!("wrote {}/{{trajectory.tum, dead_reckoning.tum, metrics.json, trajectory.png}}", out.display());
             Ok(())
         }
-        Command::Eval { model, suite, out, ablation, adapter, no_plots, ort } => {
+        Command::Eval { model, suite, out, ablation, adapter, no_plots, no_zupt, ort } => {
             let rt = ort.runtime()?;
             let abl: Vec<(String, PathBuf)> = if ablation.is_empty() {
                 default_ablations(&model)
@@ -232,6 +239,7 @@ fn main() -> Result<()> {
                 plot: !no_plots,
                 oracle: None,
                 floor: true,
+                zero_velocity: !no_zupt,
             };
             let rep = eval::eval(&rt, &opts, &suite, &out, &abl)?;
             println!("{}", eval::markdown(&rep));
@@ -263,6 +271,7 @@ fn main() -> Result<()> {
                 plot: true,
                 oracle: None,
                 floor: true,
+                zero_velocity: true,
             };
             println!("MosaicIMU Edge demo: replaying {} with models/mosaic-v1", seq.display());
             let r = replay::replay(&rt, &opts, &s, &out)?;

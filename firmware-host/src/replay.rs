@@ -7,6 +7,7 @@ use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
 use mosaic_runtime::bundle::{Bundle, CARRIERS};
+use mosaic_runtime::ekf::ZuptConfig;
 use mosaic_runtime::geometry::rz;
 use mosaic_runtime::metrics::{self, Metrics, TrajPoint};
 use mosaic_runtime::model::{ModelOptions, MosaicModel};
@@ -30,6 +31,9 @@ pub struct ReplayOptions {
     /// Also run the filter on ground-truth velocities on all axes (the floor under the
     /// network-aided ATE) when the sequence has ground truth.
     pub floor: bool,
+    /// Zero-velocity updates for the carriers that use them (`PipelineConfig::zero_velocity`);
+    /// `false` turns them off in every run of the replay (network, floor, dead reckoning).
+    pub zero_velocity: bool,
 }
 
 impl ReplayOptions {
@@ -43,6 +47,7 @@ impl ReplayOptions {
             plot: false,
             oracle: None,
             floor: false,
+            zero_velocity: true,
         }
     }
 }
@@ -130,6 +135,9 @@ pub struct ReplayReport {
     pub adapter: Option<String>,
     /// Where the velocities of the main run came from: `network`, or `ground truth (<axes>)`.
     pub velocities: String,
+    /// Zero-velocity updates: `on`, or `off` with the reason (the carrier is not a legged one, or
+    /// `--no-zupt`); their counts are in `counters`.
+    pub zero_velocity: String,
     pub counters: PipelineCounters,
     pub mean_routing_weights: [f64; 4],
 }
@@ -338,6 +346,16 @@ pub fn replay(rt: &OrtRuntime, opts: &ReplayOptions, seq: &Sequence, out: &Path)
     let carrier = carrier_index(opts, seq)?;
     let mut cfg = PipelineConfig { carrier, ..PipelineConfig::default() }.with_bundle_calibration(&bundle);
     cfg.ekf.gravity_mps2 = seq.gravity_mps2;
+    if !opts.zero_velocity {
+        cfg.zero_velocity = ZuptConfig::off();
+    }
+    let zero_velocity = if !opts.zero_velocity {
+        "off (--no-zupt)".to_string()
+    } else if cfg.zero_velocity.enabled_for(carrier) {
+        "on".to_string()
+    } else {
+        format!("off ({}: for legged carriers only)", CARRIERS[carrier])
+    };
     let (run, velocities) = match opts.oracle {
         Some(axes) => (run_oracle(seq, cfg.clone(), axes, opts.progress)?, format!("ground truth ({})", axes.label())),
         None => (run_pipeline(seq, Some(model), cfg.clone(), opts.progress)?, "network".to_string()),
@@ -372,6 +390,7 @@ pub fn replay(rt: &OrtRuntime, opts: &ReplayOptions, seq: &Sequence, out: &Path)
         model: opts.model_dir.display().to_string(),
         adapter: opts.adapter.as_ref().map(|p| p.display().to_string()),
         velocities,
+        zero_velocity,
         counters: c,
         mean_routing_weights: run.mean_weights,
     };
@@ -434,6 +453,14 @@ pub fn print_summary(r: &ReplayReport) {
         "windows         {}   updates accepted {} (inflated {}) rejected {}",
         r.windows, r.updates_accepted, r.counters.updates_inflated, r.updates_rejected
     );
+    if r.zero_velocity == "on" {
+        println!(
+            "zero-velocity   {} updates (rejected {})",
+            r.counters.zero_velocity_accepted, r.counters.zero_velocity_rejected
+        );
+    } else {
+        println!("zero-velocity   {}", r.zero_velocity);
+    }
     println!(
         "routing (mean)  veh {:.2} ped {:.2} quad {:.2} drone {:.2}",
         r.mean_routing_weights[0], r.mean_routing_weights[1], r.mean_routing_weights[2], r.mean_routing_weights[3]

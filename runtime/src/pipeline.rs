@@ -19,7 +19,7 @@
 use nalgebra::{UnitQuaternion, Vector3};
 
 use crate::ekf::measurement::aggregate_uniform;
-use crate::ekf::{Ekf, EkfConfig, EkfError, StaticInit, UpdateOutcome};
+use crate::ekf::{Ekf, EkfConfig, EkfError, StaticInit, StillnessDetector, UpdateOutcome, ZuptConfig};
 use crate::imu::ImuSample;
 use crate::model::MosaicModel;
 use crate::ring::SampleRing;
@@ -65,6 +65,10 @@ pub struct PipelineConfig {
     pub max_consecutive_rejections: u32,
     /// Static initialisation waits this long for a still half-second before it relaxes (s).
     pub static_init_timeout_s: f64,
+    /// Zero-velocity updates while the IMU reads still, for the carriers it lists
+    /// ([`crate::ekf::zupt`]; default: pedestrian and quadruped). They use the IMU alone, so dead
+    /// reckoning (`updates = false`) keeps them; [`ZuptConfig::off`] turns them off.
+    pub zero_velocity: ZuptConfig,
 }
 
 /// Filter tuning used by the pipeline: the EKF defaults with
@@ -119,6 +123,7 @@ impl Default for PipelineConfig {
             gyro_saturation_rps: 34.5,
             max_consecutive_rejections: 8,
             static_init_timeout_s: 3.0,
+            zero_velocity: ZuptConfig::default(),
         }
     }
 }
@@ -170,6 +175,11 @@ pub struct PipelineCounters {
     pub saturated_samples: u64,
     pub windows_skipped_saturation: u64,
     pub rejection_resets: u64,
+    /// Zero-velocity updates applied (the IMU read still; see [`PipelineConfig::zero_velocity`]).
+    pub zero_velocity_accepted: u64,
+    /// Zero-velocity updates rejected by their gate (still IMU, but a confident non-zero velocity)
+    /// or as degenerate.
+    pub zero_velocity_rejected: u64,
 }
 
 /// What happened, for the event log ([`Pipeline::events`]).
@@ -230,6 +240,8 @@ pub struct Pipeline<const N: usize = 4> {
     ring: SampleRing<RING_CAP>,
     static_init: StaticInit<STATIC_CAP>,
     static_first_t_ns: Option<i64>,
+    /// Stillness detector for the zero-velocity updates (fed only when they are enabled).
+    still: StillnessDetector,
     phase: Phase,
     window: usize,
     seg_len: usize,
@@ -282,7 +294,9 @@ impl<const N: usize> Pipeline<N> {
         }
         let ring = SampleRing::new(window, stride).map_err(|e| Error::Config(e.to_string()))?;
         let ekf = Ekf::new(cfg.ekf).map_err(Error::Filter)?;
+        cfg.zero_velocity.validate().map_err(Error::Filter)?;
         Ok(Self {
+            still: StillnessDetector::new(cfg.zero_velocity, cfg.ekf.gravity_mps2),
             model,
             ekf,
             ring,
@@ -324,6 +338,7 @@ impl<const N: usize> Pipeline<N> {
 
     fn restart_epoch(&mut self) {
         self.ring.clear();
+        self.still.reset();
         self.epoch_start = self.next_index;
     }
 
@@ -459,6 +474,7 @@ impl<const N: usize> Pipeline<N> {
             }
         }
         self.counters.samples_used += 1;
+        self.zero_velocity_step(s);
         let index = self.next_index;
         self.next_index += 1;
         let sat_a = self.cfg.acc_saturation_mps2;
@@ -488,6 +504,23 @@ impl<const N: usize> Pipeline<N> {
             let _ = self.restart_filter(s.t_ns);
         }
         Some(self.pose(s.t_ns, updated))
+    }
+
+    /// Feeds the stillness detector and applies a zero-velocity update when one is due.
+    fn zero_velocity_step(&mut self, s: &ImuSample) {
+        let z = self.cfg.zero_velocity;
+        if !z.enabled_for(self.cfg.carrier) || !self.ekf.is_running() || !self.still.push(&s.acc(), &s.gyro()) {
+            return;
+        }
+        match self.ekf.update_zero_velocity(z.sigma_mps, z.chi2_gate) {
+            Ok(UpdateOutcome::Accepted { .. }) => self.counters.zero_velocity_accepted += 1,
+            Ok(_) => self.counters.zero_velocity_rejected += 1,
+            Err(EkfError::Fault(_)) => {
+                self.counters.filter_faults += 1;
+                self.event(s.t_ns, EventKind::FilterFault);
+            }
+            Err(_) => self.counters.zero_velocity_rejected += 1,
+        }
     }
 
     fn pose_is_finite(&self) -> bool {

@@ -97,6 +97,10 @@ fn scenario<const N: usize>(ekf: &mut Ekf<N>, dense: &mut [f64]) -> (u64, u64, u
             }
             tag += 1;
         }
+        if k % 500 == 250 {
+            // A zero-velocity update (gated: the scenario moves, so some are rejected).
+            let _ = ekf.update_zero_velocity(0.5, 16.27).unwrap();
+        }
         if k % 1000 == 999 {
             ekf.check_health().unwrap();
             let _ = ekf.write_dense_covariance(dense).unwrap();
@@ -104,6 +108,7 @@ fn scenario<const N: usize>(ekf: &mut Ekf<N>, dense: &mut [f64]) -> (u64, u64, u
         }
     }
     let c = ekf.counters();
+    assert_eq!(c.zero_velocity_accepted + c.zero_velocity_rejected, 12, "zero-velocity updates: {c:?}");
     (c.accepted, c.rejected_gate, marginalised)
 }
 

@@ -10,11 +10,21 @@ use alloc_probe::{moving_sample, Counting, ALLOCS, COUNTING};
 use std::sync::atomic::Ordering;
 
 use mosaic_runtime::bundle::Bundle;
+use mosaic_runtime::imu::ImuSample;
 use mosaic_runtime::model::{ModelOptions, MosaicModel};
 use mosaic_runtime::pipeline::{Pipeline, PipelineConfig};
 
 #[global_allocator]
 static GLOBAL: Counting = Counting;
+
+/// The probe stream with a 3 m/s^2 vertical jolt for 0.1 s every second.
+fn with_jolts(i: usize) -> ImuSample {
+    let mut s = moving_sample(i);
+    if i % 200 < 20 {
+        s.acc_mps2[2] += 3.0;
+    }
+    s
+}
 
 #[test]
 fn no_alloc_pipeline_10k_samples_with_adapter_and_theta_swap() {
@@ -25,12 +35,14 @@ fn no_alloc_pipeline_10k_samples_with_adapter_and_theta_swap() {
     for (k, v) in alt.iter_mut().enumerate() {
         *v += 1e-3 * ((k % 7) as f32 - 3.0);
     }
+    // Pedestrian, with a footfall-like jolt every second: between the jolts the probe stream
+    // (0.2 rad/s, little acceleration) reads still, so the zero-velocity path runs too.
     let mut p: Pipeline =
-        Pipeline::new(Some(model), PipelineConfig { carrier: 3, ..PipelineConfig::default() }).expect("pipeline");
+        Pipeline::new(Some(model), PipelineConfig { carrier: 1, ..PipelineConfig::default() }).expect("pipeline");
     // Warm-up (static initialisation, first windows: ONNX Runtime's lazy set-up is init).
     let warm = 1000;
     for i in 0..warm {
-        let _ = p.push(&moving_sample(i));
+        let _ = p.push(&with_jolts(i));
     }
     let windows_before = p.counters().windows;
     assert!(windows_before >= 1, "warm-up ran a window");
@@ -38,7 +50,7 @@ fn no_alloc_pipeline_10k_samples_with_adapter_and_theta_swap() {
     COUNTING.store(true, Ordering::SeqCst);
     let mut poses = 0u64;
     for i in warm..warm + 10_000 {
-        if p.push(&moving_sample(i)).is_some() {
+        if p.push(&with_jolts(i)).is_some() {
             poses += 1;
         }
         if i == warm + 5_000 {
@@ -50,6 +62,7 @@ fn no_alloc_pipeline_10k_samples_with_adapter_and_theta_swap() {
     COUNTING.store(false, Ordering::SeqCst);
     let allocs = ALLOCS.load(Ordering::SeqCst);
     let windows = p.counters().windows - windows_before;
+    assert!(p.counters().zero_velocity_accepted > 100, "zero-velocity path not exercised: {:?}", p.counters());
     assert_eq!(poses, 10_000, "every sample gave a pose: {:?}", p.counters());
     assert!(windows >= 30, "windows run: {windows}");
     assert_eq!(allocs, 0, "Rust heap allocations after init over 10,000 samples / {windows} windows");

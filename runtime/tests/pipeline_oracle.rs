@@ -5,6 +5,7 @@
 
 mod common;
 
+use mosaic_runtime::ekf::ZuptConfig;
 use mosaic_runtime::geometry::rz;
 use mosaic_runtime::metrics::{self, TrajPoint};
 use mosaic_runtime::pipeline::{Pipeline, PipelineConfig};
@@ -16,6 +17,9 @@ fn run(seq: &Sequence, oracle: bool) -> (metrics::Metrics, u64) {
         carrier: seq.carrier.unwrap_or(3),
         updates: oracle,
         external_velocity: oracle,
+        // What these tests measure is the segment chain and the static start alone; on the foot
+        // zero-velocity updates would also observe the tilt (tests/zero_velocity.rs).
+        zero_velocity: ZuptConfig::off(),
         ..PipelineConfig::default()
     };
     let mut p: Pipeline = Pipeline::new(None, cfg).expect("pipeline");

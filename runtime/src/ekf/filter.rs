@@ -98,6 +98,10 @@ pub struct Counters {
     pub rejected_invalid: u64,
     /// Health faults over the filter's lifetime.
     pub faults: u64,
+    /// Zero-velocity updates applied ([`Ekf::update_zero_velocity`]).
+    pub zero_velocity_accepted: u64,
+    /// Zero-velocity updates rejected by their gate or as degenerate.
+    pub zero_velocity_rejected: u64,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -592,6 +596,70 @@ impl<const N: usize> Ekf<N> {
             self.counters.inflated += 1;
         }
 
+        self.apply_gain(&m_c, &s_mat, &s_inv, &r);
+        self.counters.accepted += 1;
+        if self.cfg.full_check_on_update {
+            self.check_full()?;
+        } else {
+            self.check_cheap()?;
+        }
+        Ok(UpdateOutcome::Accepted { nis, inflation })
+    }
+
+    /// Zero-velocity update: the current velocity (world frame) is measured as 0 with sigma
+    /// `sigma_mps` per axis (see [`super::zupt`] for when that holds). `H` selects the velocity
+    /// block of the current state; the correlations carry the correction to attitude, biases and
+    /// every clone. An update whose NIS exceeds `chi2_gate` is rejected, never inflated
+    /// (`f64::INFINITY`: no gate; see [`super::ZuptConfig::chi2_gate`]).
+    ///
+    /// Counted in [`Counters::zero_velocity_accepted`] / [`Counters::zero_velocity_rejected`],
+    /// not with the segment updates; the segment diagnostics ([`Ekf::last_nis`]) are left alone.
+    pub fn update_zero_velocity(&mut self, sigma_mps: f64, chi2_gate: f64) -> Result<UpdateOutcome, EkfError> {
+        self.ensure_running()?;
+        if !(sigma_mps.is_finite() && sigma_mps > 0.0 && chi2_gate > 0.0) {
+            return Err(EkfError::InvalidConfig("zero-velocity sigma_mps must be finite and > 0, chi2_gate > 0"));
+        }
+        self.flush_cross();
+        // M = Sigma H^T: the velocity columns of the current state's rows of Sigma.
+        let m_c: Matrix15x3 = self.p_cc.fixed_columns::<3>(VEL).into_owned();
+        for k in 0..N {
+            self.m_x[k] =
+                if self.slots[k].active { self.p_cx[k].fixed_rows::<3>(VEL).transpose() } else { Matrix6x3::zeros() };
+        }
+        let mut s_mat: Matrix3<f64> = m_c.fixed_rows::<3>(VEL).into_owned();
+        s_mat = (s_mat + s_mat.transpose()) * 0.5 + Matrix3::identity() * (sigma_mps * sigma_mps);
+        let r = -self.x.v_w_mps;
+        let Some(chol) = Cholesky::new(s_mat) else {
+            self.counters.zero_velocity_rejected += 1;
+            self.check_full()?;
+            return Ok(UpdateOutcome::RejectedInvalid);
+        };
+        let s_inv = chol.inverse();
+        let nis = (r.transpose() * s_inv * r)[(0, 0)];
+        if !nis.is_finite() {
+            self.counters.zero_velocity_rejected += 1;
+            return Ok(UpdateOutcome::RejectedInvalid);
+        }
+        if nis > chi2_gate {
+            self.counters.zero_velocity_rejected += 1;
+            return Ok(UpdateOutcome::RejectedByGate { nis });
+        }
+        self.apply_gain(&m_c, &s_mat, &s_inv, &r);
+        self.counters.zero_velocity_accepted += 1;
+        if self.cfg.full_check_on_update {
+            self.check_full()?;
+        } else {
+            self.check_cheap()?;
+        }
+        Ok(UpdateOutcome::Accepted { nis, inflation: 1.0 })
+    }
+
+    /// The state and covariance part of an update, shared by every measurement: with
+    /// `M = Sigma H^T` (`m_c` for the current state, `self.m_x` per clone slot), `S` and `S^-1`,
+    /// applies the Joseph form block by block and injects `dX = K r` into the current state and
+    /// every clone.
+    fn apply_gain(&mut self, m_c: &Matrix15x3, s_mat: &Matrix3<f64>, s_inv: &Matrix3<f64>, r: &Vector3<f64>) {
+        let (m_c, s_mat, s_inv, r) = (*m_c, *s_mat, *s_inv, *r);
         // Gains K = M S^-1 and K S.
         let k_c: Matrix15x3 = m_c * s_inv;
         let ks_c: Matrix15x3 = k_c * s_mat;
@@ -641,13 +709,6 @@ impl<const N: usize> Ekf<N> {
                 pose.p_w_m += Vector3::new(d[3], d[4], d[5]);
             }
         }
-        self.counters.accepted += 1;
-        if self.cfg.full_check_on_update {
-            self.check_full()?;
-        } else {
-            self.check_cheap()?;
-        }
-        Ok(UpdateOutcome::Accepted { nis, inflation })
     }
 
     /// Rotates a network output from the window frame `L0` (yaw `psi0_rad` of the window's first

@@ -92,7 +92,13 @@
 //! runs, and resetting the covariance for that would discard real uncertainty. A fault is recorded as a [`HealthEvent`], handled by the
 //! [`RecoveryPolicy`], and returned as [`EkfError::Fault`]; it is never silently propagated.
 //!
-//! Dead reckoning is the same filter without [`Ekf::update_segment`] calls.
+//! # Zero-velocity updates ([`zupt`])
+//! An addition to the paper's filter: [`Ekf::update_zero_velocity`] measures the current velocity
+//! as 0 (`H` = the velocity rows of the current state), gated and never inflated. The pipeline
+//! applies it while [`zupt::StillnessDetector`] reads the IMU as still, for legged carriers only.
+//!
+//! Dead reckoning is the same filter without [`Ekf::update_segment`] calls (zero-velocity updates
+//! use the IMU alone, so dead reckoning keeps them).
 
 pub mod config;
 mod filter;
@@ -100,12 +106,14 @@ pub mod health;
 pub mod measurement;
 pub mod propagation;
 pub mod static_init;
+pub mod zupt;
 
 pub use config::{Carrier, EkfConfig, RecoveryPolicy, CARRIERS};
 pub use filter::{ClonePose, Counters, Ekf, UpdateOutcome, EVENT_HISTORY};
 pub use health::{HealthEvent, HealthKind, Recovery};
 pub use propagation::{Matrix15, Matrix15x6, NavState, Transition, Vector15};
 pub use static_init::{StaticEstimate, StaticInit, StaticInitProblem};
+pub use zupt::{StillnessDetector, ZuptConfig};
 
 /// Faults and misuse the filter reports.
 #[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]

@@ -16,6 +16,7 @@ use mosaic_benches::report::{AdaptSection, AllocRow, DeadlineRow, PipelineRow};
 use mosaic_benches::sysinfo::LowPriority;
 use mosaic_benches::{count_over, elapsed_ns, percentiles, percentiles_of, split_samples, sysinfo, traj, Percentiles};
 use mosaic_runtime::bundle::{read_f32_file, Bundle};
+use mosaic_runtime::ekf::ZuptConfig;
 use mosaic_runtime::geometry::rz;
 use mosaic_runtime::imu::ImuSample;
 use mosaic_runtime::inference_worker::{InferenceWorker, Submit};
@@ -241,8 +242,13 @@ fn window_bench(
     Ok((percentiles(&mut rec), alloc_row(label, "window", iters as u64, a0, a1)))
 }
 
+/// The pipeline as the product runs it, except for the zero-velocity updates: the Python
+/// reference pipeline the run is compared with (same counters, same trajectory) has none, so they
+/// are off here whatever the sequence's carrier (the default EuRoC flight is a drone and would not
+/// use them anyway).
 fn pipeline_config(seq: &Sequence, carrier: usize, bundle: &Bundle) -> PipelineConfig {
-    let mut cfg = PipelineConfig { carrier, ..PipelineConfig::default() }.with_bundle_calibration(bundle);
+    let mut cfg = PipelineConfig { carrier, zero_velocity: ZuptConfig::off(), ..PipelineConfig::default() }
+        .with_bundle_calibration(bundle);
     cfg.ekf.gravity_mps2 = seq.gravity_mps2;
     cfg
 }

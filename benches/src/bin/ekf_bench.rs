@@ -1,12 +1,14 @@
-//! Clone-window EKF cost: per-sample propagation, per-window clone + segment update, and the
-//! full health check, for window sizes N = 4, 8, 16. Every call is timed and recorded; the
+//! Clone-window EKF cost: per-sample propagation, per-window clone + segment update, a
+//! zero-velocity update, and the full health check, for window sizes N = 4, 8, 16. Every call is timed and recorded; the
 //! percentiles are nearest-rank over all of them.
 //!
 //! Usage: `cargo run --release -p mosaic-benches --bin ekf_bench [-- --samples 400000] [--json out.json]`
 //!
 //! The stream is a synthetic 200 Hz IMU (level body, slow turning, small accelerations); one
 //! clone and one segment update every `STRIDE` samples (the model's window stride), as the
-//! pipeline does. Health faults abort the run (none are expected).
+//! pipeline does, and one zero-velocity update half-way between (sigma 1 m/s, so the moving
+//! stream is hardly disturbed; the pipeline makes up to 20 a second while a legged carrier is
+//! still). Health faults abort the run (none are expected).
 
 use std::time::Instant;
 
@@ -27,6 +29,7 @@ struct Row {
     propagate: Percentiles,
     clone_pose: Percentiles,
     update_segment: Percentiles,
+    update_zero_velocity: Percentiles,
     check_health: Percentiles,
 }
 
@@ -44,6 +47,7 @@ fn bench<const N: usize>(samples: usize, full_check: bool) -> Result<Row> {
     let mut t_prop = Vec::with_capacity(samples);
     let mut t_clone = Vec::with_capacity(windows);
     let mut t_upd = Vec::with_capacity(windows);
+    let mut t_zv = Vec::with_capacity(windows);
     let mut t_check = Vec::with_capacity(windows);
     let mut accepted = 0u64;
     let mut tag = 0u64;
@@ -56,6 +60,12 @@ fn bench<const N: usize>(samples: usize, full_check: bool) -> Result<Row> {
         let r = ekf.propagate(k as i64 * DT_NS, acc, gyro);
         t_prop.push(elapsed_ns(t0));
         r.map_err(anyhow::Error::msg).with_context(|| format!("propagate at sample {k}"))?;
+        if k % STRIDE == STRIDE / 2 {
+            let t0 = Instant::now();
+            let r = ekf.update_zero_velocity(1.0, f64::INFINITY);
+            t_zv.push(elapsed_ns(t0));
+            r.map_err(anyhow::Error::msg).with_context(|| format!("zero-velocity update at sample {k}"))?;
+        }
         if k % STRIDE != 0 {
             continue;
         }
@@ -93,6 +103,7 @@ fn bench<const N: usize>(samples: usize, full_check: bool) -> Result<Row> {
         propagate: percentiles(&mut t_prop),
         clone_pose: percentiles(&mut t_clone),
         update_segment: percentiles(&mut t_upd),
+        update_zero_velocity: percentiles(&mut t_zv),
         check_health: percentiles(&mut t_check),
     })
 }
@@ -108,6 +119,7 @@ fn print_row(r: &Row) {
     line("propagate", &r.propagate);
     line("clone_pose", &r.clone_pose);
     line("update_segment", &r.update_segment);
+    line("update_zero_vel", &r.update_zero_velocity);
     line("check_health", &r.check_health);
 }
 

@@ -598,11 +598,7 @@ impl<const N: usize> Ekf<N> {
 
         self.apply_gain(&m_c, &s_mat, &s_inv, &r);
         self.counters.accepted += 1;
-        if self.cfg.full_check_on_update {
-            self.check_full()?;
-        } else {
-            self.check_cheap()?;
-        }
+        self.check_after_update()?;
         Ok(UpdateOutcome::Accepted { nis, inflation })
     }
 
@@ -646,11 +642,7 @@ impl<const N: usize> Ekf<N> {
         }
         self.apply_gain(&m_c, &s_mat, &s_inv, &r);
         self.counters.zero_velocity_accepted += 1;
-        if self.cfg.full_check_on_update {
-            self.check_full()?;
-        } else {
-            self.check_cheap()?;
-        }
+        self.check_after_update()?;
         Ok(UpdateOutcome::Accepted { nis, inflation: 1.0 })
     }
 
@@ -734,6 +726,15 @@ impl<const N: usize> Ekf<N> {
     pub fn check_health(&mut self) -> Result<(), EkfError> {
         self.ensure_running()?;
         self.check_full()
+    }
+
+    /// The check after an accepted update: full or cheap as configured.
+    fn check_after_update(&mut self) -> Result<(), EkfError> {
+        if self.cfg.full_check_on_update {
+            self.check_full()
+        } else {
+            self.check_cheap()
+        }
     }
 
     fn check_cheap(&mut self) -> Result<(), EkfError> {

@@ -89,18 +89,9 @@ impl Default for ZuptConfig {
 }
 
 impl ZuptConfig {
-    /// No zero-velocity updates for any carrier.
-    pub const fn off() -> Self {
-        Self {
-            carriers: [false; CARRIERS],
-            window_samples: 20,
-            max_run_samples: 200,
-            acc_tol_mps2: 0.3,
-            gyro_tol_rps: 0.3,
-            every_samples: 10,
-            sigma_mps: 0.1,
-            chi2_gate: f64::INFINITY,
-        }
+    /// No zero-velocity updates for any carrier (the other settings as the default).
+    pub fn off() -> Self {
+        Self { carriers: [false; CARRIERS], ..Self::default() }
     }
 
     /// Whether runs with expected carrier `carrier` use zero-velocity updates.

@@ -187,3 +187,41 @@ fn replay_with_ground_truth_velocities_reports_the_filter_floor() {
     assert!(!bad.status.success() && String::from_utf8_lossy(&bad.stderr).contains("axis letters"));
     let _ = std::fs::remove_dir_all(&d);
 }
+
+/// The zero-velocity updates on the foot-mounted walk: on by default (counted in metrics.json,
+/// dead reckoning bounded), off with `--no-zupt`, and off for a drone whatever the flag.
+#[test]
+fn replay_reports_zero_velocity_updates_and_no_zupt_turns_them_off() {
+    let d = tmp("zupt");
+    let foot = repo().join("data/eval/gaitmap_walk_right");
+    let run = |seq: &Path, out: &Path, extra: &[&str]| {
+        let st = mosaic()
+            .arg("replay")
+            .arg("--seq")
+            .arg(seq)
+            .arg("--out")
+            .arg(out)
+            .args(extra)
+            .stdout(Stdio::null())
+            .status()
+            .unwrap();
+        assert!(st.success(), "replay {extra:?} of {} failed", seq.display());
+        let m: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(out.join("metrics.json")).unwrap()).unwrap();
+        m
+    };
+    let on = run(&foot, &d.join("on"), &[]);
+    let off = run(&foot, &d.join("off"), &["--no-zupt"]);
+    assert_eq!(on["zero_velocity"], "on");
+    assert_eq!(off["zero_velocity"], "off (--no-zupt)");
+    let count = |m: &serde_json::Value| m["counters"]["zero_velocity_accepted"].as_u64().unwrap();
+    assert!(count(&on) > 50, "stance updates: {}", on["counters"]);
+    assert_eq!(count(&off), 0);
+    let dr = |m: &serde_json::Value| m["dead_reckoning_ate_m"].as_f64().unwrap();
+    // Measured: 2.7 m against 44 m over the 44 m walk.
+    assert!(dr(&on) * 5.0 < dr(&off), "dead reckoning {} m with, {} m without", dr(&on), dr(&off));
+    let drone = run(&repo().join("data/eval/sim_drone_eval"), &d.join("drone"), &[]);
+    assert_eq!(drone["zero_velocity"], "off (drone: for legged carriers only)");
+    assert_eq!(count(&drone), 0);
+    let _ = std::fs::remove_dir_all(&d);
+}

@@ -66,8 +66,7 @@ pub struct ZuptConfig {
     /// further off than its covariance says: on the foot-mounted evaluation walk (left foot,
     /// measurement sigma 0.05, first version of the detector) a 16.27 gate rejected 63 of 147
     /// stance updates (filter 0.3-1.8 m/s off at sigma 0.05-0.2 m/s, NIS 24-190), which are the
-    /// ones that matter. A finite gate is for carriers where stillness
-    /// may be constant motion.
+    /// ones that matter. A finite gate is for carriers where stillness may be constant motion.
     pub chi2_gate: f64,
 }
 

@@ -39,6 +39,10 @@ pub struct ServeArgs {
     /// Expected carrier: vehicle, pedestrian, quadruped, drone.
     #[arg(long, default_value = "drone")]
     pub carrier: String,
+    /// Turn the zero-velocity updates off (on by default for pedestrians and quadrupeds; a walker
+    /// riding a train reads still at speed).
+    #[arg(long)]
+    pub no_zupt: bool,
     /// Also write the trajectory as a TUM file.
     #[arg(long)]
     pub tum: Option<PathBuf>,
@@ -93,7 +97,10 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
         .with_context(|| format!("unknown carrier `{}`", args.carrier))?;
     let opts = ReplayOptions::quiet(&args.model, args.adapter.as_deref());
     let (bundle, model) = open_model(rt, &opts)?;
-    let cfg = PipelineConfig { carrier, ..PipelineConfig::default() }.with_bundle_calibration(&bundle);
+    let mut cfg = PipelineConfig { carrier, ..PipelineConfig::default() }.with_bundle_calibration(&bundle);
+    if args.no_zupt {
+        cfg.zero_velocity = mosaic_runtime::ekf::ZuptConfig::off();
+    }
     let mut pipe: Pipeline = Pipeline::new(Some(model), cfg)?;
     let mut src = open_until_ready(args)?;
     let stdout = std::io::stdout();
@@ -155,9 +162,10 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
             last_status = Instant::now();
             let s = src.stats();
             eprint!(
-                "\r[serve] {:.0} Hz  samples {}  dropped {}  corrupt {}  gaps {}  windows {}  window {:.1} ms (max {:.1})  updates {}/{}   ",
+                "\r[serve] {:.0} Hz  samples {}  dropped {}  corrupt {}  gaps {}  windows {}  window {:.1} ms (max {:.1})  updates {}/{}  zero-velocity {}   ",
                 s.rate_hz, s.samples, s.dropped_frames, s.corrupt_frames, s.seq_gaps, c.windows, window_ms_last, window_ms_max,
-                c.updates_accepted, c.updates_accepted + c.updates_rejected_gate + c.updates_rejected_invalid
+                c.updates_accepted, c.updates_accepted + c.updates_rejected_gate + c.updates_rejected_invalid,
+                c.zero_velocity_accepted
             );
             out.flush()?;
         }

@@ -59,6 +59,83 @@ fn zero_velocity_update_brings_a_wrong_velocity_to_rest_and_keeps_the_covariance
     assert_eq!((c.zero_velocity_accepted, c.zero_velocity_rejected, c.accepted), (1, 0, 0));
 }
 
+/// The block-wise update against a textbook dense Kalman update of the whole state (current
+/// state and clones): gain, Joseph-form covariance and the injected correction.
+#[test]
+fn zero_velocity_update_equals_the_dense_kalman_update_over_current_state_and_clones() {
+    let mut ekf = Ekf::<4>::new(EkfConfig::default()).expect("filter");
+    let q = UnitQuaternion::from_euler_angles(0.05, -0.02, 0.4);
+    ekf.init_from_state(0, q, Vector3::new(0.8, -0.3, 0.05), Vector3::zeros(), Vector3::zeros(), Vector3::zeros())
+        .expect("init");
+    // Moving and turning, three clones along the way: cross-covariances everywhere.
+    for k in 0..600i64 {
+        let t = k as f64 * 5e-3;
+        let acc = Vector3::new(0.3 * (1.3 * t).sin(), -0.2 * (0.7 * t).cos(), G + 0.1 * (3.0 * t).sin());
+        let gyro = Vector3::new(0.02 * (0.9 * t).sin(), -0.03, 0.2 * (0.5 * t).cos());
+        ekf.propagate(k * DT_NS, acc, gyro).expect("propagate");
+        if k % 150 == 149 {
+            ekf.clone_pose(k as u64).expect("clone");
+        }
+    }
+    let n = ekf.dim();
+    assert_eq!(n, 15 + 6 * 4);
+    let mut p = vec![0.0; n * n];
+    ekf.write_dense_covariance(&mut p).expect("dense");
+    let p = nalgebra::DMatrix::from_row_slice(n, n, &p);
+    let sigma = 0.1;
+    let mut h = nalgebra::DMatrix::<f64>::zeros(3, n);
+    for a in 0..3 {
+        h[(a, 3 + a)] = 1.0;
+    }
+    let s = &h * &p * h.transpose() + nalgebra::DMatrix::<f64>::identity(3, 3) * sigma * sigma;
+    let k = &p * h.transpose() * s.clone().try_inverse().expect("S invertible");
+    let v = ekf.velocity_w_mps();
+    let r = nalgebra::DVector::from_column_slice(&[-v.x, -v.y, -v.z]);
+    let dx = &k * &r;
+    let ikh = nalgebra::DMatrix::<f64>::identity(n, n) - &k * &h;
+    let p_expect =
+        &ikh * &p * ikh.transpose() + &k * (nalgebra::DMatrix::<f64>::identity(3, 3) * sigma * sigma) * k.transpose();
+    let nis_expect = (r.transpose() * s.try_inverse().expect("S^-1") * &r)[(0, 0)];
+
+    let (p0, clones0) = (ekf.position_w_m(), {
+        let mut c = [mosaic_runtime::ekf::ClonePose {
+            tag: 0,
+            t_ns: 0,
+            r_wb: UnitQuaternion::identity(),
+            p_w_m: Vector3::zeros(),
+            p_first_w_m: Vector3::zeros(),
+        }; 4];
+        ekf.clones_oldest_first(&mut c);
+        c
+    });
+    let UpdateOutcome::Accepted { nis, .. } = ekf.update_zero_velocity(sigma, f64::INFINITY).expect("update") else {
+        panic!("not accepted");
+    };
+    assert!((nis - nis_expect).abs() < 1e-9 * nis_expect.max(1.0), "NIS {nis} vs {nis_expect}");
+    let mut p_after = vec![0.0; n * n];
+    ekf.write_dense_covariance(&mut p_after).expect("dense");
+    let scale = p.amax();
+    for (i, (a, b)) in p_after.iter().zip(p_expect.transpose().iter()).enumerate() {
+        // p_expect is column-major; its transpose iterates in row-major order like p_after.
+        assert!((a - b).abs() < 1e-9 * scale, "covariance entry ({}, {}): {a} vs {b}", i / n, i % n);
+    }
+    let dv = ekf.velocity_w_mps() - v;
+    let dp = ekf.position_w_m() - p0;
+    for a in 0..3 {
+        assert!((dv[a] - dx[3 + a]).abs() < 1e-9, "velocity correction {a}");
+        assert!((dp[a] - dx[6 + a]).abs() < 1e-9, "position correction {a}");
+    }
+    let mut clones1 = clones0;
+    ekf.clones_oldest_first(&mut clones1);
+    for (c, (before, after)) in clones0.iter().zip(clones1.iter()).enumerate() {
+        let d = after.p_w_m - before.p_w_m;
+        for a in 0..3 {
+            let e = dx[15 + 6 * c + 3 + a];
+            assert!((d[a] - e).abs() < 1e-9, "clone {c} position correction {a}: {} vs {e}", d[a]);
+        }
+    }
+}
+
 #[test]
 fn zero_velocity_gate_rejects_stillness_against_a_confident_velocity() {
     // A filter sure of 1 m/s (sigma 0.01, a quiet accelerometer, a well-known tilt): a still reading is constant

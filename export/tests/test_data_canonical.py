@@ -220,7 +220,7 @@ def test_filter_tuning_suite_never_uses_an_evaluation_recording():
     from mosaic_export.data.loaders import list_recordings
 
     tune = {it.name for it in tune_items()}
-    assert len(tune) == 12
+    assert len(tune) == 13 and "sim_pedestrian_foot_tune" in tune
     assert not tune & {it.name for it in eval_items()}
     eval_trajectories = {s.trajectory for s in list_recordings() if s.is_eval}
     assert not tune & eval_trajectories

@@ -109,7 +109,8 @@ def eval_items(root=None) -> list[EvalItem]:
     return items
 
 
-TUNE_SIM_SEEDS = {"quadruped": 920_001, "vehicle": 920_002, "pedestrian": 920_003, "drone": 920_004}
+TUNE_SIM_SEEDS = {"quadruped": 920_001, "vehicle": 920_002, "pedestrian": 920_003, "drone": 920_004,
+                  "pedestrian_foot": 920_005}
 """Seeds of the simulated filter-tuning sequences (neither training nor evaluation seeds)."""
 
 
@@ -120,6 +121,12 @@ def tune_items(root=None) -> list[EvalItem]:
     for carrier in ("vehicle", "pedestrian", "quadruped", "drone"):
         name = f"sim_{carrier}_tune"
         items.append(EvalItem(name, _sim(carrier, TUNE_SIM_SEEDS[carrier], 60.0, name)))
+    # A simulated foot-mounted walker (as 2 of the 6 simulated training walkers are): the only
+    # foot-mounted recording is an evaluation one, and the zero-velocity updates need a foot to
+    # be tuned on.
+    items.append(EvalItem("sim_pedestrian_foot_tune",
+                          _sim("pedestrian", TUNE_SIM_SEEDS["pedestrian_foot"], 60.0, "sim_pedestrian_foot_tune",
+                               foot_prob=1.0)))
     return items
 
 

@@ -58,7 +58,9 @@ pub struct ZuptConfig {
     /// version of the detector, which also took the still start of a stream: there the simulated
     /// walkers read still while setting off at up to 0.3 m/s, and 0.05 gave 34.1 m, 0.1 to 0.3
     /// gave 29.5 m; 0.1 is the smallest that cost nothing. With the run-shape rules: 0.05 and
-    /// 0.1 give 29.24 m, 0.2 gives 29.37 m.
+    /// 0.1 give 29.24 m, 0.2 gives 29.37 m; the simulated foot-mounted walker added to the suite
+    /// since (`sim_pedestrian_foot_tune`, 0.89 m without the updates) gives 0.57 m at 0.05 and
+    /// 0.1, 0.65 m at 0.2.
     pub sigma_mps: f64,
     /// Chi-square gate on the update's NIS (3 dof; e.g. 16.27 = 99.9 %); above it the update is
     /// rejected, never inflated. `f64::INFINITY` (the default) applies every update. On a legged
@@ -66,7 +68,10 @@ pub struct ZuptConfig {
     /// further off than its covariance says: on the foot-mounted evaluation walk (left foot,
     /// measurement sigma 0.05, first version of the detector) a 16.27 gate rejected 63 of 147
     /// stance updates (filter 0.3-1.8 m/s off at sigma 0.05-0.2 m/s, NIS 24-190), which are the
-    /// ones that matter. A finite gate is for carriers where stillness may be constant motion.
+    /// ones that matter. On the simulated foot-mounted walker of the filter-tuning suite, dead
+    /// reckoning with the updates is 0.57 m over 62 m without a gate and 135.7 m with a 16.27
+    /// gate (131 m without the updates). A finite gate is for carriers where stillness may be
+    /// constant motion.
     pub chi2_gate: f64,
 }
 

@@ -346,10 +346,8 @@ pub fn replay(rt: &OrtRuntime, opts: &ReplayOptions, seq: &Sequence, out: &Path)
     let carrier = carrier_index(opts, seq)?;
     let mut cfg = PipelineConfig { carrier, ..PipelineConfig::default() }.with_bundle_calibration(&bundle);
     cfg.ekf.gravity_mps2 = seq.gravity_mps2;
-    if !opts.zero_velocity {
-        cfg.zero_velocity = ZuptConfig::off();
-    }
     let zero_velocity = if !opts.zero_velocity {
+        cfg.zero_velocity = ZuptConfig::off();
         "off (--no-zupt)".to_string()
     } else if cfg.zero_velocity.enabled_for(carrier) {
         "on".to_string()

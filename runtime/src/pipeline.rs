@@ -508,7 +508,7 @@ impl<const N: usize> Pipeline<N> {
 
     /// Feeds the stillness detector and applies a zero-velocity update when one is due.
     fn zero_velocity_step(&mut self, s: &ImuSample) {
-        let z = self.cfg.zero_velocity;
+        let z = &self.cfg.zero_velocity;
         if !z.enabled_for(self.cfg.carrier) || !self.ekf.is_running() || !self.still.push(&s.acc(), &s.gyro()) {
             return;
         }

@@ -596,7 +596,7 @@ impl<const N: usize> Ekf<N> {
             self.counters.inflated += 1;
         }
 
-        self.apply_gain(&m_c, &s_mat, &s_inv, &r);
+        self.apply_gain(m_c, s_mat, s_inv, r);
         self.counters.accepted += 1;
         self.check_after_update()?;
         Ok(UpdateOutcome::Accepted { nis, inflation })
@@ -640,7 +640,7 @@ impl<const N: usize> Ekf<N> {
             self.counters.zero_velocity_rejected += 1;
             return Ok(UpdateOutcome::RejectedByGate { nis });
         }
-        self.apply_gain(&m_c, &s_mat, &s_inv, &r);
+        self.apply_gain(m_c, s_mat, s_inv, r);
         self.counters.zero_velocity_accepted += 1;
         self.check_after_update()?;
         Ok(UpdateOutcome::Accepted { nis, inflation: 1.0 })
@@ -650,8 +650,7 @@ impl<const N: usize> Ekf<N> {
     /// `M = Sigma H^T` (`m_c` for the current state, `self.m_x` per clone slot), `S` and `S^-1`,
     /// applies the Joseph form block by block and injects `dX = K r` into the current state and
     /// every clone.
-    fn apply_gain(&mut self, m_c: &Matrix15x3, s_mat: &Matrix3<f64>, s_inv: &Matrix3<f64>, r: &Vector3<f64>) {
-        let (m_c, s_mat, s_inv, r) = (*m_c, *s_mat, *s_inv, *r);
+    fn apply_gain(&mut self, m_c: Matrix15x3, s_mat: Matrix3<f64>, s_inv: Matrix3<f64>, r: Vector3<f64>) {
         // Gains K = M S^-1 and K S.
         let k_c: Matrix15x3 = m_c * s_inv;
         let ks_c: Matrix15x3 = k_c * s_mat;

@@ -357,6 +357,71 @@ def test_foot_deterministic_and_mixed():
     assert simulate("drone", 10.0, seed=1, foot_prob=0.0).info["mode"] == "flight"
 
 
+# ------------------------------------------------------------------- device handled in place
+def _handling(seed_from=0, duration_s=120.0, **kw):
+    """The first seed from seed_from whose walker handles the device (half the walkers are hand-held)."""
+    for seed in range(seed_from, seed_from + 20):
+        res = simulate("pedestrian", duration_s, seed=seed, handle_prob=1.0, **kw)
+        if res.info["mode"] == "handling" and any(d > 8.0 and s0 + d < duration_s
+                                                  for s0, d in res.info["handling_stops"]):
+            return res
+    raise AssertionError("no handling walker among 20 seeds")
+
+
+def test_handling_stops_move_the_device_in_place():
+    res = _handling()
+    t = res.t_s
+    v_h = np.linalg.norm(res.v_w_mps[:, :2], axis=1)
+    checked = 0
+    for s0, dur in res.info["handling_stops"]:
+        end = min(s0 + dur, t[-1])  # the last leg may run past the end
+        if end - s0 < 8.0:
+            continue
+        checked += 1
+        m = (t > s0 + 1.5) & (t < end - 1.5)  # inside the stop, past the smoothing of its edges
+        # the device moves and turns by hand (a standing walker's device sways by millimetres)
+        assert res.p_w_m[m].std(axis=0).max() > 0.02, res.p_w_m[m].std(axis=0)
+        assert np.sqrt(np.mean(res.gyro_true_rps[m] ** 2)) > np.radians(10.0)
+        assert np.sqrt(np.mean(v_h[m] ** 2)) > 0.05
+        # ... but in place: bounded displacement, so a 2.5 s window's mean velocity stays small
+        assert np.ptp(res.p_w_m[m], axis=0).max() < 2.5
+        k = np.flatnonzero(m)
+        means = [np.linalg.norm(res.v_w_mps[i:i + 500, :2].mean(axis=0)) for i in range(k[0], k[-1] - 500, 250)]
+        assert means and np.median(means) < 0.35, means
+    # the walker still walks between the stops
+    assert checked >= 1 and np.percentile(v_h, 90) > 0.7
+
+
+def test_handling_strapdown_reproduces_trajectory():
+    res = _handling(duration_s=60.0, rate_hz=1000.0)
+    s0, dur = max((sd for sd in res.info["handling_stops"] if sd[0] + sd[1] < 60.0), key=lambda sd: sd[1])
+    k0 = int(round((s0 + 1.0) * res.rate_hz))
+    seconds = min(10.0, dur - 2.0)
+    assert np.linalg.norm(res.gyro_true_rps[k0:k0 + int(seconds * 1000)], axis=1).max() > 1.0  # it turns
+    pos, vel, att = strapdown(res, k0, seconds)
+    assert pos < 0.01 and vel < 0.003 and att < 0.005, (pos, vel, att)
+
+
+def test_handle_prob_zero_and_body_worn_change_nothing():
+    body_worn = 0
+    for seed in range(8):
+        a = simulate("pedestrian", 20.0, seed=seed)
+        b = simulate("pedestrian", 20.0, seed=seed, handle_prob=0.0)
+        assert np.array_equal(a.acc_mps2, b.acc_mps2) and np.array_equal(a.p_w_m, b.p_w_m)
+        if a.info["mode"] == "body-worn":  # the option draws nothing for a body-worn device
+            c = simulate("pedestrian", 20.0, seed=seed, handle_prob=1.0)
+            assert c.info["mode"] == "body-worn" and np.array_equal(a.acc_mps2, c.acc_mps2)
+            body_worn += 1
+    assert body_worn >= 1
+    seq = simulate_sequence("pedestrian", 20.0, seed=_handling().seed, handle_prob=1.0)
+    assert "(handling)" in seq.notes and "handle_prob=1" in seq.source["conversion"]
+    assert "handle_prob" not in simulate_sequence("pedestrian", 20.0, seed=1).source["conversion"]
+    with pytest.raises(DataError, match="handle_prob"):
+        simulate("pedestrian", 10.0, seed=1, handle_prob=1.5)
+    with pytest.raises(DataError, match="pedestrian only"):
+        simulate("vehicle", 10.0, seed=1, handle_prob=0.5)
+
+
 # ------------------------------------------------------------------- vehicle ride models
 @pytest.mark.parametrize("ride", ["road-profile", "road-profile-mount"])
 def test_road_profile_ride_strapdown_reproduces_trajectory_at_1khz(ride):

@@ -212,3 +212,22 @@ def test_drone_wind_build_flag(tmp_path):
     assert np.array_equal(calm_v[..., 2], windy_v[..., 2])
     assert np.allclose(np.linalg.norm(calm_v, axis=2), np.linalg.norm(windy_v, axis=2), atol=1e-4)
     assert not np.allclose(windows[0.0]["drone"][0], windows[8.0]["drone"][0], atol=1e-3)
+
+
+def test_handling_build_flag(tmp_path):
+    with pytest.raises(DataError, match="handling-prob"):
+        build(tmp_path / "bad", sim_hours=1.0 / 60, trajectory_min=1.0, use_real=False, data_root=None,
+              seed=81, log=lambda *_: None, handle_prob=2.0)
+    windows, modes = {}, {}
+    for p in (0.0, 1.0):
+        summary = build(tmp_path / str(p), sim_hours=3.0 / 60, trajectory_min=1.0, use_real=False,
+                        data_root=None, seed=81, log=lambda *_: None, foot_prob=0.0, handle_prob=p)
+        assert summary["sim_handle_prob"] == p
+        modes[p] = [s["mode"] for s in summary["sources"] if s["carrier"] == "pedestrian"]
+        with np.load(tmp_path / str(p) / "train.npz") as z:
+            windows[p] = {c: z["imu_l0"][z["carrier"] == CARRIERS.index(c)] for c in ("pedestrian", "drone")}
+    # every hand-held walker handles the device; body-worn walkers and other carriers are unchanged
+    assert "handheld" in modes[0.0] and "handling" not in modes[0.0]
+    assert modes[1.0] == ["handling" if m == "handheld" else m for m in modes[0.0]]
+    assert np.array_equal(windows[0.0]["drone"], windows[1.0]["drone"])
+    assert not np.array_equal(windows[0.0]["pedestrian"], windows[1.0]["pedestrian"])

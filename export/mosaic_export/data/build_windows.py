@@ -1,8 +1,8 @@
 """Builds the training and validation windows.
 
     python -m mosaic_export.data.build_windows --out export/.cache/windows [--sim-hours H]
-        [--sim-trajectory-min M] [--foot-prob P] [--vehicle-ride MODEL] [--sim-drone-wind MPS]
-        [--no-real] [--data-root DIR] [--seed S]
+        [--sim-trajectory-min M] [--foot-prob P] [--handling-prob P] [--vehicle-ride MODEL]
+        [--sim-drone-wind MPS] [--no-real] [--data-root DIR] [--seed S]
 
 Sources: every non-evaluation real recording in shared/data (loaders registry; the evaluation
 sequences never enter) plus `--sim-hours` of simulated data per carrier (the only quadruped source),
@@ -11,15 +11,19 @@ from the evaluation seeds). A fraction `--foot-prob` (default 0.33) of the simul
 trajectories is foot-mounted (IMU on the shoe; sim.py `_foot`), one mode per trajectory, chosen
 deterministically by trajectory index (`foot_mounted`: round(k p) of k trajectories, 2 of the 6 at
 the defaults) rather than drawn, so the mix does not depend on luck and the other pedestrian
-trajectories are the same as in a build without the option. `--vehicle-ride` picks the simulated
-car's ride-vibration model (sim.py `VEHICLE_RIDES`; the trajectories are the same under each).
+trajectories are the same as in a build without the option. `--handling-prob` makes that fraction
+of the simulated hand-held walkers also stop and move the device by hand in place (sim.py
+`handle_prob`, mode "handling"; body-worn and foot-mounted walkers are unchanged).
+`--vehicle-ride` picks the simulated car's ride-vibration model (sim.py `VEHICLE_RIDES`; the
+trajectories are the same under each).
 `--sim-drone-wind` gives each simulated flight a constant wind of a speed drawn in [0, MPS] m/s
 (sim.py `drone_wind_mps`; the same paths, default 0: calm as before).
 Writes `train.npz` and `val.npz`
 (imu_l0 (N,500,9) f32: acc m/s^2 and gyro rad/s in L0, up_imu unitless, see data/windows.py;
 vel_l0 (N,500,3) f32, carrier (N,) int64 index into CARRIERS, weight (N,) f32, seq (N,) str,
 start (N,) int64 window start sample) and `summary.json` (windows and hours per carrier and
-source, `sim_foot_prob`, `sim_vehicle_ride`, and each simulated trajectory's motion mode).
+source, `sim_foot_prob`, `sim_handle_prob`, `sim_vehicle_ride`, and each simulated trajectory's
+motion mode).
 """
 
 from __future__ import annotations
@@ -86,8 +90,10 @@ def sim_plan(hours_per_carrier: float, trajectory_min: float, seed: int) -> list
 
 def build(out: Path, sim_hours: float, trajectory_min: float, use_real: bool, data_root, seed: int,
           log=print, foot_prob: float = DEFAULT_FOOT_PROB, vehicle_ride: str = VEHICLE_RIDES[0],
-          drone_wind_mps: float = 0.0) -> dict:
+          drone_wind_mps: float = 0.0, handle_prob: float = 0.0) -> dict:
     foot_mounted(0, foot_prob)  # validates foot_prob before any work
+    if not 0.0 <= handle_prob <= 1.0:
+        raise DataError(f"--handling-prob must be within [0, 1], got {handle_prob}")
     if vehicle_ride not in VEHICLE_RIDES:
         raise DataError(f"unknown vehicle ride model {vehicle_ride!r}; expected one of {VEHICLE_RIDES}")
     if not (math.isfinite(drone_wind_mps) and drone_wind_mps >= 0.0):
@@ -130,6 +136,8 @@ def build(out: Path, sim_hours: float, trajectory_min: float, use_real: bool, da
             # one mode per trajectory: foot_prob 1 forces the foot-mounted mode, 0 leaves the
             # hand-held/body-worn draw exactly as without the option
             kw["foot_prob"] = 1.0 if foot_mounted(n_ped, foot_prob) else 0.0
+            if handle_prob > 0.0:
+                kw["handle_prob"] = handle_prob
             n_ped += 1
         elif carrier == "vehicle":
             kw["vehicle_ride"] = vehicle_ride
@@ -150,7 +158,8 @@ def build(out: Path, sim_hours: float, trajectory_min: float, use_real: bool, da
         "stride": STRIDE, "margin": WINDOW, "val_head": VAL_HEAD, "val_tail": VAL_TAIL,
         "rate_hz": 200, "carriers": list(CARRIERS), "sim_hours_per_carrier": sim_hours,
         "sim_trajectory_min": trajectory_min, "sim_foot_prob": foot_prob,
-        "sim_vehicle_ride": vehicle_ride, "sim_drone_wind_mps": drone_wind_mps, "seed": seed, "real_data": use_real,
+        "sim_vehicle_ride": vehicle_ride, "sim_drone_wind_mps": drone_wind_mps,
+        "sim_handle_prob": handle_prob, "seed": seed, "real_data": use_real,
         "excluded_eval_recordings": excluded,
     }
     for split in ("train", "val"):
@@ -186,13 +195,17 @@ def main(argv: list[str] | None = None) -> int:
                     help=f"ride-vibration model of the simulated car (default {VEHICLE_RIDES[0]})")
     ap.add_argument("--sim-drone-wind", type=float, default=0.0, metavar="MPS",
                     help="simulated flights get a constant wind of a speed drawn in [0, MPS] m/s (default 0: calm)")
+    ap.add_argument("--handling-prob", type=float, default=0.0, metavar="P",
+                    help="probability that a simulated hand-held walker also stops and moves the device by hand "
+                         "in place (sim.py handle_prob; default 0: none)")
     ap.add_argument("--no-real", action="store_true", help="simulation only")
     ap.add_argument("--data-root", default=None, help="shared data folder (default $MOSAIC_DATA_ROOT, else shared/data beside the checkout)")
     ap.add_argument("--seed", type=int, default=DEFAULT_SEED)
     args = ap.parse_args(argv)
     try:
         build(Path(args.out), args.sim_hours, args.sim_trajectory_min, not args.no_real, args.data_root, args.seed,
-              foot_prob=args.foot_prob, vehicle_ride=args.vehicle_ride, drone_wind_mps=args.sim_drone_wind)
+              foot_prob=args.foot_prob, vehicle_ride=args.vehicle_ride, drone_wind_mps=args.sim_drone_wind,
+              handle_prob=args.handling_prob)
     except DataError as e:
         print(f"error: {e}", file=sys.stderr)
         return 1

@@ -33,7 +33,10 @@ Carriers (body frame x forward, y left, z up):
              one (waist/chest, upright, any yaw): speed 0.8-1.6 m/s with stops, step frequency
              1.5-2.2 Hz with vertical bounce, lateral sway at half the step frequency, heel-strike
              harmonics, trunk yaw/roll/pitch oscillation, turns of 20-180 deg, stair flights
-             (+-0.2-0.35 m/s vertical). With `foot_prob` > 0 the person instead wears the IMU on
+             (+-0.2-0.35 m/s vertical). With `handle_prob` > 0 a hand-held walker may also stop
+             and move the device by hand in place (mode "handling": slow 0.2-0.45 s and fast
+             0.06-0.15 s band-limited displacement of 0.03-0.25 m RMS, turns of 10-45 deg RMS).
+             With `foot_prob` > 0 the person instead wears the IMU on
              the shoe instep with that probability (`_foot`, mode "foot"; no stairs): the stride
              frequency is half the step frequency, the foot stands still ~55 % of each stride and
              swings at up to 3.3-3.8 times the walking speed (the stride mean is the walking
@@ -497,18 +500,25 @@ def _walker_turn(rng: np.random.Generator, _t: float) -> tuple[float, dict]:
 
 
 def _pedestrian(n: int, dt: float, rng: np.random.Generator, static_s: float, vib: float,
-                foot_prob: float = 0.0) -> Truth:
-    # with foot_prob == 0 no extra number is drawn, so every earlier sequence is unchanged
+                foot_prob: float = 0.0, handle_prob: float = 0.0) -> Truth:
+    # with foot_prob == 0 (handle_prob == 0) no extra number is drawn, so every earlier sequence is
+    # unchanged
     if foot_prob > 0.0 and rng.random() < foot_prob:
         return _foot(n, dt, rng, static_s, vib)
     t = np.arange(n) * dt
     total = n * dt
     handheld = rng.random() < 0.5
+    handles = handheld and handle_prob > 0.0 and rng.random() < handle_prob
 
     def leg(rng, tt):
         if tt < static_s:
             return static_s, {"v": 0.0, "vz": 0.0, "walk": 0.0, "f": 1.8}
         u = rng.random()
+        if handles and u < 0.3:
+            # a stop during which the device is moved by hand: slow and fast components, each at
+            # a strength drawn per stop (0: none)
+            return rng.uniform(4.0, 30.0), {"v": 0.0, "vz": 0.0, "walk": 0.0, "f": 1.8,
+                                             "hs": rng.uniform(0.0, 1.0), "hf": rng.uniform(0.0, 1.0)}
         if u < 0.15:
             return rng.uniform(1.5, 10.0), {"v": 0.0, "vz": 0.0, "walk": 0.0, "f": 1.8}
         if u < 0.27:
@@ -563,8 +573,48 @@ def _pedestrian(n: int, dt: float, rng: np.random.Generator, static_s: float, vi
     eo1 = (sw[0][1] + gg1 * yaw_o[0] + gg * yaw_o[1], sw[1][1] + gg1 * pitch_o[0] + gg * pitch_o[1],
            sw[2][1] + gg1 * roll_o[0] + gg * roll_o[1])
     zero = np.zeros(n)
-    p, vw, aw, rb, wb = _compose(dt, (psi, zero, zero), (r, zero, zero), u, u1, eo, eo1)
-    return Truth(t, p, vw, aw, rb, wb, {"mode": "handheld" if handheld else "body-worn"})
+    disp = None
+    if handles:
+        disp, (ho, ho1) = _handling(rng, n, dt, t, legs)
+        eo = tuple(a + b for a, b in zip(eo, ho))
+        eo1 = tuple(a + b for a, b in zip(eo1, ho1))
+    p, vw, aw, rb, wb = _compose(dt, (psi, zero, zero), (r, zero, zero), u, u1, eo, eo1, extra_disp=disp)
+    info = {"mode": "handling" if handles else "handheld" if handheld else "body-worn"}
+    if handles:  # (start_s, duration_s) of the stops with the device moved by hand
+        info["handling_stops"] = [(round(s0, 3), round(d, 3)) for s0, d, pay in legs if "hs" in pay]
+    return Truth(t, p, vw, aw, rb, wb, info)
+
+
+HANDLING_SLOW = {"rms_m": (0.05, 0.25), "sigma_s": (0.2, 0.45)}
+"""Slow hand motion of a device handled in place: per-axis displacement RMS (m) and Gaussian
+smoothing (s) ranges; sigma 0.3 s puts the corner near 0.6 Hz and 0.2 m RMS gives ~0.5 m/s RMS,
+the scale of the recorded slow translation trial (BROAD trial 10: 0.10-0.24 m position SD,
+0.33-0.46 m/s velocity RMS per axis, a 0.53 Hz peak)."""
+HANDLING_FAST = {"rms_m": (0.03, 0.12), "sigma_s": (0.06, 0.15)}
+"""Fast hand motion (shaking, quick gestures): corner 1-3 Hz, 1-3 g RMS per axis at the extreme."""
+HANDLING_ROT = {"rms_deg": (10.0, 45.0), "sigma_s": (0.15, 0.4)}
+"""Hand rotation of the device on each Euler angle: RMS (deg) and smoothing (s) ranges, so rates
+reach ~200 deg/s RMS."""
+
+
+def _handling(rng: np.random.Generator, n: int, dt: float, t: np.ndarray, legs) -> tuple:
+    """A standing walker moving a hand-held device: a world-frame displacement (m, with its first
+    two derivatives) and Euler-angle offsets (rad, with rates) that are zero outside the stops whose
+    payload has "hs" / "hf" (slow / fast strength, 0-1). Zero-mean band-limited noise, so the
+    device comes back to where it is carried and a window's mean velocity stays small, as with a
+    device handled in place (a phone shown or gestured with, a hand-held scanner)."""
+    env_s = smooth(_hold(t, legs, "hs"), 0.3, dt, (0,))[0]
+    env_f = smooth(_hold(t, legs, "hf"), 0.3, dt, (0,))[0]
+    d = np.zeros((3, n, 3))  # (order, sample, axis)
+    for env, band in ((env_s, HANDLING_SLOW), (env_f, HANDLING_FAST)):
+        sigma = rng.uniform(*band["sigma_s"])
+        for ax in range(3):
+            d[:, :, ax] += np.stack(_noise(rng, n, dt, sigma, rng.uniform(*band["rms_m"]) * env))
+    rot_env = np.maximum(env_s, env_f)
+    sigma = rng.uniform(*HANDLING_ROT["sigma_s"])
+    rot = [_noise(rng, n, dt, sigma, math.radians(rng.uniform(*HANDLING_ROT["rms_deg"])) * rot_env, (0, 1))
+           for _ in range(3)]
+    return (d[0], d[1], d[2]), (tuple(x for x, _ in rot), tuple(x1 for _, x1 in rot))
 
 
 # ----------------------------------------------------------------------------- foot-mounted IMU
@@ -936,7 +986,7 @@ def draw_mounting(carrier: str, domain: str, rng: np.random.Generator) -> np.nda
 def simulate(carrier: str, duration_s: float, seed: int, rate_hz: float = RATE_HZ, profile: str | None = None,
              domain: str = "nominal", static_s: float = 3.0, mount_r_bi: np.ndarray | None = None,
              vibration: float = 1.0, foot_prob: float = 0.0, vehicle_ride: str = VEHICLE_RIDES[0],
-             drone_wind_mps: float = 0.0) -> SimResult:
+             drone_wind_mps: float = 0.0, handle_prob: float = 0.0) -> SimResult:
     """Simulates one sequence of a carrier. Deterministic for a given argument set.
 
     profile: a `sensor_model.PROFILES` name (default: drawn among the nominal ones, or the low-cost
@@ -952,6 +1002,9 @@ def simulate(carrier: str, duration_s: float, seed: int, rate_hz: float = RATE_H
     drone_wind_mps (drone only, >= 0): the flight has a constant horizontal wind of a speed drawn
     in [0, drone_wind_mps] m/s and any direction, which its rotor drag opposes (f = -k (v - w));
     0 draws nothing, so flights are as without the option. The same seed flies the same path.
+    handle_prob (pedestrian only, 0..1): probability that a hand-held walker also handles the device
+    in place (mode "handling"): 30 % of its legs are 4-30 s stops during which the device is moved
+    and turned by hand (`_handling`). 0 draws nothing, so sequences are as without the option.
     """
     if carrier not in CARRIERS:
         raise DataError(f"unknown carrier {carrier!r}; expected one of {CARRIERS}")
@@ -965,6 +1018,10 @@ def simulate(carrier: str, duration_s: float, seed: int, rate_hz: float = RATE_H
         raise DataError(f"foot_prob must be within [0, 1], got {foot_prob}")
     if foot_prob > 0.0 and carrier != "pedestrian":
         raise DataError(f"foot_prob applies to the pedestrian only, not {carrier!r}")
+    if not 0.0 <= handle_prob <= 1.0:
+        raise DataError(f"handle_prob must be within [0, 1], got {handle_prob}")
+    if handle_prob > 0.0 and carrier != "pedestrian":
+        raise DataError(f"handle_prob applies to the pedestrian only, not {carrier!r}")
     if vehicle_ride not in VEHICLE_RIDES:
         raise DataError(f"unknown vehicle_ride {vehicle_ride!r}; expected one of {VEHICLE_RIDES}")
     if vehicle_ride != VEHICLE_RIDES[0] and carrier != "vehicle":
@@ -977,7 +1034,7 @@ def simulate(carrier: str, duration_s: float, seed: int, rate_hz: float = RATE_H
     r_traj, r_mount, r_sensor = (np.random.default_rng(s) for s in ss.spawn(3))
     n = int(round(duration_s * rate_hz)) + 1
     dt = 1.0 / rate_hz
-    kw = {"foot_prob": float(foot_prob)} if carrier == "pedestrian" else {}
+    kw = {"foot_prob": float(foot_prob), "handle_prob": float(handle_prob)} if carrier == "pedestrian" else {}
     if carrier == "vehicle":
         kw["vehicle_ride"] = vehicle_ride
     if drone_wind_mps > 0.0:
@@ -1004,12 +1061,14 @@ def simulate(carrier: str, duration_s: float, seed: int, rate_hz: float = RATE_H
 def simulate_sequence(carrier: str, duration_s: float, seed: int, name: str | None = None,
                       profile: str | None = None, domain: str = "nominal", static_s: float = 3.0,
                       foot_prob: float = 0.0, vehicle_ride: str = VEHICLE_RIDES[0],
-                      drone_wind_mps: float = 0.0) -> Sequence:
+                      drone_wind_mps: float = 0.0, handle_prob: float = 0.0) -> Sequence:
     """simulate() at 200 Hz packed as a canonical Sequence (init 'static' when static_s >= 1 s)."""
     res = simulate(carrier, duration_s, seed, RATE_HZ, profile, domain, static_s, foot_prob=foot_prob,
-                   vehicle_ride=vehicle_ride, drone_wind_mps=drone_wind_mps)
+                   vehicle_ride=vehicle_ride, drone_wind_mps=drone_wind_mps, handle_prob=handle_prob)
     # options at their defaults are left out of the conversion note: earlier sources unchanged
     fp = f", foot_prob={foot_prob:g}" if foot_prob else ""
+    if handle_prob:
+        fp += f", handle_prob={handle_prob:g}"
     if vehicle_ride != VEHICLE_RIDES[0]:
         fp += f", vehicle_ride={vehicle_ride!r}"
     if drone_wind_mps:

@@ -361,7 +361,7 @@ def test_foot_deterministic_and_mixed():
 def _handling(seed_from=0, duration_s=120.0, **kw):
     """The first seed from seed_from whose walker handles the device (half the walkers are hand-held)."""
     for seed in range(seed_from, seed_from + 20):
-        res = simulate("pedestrian", duration_s, seed=seed, handle_prob=1.0, **kw)
+        res = simulate("pedestrian", duration_s, seed=seed, handling_prob=1.0, **kw)
         if res.info["mode"] == "handling" and any(d > 8.0 and s0 + d < duration_s
                                                   for s0, d in res.info["handling_stops"]):
             return res
@@ -402,24 +402,24 @@ def test_handling_strapdown_reproduces_trajectory():
     assert pos < 0.01 and vel < 0.003 and att < 0.005, (pos, vel, att)
 
 
-def test_handle_prob_zero_and_body_worn_change_nothing():
+def test_handling_prob_zero_and_body_worn_change_nothing():
     body_worn = 0
     for seed in range(8):
         a = simulate("pedestrian", 20.0, seed=seed)
-        b = simulate("pedestrian", 20.0, seed=seed, handle_prob=0.0)
+        b = simulate("pedestrian", 20.0, seed=seed, handling_prob=0.0)
         assert np.array_equal(a.acc_mps2, b.acc_mps2) and np.array_equal(a.p_w_m, b.p_w_m)
         if a.info["mode"] == "body-worn":  # the option draws nothing for a body-worn device
-            c = simulate("pedestrian", 20.0, seed=seed, handle_prob=1.0)
+            c = simulate("pedestrian", 20.0, seed=seed, handling_prob=1.0)
             assert c.info["mode"] == "body-worn" and np.array_equal(a.acc_mps2, c.acc_mps2)
             body_worn += 1
     assert body_worn >= 1
-    seq = simulate_sequence("pedestrian", 20.0, seed=_handling().seed, handle_prob=1.0)
-    assert "(handling)" in seq.notes and "handle_prob=1" in seq.source["conversion"]
-    assert "handle_prob" not in simulate_sequence("pedestrian", 20.0, seed=1).source["conversion"]
-    with pytest.raises(DataError, match="handle_prob"):
-        simulate("pedestrian", 10.0, seed=1, handle_prob=1.5)
+    seq = simulate_sequence("pedestrian", 20.0, seed=_handling().seed, handling_prob=1.0)
+    assert "(handling)" in seq.notes and "handling_prob=1" in seq.source["conversion"]
+    assert "handling_prob" not in simulate_sequence("pedestrian", 20.0, seed=1).source["conversion"]
+    with pytest.raises(DataError, match="handling_prob"):
+        simulate("pedestrian", 10.0, seed=1, handling_prob=1.5)
     with pytest.raises(DataError, match="pedestrian only"):
-        simulate("vehicle", 10.0, seed=1, handle_prob=0.5)
+        simulate("vehicle", 10.0, seed=1, handling_prob=0.5)
 
 
 # ------------------------------------------------------------------- vehicle ride models

@@ -217,12 +217,12 @@ def test_drone_wind_build_flag(tmp_path):
 def test_handling_build_flag(tmp_path):
     with pytest.raises(DataError, match="handling-prob"):
         build(tmp_path / "bad", sim_hours=1.0 / 60, trajectory_min=1.0, use_real=False, data_root=None,
-              seed=81, log=lambda *_: None, handle_prob=2.0)
+              seed=81, log=lambda *_: None, handling_prob=2.0)
     windows, modes = {}, {}
     for p in (0.0, 1.0):
         summary = build(tmp_path / str(p), sim_hours=3.0 / 60, trajectory_min=1.0, use_real=False,
-                        data_root=None, seed=81, log=lambda *_: None, foot_prob=0.0, handle_prob=p)
-        assert summary["sim_handle_prob"] == p
+                        data_root=None, seed=81, log=lambda *_: None, foot_prob=0.0, handling_prob=p)
+        assert summary["sim_handling_prob"] == p
         modes[p] = [s["mode"] for s in summary["sources"] if s["carrier"] == "pedestrian"]
         with np.load(tmp_path / str(p) / "train.npz") as z:
             windows[p] = {c: z["imu_l0"][z["carrier"] == CARRIERS.index(c)] for c in ("pedestrian", "drone")}

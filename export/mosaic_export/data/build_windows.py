@@ -13,7 +13,7 @@ deterministically by trajectory index (`foot_mounted`: round(k p) of k trajector
 the defaults) rather than drawn, so the mix does not depend on luck and the other pedestrian
 trajectories are the same as in a build without the option. `--handling-prob` makes that fraction
 of the simulated hand-held walkers also stop and move the device by hand in place (sim.py
-`handle_prob`, mode "handling"; body-worn and foot-mounted walkers are unchanged).
+`handling_prob`, mode "handling"; body-worn and foot-mounted walkers are unchanged).
 `--vehicle-ride` picks the simulated car's ride-vibration model (sim.py `VEHICLE_RIDES`; the
 trajectories are the same under each).
 `--sim-drone-wind` gives each simulated flight a constant wind of a speed drawn in [0, MPS] m/s
@@ -22,7 +22,7 @@ Writes `train.npz` and `val.npz`
 (imu_l0 (N,500,9) f32: acc m/s^2 and gyro rad/s in L0, up_imu unitless, see data/windows.py;
 vel_l0 (N,500,3) f32, carrier (N,) int64 index into CARRIERS, weight (N,) f32, seq (N,) str,
 start (N,) int64 window start sample) and `summary.json` (windows and hours per carrier and
-source, `sim_foot_prob`, `sim_handle_prob`, `sim_vehicle_ride`, and each simulated trajectory's
+source, `sim_foot_prob`, `sim_handling_prob`, `sim_vehicle_ride`, and each simulated trajectory's
 motion mode).
 """
 
@@ -90,10 +90,10 @@ def sim_plan(hours_per_carrier: float, trajectory_min: float, seed: int) -> list
 
 def build(out: Path, sim_hours: float, trajectory_min: float, use_real: bool, data_root, seed: int,
           log=print, foot_prob: float = DEFAULT_FOOT_PROB, vehicle_ride: str = VEHICLE_RIDES[0],
-          drone_wind_mps: float = 0.0, handle_prob: float = 0.0) -> dict:
+          drone_wind_mps: float = 0.0, handling_prob: float = 0.0) -> dict:
     foot_mounted(0, foot_prob)  # validates foot_prob before any work
-    if not 0.0 <= handle_prob <= 1.0:
-        raise DataError(f"--handling-prob must be within [0, 1], got {handle_prob}")
+    if not 0.0 <= handling_prob <= 1.0:
+        raise DataError(f"--handling-prob must be within [0, 1], got {handling_prob}")
     if vehicle_ride not in VEHICLE_RIDES:
         raise DataError(f"unknown vehicle ride model {vehicle_ride!r}; expected one of {VEHICLE_RIDES}")
     if not (math.isfinite(drone_wind_mps) and drone_wind_mps >= 0.0):
@@ -136,8 +136,8 @@ def build(out: Path, sim_hours: float, trajectory_min: float, use_real: bool, da
             # one mode per trajectory: foot_prob 1 forces the foot-mounted mode, 0 leaves the
             # hand-held/body-worn draw exactly as without the option
             kw["foot_prob"] = 1.0 if foot_mounted(n_ped, foot_prob) else 0.0
-            if handle_prob > 0.0:
-                kw["handle_prob"] = handle_prob
+            if handling_prob > 0.0:
+                kw["handling_prob"] = handling_prob
             n_ped += 1
         elif carrier == "vehicle":
             kw["vehicle_ride"] = vehicle_ride
@@ -159,7 +159,7 @@ def build(out: Path, sim_hours: float, trajectory_min: float, use_real: bool, da
         "rate_hz": 200, "carriers": list(CARRIERS), "sim_hours_per_carrier": sim_hours,
         "sim_trajectory_min": trajectory_min, "sim_foot_prob": foot_prob,
         "sim_vehicle_ride": vehicle_ride, "sim_drone_wind_mps": drone_wind_mps,
-        "sim_handle_prob": handle_prob, "seed": seed, "real_data": use_real,
+        "sim_handling_prob": handling_prob, "seed": seed, "real_data": use_real,
         "excluded_eval_recordings": excluded,
     }
     for split in ("train", "val"):
@@ -197,7 +197,7 @@ def main(argv: list[str] | None = None) -> int:
                     help="simulated flights get a constant wind of a speed drawn in [0, MPS] m/s (default 0: calm)")
     ap.add_argument("--handling-prob", type=float, default=0.0, metavar="P",
                     help="probability that a simulated hand-held walker also stops and moves the device by hand "
-                         "in place (sim.py handle_prob; default 0: none)")
+                         "in place (sim.py handling_prob; default 0: none)")
     ap.add_argument("--no-real", action="store_true", help="simulation only")
     ap.add_argument("--data-root", default=None, help="shared data folder (default $MOSAIC_DATA_ROOT, else shared/data beside the checkout)")
     ap.add_argument("--seed", type=int, default=DEFAULT_SEED)
@@ -205,7 +205,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         build(Path(args.out), args.sim_hours, args.sim_trajectory_min, not args.no_real, args.data_root, args.seed,
               foot_prob=args.foot_prob, vehicle_ride=args.vehicle_ride, drone_wind_mps=args.sim_drone_wind,
-              handle_prob=args.handling_prob)
+              handling_prob=args.handling_prob)
     except DataError as e:
         print(f"error: {e}", file=sys.stderr)
         return 1

@@ -33,7 +33,7 @@ Carriers (body frame x forward, y left, z up):
              one (waist/chest, upright, any yaw): speed 0.8-1.6 m/s with stops, step frequency
              1.5-2.2 Hz with vertical bounce, lateral sway at half the step frequency, heel-strike
              harmonics, trunk yaw/roll/pitch oscillation, turns of 20-180 deg, stair flights
-             (+-0.2-0.35 m/s vertical). With `handle_prob` > 0 a hand-held walker may also stop
+             (+-0.2-0.35 m/s vertical). With `handling_prob` > 0 a hand-held walker may also stop
              and move the device by hand in place (mode "handling": slow 0.2-0.45 s and fast
              0.06-0.15 s band-limited displacement of 0.03-0.25 m RMS, turns of 10-45 deg RMS).
              With `foot_prob` > 0 the person instead wears the IMU on
@@ -500,23 +500,23 @@ def _walker_turn(rng: np.random.Generator, _t: float) -> tuple[float, dict]:
 
 
 def _pedestrian(n: int, dt: float, rng: np.random.Generator, static_s: float, vib: float,
-                foot_prob: float = 0.0, handle_prob: float = 0.0) -> Truth:
-    # with foot_prob == 0 (handle_prob == 0) no extra number is drawn, so every earlier sequence is
+                foot_prob: float = 0.0, handling_prob: float = 0.0) -> Truth:
+    # with foot_prob == 0 (handling_prob == 0) no extra number is drawn, so every earlier sequence is
     # unchanged
     if foot_prob > 0.0 and rng.random() < foot_prob:
         return _foot(n, dt, rng, static_s, vib)
     t = np.arange(n) * dt
     total = n * dt
     handheld = rng.random() < 0.5
-    handles = handheld and handle_prob > 0.0 and rng.random() < handle_prob
+    handles = handheld and handling_prob > 0.0 and rng.random() < handling_prob
 
     def leg(rng, tt):
         if tt < static_s:
             return static_s, {"v": 0.0, "vz": 0.0, "walk": 0.0, "f": 1.8}
         u = rng.random()
         if handles and u < 0.3:
-            # a stop during which the device is moved by hand: slow and fast components, each at
-            # a strength drawn per stop (0: none)
+            # a stop during which the device is moved by hand (instead of the ordinary stops and
+            # stairs below): slow and fast components, each at a strength drawn per stop (0: none)
             return rng.uniform(4.0, 30.0), {"v": 0.0, "vz": 0.0, "walk": 0.0, "f": 1.8,
                                              "hs": rng.uniform(0.0, 1.0), "hf": rng.uniform(0.0, 1.0)}
         if u < 0.15:
@@ -986,7 +986,7 @@ def draw_mounting(carrier: str, domain: str, rng: np.random.Generator) -> np.nda
 def simulate(carrier: str, duration_s: float, seed: int, rate_hz: float = RATE_HZ, profile: str | None = None,
              domain: str = "nominal", static_s: float = 3.0, mount_r_bi: np.ndarray | None = None,
              vibration: float = 1.0, foot_prob: float = 0.0, vehicle_ride: str = VEHICLE_RIDES[0],
-             drone_wind_mps: float = 0.0, handle_prob: float = 0.0) -> SimResult:
+             drone_wind_mps: float = 0.0, handling_prob: float = 0.0) -> SimResult:
     """Simulates one sequence of a carrier. Deterministic for a given argument set.
 
     profile: a `sensor_model.PROFILES` name (default: drawn among the nominal ones, or the low-cost
@@ -1002,9 +1002,10 @@ def simulate(carrier: str, duration_s: float, seed: int, rate_hz: float = RATE_H
     drone_wind_mps (drone only, >= 0): the flight has a constant horizontal wind of a speed drawn
     in [0, drone_wind_mps] m/s and any direction, which its rotor drag opposes (f = -k (v - w));
     0 draws nothing, so flights are as without the option. The same seed flies the same path.
-    handle_prob (pedestrian only, 0..1): probability that a hand-held walker also handles the device
+    handling_prob (pedestrian only, 0..1): probability that a hand-held walker also handles the device
     in place (mode "handling"): 30 % of its legs are 4-30 s stops during which the device is moved
-    and turned by hand (`_handling`). 0 draws nothing, so sequences are as without the option.
+    and turned by hand (`_handling`), in place of its ordinary stops and stair flights. 0 draws
+    nothing, so sequences are as without the option.
     """
     if carrier not in CARRIERS:
         raise DataError(f"unknown carrier {carrier!r}; expected one of {CARRIERS}")
@@ -1018,10 +1019,10 @@ def simulate(carrier: str, duration_s: float, seed: int, rate_hz: float = RATE_H
         raise DataError(f"foot_prob must be within [0, 1], got {foot_prob}")
     if foot_prob > 0.0 and carrier != "pedestrian":
         raise DataError(f"foot_prob applies to the pedestrian only, not {carrier!r}")
-    if not 0.0 <= handle_prob <= 1.0:
-        raise DataError(f"handle_prob must be within [0, 1], got {handle_prob}")
-    if handle_prob > 0.0 and carrier != "pedestrian":
-        raise DataError(f"handle_prob applies to the pedestrian only, not {carrier!r}")
+    if not 0.0 <= handling_prob <= 1.0:
+        raise DataError(f"handling_prob must be within [0, 1], got {handling_prob}")
+    if handling_prob > 0.0 and carrier != "pedestrian":
+        raise DataError(f"handling_prob applies to the pedestrian only, not {carrier!r}")
     if vehicle_ride not in VEHICLE_RIDES:
         raise DataError(f"unknown vehicle_ride {vehicle_ride!r}; expected one of {VEHICLE_RIDES}")
     if vehicle_ride != VEHICLE_RIDES[0] and carrier != "vehicle":
@@ -1034,7 +1035,7 @@ def simulate(carrier: str, duration_s: float, seed: int, rate_hz: float = RATE_H
     r_traj, r_mount, r_sensor = (np.random.default_rng(s) for s in ss.spawn(3))
     n = int(round(duration_s * rate_hz)) + 1
     dt = 1.0 / rate_hz
-    kw = {"foot_prob": float(foot_prob), "handle_prob": float(handle_prob)} if carrier == "pedestrian" else {}
+    kw = {"foot_prob": float(foot_prob), "handling_prob": float(handling_prob)} if carrier == "pedestrian" else {}
     if carrier == "vehicle":
         kw["vehicle_ride"] = vehicle_ride
     if drone_wind_mps > 0.0:
@@ -1061,14 +1062,14 @@ def simulate(carrier: str, duration_s: float, seed: int, rate_hz: float = RATE_H
 def simulate_sequence(carrier: str, duration_s: float, seed: int, name: str | None = None,
                       profile: str | None = None, domain: str = "nominal", static_s: float = 3.0,
                       foot_prob: float = 0.0, vehicle_ride: str = VEHICLE_RIDES[0],
-                      drone_wind_mps: float = 0.0, handle_prob: float = 0.0) -> Sequence:
+                      drone_wind_mps: float = 0.0, handling_prob: float = 0.0) -> Sequence:
     """simulate() at 200 Hz packed as a canonical Sequence (init 'static' when static_s >= 1 s)."""
     res = simulate(carrier, duration_s, seed, RATE_HZ, profile, domain, static_s, foot_prob=foot_prob,
-                   vehicle_ride=vehicle_ride, drone_wind_mps=drone_wind_mps, handle_prob=handle_prob)
+                   vehicle_ride=vehicle_ride, drone_wind_mps=drone_wind_mps, handling_prob=handling_prob)
     # options at their defaults are left out of the conversion note: earlier sources unchanged
     fp = f", foot_prob={foot_prob:g}" if foot_prob else ""
-    if handle_prob:
-        fp += f", handle_prob={handle_prob:g}"
+    if handling_prob:
+        fp += f", handling_prob={handling_prob:g}"
     if vehicle_ride != VEHICLE_RIDES[0]:
         fp += f", vehicle_ride={vehicle_ride!r}"
     if drone_wind_mps:

@@ -1,6 +1,6 @@
 //! Clone-window EKF cost: per-sample propagation, per-window clone + segment update, a
-//! zero-velocity update, and the full health check, for window sizes N = 4, 8, 16. Every call is timed and recorded; the
-//! percentiles are nearest-rank over all of them.
+//! zero-velocity update, and the full health check, for window sizes N = 4, 8, 16. Every call is
+//! timed and recorded; the percentiles are nearest-rank over all of them.
 //!
 //! Usage: `cargo run --release -p mosaic-benches --bin ekf_bench [-- --samples 400000] [--json out.json]`
 //!

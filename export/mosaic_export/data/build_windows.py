@@ -136,8 +136,7 @@ def build(out: Path, sim_hours: float, trajectory_min: float, use_real: bool, da
             # one mode per trajectory: foot_prob 1 forces the foot-mounted mode, 0 leaves the
             # hand-held/body-worn draw exactly as without the option
             kw["foot_prob"] = 1.0 if foot_mounted(n_ped, foot_prob) else 0.0
-            if handling_prob > 0.0:
-                kw["handling_prob"] = handling_prob
+            kw["handling_prob"] = handling_prob  # 0 draws nothing
             n_ped += 1
         elif carrier == "vehicle":
             kw["vehicle_ride"] = vehicle_ride

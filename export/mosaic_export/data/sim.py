@@ -574,14 +574,14 @@ def _pedestrian(n: int, dt: float, rng: np.random.Generator, static_s: float, vi
            sw[2][1] + gg1 * roll_o[0] + gg * roll_o[1])
     zero = np.zeros(n)
     disp = None
+    info = {"mode": "handling" if handles else "handheld" if handheld else "body-worn"}
     if handles:
         disp, (ho, ho1) = _handling(rng, n, dt, t, legs)
         eo = tuple(a + b for a, b in zip(eo, ho))
         eo1 = tuple(a + b for a, b in zip(eo1, ho1))
-    p, vw, aw, rb, wb = _compose(dt, (psi, zero, zero), (r, zero, zero), u, u1, eo, eo1, extra_disp=disp)
-    info = {"mode": "handling" if handles else "handheld" if handheld else "body-worn"}
-    if handles:  # (start_s, duration_s) of the stops with the device moved by hand
+        # (start_s, duration_s) of the stops with the device moved by hand
         info["handling_stops"] = [(round(s0, 3), round(d, 3)) for s0, d, pay in legs if "hs" in pay]
+    p, vw, aw, rb, wb = _compose(dt, (psi, zero, zero), (r, zero, zero), u, u1, eo, eo1, extra_disp=disp)
     return Truth(t, p, vw, aw, rb, wb, info)
 
 

@@ -235,3 +235,26 @@ def test_convert_eval_writes_the_tuning_suite(tmp_path):
     assert meta["carrier"] == "quadruped" and meta["duration_s"] == pytest.approx(60.0, abs=0.01)
     # an evaluation name is not part of the tuning set
     assert main(["--set", "tune", "--out", str(tmp_path), "--only", "sim_quadruped_eval"]) == 2
+
+
+def test_convert_eval_writes_training_recordings_only(tmp_path):
+    from mosaic_export.data.convert_eval import eval_items, main, train_items
+    from mosaic_export.data.loaders import list_recordings
+
+    names = [it.name for it in train_items()]
+    assert len(names) == len(set(names))
+    # every IMU of a training flight, the training BROAD trials, nothing of the evaluation split
+    assert {"ansfl_h1", "ansfl_h1_imu2", "ansfl_h1_imu4", "ansfl_v11", "broad_trial02", "broad_trial10"} <= set(names)
+    eval_trajectories = {s.trajectory for s in list_recordings() if s.is_eval}
+    trajectory = {s.rec_id: s.trajectory for s in list_recordings()}
+    assert not {trajectory[n] for n in names} & eval_trajectories
+    assert not set(names) & {it.name for it in eval_items()}
+    assert len(names) == sum(1 for s in list_recordings() if not s.is_eval)
+
+    assert main(["--set", "train", "--out", str(tmp_path), "--only", "ansfl_v11_imu3"]) == 0
+    meta = json.loads((tmp_path / "ansfl_v11_imu3" / "meta.json").read_text())
+    assert meta["carrier"] == "drone" and meta["rate_hz"] == 200
+    assert "IMU_3 of the four DOTs" in meta["source"]["conversion"]
+    assert 5.0 < meta["duration_s"] < 20.0
+    # an evaluation flight is not part of the training set
+    assert main(["--set", "train", "--out", str(tmp_path), "--only", "ansfl_v12"]) == 2

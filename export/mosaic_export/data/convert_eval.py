@@ -2,11 +2,16 @@
 
     python -m mosaic_export.data.convert_eval --out data/eval [--only NAME ...] [--data-root DIR]
     python -m mosaic_export.data.convert_eval --set tune --out out/tune
+    python -m mosaic_export.data.convert_eval --set train --out out/train-recordings
 
 `--set tune` writes the filter-tuning suite instead: training recordings (never evaluation ones)
 and simulated sequences with their own seeds, used to choose filter settings such as the gate
 policy without looking at the evaluation sequences. The network has seen the training part of
 each recording, so its errors there are smaller than on unseen data.
+
+`--set train` writes every recording that may be trained on (all but the evaluation split), one
+sequence per IMU, named as in the training windows (`ansfl_h10`, `ansfl_h10_imu2`, ...,
+`broad_trial02`): the sequences `mosaic adapt --seq` takes to adapt on a recorded domain.
 
 Real sequences come from shared/data through the loaders; the simulated ones from
 `mosaic_export.data.sim` with fixed seeds. Running it twice gives byte-identical files.
@@ -23,7 +28,7 @@ from typing import Callable
 
 from .canonical import Sequence, write_sequence
 from .errors import DataError
-from .loaders import load_ansfl, load_broad, load_comma, load_euroc, load_gaitmap
+from .loaders import list_recordings, load_ansfl, load_broad, load_comma, load_euroc, load_gaitmap
 from .resample import ANTI_ALIAS_HZ, RawRecording, to_canonical
 
 
@@ -130,16 +135,36 @@ def tune_items(root=None) -> list[EvalItem]:
     return items
 
 
+def train_items(root=None) -> list[EvalItem]:
+    """Every trainable recording (`list_recordings` without the evaluation split), each IMU its own
+    sequence under its recording id; BROAD trials cut to their movement phase as in the other sets."""
+    items = []
+    for spec in list_recordings(root):
+        if spec.is_eval:
+            continue
+        if spec.rec_id.startswith("broad_trial"):
+            items.append(_broad_item(int(spec.rec_id.removeprefix("broad_trial")), root))
+        else:
+            imu = spec.rec_id.rsplit("_imu", 1)[1] if "_imu" in spec.rec_id else "1"
+            extra = f"IMU_{imu} of the four DOTs." if spec.rec_id.startswith("ansfl_") else ""
+            items.append(EvalItem(spec.rec_id, _real(spec.load, spec.rec_id, extra)))
+    return items
+
+
+SETS = {"eval": eval_items, "tune": tune_items, "train": train_items}
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", required=True, help="output folder (data/eval)")
-    ap.add_argument("--set", choices=("eval", "tune"), default="eval",
-                    help="eval: the evaluation sequences (default); tune: the filter-tuning suite")
+    ap.add_argument("--set", choices=tuple(SETS), default="eval",
+                    help="eval: the evaluation sequences (default); tune: the filter-tuning suite; "
+                         "train: every recording that may be trained on")
     ap.add_argument("--only", nargs="*", default=None, help="names to (re)generate; default all")
     ap.add_argument("--data-root", default=None, help="shared data folder (default $MOSAIC_DATA_ROOT, else shared/data beside the checkout)")
     args = ap.parse_args(argv)
     out = Path(args.out)
-    items = eval_items(args.data_root) if args.set == "eval" else tune_items(args.data_root)
+    items = SETS[args.set](args.data_root)
     known = {it.name for it in items}
     if args.only:
         unknown = sorted(set(args.only) - known)

@@ -258,3 +258,6 @@ def test_convert_eval_writes_training_recordings_only(tmp_path):
     assert 5.0 < meta["duration_s"] < 20.0
     # an evaluation flight is not part of the training set
     assert main(["--set", "train", "--out", str(tmp_path), "--only", "ansfl_v12"]) == 2
+    # no recordings under the data root: an error, not an empty folder
+    assert main(["--set", "train", "--out", str(tmp_path / "none"), "--data-root", str(tmp_path / "empty")]) == 1
+    assert not (tmp_path / "none").exists()

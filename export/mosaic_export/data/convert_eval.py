@@ -28,7 +28,7 @@ from typing import Callable
 
 from .canonical import Sequence, write_sequence
 from .errors import DataError
-from .loaders import list_recordings, load_ansfl, load_broad, load_comma, load_euroc, load_gaitmap
+from .loaders import data_root, list_recordings, load_ansfl, load_broad, load_comma, load_euroc, load_gaitmap
 from .resample import ANTI_ALIAS_HZ, RawRecording, to_canonical
 
 
@@ -165,6 +165,9 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     out = Path(args.out)
     items = SETS[args.set](args.data_root)
+    if not items:
+        print(f"error: no recordings found under {data_root(args.data_root)} (set {args.set!r})", file=sys.stderr)
+        return 1
     known = {it.name for it in items}
     if args.only:
         unknown = sorted(set(args.only) - known)

@@ -242,14 +242,15 @@ def test_convert_eval_writes_training_recordings_only(tmp_path):
     from mosaic_export.data.loaders import list_recordings
 
     names = [it.name for it in train_items()]
+    recordings = list_recordings()
     assert len(names) == len(set(names))
     # every IMU of a training flight, the training BROAD trials, nothing of the evaluation split
     assert {"ansfl_h1", "ansfl_h1_imu2", "ansfl_h1_imu4", "ansfl_v11", "broad_trial02", "broad_trial10"} <= set(names)
-    eval_trajectories = {s.trajectory for s in list_recordings() if s.is_eval}
-    trajectory = {s.rec_id: s.trajectory for s in list_recordings()}
+    eval_trajectories = {s.trajectory for s in recordings if s.is_eval}
+    trajectory = {s.rec_id: s.trajectory for s in recordings}
     assert not {trajectory[n] for n in names} & eval_trajectories
     assert not set(names) & {it.name for it in eval_items()}
-    assert len(names) == sum(1 for s in list_recordings() if not s.is_eval)
+    assert len(names) == sum(1 for s in recordings if not s.is_eval)
 
     assert main(["--set", "train", "--out", str(tmp_path), "--only", "ansfl_v11_imu3"]) == 0
     meta = json.loads((tmp_path / "ansfl_v11_imu3" / "meta.json").read_text())

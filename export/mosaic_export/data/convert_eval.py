@@ -143,7 +143,7 @@ def train_items(root=None) -> list[EvalItem]:
         if spec.is_eval:
             continue
         if spec.rec_id.startswith("broad_trial"):
-            items.append(_broad_item(int(spec.rec_id.removeprefix("broad_trial")), root))
+            items.append(EvalItem(spec.rec_id, _real(spec.load, spec.rec_id, window=_broad_window)))
         else:
             imu = spec.rec_id.rsplit("_imu", 1)[1] if "_imu" in spec.rec_id else "1"
             extra = f"IMU_{imu} of the four DOTs." if spec.rec_id.startswith("ansfl_") else ""

@@ -4,6 +4,7 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
+use mosaic_runtime::bundle::Bundle;
 use mosaic_runtime::onnx::OrtRuntime;
 use mosaic_runtime::sequence::Sequence;
 use serde::Serialize;
@@ -173,6 +174,12 @@ pub fn eval(
     out: &Path,
     ablations: &[(String, PathBuf)],
 ) -> Result<EvalReport> {
+    // Every bundle is read before the first sequence runs, so a wrong folder fails in a second
+    // with its name instead of after the main model's whole suite.
+    Bundle::load(&opts.model_dir).with_context(|| format!("model {}", opts.model_dir.display()))?;
+    for (name, dir) in ablations {
+        Bundle::load(dir).with_context(|| format!("ablation {name} ({})", dir.display()))?;
+    }
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     let seqs = suite_sequences(suite)?;
     let mut reports = Vec::new();

@@ -140,6 +140,26 @@ fn eval_suite_writes_the_per_carrier_table() {
     let _ = std::fs::remove_dir_all(&d);
 }
 
+/// A wrong ablation folder is reported by name before any sequence runs, and nothing is written.
+#[test]
+fn eval_checks_every_bundle_before_the_first_sequence() {
+    let d = tmp("eval-bad-ablation");
+    let out = d.join("out");
+    let o = mosaic()
+        .args(["eval", "--no-plots", "--suite", "data/eval", "--ablation"])
+        .arg(format!("nobundle={}", d.join("missing").display()))
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("ablation nobundle") && err.contains("manifest.json"), "{err}");
+    assert!(!err.contains("[eval]"), "a sequence ran before the check: {err}");
+    assert!(!out.exists(), "eval wrote {} before failing", out.display());
+    let _ = std::fs::remove_dir_all(&d);
+}
+
 /// `--oracle`: ground-truth velocities through the same filter. On all axes they track EuRoC to
 /// well under 1 % of the distance (the floor the replay and eval report); with the speed axis
 /// alone missing on the car, the run is reported as such and is far worse than the full oracle.

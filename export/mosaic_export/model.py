@@ -72,6 +72,11 @@ class ModelConfig:
     dec_c1: int = 48
     dec_c0: int = 32
     groups: int = 8
+    # Dilations of extra residual convs (kernel 3) on F, after the encoder's last block. At stride 8
+    # each adds 16 * d input samples to the receptive field of F (73 samples, 0.37 s, without them),
+    # so (2, 4, 8, 16) lets every feature see ~550 samples, about the whole window.
+    # () = none (the shipped mosaic-v1 and every bundle before it).
+    ctx_dilations: tuple[int, ...] = ()
     variant: str = "mosaic"
     # Factor applied to the exported router logits for the hard-routing variants (onehot,
     # single_carrier), so that the runtime's plain softmax reproduces their near one-hot routing.
@@ -147,11 +152,13 @@ def variance_from_raw(raw: torch.Tensor) -> torch.Tensor:
 
 
 class ConvGN(nn.Module):
-    """Conv1d -> GroupNorm -> SiLU."""
+    """Conv1d -> GroupNorm -> SiLU. Length-preserving for stride 1 (padding dilation * (k // 2))."""
 
-    def __init__(self, cin: int, cout: int, k: int, stride: int = 1, groups: int = 8, conv_groups: int = 1):
+    def __init__(self, cin: int, cout: int, k: int, stride: int = 1, groups: int = 8, conv_groups: int = 1,
+                 dilation: int = 1):
         super().__init__()
-        self.conv = nn.Conv1d(cin, cout, k, stride=stride, padding=k // 2, groups=conv_groups)
+        self.conv = nn.Conv1d(cin, cout, k, stride=stride, padding=dilation * (k // 2), groups=conv_groups,
+                              dilation=dilation)
         self.norm = nn.GroupNorm(groups, cout, eps=GN_EPS)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -161,9 +168,9 @@ class ConvGN(nn.Module):
 class ResGN(nn.Module):
     """x + SiLU(GN(Conv(x)))."""
 
-    def __init__(self, c: int, k: int, groups: int):
+    def __init__(self, c: int, k: int, groups: int, dilation: int = 1):
         super().__init__()
-        self.body = ConvGN(c, c, k, groups=groups)
+        self.body = ConvGN(c, c, k, groups=groups, dilation=dilation)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return x + self.body(x)
@@ -182,12 +189,17 @@ class Encoder(nn.Module):
         self.res2 = ResGN(cfg.c2, 5, g)
         self.down3 = ConvGN(cfg.c2, cfg.cf, 5, stride=2, groups=g)
         self.res3 = ResGN(cfg.cf, 3, g)
+        for d in cfg.ctx_dilations:
+            if int(d) < 1:
+                raise ValueError(f"ctx_dilations must be positive integers, got {cfg.ctx_dilations}")
+        # no module at all when empty, so mosaic-v1's state dict and initialisation are unchanged
+        self.ctx = nn.Sequential(*(ResGN(cfg.cf, 3, g, dilation=int(d)) for d in cfg.ctx_dilations))
 
     def forward(self, x: torch.Tensor):
         x = self.stem(x)
         u1 = self.res1(self.down1(x))
         u2 = self.res2(self.down2(u1))
-        feat = self.res3(self.down3(u2))
+        feat = self.ctx(self.res3(self.down3(u2)))
         return feat, u1, u2
 
 

@@ -3,7 +3,7 @@
     python -m mosaic_export.train --windows <dir with train.npz, val.npz> --out <run dir>
         [--variant mosaic|single_expert|onehot|single_carrier] [--epochs N] [--max-minutes M]
         [--resume] [--seed S] [--device cpu|cuda] [--batch B] [--in-ch 9|6] [--export models/<name>]
-        [--ema-decay D] [--real-weight F]
+        [--ema-decay D] [--real-weight F] [--context-dilations D1,D2,...]
 
 Windows files (from `python -m mosaic_export.data.build_windows`): `imu_l0 (N,500,9) f32` (acc m/s^2
 0:3 and gyro rad/s 3:6 in frame L0, up_imu 6:9: the world z axis in the IMU frame, unitless),
@@ -45,6 +45,10 @@ continues the same optimisation.
 Recorded windows' share (`--real-weight F`, default 1): each window of a recording (any sequence
 not named sim_*) has its loss weight multiplied by F, then every carrier is rescaled to its previous
 total, so the carriers stay balanced and only the real-to-simulated mix within a carrier moves.
+
+Feature context (`--context-dilations 2,4,8,16`, off by default): residual kernel-3 convs with those
+dilations on the encoder's feature F (ModelConfig.ctx_dilations), widening its receptive field from
+73 input samples to about the whole window. The exported graphs keep their inputs and outputs.
 """
 
 from __future__ import annotations
@@ -485,7 +489,8 @@ def training_report(state: dict, best: dict, wall_s: float, manifest_hint: dict)
         f"# Training report: {manifest_hint.get('name', 'bundle')}",
         "",
         f"- variant: `{state['model_config']['variant']}`; base parameters {manifest_hint.get('params')}; "
-        f"input channels {state['model_config'].get('in_ch', 6)}",
+        f"input channels {state['model_config'].get('in_ch', 6)}; feature context dilations "
+        f"{list(state['model_config'].get('ctx_dilations', ())) or 'none'}",
         f"- epochs run: {len(hist)} of {args['epochs']} planned; exported checkpoint: epoch {best['epoch']} "
         f"(lowest validation loss {best['val']['loss']:.4f})",
         f"- wall time: {wall_s / 60:.1f} min in all ({sum(h['epoch_s'] for h in hist) / max(1, len(hist)):.1f} s per epoch), "
@@ -545,6 +550,17 @@ def _carrier_list(value: str) -> list[str]:
     return names
 
 
+def _dilations(value: str) -> tuple[int, ...]:
+    """Comma-separated positive integers ('' for none)."""
+    try:
+        out = tuple(int(v) for v in value.split(",") if v.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated positive integers, got {value!r}") from None
+    if any(d < 1 for d in out):
+        raise argparse.ArgumentTypeError(f"dilations must be positive, got {value!r}")
+    return out
+
+
 def parse_args(argv):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--windows", type=Path, required=True, help="folder with train.npz and val.npz")
@@ -552,6 +568,9 @@ def parse_args(argv):
     ap.add_argument("--variant", choices=VARIANTS, default="mosaic")
     ap.add_argument("--in-ch", type=int, choices=INPUT_CHANNELS, default=IMU_UP_CHANNELS,
                     help="network input channels: 9 (acc, gyro, up_imu: world z in the IMU frame) or 6 (acc, gyro)")
+    ap.add_argument("--context-dilations", type=_dilations, default=(), metavar="D1,D2,...",
+                    help="dilations of extra kernel-3 residual convs on the encoder's feature F (model.py "
+                         "ModelConfig.ctx_dilations), e.g. 2,4,8,16; default none, as in mosaic-v1")
     ap.add_argument("--epochs", type=int, default=100)
     ap.add_argument("--max-minutes", type=float, default=None, help="stop after the epoch that passes this wall time")
     ap.add_argument("--resume", action="store_true")
@@ -617,7 +636,8 @@ def run(argv: list[str] | None = None) -> dict:
         training_data += "; " + desc_path.read_text().strip().splitlines()[0][:200]
 
     scale = HARD_EXPORT_SCALE if args.variant in ("onehot", "single_carrier") else 1.0
-    cfg = ModelConfig(variant=args.variant, in_ch=args.in_ch, export_logit_scale=scale)
+    cfg = ModelConfig(variant=args.variant, in_ch=args.in_ch, export_logit_scale=scale,
+                      ctx_dilations=tuple(args.context_dilations))
     torch.manual_seed(args.seed)
     net = MosaicNet(cfg).to(device)
     opt = torch.optim.Adam(net.parameters(), lr=args.lr, weight_decay=args.weight_decay)

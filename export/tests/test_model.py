@@ -206,3 +206,41 @@ def test_single_expert_variant_ignores_weights():
 def test_unknown_variant_rejected():
     with pytest.raises(ValueError, match="unknown variant"):
         MosaicNet(ModelConfig(variant="nope"))
+
+
+def _input_support(net: MosaicNet, t_feat: int) -> tuple[int, int]:
+    """First and last input sample that feat[:, :, t_feat] depends on through its convolutions.
+
+    GroupNorm mixes the whole window into every step, so it is swapped for identity here: what is
+    left is the receptive field of the convolutions alone."""
+    for mod in net.modules():
+        for name, child in list(mod.named_children()):
+            if isinstance(child, torch.nn.GroupNorm):
+                setattr(mod, name, torch.nn.Identity())
+    x = torch.randn(1, net.cfg.window, net.cfg.in_ch, requires_grad=True)
+    feat, _, _, _ = net.encode(x)
+    feat[0, :, t_feat].abs().sum().backward()
+    nz = (x.grad[0].abs().sum(dim=1) > 0).nonzero().flatten()
+    return int(nz.min()), int(nz.max())
+
+
+def test_feature_context_dilations_widen_the_receptive_field_only():
+    torch.manual_seed(0)
+    plain = MosaicNet(ModelConfig()).eval()
+    torch.manual_seed(0)
+    ctx = MosaicNet(ModelConfig(ctx_dilations=(2, 4, 8, 16))).eval()
+    assert len(plain.encoder.ctx) == 0 and not any(k.startswith("encoder.ctx") for k in plain.state_dict())
+    convs = [blk.body.conv for blk in ctx.encoder.ctx]
+    assert [(c.dilation[0], c.padding[0], c.kernel_size[0]) for c in convs] == [(d, d, 3) for d in (2, 4, 8, 16)]
+    # the graphs' interfaces (and so the runtime cache and the adapter) do not change
+    assert ctx.cfg.cache_dims() == plain.cfg.cache_dims()
+    with torch.no_grad():
+        f, u1, u2, lg = ctx.encode(torch.randn(2, 500, 9))
+    assert f.shape == (2, 96, 63) and u1.shape == (2, 48, 250) and u2.shape == (2, 64, 125) and lg.shape == (2, 4)
+    # receptive field of the middle feature step: 73 samples without, the whole window with
+    lo, hi = _input_support(plain, 31)
+    assert 60 <= hi - lo + 1 <= 90, (lo, hi)
+    lo, hi = _input_support(ctx, 31)
+    assert (lo, hi) == (0, 499), (lo, hi)
+    with pytest.raises(ValueError, match="ctx_dilations"):
+        MosaicNet(ModelConfig(ctx_dilations=(2, 0)))

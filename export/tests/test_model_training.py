@@ -362,3 +362,36 @@ def test_reweight_recordings_shifts_the_real_share_and_keeps_the_carriers_balanc
     for bad in (0.0, -1.0, float("nan"), float("inf")):
         with pytest.raises(TrainError, match="real-weight"):
             reweight_recordings(data, bad)
+
+
+def test_context_dilations_train_export_and_resume_check(tmp_path):
+    from mosaic_export.fixture import read_fixture
+    from mosaic_export.runner import ort_session
+    from mosaic_export.train import parse_args
+
+    base = ["--windows", "w", "--out", "o"]
+    assert parse_args(base).context_dilations == ()
+    assert parse_args(base + ["--context-dilations", "2,4,8"]).context_dilations == (2, 4, 8)
+    for bad in ("2,x", "0", "-2"):
+        with pytest.raises(SystemExit):
+            parse_args(base + ["--context-dilations", bad])
+    win = tmp_path / "windows"
+    write_synthetic_dir(win, 16, 4, seed=6)
+    out, bundle = tmp_path / "runc", tmp_path / "bundlec"
+    common = ["--windows", str(win), "--out", str(out), "--batch", "8", "--context-dilations", "2,4"]
+    run(common + ["--epochs", "1", "--export", str(bundle)])
+    ck = torch.load(out / "best.pt", map_location="cpu", weights_only=False)
+    assert tuple(ck["model_config"]["ctx_dilations"]) == (2, 4)
+    verify_bundle(bundle)
+    assert json.loads((bundle / "model_config.json").read_text())["model"]["ctx_dilations"] == [2, 4]
+    assert "feature context dilations [2, 4]" in (bundle / "training_report.md").read_text()
+    # the exported encoder carries the dilated convs and reproduces the checkpoint's network
+    net = MosaicNet(ModelConfig(**ck["model_config"])).eval()
+    net.load_state_dict(ck["model"])
+    x = read_fixture(bundle)["imu_l0"][0].astype(np.float32)  # [1, 500, 9]
+    got = ort_session(bundle / "encoder.onnx").run(None, {"imu_l0": x})[0]
+    with torch.no_grad():
+        ref = net.encode(torch.from_numpy(x))[0].numpy()
+    assert float(np.max(np.abs(got - ref))) < 1e-4
+    with pytest.raises(TrainError, match="with another config"):
+        run(common[:-1] + ["2,8", "--epochs", "2", "--resume"])

@@ -651,9 +651,13 @@ def run(argv: list[str] | None = None) -> dict:
         if not last_path.is_file():
             raise TrainError(f"--resume: {last_path} not found")
         ck = torch.load(last_path, map_location="cpu", weights_only=False)
-        if ck["model_config"] != cfg.to_dict():
-            raise TrainError(f"--resume: {last_path} was trained as {ck['model_config']['variant']} "
-                             f"(in_ch {ck['model_config'].get('in_ch')}) with another config")
+        # a field the checkpoint predates had its default value then (e.g. ctx_dilations)
+        saved, now = {**ModelConfig().to_dict(), **ck["model_config"]}, cfg.to_dict()
+        changed = [f"{k} {saved.get(k)} -> {now.get(k)}" for k in sorted(set(saved) | set(now))
+                   if saved.get(k) != now.get(k)]
+        if changed:
+            raise TrainError(f"--resume: {last_path} was trained as {saved['variant']} "
+                             f"(in_ch {saved.get('in_ch')}) with another config: {', '.join(changed)}")
         if (ema is not None) != ("train_model" in ck):
             raise TrainError(f"--resume: {last_path} was trained {'with' if 'train_model' in ck else 'without'} "
                              f"--ema-decay; resume it the same way")

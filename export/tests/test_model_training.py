@@ -393,5 +393,13 @@ def test_context_dilations_train_export_and_resume_check(tmp_path):
     with torch.no_grad():
         ref = net.encode(torch.from_numpy(x))[0].numpy()
     assert float(np.max(np.abs(got - ref))) < 1e-4
-    with pytest.raises(TrainError, match="with another config"):
+    with pytest.raises(TrainError, match=r"with another config: ctx_dilations \(2, 4\) -> \(2, 8\)"):
         run(common[:-1] + ["2,8", "--epochs", "2", "--resume"])
+    # a checkpoint written before the field existed resumes as the default (no context convs)
+    out0 = tmp_path / "run0"
+    plain = ["--windows", str(win), "--out", str(out0), "--batch", "8"]
+    run(plain + ["--epochs", "1"])
+    ck = torch.load(out0 / "last.pt", map_location="cpu", weights_only=False)
+    del ck["model_config"]["ctx_dilations"]
+    torch.save(ck, out0 / "last.pt")
+    assert [h["epoch"] for h in run(plain + ["--epochs", "2", "--resume"])["history"]] == [1, 2]

@@ -82,6 +82,13 @@ class ModelConfig:
     # single_carrier), so that the runtime's plain softmax reproduces their near one-hot routing.
     export_logit_scale: float = 1.0
 
+    def __post_init__(self):
+        # a checkpoint or JSON may hold a list; the config keeps a tuple so that it compares equal
+        dil = tuple(int(d) for d in self.ctx_dilations)
+        if any(d < 1 for d in dil):
+            raise ValueError(f"ctx_dilations must be positive integers, got {self.ctx_dilations}")
+        object.__setattr__(self, "ctx_dilations", dil)
+
     def lengths(self) -> tuple[int, int, int]:
         """(T1, T2, Tf): lengths of skip1, skip2 and feat."""
         t1 = conv_out_len(self.window, 5, 2, 2)
@@ -189,11 +196,8 @@ class Encoder(nn.Module):
         self.res2 = ResGN(cfg.c2, 5, g)
         self.down3 = ConvGN(cfg.c2, cfg.cf, 5, stride=2, groups=g)
         self.res3 = ResGN(cfg.cf, 3, g)
-        for d in cfg.ctx_dilations:
-            if int(d) < 1:
-                raise ValueError(f"ctx_dilations must be positive integers, got {cfg.ctx_dilations}")
         # no module at all when empty, so mosaic-v1's state dict and initialisation are unchanged
-        self.ctx = nn.Sequential(*(ResGN(cfg.cf, 3, g, dilation=int(d)) for d in cfg.ctx_dilations))
+        self.ctx = nn.Sequential(*(ResGN(cfg.cf, 3, g, dilation=d) for d in cfg.ctx_dilations))
 
     def forward(self, x: torch.Tensor):
         x = self.stem(x)

@@ -637,7 +637,7 @@ def run(argv: list[str] | None = None) -> dict:
 
     scale = HARD_EXPORT_SCALE if args.variant in ("onehot", "single_carrier") else 1.0
     cfg = ModelConfig(variant=args.variant, in_ch=args.in_ch, export_logit_scale=scale,
-                      ctx_dilations=tuple(args.context_dilations))
+                      ctx_dilations=args.context_dilations)
     torch.manual_seed(args.seed)
     net = MosaicNet(cfg).to(device)
     opt = torch.optim.Adam(net.parameters(), lr=args.lr, weight_decay=args.weight_decay)

@@ -551,14 +551,12 @@ def _carrier_list(value: str) -> list[str]:
 
 
 def _dilations(value: str) -> tuple[int, ...]:
-    """Comma-separated positive integers ('' for none)."""
+    """Comma-separated positive integers ('' for none), checked by ModelConfig itself, so that a bad
+    value fails here with the flag's name, before any data is read, by the one rule the config has."""
     try:
-        out = tuple(int(v) for v in value.split(",") if v.strip())
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated positive integers, got {value!r}") from None
-    if any(d < 1 for d in out):
-        raise argparse.ArgumentTypeError(f"dilations must be positive, got {value!r}")
-    return out
+        return ModelConfig(ctx_dilations=tuple(int(v) for v in value.split(",") if v.strip())).ctx_dilations
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(f"expected comma-separated positive integers, got {value!r} ({e})") from None
 
 
 def parse_args(argv):

@@ -136,10 +136,38 @@ pub struct ReplayReport {
     /// Where the velocities of the main run came from: `network`, or `ground truth (<axes>)`.
     pub velocities: String,
     /// Zero-velocity updates: `on`, or `off` with the reason (the carrier is not a legged one, or
-    /// `--no-zupt`); their counts are in `counters`.
-    pub zero_velocity: String,
+    /// `--no-zupt`); their counts are in `counters`. Serialised as that text.
+    pub zero_velocity: ZeroVelocityUse,
     pub counters: PipelineCounters,
     pub mean_routing_weights: [f64; 4],
+}
+
+/// Whether a run used zero-velocity updates, and why not when it did not.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ZeroVelocityUse {
+    On,
+    /// Switched off by `--no-zupt`.
+    OffByFlag,
+    /// Off because the carrier (this index into `CARRIERS`) is not a legged one.
+    OffForCarrier(usize),
+}
+
+impl std::fmt::Display for ZeroVelocityUse {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Self::On => f.write_str("on"),
+            Self::OffByFlag => f.write_str("off (--no-zupt)"),
+            Self::OffForCarrier(c) => {
+                write!(f, "off ({}: for legged carriers only)", CARRIERS.get(*c).copied().unwrap_or("unknown"))
+            }
+        }
+    }
+}
+
+impl Serialize for ZeroVelocityUse {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> std::result::Result<S::Ok, S::Error> {
+        s.collect_str(self)
+    }
 }
 
 /// A run's trajectory: one point per IMU sample after initialisation, with its IMU index.
@@ -348,11 +376,11 @@ pub fn replay(rt: &OrtRuntime, opts: &ReplayOptions, seq: &Sequence, out: &Path)
     cfg.ekf.gravity_mps2 = seq.gravity_mps2;
     let zero_velocity = if !opts.zero_velocity {
         cfg.zero_velocity = ZuptConfig::off();
-        "off (--no-zupt)".to_string()
+        ZeroVelocityUse::OffByFlag
     } else if cfg.zero_velocity.enabled_for(carrier) {
-        "on".to_string()
+        ZeroVelocityUse::On
     } else {
-        format!("off ({}: for legged carriers only)", CARRIERS[carrier])
+        ZeroVelocityUse::OffForCarrier(carrier)
     };
     let (run, velocities) = match opts.oracle {
         Some(axes) => (run_oracle(seq, cfg.clone(), axes, opts.progress)?, format!("ground truth ({})", axes.label())),
@@ -451,7 +479,7 @@ pub fn print_summary(r: &ReplayReport) {
         "windows         {}   updates accepted {} (inflated {}) rejected {}",
         r.windows, r.updates_accepted, r.counters.updates_inflated, r.updates_rejected
     );
-    if r.zero_velocity == "on" {
+    if r.zero_velocity == ZeroVelocityUse::On {
         println!(
             "zero-velocity   {} updates (rejected {})",
             r.counters.zero_velocity_accepted, r.counters.zero_velocity_rejected

@@ -148,8 +148,8 @@ pub enum ZeroVelocityUse {
     On,
     /// Switched off by `--no-zupt`.
     OffByFlag,
-    /// Off because the carrier (this index into `CARRIERS`) is not a legged one.
-    OffForCarrier(usize),
+    /// Off because the carrier (its name, from `CARRIERS`) is not a legged one.
+    OffForCarrier(&'static str),
 }
 
 impl std::fmt::Display for ZeroVelocityUse {
@@ -157,9 +157,7 @@ impl std::fmt::Display for ZeroVelocityUse {
         match self {
             Self::On => f.write_str("on"),
             Self::OffByFlag => f.write_str("off (--no-zupt)"),
-            Self::OffForCarrier(c) => {
-                write!(f, "off ({}: for legged carriers only)", CARRIERS.get(*c).copied().unwrap_or("unknown"))
-            }
+            Self::OffForCarrier(c) => write!(f, "off ({c}: for legged carriers only)"),
         }
     }
 }
@@ -380,7 +378,7 @@ pub fn replay(rt: &OrtRuntime, opts: &ReplayOptions, seq: &Sequence, out: &Path)
     } else if cfg.zero_velocity.enabled_for(carrier) {
         ZeroVelocityUse::On
     } else {
-        ZeroVelocityUse::OffForCarrier(carrier)
+        ZeroVelocityUse::OffForCarrier(CARRIERS[carrier])
     };
     let (run, velocities) = match opts.oracle {
         Some(axes) => (run_oracle(seq, cfg.clone(), axes, opts.progress)?, format!("ground truth ({})", axes.label())),

@@ -119,6 +119,10 @@ pub struct ReplayReport {
     pub ate_m: Option<f64>,
     pub rte_10s_m: Option<f64>,
     pub z_drift_m: Option<f64>,
+    /// RMS roll-and-pitch error against ground truth, degrees (`metrics` module doc).
+    pub tilt_rms_deg: Option<f64>,
+    /// RMS heading error against ground truth after the start alignment, degrees.
+    pub heading_rms_deg: Option<f64>,
     pub dead_reckoning_ate_m: Option<f64>,
     pub dead_reckoning_rte_10s_m: Option<f64>,
     /// ATE (m) with ground-truth velocities on all axes instead of the network: the filter's
@@ -402,6 +406,8 @@ pub fn replay(rt: &OrtRuntime, opts: &ReplayOptions, seq: &Sequence, out: &Path)
         ate_m: m.map(|m| m.ate_m),
         rte_10s_m: m.and_then(|m| m.rte_10s_m),
         z_drift_m: m.map(|m| m.z_drift_m),
+        tilt_rms_deg: m.map(|m| m.tilt_rms_deg),
+        heading_rms_deg: m.map(|m| m.heading_rms_deg),
         dead_reckoning_ate_m: mdr.map(|m| m.ate_m),
         dead_reckoning_rte_10s_m: mdr.and_then(|m| m.rte_10s_m),
         oracle_ate_m: floor.map(|m| m.ate_m),
@@ -473,6 +479,7 @@ pub fn print_summary(r: &ReplayReport) {
         );
     }
     println!("z-drift         {} m", f(r.z_drift_m));
+    println!("attitude RMS    tilt {} deg, heading {} deg", f(r.tilt_rms_deg), f(r.heading_rms_deg));
     println!(
         "windows         {}   updates accepted {} (inflated {}) rejected {}",
         r.windows, r.updates_accepted, r.counters.updates_inflated, r.updates_rejected

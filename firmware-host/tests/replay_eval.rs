@@ -50,6 +50,8 @@ fn replay_is_bit_identical_twice_and_writes_all_outputs() {
         "ate_m",
         "rte_10s_m",
         "z_drift_m",
+        "tilt_rms_deg",
+        "heading_rms_deg",
         "dead_reckoning_ate_m",
         "dead_reckoning_rte_10s_m",
         "realtime_factor",
@@ -100,6 +102,14 @@ fn replay_ate_matches_evo_ape() {
         serde_json::from_str(&std::fs::read_to_string(d.join("out/metrics.json")).unwrap()).unwrap();
     let ate = m["ate_m"].as_f64().unwrap();
     assert!((ate - evo).abs() <= 1e-6 * ate.max(1.0), "mosaic ATE {ate} vs evo APE {evo}");
+    for key in ["tilt_rms_deg", "heading_rms_deg"] {
+        let want: f64 = text
+            .lines()
+            .find_map(|l| l.strip_prefix(key).map(|v| v.trim().parse().unwrap()))
+            .unwrap_or_else(|| panic!("the check printed no {key}"));
+        let got = m[key].as_f64().unwrap();
+        assert!(want > 0.0 && (got - want).abs() <= 1e-6 * want.max(1.0), "{key}: mosaic {got} vs numpy {want}");
+    }
     let _ = std::fs::remove_dir_all(&d);
 }
 

@@ -8,6 +8,13 @@
 //!   rotated by R_z(psi_gt - psi_est) at the window start (removing the yaw error accumulated
 //!   until then) and compared with ground truth's; RMSE over windows.
 //! - **z-drift** (m): absolute height error at the last sample after the start alignment.
+//! - **Tilt RMS** (deg): RMS over samples of the angle between the world z axis seen from the
+//!   body by the estimate and by ground truth (`R_est^T z` against `R_gt^T z`): the roll and pitch
+//!   error, which no yaw alignment changes. Every degree of it leaks 0.17 m/s^2 of gravity into the
+//!   horizontal acceleration the filter integrates and into the L0 window the network reads.
+//! - **Heading RMS** (deg): RMS over samples of the rotation about world z of the attitude error
+//!   `R_gt R_est^T` (its twist about z), relative to its value at the first sample (the same start
+//!   alignment as the ATE's).
 
 use nalgebra::{Rotation3, UnitQuaternion, Vector3};
 
@@ -31,6 +38,10 @@ pub struct Metrics {
     pub rte_10s_m: Option<f64>,
     pub z_drift_m: f64,
     pub path_length_m: f64,
+    /// RMS roll-and-pitch error, degrees (module doc).
+    pub tilt_rms_deg: f64,
+    /// RMS heading error after the start alignment, degrees (module doc).
+    pub heading_rms_deg: f64,
 }
 
 pub use crate::geometry::yaw_of_quat as yaw;
@@ -69,7 +80,48 @@ pub fn compute(est: &[TrajPoint], gt: &[GtState], rate_hz: f64) -> Metrics {
         (Some(e), Some(g)) => (e.p_w_m.z - g.p_w_m.z).abs(),
         _ => f64::NAN,
     };
-    Metrics { ate_m: ate, rte_10s_m: rte, z_drift_m: z_drift, path_length_m: path_length(gt) }
+    let (tilt, heading) = attitude_rms_deg(&al, gt);
+    Metrics {
+        ate_m: ate,
+        rte_10s_m: rte,
+        z_drift_m: z_drift,
+        path_length_m: path_length(gt),
+        tilt_rms_deg: tilt,
+        heading_rms_deg: heading,
+    }
+}
+
+/// Angle (rad, 0..pi) between the world z axis seen from the body by `q_est` and by `q_gt`, both
+/// R_B^W: the tilt (roll and pitch) part of the attitude error.
+pub fn tilt_error_rad(q_est: &UnitQuaternion<f64>, q_gt: &UnitQuaternion<f64>) -> f64 {
+    let z = Vector3::z();
+    let (a, b) = (q_est.inverse() * z, q_gt.inverse() * z);
+    a.cross(&b).norm().atan2(a.dot(&b)) // well conditioned at small angles, unlike acos
+}
+
+/// Rotation about world z (rad, -pi..pi) of the attitude error R_gt R_est^T, both R_B^W: the
+/// twist of its swing-twist decomposition about z. Unlike the difference of Euler yaws it stays
+/// defined for a device pitched through 90 degrees (a hand-held phone, a foot at toe-off); it is
+/// undefined only for an error that tilts by 180 degrees, where it returns 0.
+pub fn heading_error_rad(q_est: &UnitQuaternion<f64>, q_gt: &UnitQuaternion<f64>) -> f64 {
+    let e = (q_gt * q_est.inverse()).into_inner();
+    if e.w.abs() < 1e-12 && e.k.abs() < 1e-12 {
+        return 0.0;
+    }
+    crate::geometry::wrap_pi(2.0 * e.k.atan2(e.w))
+}
+
+/// (tilt RMS, heading RMS) in degrees over paired samples (module doc); NaN when empty.
+fn attitude_rms_deg(est: &[TrajPoint], gt: &[GtState]) -> (f64, f64) {
+    let n = est.len().min(gt.len());
+    let (Some(e0), Some(g0)) = (est.first(), gt.first()) else { return (f64::NAN, f64::NAN) };
+    let h0 = heading_error_rad(&e0.q_wb, &g0.q_wb);
+    let (mut tilt2, mut head2) = (0.0, 0.0);
+    for (e, g) in est.iter().zip(gt) {
+        tilt2 += tilt_error_rad(&e.q_wb, &g.q_wb).powi(2);
+        head2 += crate::geometry::wrap_pi(heading_error_rad(&e.q_wb, &g.q_wb) - h0).powi(2);
+    }
+    ((tilt2 / n as f64).sqrt().to_degrees(), (head2 / n as f64).sqrt().to_degrees())
 }
 
 /// RTE over `delta` samples with windows starting every `every` samples (see module doc).
@@ -120,6 +172,51 @@ mod tests {
         let m = compute(&est, &gt, 200.0);
         assert!(m.ate_m < 1e-9 && m.rte_10s_m.expect("long enough") < 1e-9 && m.z_drift_m < 1e-9, "{m:?}");
         assert!((m.path_length_m - 39.99).abs() < 1e-9);
+        assert!(m.tilt_rms_deg < 1e-6 && m.heading_rms_deg < 1e-6, "{m:?}");
+    }
+
+    #[test]
+    fn constant_roll_offset_is_tilt_not_heading() {
+        let gt = gt_line(1000, 0.7);
+        let roll = UnitQuaternion::from_euler_angles(2f64.to_radians(), 0.0, 0.0);
+        let est: Vec<TrajPoint> =
+            gt.iter().map(|g| TrajPoint { t_ns: g.t_ns, p_w_m: g.p_w_m, q_wb: g.q_wb * roll }).collect();
+        let m = compute(&est, &gt, 200.0);
+        assert!((m.tilt_rms_deg - 2.0).abs() < 1e-9, "{m:?}");
+        assert!(m.heading_rms_deg < 1e-9, "{m:?}");
+        assert!(m.ate_m < 1e-12, "attitude alone moves no position: {m:?}");
+    }
+
+    #[test]
+    fn heading_drift_gives_its_rms_and_no_tilt() {
+        // The estimate's heading drifts by 0.01 deg per sample from the start on a pitched device.
+        let gt: Vec<GtState> = gt_line(500, 0.0)
+            .into_iter()
+            .map(|g| GtState { q_wb: UnitQuaternion::from_euler_angles(0.3, -0.5, 1.2), ..g })
+            .collect();
+        let est: Vec<TrajPoint> = gt
+            .iter()
+            .enumerate()
+            .map(|(i, g)| {
+                let drift = UnitQuaternion::from_euler_angles(0.0, 0.0, (0.01 * i as f64).to_radians());
+                TrajPoint { t_ns: g.t_ns, p_w_m: g.p_w_m, q_wb: drift * g.q_wb }
+            })
+            .collect();
+        let m = compute(&est, &gt, 200.0);
+        let want = ((0..500).map(|i| (0.01 * i as f64).powi(2)).sum::<f64>() / 500.0).sqrt();
+        assert!((m.heading_rms_deg - want).abs() < 1e-6, "{} against {want}", m.heading_rms_deg);
+        assert!(m.tilt_rms_deg < 1e-6, "{m:?}");
+    }
+
+    #[test]
+    fn heading_error_is_defined_for_a_device_pitched_through_90_degrees() {
+        // Euler yaw is undefined at pitch 90 degrees; the twist of the error about z is not.
+        let gt = UnitQuaternion::from_euler_angles(0.4, std::f64::consts::FRAC_PI_2, -2.0);
+        let est = UnitQuaternion::from_euler_angles(0.0, 0.0, 0.1) * gt;
+        assert!((heading_error_rad(&est, &gt) + 0.1).abs() < 1e-9, "{}", heading_error_rad(&est, &gt));
+        assert!(tilt_error_rad(&est, &gt) < 1e-9);
+        let tilted = UnitQuaternion::from_euler_angles(0.05, 0.0, 0.0) * gt;
+        assert!((tilt_error_rad(&tilted, &gt) - 0.05).abs() < 1e-9, "{}", tilt_error_rad(&tilted, &gt));
     }
 
     #[test]

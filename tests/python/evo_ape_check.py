@@ -3,7 +3,10 @@
 usage: evo_ape_check.py <sequence dir> <replay out dir>
 Reads the estimate (trajectory.tum) and the ground truth (gt.csv), applies the documented start
 alignment (rotation about z by the yaw difference at the first estimate sample, translation onto
-ground truth's first position), and prints evo's APE translation RMSE (no further alignment).
+ground truth's first position), and prints evo's APE translation RMSE (no further alignment) on
+its last line. Before it, `tilt_rms_deg X` and `heading_rms_deg Y`: the attitude errors as the
+README defines them, computed here from rotation matrices, independently of the runtime's
+quaternion code.
 """
 
 import pathlib
@@ -16,6 +19,29 @@ from evo.core.trajectory import PoseTrajectory3D
 
 def yaw(qw, qx, qy, qz):
     return np.arctan2(2 * (qw * qz + qx * qy), 1 - 2 * (qy * qy + qz * qz))
+
+
+def rotmat(q_wxyz: np.ndarray) -> np.ndarray:
+    """(N, 3, 3) body-to-world rotations of unit quaternions (N, 4), w first."""
+    w, x, y, z = (q_wxyz / np.linalg.norm(q_wxyz, axis=1, keepdims=True)).T
+    return np.stack([
+        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], axis=1),
+        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], axis=1),
+        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], axis=1),
+    ], axis=1)
+
+
+def attitude_rms_deg(q_est_wxyz: np.ndarray, q_gt_wxyz: np.ndarray) -> tuple[float, float]:
+    """Tilt RMS: angle between R_est^T z and R_gt^T z. Heading RMS: the rotation about z of
+    E = R_gt R_est^T, from E's own axis-angle (the twist of a rotation matrix E about z is
+    atan2(E10 - E01, E00 + E11)), relative to the first sample."""
+    r_est, r_gt = rotmat(q_est_wxyz), rotmat(q_gt_wxyz)
+    a, b = r_est[:, 2, :], r_gt[:, 2, :]  # row 2 of R is R^T z
+    tilt = np.degrees(np.arctan2(np.linalg.norm(np.cross(a, b), axis=1), np.einsum("ni,ni->n", a, b)))
+    e = r_gt @ np.transpose(r_est, (0, 2, 1))
+    twist = np.arctan2(e[:, 1, 0] - e[:, 0, 1], e[:, 0, 0] + e[:, 1, 1])
+    head = np.degrees(np.angle(np.exp(1j * (twist - twist[0]))))
+    return float(np.sqrt(np.mean(tilt ** 2))), float(np.sqrt(np.mean(head ** 2)))
 
 
 def main() -> None:
@@ -40,6 +66,11 @@ def main() -> None:
     p_al = (p_est - p_est[0]) @ rz.T + p_gt[0]
     traj_est = PoseTrajectory3D(positions_xyz=p_al, orientations_quat_wxyz=q_est_wxyz, timestamps=est[:, 0])
     traj_gt = PoseTrajectory3D(positions_xyz=p_gt, orientations_quat_wxyz=q_gt, timestamps=est[:, 0])
+    # The start alignment rotates the estimate's attitude about z as well (heading is relative to the
+    # first sample, so it is unaffected either way; tilt is invariant to it).
+    tilt, heading = attitude_rms_deg(q_est_wxyz, q_gt)
+    print(f"tilt_rms_deg {tilt}")
+    print(f"heading_rms_deg {heading}")
     ape = metrics.APE(metrics.PoseRelation.translation_part)
     ape.process_data((traj_gt, traj_est))
     print(ape.get_statistic(metrics.StatisticsType.rmse))

@@ -5,10 +5,14 @@ The filter cannot undo a network that reads a consistent fraction of the true sp
 toward the training mean, or a car read at a quarter of its speed), so this is the first thing to look
 at when a carrier's ATE is far above its floor. Speeds are the norms of the window-mean horizontal
 velocity (L0 x, y; m/s). The windows are built with the ground-truth attitude, as the training
-windows are: the runtime's own attitude error is not in these numbers.
+windows are: the runtime's own attitude error is not in these numbers. `--tilt-deg D` (with
+`--sequences`) builds them from an attitude tilted by D degrees instead, about a horizontal axis
+drawn per window and held through it: how much a filter's roll and pitch error of that size (the
+replay's `tilt_rms_deg`) would change what the network reads.
 
     python -m mosaic_export.speed_readout --bundle models/mosaic-v1 --windows export/.cache/windows/val.npz
     python -m mosaic_export.speed_readout --bundle models/mosaic-v1 --sequences data/eval --out out/readout
+    python -m mosaic_export.speed_readout --bundle models/mosaic-v1 --sequences data/eval --tilt-deg 4
 
 Per group (carrier, and source: the recording's dataset or `sim`) and bin of true speed: windows,
 median read / true speed (windows with a true speed >= 0.1 m/s), mean read - true speed (bias),
@@ -120,12 +124,48 @@ def from_windows_file(runner: BundleRunner, path: Path) -> Readout:
     return readout_windows(runner, z["imu_l0"], z["vel_l0"], car, z["seq"], start)
 
 
-def from_sequences(runner: BundleRunner, folders: list[Path], stride: int) -> Readout:
-    """Windows every `stride` samples of canonical sequences with ground truth (the folders
-    themselves, or every sequence folder inside them)."""
-    from mosaic_export.data.canonical import read_sequence
-    from mosaic_export.data.windows import make_windows
+def horizontal_tilts(n: int, tilt_rad: float, rng: np.random.Generator) -> np.ndarray:
+    """(n, 3, 3) rotations by `tilt_rad` about horizontal (world x-y) axes of uniform direction."""
+    phi = rng.uniform(0.0, 2 * np.pi, n)
+    c, s = np.cos(tilt_rad), np.sin(tilt_rad)
+    ux, uy = np.cos(phi), np.sin(phi)
+    r = np.empty((n, 3, 3))
+    r[:, 0] = np.stack([c + ux * ux * (1 - c), ux * uy * (1 - c), uy * s], axis=1)
+    r[:, 1] = np.stack([ux * uy * (1 - c), c + uy * uy * (1 - c), -ux * s], axis=1)
+    r[:, 2] = np.stack([-uy * s, ux * s, np.full(n, c)], axis=1)
+    return r
 
+
+def tilted_windows(seq, starts: np.ndarray, window: int, tilt_rad: float,
+                   rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Windows as `make_windows` builds them, but from the attitude T R_wb with T a tilt of
+    `tilt_rad` about a horizontal axis drawn per window (`horizontal_tilts`); the labels are the
+    true velocities in the true L0 frame, since a tilt leaves the yaw of the first sample about
+    where it was and the filter's segment velocities are compared in that yaw frame."""
+    from mosaic_export.data.windows import make_windows
+    from mosaic_export.frames import IMU_UP_CHANNELS, quat_to_rotmat, window_l0
+
+    if tilt_rad == 0.0:
+        return make_windows(seq, starts, window)
+    r = quat_to_rotmat(seq.q_wxyz)
+    tilts = horizontal_tilts(len(starts), tilt_rad, rng)
+    x = np.empty((len(starts), window, IMU_UP_CHANNELS), dtype=np.float32)
+    v = np.empty((len(starts), window, 3), dtype=np.float32)
+    for i, (s, t) in enumerate(zip(starts, tilts)):
+        sl = slice(int(s), int(s) + window)
+        _, v[i], _ = window_l0(seq.acc_mps2[sl], seq.gyro_rps[sl], r[sl], seq.v_w_mps[sl])
+        x[i], _, _ = window_l0(seq.acc_mps2[sl], seq.gyro_rps[sl], t @ r[sl], seq.v_w_mps[sl])
+    return x, v
+
+
+def from_sequences(runner: BundleRunner, folders: list[Path], stride: int, tilt_deg: float = 0.0,
+                   seed: int = 0) -> Readout:
+    """Windows every `stride` samples of canonical sequences with ground truth (the folders
+    themselves, or every sequence folder inside them), from the attitude tilted by `tilt_deg`
+    (`tilted_windows`; 0: the ground-truth attitude)."""
+    from mosaic_export.data.canonical import read_sequence
+
+    rng = np.random.default_rng(seed)
     seq_dirs = []
     for f in folders:
         seq_dirs += [f] if (f / "imu.csv").is_file() else sorted(d for d in f.iterdir() if (d / "imu.csv").is_file())
@@ -138,7 +178,7 @@ def from_sequences(runner: BundleRunner, folders: list[Path], stride: int) -> Re
             print(f"skipped {s.name}: {'no ground truth' if not s.has_ground_truth else 'shorter than a window'}", file=sys.stderr)
             continue
         starts = np.arange(0, s.n - runner.window + 1, stride, dtype=np.int64)
-        x, v = make_windows(s, starts, runner.window)
+        x, v = tilted_windows(s, starts, runner.window, np.radians(tilt_deg), rng)
         parts.append(readout_windows(runner, x, v, np.full(len(starts), s.carrier), np.full(len(starts), s.name), starts))
     if not parts:
         raise ValueError("none of the sequences has ground truth and a full window")
@@ -207,17 +247,28 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--stride", type=int, default=250, help="window stride for --sequences (samples)")
     ap.add_argument("--edges", type=parse_edges, default=DEFAULT_EDGES_MPS, help="speed bin edges, m/s (0,1,2,4,6,10,20,40)")
     ap.add_argument("--out", type=Path, default=None, help="folder for readout.csv, summary.json/.md, readout.png")
+    ap.add_argument("--tilt-deg", type=float, default=0.0,
+                    help="with --sequences: build the windows from the attitude tilted by this many degrees about a "
+                         "random horizontal axis per window (the filter's roll / pitch error; default 0)")
+    ap.add_argument("--seed", type=int, default=0, help="seed of the tilt axes (default 0)")
     args = ap.parse_args(argv)
     if args.stride <= 0:
         ap.error("--stride must be positive")
+    if not (np.isfinite(args.tilt_deg) and 0.0 <= args.tilt_deg <= 90.0):
+        ap.error(f"--tilt-deg must be within 0..90 degrees, got {args.tilt_deg}")
+    if args.tilt_deg and args.windows:
+        ap.error("--tilt-deg needs --sequences (a windows file holds no attitude to tilt)")
     try:
         runner = BundleRunner(args.bundle)
-        r = from_windows_file(runner, args.windows) if args.windows else from_sequences(runner, args.sequences, args.stride)
+        r = (from_windows_file(runner, args.windows) if args.windows
+             else from_sequences(runner, args.sequences, args.stride, args.tilt_deg, args.seed))
         rows = summarise(r, args.edges)
     except (OSError, ValueError, KeyError) as e:
         print(f"speed_readout: {e}", file=sys.stderr)
         return 2
     title = f"Speed read-out of `{args.bundle}` on `{args.windows or ' '.join(map(str, args.sequences))}` ({len(r.carrier)} windows)"
+    if args.tilt_deg:
+        title += f", attitude tilted by {args.tilt_deg:g} deg"
     print(markdown(rows, title), end="")
     if args.out:
         write_outputs(r, rows, args.out, title)

@@ -10,7 +10,7 @@ import pytest
 
 from mosaic_export.fixture import read_fixture
 from mosaic_export.runner import BundleRunner
-from mosaic_export.speed_readout import Readout, main, source_of, summarise
+from mosaic_export.speed_readout import Readout, horizontal_tilts, main, source_of, summarise, tilted_windows
 
 ROOT = Path(__file__).resolve().parents[2]
 BUNDLE = ROOT / "models" / "mosaic-v1"
@@ -136,3 +136,43 @@ def test_command_rejects_bad_input_with_exit_code_2(tmp_path, capsys):
     assert "manifest.json" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main(["--bundle", str(BUNDLE), "--windows", str(bad), "--edges", "0,a"])
+
+
+def test_horizontal_tilts_are_rotations_that_tilt_world_z_by_the_angle():
+    r = horizontal_tilts(64, np.radians(4.0), np.random.default_rng(3))
+    assert np.allclose(r @ np.transpose(r, (0, 2, 1)), np.eye(3), atol=1e-12)
+    assert np.allclose(np.linalg.det(r), 1.0)
+    assert np.allclose(np.degrees(np.arccos(r[:, 2, 2])), 4.0)
+    axes = np.stack([r[:, 2, 1] - r[:, 1, 2], r[:, 0, 2] - r[:, 2, 0], r[:, 1, 0] - r[:, 0, 1]], axis=1)
+    assert np.allclose(axes[:, 2], 0.0, atol=1e-12), "the rotation axis is horizontal"
+    assert np.ptp(np.arctan2(axes[:, 1], axes[:, 0])) > 5.0, "axes of every direction"
+
+
+def test_tilted_windows_tilt_the_inputs_and_keep_the_labels():
+    from mosaic_export.data.canonical import read_sequence
+    from mosaic_export.data.windows import make_windows
+
+    seq = read_sequence(ROOT / "data" / "eval" / "sim_vehicle_eval")
+    starts = np.array([0, 2000, 4000])
+    x0, v0 = make_windows(seq, starts, 500)
+    x, v = tilted_windows(seq, starts, 500, np.radians(5.0), np.random.default_rng(0))
+    assert np.array_equal(v, v0), "labels stay in the true L0 frame"
+    # The up_imu channels (world z seen from the body) move by the tilt at every sample.
+    cos = np.einsum("kti,kti->kt", x[:, :, 6:9], x0[:, :, 6:9])
+    assert np.allclose(np.degrees(np.arccos(np.clip(cos, -1, 1))), 5.0, atol=1e-3)
+    # A car's mean specific force is nearly vertical, so about a horizontal axis it turns by the tilt.
+    m, m0 = x[:, :, 0:3].mean(axis=1), x0[:, :, 0:3].mean(axis=1)
+    turn = np.degrees(np.arccos(np.einsum("ki,ki->k", m, m0) / np.linalg.norm(m, axis=1) / np.linalg.norm(m0, axis=1)))
+    assert np.all(np.abs(turn - 5.0) < 0.3), turn
+    same, _ = tilted_windows(seq, starts, 500, 0.0, np.random.default_rng(0))
+    assert np.array_equal(same, x0)
+
+
+def test_tilt_needs_sequences_and_a_sane_angle(tmp_path, capsys):
+    seq = str(ROOT / "data" / "eval" / "sim_drone_eval")
+    for bad in (["--windows", str(tmp_path / "w.npz"), "--tilt-deg", "2"], ["--sequences", seq, "--tilt-deg", "-1"],
+                ["--sequences", seq, "--tilt-deg", "nan"]):
+        with pytest.raises(SystemExit) as e:
+            main(["--bundle", str(BUNDLE), *bad])
+        assert e.value.code == 2
+    assert "--tilt-deg" in capsys.readouterr().err

@@ -103,6 +103,10 @@ enum Command {
         ablation: Vec<String>,
         #[arg(long)]
         adapter: Option<PathBuf>,
+        /// Apply --adapter only to the sequences of this carrier (vehicle, pedestrian, quadruped,
+        /// drone: the domain it was trained for); the others run the base model. Default: all.
+        #[arg(long, requires = "adapter")]
+        adapter_carrier: Option<String>,
         /// Skip plots (faster).
         #[arg(long)]
         no_plots: bool,
@@ -218,7 +222,14 @@ fn main() -> Result<()> {
             println!("wrote {}/{{trajectory.tum, dead_reckoning.tum, metrics.json, trajectory.png}}", out.display());
             Ok(())
         }
-        Command::Eval { model, suite, out, ablation, adapter, no_plots, no_zupt, ort } => {
+        Command::Eval { model, suite, out, ablation, adapter, adapter_carrier, no_plots, no_zupt, ort } => {
+            if let Some(c) = &adapter_carrier {
+                anyhow::ensure!(
+                    mosaic_runtime::bundle::CARRIERS.contains(&c.as_str()),
+                    "--adapter-carrier: unknown carrier `{c}` (one of {:?})",
+                    mosaic_runtime::bundle::CARRIERS
+                );
+            }
             let rt = ort.runtime()?;
             let abl: Vec<(String, PathBuf)> = if ablation.is_empty() {
                 default_ablations(&model)
@@ -241,7 +252,7 @@ fn main() -> Result<()> {
                 floor: true,
                 zero_velocity: !no_zupt,
             };
-            let rep = eval::eval(&rt, &opts, &suite, &out, &abl)?;
+            let rep = eval::eval(&rt, &opts, &suite, &out, &abl, adapter_carrier.as_deref())?;
             println!("{}", eval::markdown(&rep));
             println!("wrote {}/eval.md and eval.json", out.display());
             Ok(())

@@ -150,6 +150,55 @@ fn eval_suite_writes_the_per_carrier_table() {
     let _ = std::fs::remove_dir_all(&d);
 }
 
+/// `--adapter-carrier`: the adapter runs on that carrier's sequences only; the others are the base
+/// model's runs, bit for bit, and every report says which it was.
+#[test]
+fn eval_applies_an_adapter_to_its_carrier_only() {
+    let d = tmp("eval-adapter");
+    let suite = d.join("suite");
+    std::fs::create_dir_all(&suite).unwrap();
+    for s in ["sim_drone_eval", "sim_pedestrian_eval"] {
+        std::os::unix::fs::symlink(repo().join("data/eval").join(s), suite.join(s)).unwrap();
+    }
+    let theta = repo().join("models/mosaic-v1/theta_init.f32");
+    let run = |tag: &str, extra: &[&str]| -> serde_json::Value {
+        let out = d.join(tag);
+        let st = mosaic()
+            .args(["eval", "--no-plots", "--suite"])
+            .arg(&suite)
+            .arg("--out")
+            .arg(&out)
+            .args(extra)
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .status()
+            .unwrap();
+        assert!(st.success(), "eval {extra:?}");
+        serde_json::from_str(&std::fs::read_to_string(out.join("eval.json")).unwrap()).unwrap()
+    };
+    let theta_arg = theta.to_str().unwrap();
+    let base = run("base", &[]);
+    let scoped = run("scoped", &["--adapter", theta_arg, "--adapter-carrier", "drone"]);
+    let all = run("all", &["--adapter", theta_arg]);
+    let seq = |j: &serde_json::Value, name: &str| -> serde_json::Value {
+        j["sequences"].as_array().unwrap().iter().find(|s| s["sequence"] == name).unwrap().clone()
+    };
+    assert!(seq(&scoped, "sim_drone_eval")["adapter"].is_string());
+    assert!(seq(&scoped, "sim_pedestrian_eval")["adapter"].is_null(), "the walker runs the base model");
+    assert_eq!(seq(&scoped, "sim_pedestrian_eval")["ate_m"], seq(&base, "sim_pedestrian_eval")["ate_m"]);
+    assert!(seq(&all, "sim_pedestrian_eval")["adapter"].is_string(), "without the flag every sequence gets it");
+    assert_eq!(scoped["adapter_carrier"], "drone");
+    assert!(all["adapter_carrier"].is_null() && base["adapter"].is_null());
+    let md = std::fs::read_to_string(d.join("scoped/eval.md")).unwrap();
+    assert!(md.contains("on the drone sequences (the others: the base model)"), "{}", md.lines().next().unwrap());
+    // A carrier name that is not one fails before anything runs; the flag needs --adapter.
+    let bad = mosaic().args(["eval", "--adapter", theta_arg, "--adapter-carrier", "boat"]).output().unwrap();
+    assert!(!bad.status.success() && String::from_utf8_lossy(&bad.stderr).contains("unknown carrier `boat`"));
+    let lone = mosaic().args(["eval", "--adapter-carrier", "drone"]).output().unwrap();
+    assert!(!lone.status.success() && String::from_utf8_lossy(&lone.stderr).contains("--adapter"));
+    let _ = std::fs::remove_dir_all(&d);
+}
+
 /// A wrong ablation folder is reported by name before any sequence runs, and nothing is written.
 #[test]
 fn eval_checks_every_bundle_before_the_first_sequence() {

@@ -153,11 +153,11 @@ pub fn markdown(rep: &EvalReport) -> String {
         ));
     }
     s.push_str(&dead_reckoning_ratios(&rows));
-    s.push_str("\nPer sequence (MosaicIMU; ATE floor: the same filter fed ground-truth velocities instead of the network's, `mosaic replay --oracle xyz`; zero-velocity updates: applied while the IMU read still, pedestrians and quadrupeds only):\n\n| sequence | carrier | duration [s] | distance [m] | ATE [m] | RTE-10s [m] | dead reckoning ATE [m] | ATE floor [m] | tilt / heading RMS [deg] | updates accepted (inflated) / rejected | zero-velocity updates |\n|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n");
+    s.push_str("\nPer sequence (MosaicIMU; ATE floor: the same filter fed ground-truth velocities instead of the network's, `mosaic replay --oracle xyz`; zero-velocity updates: applied while the IMU read still, pedestrians and quadrupeds only; within 3 sigma: the samples whose position error is inside 3 times the filter's own position sigma, near 100 % for a consistent filter):\n\n| sequence | carrier | duration [s] | distance [m] | ATE [m] | RTE-10s [m] | dead reckoning ATE [m] | ATE floor [m] | tilt / heading RMS [deg] | within 3 sigma | updates accepted (inflated) / rejected | zero-velocity updates |\n|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n");
     for r in &rep.sequences {
         let o = |v: Option<f64>| v.map_or("–".into(), f);
         s.push_str(&format!(
-            "| {} | {} | {:.1} | {} | {} | {} | {} | {} | {} / {} | {} ({}) / {} | {} |\n",
+            "| {} | {} | {:.1} | {} | {} | {} | {} | {} | {} / {} | {} | {} ({}) / {} | {} |\n",
             r.sequence,
             r.carrier,
             r.duration_s,
@@ -168,6 +168,7 @@ pub fn markdown(rep: &EvalReport) -> String {
             o(r.oracle_ate_m),
             r.tilt_rms_deg.map_or("–".into(), |v| format!("{v:.1}")),
             r.heading_rms_deg.map_or("–".into(), |v| format!("{v:.1}")),
+            r.position_within_3sigma.map_or("–".into(), |v| format!("{:.0}%", 100.0 * v)),
             r.updates_accepted,
             r.counters.updates_inflated,
             r.updates_rejected,

@@ -123,6 +123,10 @@ pub struct ReplayReport {
     pub tilt_rms_deg: Option<f64>,
     /// RMS heading error against ground truth after the start alignment, degrees.
     pub heading_rms_deg: Option<f64>,
+    /// Fraction of samples whose position error is within 3 times the filter's own position
+    /// sigma (`metrics::within_sigma`): near 1 for a consistent filter, well below for an
+    /// overconfident one.
+    pub position_within_3sigma: Option<f64>,
     pub dead_reckoning_ate_m: Option<f64>,
     pub dead_reckoning_rte_10s_m: Option<f64>,
     /// ATE (m) with ground-truth velocities on all axes instead of the network: the filter's
@@ -175,6 +179,8 @@ impl Serialize for ZeroVelocityUse {
 /// A run's trajectory: one point per IMU sample after initialisation, with its IMU index.
 pub struct Run {
     pub points: Vec<(usize, TrajPoint)>,
+    /// Per point: the filter's position sigma, sqrt of the position covariance's trace, m.
+    pub p_sigma_m: Vec<f64>,
     pub counters: PipelineCounters,
     pub wall_s: f64,
     pub mean_weights: [f64; 4],
@@ -249,6 +255,7 @@ fn run_with(
         None
     };
     let mut points = Vec::with_capacity(seq.imu.len());
+    let mut p_sigma_m = Vec::with_capacity(seq.imu.len());
     let mut wsum = [0f64; 4];
     let mut wn = 0u64;
     let mut last_windows = 0;
@@ -264,6 +271,7 @@ fn run_with(
                 r_fw_gw = gt.get(i).map(|g| rz(metrics::yaw(&pose.q_wb) - metrics::yaw(&g.q_wb)));
             }
             points.push((i, TrajPoint { t_ns: pose.t_ns, p_w_m: pose.p_w_m, q_wb: pose.q_wb }));
+            p_sigma_m.push(pose.p_sigma_m.norm());
         }
         if let (Some(axes), Some(w)) = (oracle, p.pending_window()) {
             let r = r_fw_gw.unwrap_or_else(nalgebra::Matrix3::identity);
@@ -291,7 +299,7 @@ fn run_with(
         b.finish_and_clear();
     }
     let mean_weights = if wn > 0 { wsum.map(|v| v / wn as f64) } else { [0.0; 4] };
-    Ok(Run { points, counters: p.counters(), wall_s, mean_weights })
+    Ok(Run { points, p_sigma_m, counters: p.counters(), wall_s, mean_weights })
 }
 
 /// ATE, RTE and z-drift of a run against the sequence's ground truth (`None` without it).
@@ -408,6 +416,9 @@ pub fn replay(rt: &OrtRuntime, opts: &ReplayOptions, seq: &Sequence, out: &Path)
         z_drift_m: m.map(|m| m.z_drift_m),
         tilt_rms_deg: m.map(|m| m.tilt_rms_deg),
         heading_rms_deg: m.map(|m| m.heading_rms_deg),
+        position_within_3sigma: run
+            .paired_with(seq)
+            .and_then(|(e, g)| metrics::within_sigma(&e, &g, &run.p_sigma_m, 3.0)),
         dead_reckoning_ate_m: mdr.map(|m| m.ate_m),
         dead_reckoning_rte_10s_m: mdr.and_then(|m| m.rte_10s_m),
         oracle_ate_m: floor.map(|m| m.ate_m),
@@ -480,6 +491,12 @@ pub fn print_summary(r: &ReplayReport) {
     }
     println!("z-drift         {} m", f(r.z_drift_m));
     println!("attitude RMS    tilt {} deg, heading {} deg", f(r.tilt_rms_deg), f(r.heading_rms_deg));
+    if let Some(w) = r.position_within_3sigma {
+        println!(
+            "consistency     position error within 3 sigma of the filter's covariance at {:.1} % of samples",
+            100.0 * w
+        );
+    }
     println!(
         "windows         {}   updates accepted {} (inflated {}) rejected {}",
         r.windows, r.updates_accepted, r.counters.updates_inflated, r.updates_rejected

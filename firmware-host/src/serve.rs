@@ -60,12 +60,35 @@ pub struct ServeArgs {
     pub quiet: bool,
 }
 
+/// One JSON line per pose (README, "Serial streaming"): world frame z up, SI units, 1-sigma
+/// uncertainties from the filter's covariance diagonal.
 fn write_pose(out: &mut impl Write, p: &PoseEstimate) -> std::io::Result<()> {
     let q = p.q_wb.quaternion();
+    let (ps, vs, a) = (&p.p_sigma_m, &p.v_sigma_mps, &p.att_sigma_rad);
     writeln!(
         out,
-        "{{\"t_ns\":{},\"p_w_m\":[{:.6},{:.6},{:.6}],\"q_wxyz\":[{:.9},{:.9},{:.9},{:.9}],\"v_w_mps\":[{:.6},{:.6},{:.6}],\"updated\":{}}}",
-        p.t_ns, p.p_w_m.x, p.p_w_m.y, p.p_w_m.z, q.w, q.i, q.j, q.k, p.v_w_mps.x, p.v_w_mps.y, p.v_w_mps.z, p.updated
+        "{{\"t_ns\":{},\"p_w_m\":[{:.6},{:.6},{:.6}],\"q_wxyz\":[{:.9},{:.9},{:.9},{:.9}],\"v_w_mps\":[{:.6},{:.6},{:.6}],\"p_sigma_m\":[{:.6},{:.6},{:.6}],\"v_sigma_mps\":[{:.6},{:.6},{:.6}],\"att_sigma_rad\":[{:.6},{:.6},{:.6}],\"updated\":{}}}",
+        p.t_ns,
+        p.p_w_m.x,
+        p.p_w_m.y,
+        p.p_w_m.z,
+        q.w,
+        q.i,
+        q.j,
+        q.k,
+        p.v_w_mps.x,
+        p.v_w_mps.y,
+        p.v_w_mps.z,
+        ps.x,
+        ps.y,
+        ps.z,
+        vs.x,
+        vs.y,
+        vs.z,
+        a.x,
+        a.y,
+        a.z,
+        p.updated
     )
 }
 

@@ -61,6 +61,28 @@ fn tum(path: &Path, relative_time: bool) -> Vec<String> {
         .collect()
 }
 
+/// The JSON-lines poses on stdout are the TUM file's poses, and each carries finite, positive
+/// 1-sigma uncertainties (covariance diagonal) that grow while the filter integrates.
+fn json_lines_match_tum(stdout: &str, tum_rows: &[String], protocol: &str) {
+    let lines: Vec<serde_json::Value> = stdout.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    assert_eq!(lines.len(), tum_rows.len(), "{protocol}: one JSON line per TUM pose");
+    let v3 = |j: &serde_json::Value, k: &str| -> [f64; 3] {
+        let a = j[k].as_array().unwrap_or_else(|| panic!("{protocol}: no {k} in {j}"));
+        [a[0].as_f64().unwrap(), a[1].as_f64().unwrap(), a[2].as_f64().unwrap()]
+    };
+    for (j, row) in lines.iter().zip(tum_rows) {
+        let p_tum: Vec<f64> = row.split(' ').skip(1).take(3).map(|v| v.parse().unwrap()).collect();
+        let p = v3(j, "p_w_m");
+        assert!((0..3).all(|i| (p[i] - p_tum[i]).abs() < 2e-6), "{protocol}: {p:?} against TUM {row}");
+        for k in ["p_sigma_m", "v_sigma_mps", "att_sigma_rad"] {
+            assert!(v3(j, k).iter().all(|s| s.is_finite() && *s > 0.0), "{protocol}: {k} in {j}");
+        }
+    }
+    let horizontal = |j: &serde_json::Value| v3(j, "p_sigma_m")[0].hypot(v3(j, "p_sigma_m")[1]);
+    let (first, last) = (lines.first().unwrap(), lines.last().unwrap());
+    assert!(horizontal(last) > horizontal(first), "{protocol}: position sigma {first} -> {last}");
+}
+
 #[test]
 fn pty_emulate_to_serve_equals_replay_for_both_protocols() {
     let dir = std::env::temp_dir().join(format!("mosaic-pty-serve-{}", std::process::id()));
@@ -92,23 +114,15 @@ fn pty_emulate_to_serve_equals_replay_for_both_protocols() {
         let pty = first.trim().to_string();
         assert!(pty.starts_with("/dev/"), "emulate printed `{pty}`");
         let out_tum = dir.join(format!("serve_{protocol}.tum"));
-        let st = mosaic()
-            .args([
-                "serve",
-                "--exit-on-disconnect",
-                "--no-stdout",
-                "--quiet",
-                "--protocol",
-                protocol,
-                "--port",
-                &pty,
-                "--tum",
-            ])
+        let serve = mosaic()
+            .args(["serve", "--exit-on-disconnect", "--quiet", "--protocol", protocol, "--port", &pty, "--tum"])
             .arg(&out_tum)
-            .status()
+            .stderr(Stdio::null())
+            .output()
             .unwrap();
         let _ = emu.wait();
-        assert!(st.success(), "serve ({protocol}) failed");
+        assert!(serve.status.success(), "serve ({protocol}) failed");
+        json_lines_match_tum(&String::from_utf8_lossy(&serve.stdout), &tum(&out_tum, false), protocol);
         let (got, want) =
             if protocol == "xbus" { (tum(&out_tum, true), &replay_rel) } else { (tum(&out_tum, false), &replay_abs) };
         assert_eq!(got.len(), want.len(), "{protocol}: pose count");

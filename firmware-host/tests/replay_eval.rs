@@ -52,6 +52,7 @@ fn replay_is_bit_identical_twice_and_writes_all_outputs() {
         "z_drift_m",
         "tilt_rms_deg",
         "heading_rms_deg",
+        "position_within_3sigma",
         "dead_reckoning_ate_m",
         "dead_reckoning_rte_10s_m",
         "realtime_factor",
@@ -242,11 +243,16 @@ fn replay_with_ground_truth_velocities_reports_the_filter_floor() {
     assert_eq!(m["velocities"], "ground truth (xyz)");
     let (ate, dist) = (m["ate_m"].as_f64().unwrap(), m["path_length_m"].as_f64().unwrap());
     assert!(ate < 0.01 * dist, "oracle ATE {ate} m over {dist} m");
+    // Fed velocities whose noise it is told, the filter's covariance covers its error.
+    let inside = m["position_within_3sigma"].as_f64().unwrap();
+    assert!(inside >= 0.99, "oracle run: position error within 3 sigma at only {inside}");
     // The network replay reports the same floor next to its own ATE.
     replay(&euroc, &d.join("net"));
     let n = read(&d.join("net"));
     assert_eq!(n["velocities"], "network");
     assert!((n["oracle_ate_m"].as_f64().unwrap() - ate).abs() <= 1e-9 * ate.max(1.0), "{n}");
+    let net_inside = n["position_within_3sigma"].as_f64().unwrap();
+    assert!((0.0..=1.0).contains(&net_inside), "{n}");
     let comma = repo().join("data/eval/comma2k19_example1");
     for axes in ["xyz", "yz"] {
         let st = mosaic()

@@ -124,6 +124,21 @@ fn attitude_rms_deg(est: &[TrajPoint], gt: &[GtState]) -> (f64, f64) {
     ((tilt2 / n as f64).sqrt().to_degrees(), (head2 / n as f64).sqrt().to_degrees())
 }
 
+/// Fraction (0..1) of samples whose start-aligned position error is within `k` times the
+/// filter's own position sigma there, `sigma_m[i]` = sqrt(trace of the position covariance), m:
+/// the filter's consistency. For a consistent filter the error's mean square equals that trace, so
+/// at k = 3 it is rarely exceeded (a 1-D Gaussian leaves 0.27 % outside, a 3-D one fewer); a
+/// fraction well below 1 is an overconfident filter. `None` without paired samples.
+pub fn within_sigma(est: &[TrajPoint], gt: &[GtState], sigma_m: &[f64], k: f64) -> Option<f64> {
+    let n = est.len().min(gt.len()).min(sigma_m.len());
+    if n == 0 {
+        return None;
+    }
+    let al = align_start(&est[..n], &gt[..n]);
+    let inside = al.iter().zip(gt).zip(sigma_m).filter(|((e, g), s)| (e.p_w_m - g.p_w_m).norm() <= k * **s).count();
+    Some(inside as f64 / n as f64)
+}
+
 /// RTE over `delta` samples with windows starting every `every` samples (see module doc).
 pub fn rte(est: &[TrajPoint], gt: &[GtState], delta: usize, every: usize) -> Option<f64> {
     let n = est.len().min(gt.len());
@@ -173,6 +188,25 @@ mod tests {
         assert!(m.ate_m < 1e-9 && m.rte_10s_m.expect("long enough") < 1e-9 && m.z_drift_m < 1e-9, "{m:?}");
         assert!((m.path_length_m - 39.99).abs() < 1e-9);
         assert!(m.tilt_rms_deg < 1e-6 && m.heading_rms_deg < 1e-6, "{m:?}");
+    }
+
+    #[test]
+    fn within_sigma_counts_errors_inside_k_sigma() {
+        let gt = gt_line(100, 0.0);
+        // Position error 0 at the start, then 1 m along z; sigma 0.5 m for the first half, 0.2 m after.
+        let est: Vec<TrajPoint> = gt
+            .iter()
+            .enumerate()
+            .map(|(i, g)| TrajPoint {
+                t_ns: g.t_ns,
+                p_w_m: g.p_w_m + Vector3::new(0.0, 0.0, if i == 0 { 0.0 } else { 1.0 }),
+                q_wb: g.q_wb,
+            })
+            .collect();
+        let sigma: Vec<f64> = (0..100).map(|i| if i < 50 { 0.5 } else { 0.2 }).collect();
+        assert_eq!(within_sigma(&est, &gt, &sigma, 3.0), Some(0.5), "1 m is inside 1.5 m, outside 0.6 m");
+        assert_eq!(within_sigma(&est, &gt, &sigma, 6.0), Some(1.0));
+        assert_eq!(within_sigma(&est, &gt, &[], 3.0), None);
     }
 
     #[test]

@@ -19,6 +19,7 @@
 use nalgebra::{UnitQuaternion, Vector3};
 
 use crate::ekf::measurement::aggregate_uniform;
+use crate::ekf::propagation::{POS, THETA, VEL};
 use crate::ekf::{Ekf, EkfConfig, EkfError, StaticInit, StillnessDetector, UpdateOutcome, ZuptConfig};
 use crate::imu::ImuSample;
 use crate::model::MosaicModel;
@@ -147,6 +148,14 @@ pub struct PoseEstimate {
     pub q_wb: UnitQuaternion<f64>,
     /// Velocity, world frame, m/s.
     pub v_w_mps: Vector3<f64>,
+    /// 1-sigma of the position error per world axis (x, y, z), m: square roots of the filter
+    /// covariance's diagonal. What a consumer fusing this pose with other sensors weights it by.
+    pub p_sigma_m: Vector3<f64>,
+    /// 1-sigma of the velocity error per world axis, m/s.
+    pub v_sigma_mps: Vector3<f64>,
+    /// 1-sigma of the attitude error about each world axis, rad (the filter's error state is the
+    /// world-frame left perturbation `R <- Exp(dtheta) R`; z is the heading).
+    pub att_sigma_rad: Vector3<f64>,
     pub phase: Phase,
     /// True when a window update was applied at this sample.
     pub updated: bool,
@@ -380,11 +389,18 @@ impl<const N: usize> Pipeline<N> {
     }
 
     fn pose(&self, t_ns: i64, updated: bool) -> PoseEstimate {
+        let d = self.ekf.covariance_diag();
+        // The diagonal of a covariance is non-negative; max(0) keeps a rounding -0 out of sqrt.
+        let sigma =
+            |at: usize| Vector3::new(d[at].max(0.0).sqrt(), d[at + 1].max(0.0).sqrt(), d[at + 2].max(0.0).sqrt());
         PoseEstimate {
             t_ns,
             p_w_m: self.ekf.position_w_m(),
             q_wb: self.ekf.attitude(),
             v_w_mps: self.ekf.velocity_w_mps(),
+            p_sigma_m: sigma(POS),
+            v_sigma_mps: sigma(VEL),
+            att_sigma_rad: sigma(THETA),
             phase: self.phase,
             updated,
         }

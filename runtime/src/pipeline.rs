@@ -390,7 +390,7 @@ impl<const N: usize> Pipeline<N> {
 
     fn pose(&self, t_ns: i64, updated: bool) -> PoseEstimate {
         let d = self.ekf.covariance_diag();
-        // The diagonal of a covariance is non-negative; max(0) keeps a rounding -0 out of sqrt.
+        // A covariance diagonal is non-negative; max(0) keeps a rounding-level negative from a NaN.
         let sigma =
             |at: usize| Vector3::new(d[at].max(0.0).sqrt(), d[at + 1].max(0.0).sqrt(), d[at + 2].max(0.0).sqrt());
         PoseEstimate {

@@ -126,14 +126,11 @@ def from_windows_file(runner: BundleRunner, path: Path) -> Readout:
 
 def horizontal_tilts(n: int, tilt_rad: float, rng: np.random.Generator) -> np.ndarray:
     """(n, 3, 3) rotations by `tilt_rad` about horizontal (world x-y) axes of uniform direction."""
+    from scipy.spatial.transform import Rotation
+
     phi = rng.uniform(0.0, 2 * np.pi, n)
-    c, s = np.cos(tilt_rad), np.sin(tilt_rad)
-    ux, uy = np.cos(phi), np.sin(phi)
-    r = np.empty((n, 3, 3))
-    r[:, 0] = np.stack([c + ux * ux * (1 - c), ux * uy * (1 - c), uy * s], axis=1)
-    r[:, 1] = np.stack([ux * uy * (1 - c), c + uy * uy * (1 - c), -ux * s], axis=1)
-    r[:, 2] = np.stack([-uy * s, ux * s, np.full(n, c)], axis=1)
-    return r
+    axes = np.stack([np.cos(phi), np.sin(phi), np.zeros(n)], axis=1)
+    return Rotation.from_rotvec(tilt_rad * axes).as_matrix()
 
 
 def tilted_windows(seq, starts: np.ndarray, window: int, tilt_rad: float,
@@ -143,18 +140,15 @@ def tilted_windows(seq, starts: np.ndarray, window: int, tilt_rad: float,
     true velocities in the true L0 frame, since a tilt leaves the yaw of the first sample about
     where it was and the filter's segment velocities are compared in that yaw frame."""
     from mosaic_export.data.windows import make_windows
-    from mosaic_export.frames import IMU_UP_CHANNELS, quat_to_rotmat, window_l0
+    from mosaic_export.frames import quat_to_rotmat, window_l0
 
+    x, v = make_windows(seq, starts, window)  # the labels, and the inputs when there is no tilt
     if tilt_rad == 0.0:
-        return make_windows(seq, starts, window)
+        return x, v
     r = quat_to_rotmat(seq.q_wxyz)
-    tilts = horizontal_tilts(len(starts), tilt_rad, rng)
-    x = np.empty((len(starts), window, IMU_UP_CHANNELS), dtype=np.float32)
-    v = np.empty((len(starts), window, 3), dtype=np.float32)
-    for i, (s, t) in enumerate(zip(starts, tilts)):
+    for i, (s, t) in enumerate(zip(starts, horizontal_tilts(len(starts), tilt_rad, rng))):
         sl = slice(int(s), int(s) + window)
-        _, v[i], _ = window_l0(seq.acc_mps2[sl], seq.gyro_rps[sl], r[sl], seq.v_w_mps[sl])
-        x[i], _, _ = window_l0(seq.acc_mps2[sl], seq.gyro_rps[sl], t @ r[sl], seq.v_w_mps[sl])
+        x[i], _, _ = window_l0(seq.acc_mps2[sl], seq.gyro_rps[sl], t @ r[sl])
     return x, v
 
 

@@ -224,11 +224,7 @@ fn main() -> Result<()> {
         }
         Command::Eval { model, suite, out, ablation, adapter, adapter_carrier, no_plots, no_zupt, ort } => {
             if let Some(c) = &adapter_carrier {
-                anyhow::ensure!(
-                    mosaic_runtime::bundle::CARRIERS.contains(&c.as_str()),
-                    "--adapter-carrier: unknown carrier `{c}` (one of {:?})",
-                    mosaic_runtime::bundle::CARRIERS
-                );
+                replay::carrier_by_name(c).map_err(|e| anyhow::anyhow!("--adapter-carrier: {e}"))?;
             }
             let rt = ort.runtime()?;
             let abl: Vec<(String, PathBuf)> = if ablation.is_empty() {

@@ -367,12 +367,14 @@ pub fn open_model(rt: &OrtRuntime, opts: &ReplayOptions) -> Result<(Bundle, Mosa
     Ok((bundle, model))
 }
 
+/// Index in `CARRIERS` of a carrier name, or an error that lists the names.
+pub fn carrier_by_name(name: &str) -> Result<usize> {
+    CARRIERS.iter().position(|c| *c == name).with_context(|| format!("unknown carrier `{name}` (one of {CARRIERS:?})"))
+}
+
 fn carrier_index(opts: &ReplayOptions, seq: &Sequence) -> Result<usize> {
     match &opts.carrier {
-        Some(name) => CARRIERS
-            .iter()
-            .position(|c| c == name)
-            .with_context(|| format!("unknown carrier `{name}` (one of {CARRIERS:?})")),
+        Some(name) => carrier_by_name(name),
         None => Ok(seq.carrier.unwrap_or(3)),
     }
 }
@@ -403,7 +405,10 @@ pub fn replay(rt: &OrtRuntime, opts: &ReplayOptions, seq: &Sequence, out: &Path)
     let dr = run_pipeline(seq, None, PipelineConfig { updates: false, ..cfg }, false)?;
     write_tum(&out.join("trajectory.tum"), &run.points)?;
     write_tum(&out.join("dead_reckoning.tum"), &dr.points)?;
-    let m = metrics_of(&run, seq);
+    // One pairing with the ground truth serves the metrics and the consistency check.
+    let paired = run.paired_with(seq);
+    let m = paired.as_ref().map(|(e, g)| metrics::compute(e, g, 200.0));
+    let within_3sigma = paired.as_ref().and_then(|(e, g)| metrics::within_sigma(e, g, &run.p_sigma_m, 3.0));
     let mdr = metrics_of(&dr, seq);
     let c = run.counters;
     let report = ReplayReport {
@@ -416,9 +421,7 @@ pub fn replay(rt: &OrtRuntime, opts: &ReplayOptions, seq: &Sequence, out: &Path)
         z_drift_m: m.map(|m| m.z_drift_m),
         tilt_rms_deg: m.map(|m| m.tilt_rms_deg),
         heading_rms_deg: m.map(|m| m.heading_rms_deg),
-        position_within_3sigma: run
-            .paired_with(seq)
-            .and_then(|(e, g)| metrics::within_sigma(&e, &g, &run.p_sigma_m, 3.0)),
+        position_within_3sigma: within_3sigma,
         dead_reckoning_ate_m: mdr.map(|m| m.ate_m),
         dead_reckoning_rte_10s_m: mdr.and_then(|m| m.rte_10s_m),
         oracle_ate_m: floor.map(|m| m.ate_m),

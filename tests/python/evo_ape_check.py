@@ -5,7 +5,7 @@ Reads the estimate (trajectory.tum) and the ground truth (gt.csv), applies the d
 alignment (rotation about z by the yaw difference at the first estimate sample, translation onto
 ground truth's first position), and prints evo's APE translation RMSE (no further alignment) on
 its last line. Before it, `tilt_rms_deg X` and `heading_rms_deg Y`: the attitude errors as the
-README defines them, computed here from rotation matrices, independently of the runtime's
+README defines them, computed here from scipy's rotation matrices, independently of the runtime's
 quaternion code.
 """
 
@@ -15,27 +15,18 @@ import sys
 import numpy as np
 from evo.core import metrics
 from evo.core.trajectory import PoseTrajectory3D
+from scipy.spatial.transform import Rotation
 
 
 def yaw(qw, qx, qy, qz):
     return np.arctan2(2 * (qw * qz + qx * qy), 1 - 2 * (qy * qy + qz * qz))
 
 
-def rotmat(q_wxyz: np.ndarray) -> np.ndarray:
-    """(N, 3, 3) body-to-world rotations of unit quaternions (N, 4), w first."""
-    w, x, y, z = (q_wxyz / np.linalg.norm(q_wxyz, axis=1, keepdims=True)).T
-    return np.stack([
-        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], axis=1),
-        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], axis=1),
-        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], axis=1),
-    ], axis=1)
-
-
 def attitude_rms_deg(q_est_wxyz: np.ndarray, q_gt_wxyz: np.ndarray) -> tuple[float, float]:
     """Tilt RMS: angle between R_est^T z and R_gt^T z. Heading RMS: the rotation about z of
     E = R_gt R_est^T, from E's own axis-angle (the twist of a rotation matrix E about z is
     atan2(E10 - E01, E00 + E11)), relative to the first sample."""
-    r_est, r_gt = rotmat(q_est_wxyz), rotmat(q_gt_wxyz)
+    r_est, r_gt = (Rotation.from_quat(q[:, [1, 2, 3, 0]]).as_matrix() for q in (q_est_wxyz, q_gt_wxyz))
     a, b = r_est[:, 2, :], r_gt[:, 2, :]  # row 2 of R is R^T z
     tilt = np.degrees(np.arctan2(np.linalg.norm(np.cross(a, b), axis=1), np.einsum("ni,ni->n", a, b)))
     e = r_gt @ np.transpose(r_est, (0, 2, 1))

@@ -13,7 +13,7 @@ use mosaic_runtime::metrics::{self, Metrics, TrajPoint};
 use mosaic_runtime::model::{ModelOptions, MosaicModel};
 use mosaic_runtime::onnx::OrtRuntime;
 use mosaic_runtime::pipeline::{default_filter_config, Pipeline, PipelineConfig, PipelineCounters};
-use mosaic_runtime::sequence::{GtState, InitMode, Sequence};
+use mosaic_runtime::sequence::{GtState, InitMode, Origin, Sequence};
 use serde::Serialize;
 
 /// Options shared by replay and eval.
@@ -114,6 +114,8 @@ pub const ORACLE_UNKNOWN_VAR_M2PS2: f32 = 1e6;
 pub struct ReplayReport {
     pub sequence: String,
     pub carrier: String,
+    /// `recorded`, `simulated` or `unknown` (from the sequence's `meta.json`).
+    pub origin: Origin,
     pub duration_s: f64,
     pub path_length_m: Option<f64>,
     pub ate_m: Option<f64>,
@@ -414,6 +416,7 @@ pub fn replay(rt: &OrtRuntime, opts: &ReplayOptions, seq: &Sequence, out: &Path)
     let report = ReplayReport {
         sequence: seq.name.clone(),
         carrier: CARRIERS[carrier].to_string(),
+        origin: seq.origin,
         duration_s: seq.duration_s(),
         path_length_m: m.map(|m| m.path_length_m),
         ate_m: m.map(|m| m.ate_m),

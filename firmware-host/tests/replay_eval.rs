@@ -148,6 +148,27 @@ fn eval_suite_writes_the_per_carrier_table() {
         let ratio = ate(c, "IMU dead reckoning") / ate(c, "MosaicIMU");
         assert!(line.contains(&format!("{c} {ratio:.1}x")), "{line} lacks {c} {ratio:.1}x");
     }
+    // The recorded-only rows are the means over the sequences converted from recordings: the
+    // simulated ones are marked so and left out (the quadruped has no recording at all).
+    for s in seqs {
+        let sim = s["sequence"].as_str().unwrap().starts_with("sim_");
+        assert_eq!(s["origin"], if sim { "simulated" } else { "recorded" }, "{}", s["sequence"]);
+    }
+    let recorded = j["recorded_rows"].as_array().unwrap();
+    assert!(!recorded.iter().any(|r| r["carrier"] == "quadruped"));
+    for c in ["vehicle", "pedestrian", "drone"] {
+        let mine: Vec<&serde_json::Value> =
+            seqs.iter().filter(|s| s["carrier"] == c && s["origin"] == "recorded").collect();
+        let pct = mine.iter().map(|s| 100.0 * s["ate_m"].as_f64().unwrap() / s["path_length_m"].as_f64().unwrap());
+        let want = pct.sum::<f64>() / mine.len() as f64;
+        let row = recorded.iter().find(|r| r["carrier"] == c && r["method"] == "MosaicIMU").unwrap();
+        assert_eq!(row["sequences"].as_u64().unwrap() as usize, mine.len());
+        let got = row["ate_percent_of_distance"].as_f64().unwrap();
+        assert!((got - want).abs() < 1e-9, "{c}: recorded mean {got} vs {want}");
+    }
+    let lines: Vec<&str> = md.lines().filter(|l| l.starts_with("Dead reckoning ATE / MosaicIMU ATE")).collect();
+    assert_eq!(lines.len(), 2, "a ratio line under each table");
+    assert!(!lines[1].contains("quadruped"), "{}", lines[1]);
     let _ = std::fs::remove_dir_all(&d);
 }
 

@@ -150,6 +150,7 @@ impl DomainShift {
             gt,
             init: seq.init,
             gravity_mps2: seq.gravity_mps2,
+            origin: seq.origin,
         }
     }
 }
@@ -166,6 +167,7 @@ pub fn slice_sequence(seq: &Sequence, start: usize, end: usize) -> Sequence {
         gt: seq.gt.as_ref().map(|g| g[start.min(g.len())..end.min(g.len())].to_vec()),
         init: seq.init,
         gravity_mps2: seq.gravity_mps2,
+        origin: seq.origin,
     }
 }
 
@@ -217,6 +219,7 @@ pub fn time_stretch(seq: &Sequence, k: f64) -> Result<Sequence, String> {
         gt: Some(out_gt),
         init: seq.init,
         gravity_mps2: seq.gravity_mps2,
+        origin: seq.origin,
     })
 }
 
@@ -249,6 +252,7 @@ mod tests {
             ),
             init: InitMode::Static,
             gravity_mps2: 9.81,
+            origin: crate::sequence::Origin::Simulated,
         }
     }
 

@@ -35,9 +35,8 @@ pub struct EvalReport {
     /// The carrier whose sequences got the adapter (`None`: every sequence).
     pub adapter_carrier: Option<String>,
     pub rows: Vec<Row>,
-    /// The MosaicIMU, dead-reckoning and floor rows over the recorded sequences alone (the
-    /// simulated evaluation sequences left out): the figures to hold against goals set for
-    /// recordings.
+    /// The same rows over the recorded sequences alone (the simulated evaluation sequences left
+    /// out): the figures to hold against goals set for recordings.
     pub recorded_rows: Vec<Row>,
     pub sequences: Vec<ReplayReport>,
     pub ablations: BTreeMap<String, Vec<ReplayReport>>,
@@ -233,8 +232,10 @@ pub fn eval(
         rows
     };
     let mut rows = baseline_rows(&reports);
-    let recorded: Vec<ReplayReport> = reports.iter().filter(|r| r.origin == Origin::Recorded).cloned().collect();
-    let recorded_rows = baseline_rows(&recorded);
+    let recorded = |reports: &[ReplayReport]| -> Vec<ReplayReport> {
+        reports.iter().filter(|r| r.origin == Origin::Recorded).cloned().collect()
+    };
+    let mut recorded_rows = baseline_rows(&recorded(&reports));
     let mut abl = BTreeMap::new();
     for (name, dir) in ablations {
         let o = ReplayOptions { model_dir: dir.clone(), adapter: None, plot: false, floor: false, ..opts.clone() };
@@ -244,6 +245,7 @@ pub fn eval(
             rs.push(replay(rt, &o, seq, &out.join("ablations").join(name).join(&seq.name))?);
         }
         rows.extend(rows_for(name, &rs, Which::Main));
+        recorded_rows.extend(rows_for(name, &recorded(&rs), Which::Main));
         abl.insert(name.clone(), rs);
     }
     let rep = EvalReport {

@@ -11,8 +11,8 @@ from mosaic_export import CARRIERS
 from mosaic_export.data.canonical import RATE_HZ
 from mosaic_export.data.errors import DataError
 from mosaic_export.data.sensor_model import PROFILES, TriadErrors, _triad, get_profile
-from mosaic_export.data.sim import (FOOT_PROFILES, G_W, euler_zyx_body_rates, euler_zyx_matrix, simulate,
-                                    simulate_sequence, smooth)
+from mosaic_export.data.sim import (FOOT_PROFILES, G_W, _swing_bump, euler_zyx_body_rates, euler_zyx_matrix,
+                                    simulate, simulate_sequence, smooth, swing_bump_a)
 from seqfiles import sequence_difference
 
 EVAL_DIR = Path(__file__).resolve().parents[2] / "data" / "eval"
@@ -355,6 +355,41 @@ def test_foot_deterministic_and_mixed():
     with pytest.raises(DataError):
         simulate("pedestrian", 10.0, seed=1, foot_prob=1.5)
     assert simulate("drone", 10.0, seed=1, foot_prob=0.0).info["mode"] == "flight"
+
+
+@pytest.mark.parametrize("share", [0.35, 0.45, 0.53, 0.65])
+def test_swing_bump_a_gives_the_share(share):
+    y = np.linspace(-np.pi, np.pi, 200_001)
+    b = _swing_bump(y, swing_bump_a(share))[0]
+    assert np.mean(b > 0.05) == pytest.approx(share, abs=1e-4)
+    with pytest.raises(DataError):
+        swing_bump_a(0.9)
+
+
+@pytest.mark.parametrize("share", [0.45, 0.6])
+def test_foot_swing_share_sets_the_moving_part_of_the_stride(share):
+    seed = 2
+    base, res = _foot(seed), _foot(seed, foot_swing_share=(share, share))
+    # one random number either way: the same walk (legs, start) with another swing profile
+    assert res.info["legs"] == base.info["legs"]
+    assert np.allclose(res.p_w_m[:400], base.p_w_m[:400], atol=1e-3)  # the still start, to a mm
+    speed_h = np.linalg.norm(res.v_w_mps[:, :2], axis=1)
+    shares = []
+    for seg, v, _ in _walking_strides(res):
+        # the stride mean is still the walking speed; the foot moves for the share asked for
+        assert speed_h[seg].mean() == pytest.approx(v, rel=0.03), (v, speed_h[seg].mean())
+        shares.append(np.mean(speed_h[seg] > 0.05 * speed_h[seg].max()))
+    assert np.median(shares) == pytest.approx(share, abs=0.04), shares
+    seq = simulate_sequence("pedestrian", 20.0, seed=seed, foot_prob=1.0, foot_swing_share=(share, 0.6))
+    assert f"foot_swing_share=({share:g}, 0.6)" in seq.source["conversion"]
+
+
+def test_foot_swing_share_is_checked():
+    for bad in [(0.5, 0.4), (0.2, 0.5), (0.5, 0.8)]:
+        with pytest.raises(DataError):
+            simulate("pedestrian", 10.0, seed=1, foot_prob=1.0, foot_swing_share=bad)
+    with pytest.raises(DataError):
+        simulate("drone", 10.0, seed=1, foot_swing_share=(0.4, 0.5))
 
 
 # ------------------------------------------------------------------- device handled in place

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from mosaic_export import CARRIERS
-from mosaic_export.data.build_windows import build, foot_mounted, sim_plan
+from mosaic_export.data.build_windows import build, foot_mounted, main, sim_plan
 from mosaic_export.data.canonical import DT_NS
 from mosaic_export.data.convert_eval import EVAL_SIM_SEEDS
 from mosaic_export.data.errors import DataError
@@ -172,6 +172,26 @@ def test_foot_mounted_allocation_and_build_flag(tmp_path):
     with pytest.raises(DataError):
         build(tmp_path, sim_hours=0.0, trajectory_min=1.0, use_real=False, data_root=None, seed=78,
               log=lambda *_: None, foot_prob=-0.1)
+
+
+def test_foot_swing_share_build_flag(tmp_path):
+    with pytest.raises(DataError, match="foot-swing-share"):
+        build(tmp_path / "bad", sim_hours=1.0 / 60, trajectory_min=1.0, use_real=False, data_root=None,
+              seed=81, log=lambda *_: None, foot_swing_share=(0.6, 0.5))
+    assert main(["--out", str(tmp_path / "cli"), "--no-real", "--sim-hours", "0", "--foot-swing-share", "0.5"]) == 1
+    windows = {}
+    for share in (None, (0.55, 0.6)):
+        summary = build(tmp_path / str(share), sim_hours=2.0 / 60, trajectory_min=1.0, use_real=False,
+                        data_root=None, seed=81, log=lambda *_: None, foot_prob=0.5, foot_swing_share=share)
+        assert summary["sim_foot_swing_share"] == (None if share is None else list(share))
+        with np.load(tmp_path / str(share) / "train.npz") as z:
+            windows[share] = {str(q): z["imu_l0"][z["seq"] == q] for q in set(z["seq"].tolist())}
+    foot = {s["seq"] for s in summary["sources"] if s["mode"] == "foot"}
+    assert foot and windows[None].keys() == windows[(0.55, 0.6)].keys()
+    # only the foot-mounted walkers change
+    for name, w in windows[None].items():
+        same = np.array_equal(w, windows[(0.55, 0.6)][name])
+        assert same != (name in foot), name
 
 
 def test_vehicle_ride_build_flag(tmp_path):

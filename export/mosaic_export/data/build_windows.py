@@ -2,7 +2,7 @@
 
     python -m mosaic_export.data.build_windows --out export/.cache/windows [--sim-hours H]
         [--sim-trajectory-min M] [--foot-prob P] [--handling-prob P] [--vehicle-ride MODEL]
-        [--sim-drone-wind MPS] [--no-real] [--data-root DIR] [--seed S]
+        [--sim-drone-wind MPS] [--foot-swing-share LO,HI] [--no-real] [--data-root DIR] [--seed S]
 
 Sources: every non-evaluation real recording in shared/data (loaders registry; the evaluation
 sequences never enter) plus `--sim-hours` of simulated data per carrier (the only quadruped source),
@@ -18,11 +18,13 @@ of the simulated hand-held walkers also stop and move the device by hand in plac
 trajectories are the same under each).
 `--sim-drone-wind` gives each simulated flight a constant wind of a speed drawn in [0, MPS] m/s
 (sim.py `drone_wind_mps`; the same paths, default 0: calm as before).
+`--foot-swing-share LO,HI` draws the share of the stride during which a simulated foot-mounted
+walker's foot moves in [LO, HI] (sim.py `swing_bump_a`; default: the simulator's 0.41-0.46).
 Writes `train.npz` and `val.npz`
 (imu_l0 (N,500,9) f32: acc m/s^2 and gyro rad/s in L0, up_imu unitless, see data/windows.py;
 vel_l0 (N,500,3) f32, carrier (N,) int64 index into CARRIERS, weight (N,) f32, seq (N,) str,
 start (N,) int64 window start sample) and `summary.json` (windows and hours per carrier and
-source, `sim_foot_prob`, `sim_handling_prob`, `sim_vehicle_ride`, and each simulated trajectory's
+source, `sim_foot_prob`, `sim_foot_swing_share`, `sim_handling_prob`, `sim_vehicle_ride`, and each simulated trajectory's
 motion mode).
 """
 
@@ -45,7 +47,7 @@ from .convert_eval import EVAL_SIM_SEEDS
 from .errors import DataError
 from .loaders import list_recordings
 from .resample import to_canonical
-from .sim import VEHICLE_RIDES, simulate_sequence
+from .sim import FOOT_SWING_SHARE_LIMITS, VEHICLE_RIDES, simulate_sequence
 from .windows import STRIDE, VAL_HEAD, VAL_TAIL, WINDOW, WindowCollector
 
 DEFAULT_SEED = 20_240_001
@@ -90,8 +92,14 @@ def sim_plan(hours_per_carrier: float, trajectory_min: float, seed: int) -> list
 
 def build(out: Path, sim_hours: float, trajectory_min: float, use_real: bool, data_root, seed: int,
           log=print, foot_prob: float = DEFAULT_FOOT_PROB, vehicle_ride: str = VEHICLE_RIDES[0],
-          drone_wind_mps: float = 0.0, handling_prob: float = 0.0) -> dict:
+          drone_wind_mps: float = 0.0, handling_prob: float = 0.0,
+          foot_swing_share: tuple[float, float] | None = None) -> dict:
     foot_mounted(0, foot_prob)  # validates foot_prob before any work
+    if foot_swing_share is not None:
+        lo, hi = foot_swing_share
+        if not FOOT_SWING_SHARE_LIMITS[0] <= lo <= hi <= FOOT_SWING_SHARE_LIMITS[1]:
+            raise DataError(f"--foot-swing-share must be LO,HI with LO <= HI within {FOOT_SWING_SHARE_LIMITS}, "
+                            f"got {lo:g},{hi:g}")
     if not 0.0 <= handling_prob <= 1.0:
         raise DataError(f"--handling-prob must be within [0, 1], got {handling_prob}")
     if vehicle_ride not in VEHICLE_RIDES:
@@ -137,6 +145,8 @@ def build(out: Path, sim_hours: float, trajectory_min: float, use_real: bool, da
             # hand-held/body-worn draw exactly as without the option
             kw["foot_prob"] = 1.0 if foot_mounted(n_ped, foot_prob) else 0.0
             kw["handling_prob"] = handling_prob  # 0 draws nothing
+            if foot_swing_share is not None and kw["foot_prob"] > 0.0:
+                kw["foot_swing_share"] = foot_swing_share
             n_ped += 1
         elif carrier == "vehicle":
             kw["vehicle_ride"] = vehicle_ride
@@ -159,6 +169,7 @@ def build(out: Path, sim_hours: float, trajectory_min: float, use_real: bool, da
         "sim_trajectory_min": trajectory_min, "sim_foot_prob": foot_prob,
         "sim_vehicle_ride": vehicle_ride, "sim_drone_wind_mps": drone_wind_mps,
         "sim_handling_prob": handling_prob, "seed": seed, "real_data": use_real,
+        "sim_foot_swing_share": list(foot_swing_share) if foot_swing_share is not None else None,
         "excluded_eval_recordings": excluded,
     }
     for split in ("train", "val"):
@@ -197,14 +208,24 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--handling-prob", type=float, default=0.0, metavar="P",
                     help="probability that a simulated hand-held walker also stops and moves the device by hand "
                          "in place (sim.py handling_prob; default 0: none)")
+    ap.add_argument("--foot-swing-share", default=None, metavar="LO,HI",
+                    help="range of the share of a stride during which a simulated foot-mounted walker's foot "
+                         "moves (sim.py swing_bump_a; default: the simulator's own draw, 0.41-0.46)")
     ap.add_argument("--no-real", action="store_true", help="simulation only")
     ap.add_argument("--data-root", default=None, help="shared data folder (default $MOSAIC_DATA_ROOT, else shared/data beside the checkout)")
     ap.add_argument("--seed", type=int, default=DEFAULT_SEED)
     args = ap.parse_args(argv)
     try:
+        share = None
+        if args.foot_swing_share is not None:
+            try:
+                lo, hi = (float(v) for v in args.foot_swing_share.split(","))
+            except ValueError:
+                raise DataError(f"--foot-swing-share must be LO,HI (two numbers), got {args.foot_swing_share!r}")
+            share = (lo, hi)
         build(Path(args.out), args.sim_hours, args.sim_trajectory_min, not args.no_real, args.data_root, args.seed,
               foot_prob=args.foot_prob, vehicle_ride=args.vehicle_ride, drone_wind_mps=args.sim_drone_wind,
-              handling_prob=args.handling_prob)
+              handling_prob=args.handling_prob, foot_swing_share=share)
     except DataError as e:
         print(f"error: {e}", file=sys.stderr)
         return 1

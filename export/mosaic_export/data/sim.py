@@ -500,11 +500,12 @@ def _walker_turn(rng: np.random.Generator, _t: float) -> tuple[float, dict]:
 
 
 def _pedestrian(n: int, dt: float, rng: np.random.Generator, static_s: float, vib: float,
-                foot_prob: float = 0.0, handling_prob: float = 0.0) -> Truth:
+                foot_prob: float = 0.0, handling_prob: float = 0.0,
+                foot_swing_share: tuple[float, float] | None = None) -> Truth:
     # with foot_prob == 0 (handling_prob == 0) no extra number is drawn, so every earlier sequence is
     # unchanged
     if foot_prob > 0.0 and rng.random() < foot_prob:
-        return _foot(n, dt, rng, static_s, vib)
+        return _foot(n, dt, rng, static_s, vib, foot_swing_share)
     t = np.arange(n) * dt
     total = n * dt
     handheld = rng.random() < 0.5
@@ -655,7 +656,21 @@ FOOT_PROFILES = tuple(p for p in NOMINAL_PROFILES if PROFILES[p].gyro.range >= _
 (Bosch BMI088: +-2000 deg/s, +-24 g; TDK ICM-42688-P: +-2000 deg/s, +-16 g; see `sensor_model`)."""
 
 
-def _foot(n: int, dt: float, rng: np.random.Generator, static_s: float, vib: float) -> Truth:
+FOOT_SWING_SHARE_LIMITS = (0.3, 0.7)
+"""Accepted range of `foot_swing_share` values: the share of a stride during which the foot moves."""
+
+
+def swing_bump_a(share: float) -> float:
+    """Width parameter a of `_swing_bump` (power 2) whose bump exceeds 0.05 of its peak over `share`
+    of the period: B > 0.05 where (1 - cos y)^2 < ln(20) / a, i.e. |y| < pi share. The default draw
+    a in [4, 6] is a share of 0.41-0.46 (the foot still for 54-59 % of the stride)."""
+    if not FOOT_SWING_SHARE_LIMITS[0] <= share <= FOOT_SWING_SHARE_LIMITS[1]:
+        raise DataError(f"swing share {share} outside {FOOT_SWING_SHARE_LIMITS}")
+    return math.log(20.0) / (1.0 - math.cos(math.pi * share)) ** 2
+
+
+def _foot(n: int, dt: float, rng: np.random.Generator, static_s: float, vib: float,
+          swing_share: tuple[float, float] | None = None) -> Truth:
     """Walking person with the IMU on the shoe (body x along the foot, y left, z up).
 
     A stride phase x (stride frequency = half the step frequency) drives everything; x = 0 is mid
@@ -667,7 +682,10 @@ def _foot(n: int, dt: float, rng: np.random.Generator, static_s: float, vib: flo
     toe-off plantarflexion (+30..+55 deg, toes down, positive in ZYX), fast return in early swing,
     dorsiflexion (-15..-30 deg) at heel strike and back to flat within ~10 % of the stride; roll and
     yaw swings of 2-6 deg; a constant toe-out yaw of 3-12 deg. Left or right foot (mirrored roll,
-    yaw and lateral swing). Heel strikes while walking add a narrow Gaussian displacement pulse
+    yaw and lateral swing). `swing_share` (lo, hi) draws the share of the stride the foot moves
+    uniformly in [lo, hi] instead (`swing_bump_a`; the same one random number, so the rest of the
+    walk is the same): a wider bump is a shorter stance and a lower swing peak. Heel strikes while
+    walking add a narrow Gaussian displacement pulse
     (world frame: a 0.5-3 mm downward dip plus a smaller forward part, sigma 4-6 ms, 3-8 g peak
     acceleration at 1.2 m/s) centred on the nearest sample, through `smooth` so that position,
     velocity and acceleration stay exact. There is no vibration source: `vib` is ignored, as for
@@ -694,7 +712,7 @@ def _foot(n: int, dt: float, rng: np.random.Generator, static_s: float, vib: flo
     x, x1, x2 = _phase(0.5 * f, 0.5 * f1, dt, rng.uniform(0, 2 * math.pi))  # stride phase
 
     # forward velocity profile: stance ~0, swing bump, stride mean exactly 1
-    a_s = rng.uniform(4.0, 6.0)
+    a_s = rng.uniform(4.0, 6.0) if swing_share is None else swing_bump_a(rng.uniform(*swing_share))
     sb, sb1, _ = _swing_bump(x, a_s)
     norm = _bump_mean(a_s)
     s0, s1 = sb / norm, sb1 / norm * x1  # S and dS/dt
@@ -986,7 +1004,8 @@ def draw_mounting(carrier: str, domain: str, rng: np.random.Generator) -> np.nda
 def simulate(carrier: str, duration_s: float, seed: int, rate_hz: float = RATE_HZ, profile: str | None = None,
              domain: str = "nominal", static_s: float = 3.0, mount_r_bi: np.ndarray | None = None,
              vibration: float = 1.0, foot_prob: float = 0.0, vehicle_ride: str = VEHICLE_RIDES[0],
-             drone_wind_mps: float = 0.0, handling_prob: float = 0.0) -> SimResult:
+             drone_wind_mps: float = 0.0, handling_prob: float = 0.0,
+             foot_swing_share: tuple[float, float] | None = None) -> SimResult:
     """Simulates one sequence of a carrier. Deterministic for a given argument set.
 
     profile: a `sensor_model.PROFILES` name (default: drawn among the nominal ones, or the low-cost
@@ -1006,6 +1025,8 @@ def simulate(carrier: str, duration_s: float, seed: int, rate_hz: float = RATE_H
     in place (mode "handling"): 30 % of its legs are 4-30 s stops during which the device is moved
     and turned by hand (`_handling`), in place of its ordinary stops and stair flights. 0 draws
     nothing, so sequences are as without the option.
+    foot_swing_share (pedestrian only; None: the default draw): (lo, hi) range of the share of a
+    stride during which a foot-mounted IMU's foot moves (`_foot`, `swing_bump_a`).
     """
     if carrier not in CARRIERS:
         raise DataError(f"unknown carrier {carrier!r}; expected one of {CARRIERS}")
@@ -1031,11 +1052,20 @@ def simulate(carrier: str, duration_s: float, seed: int, rate_hz: float = RATE_H
         raise DataError(f"drone_wind_mps must be >= 0, got {drone_wind_mps}")
     if drone_wind_mps > 0.0 and carrier != "drone":
         raise DataError(f"drone_wind_mps applies to the drone only, not {carrier!r}")
+    if foot_swing_share is not None:
+        if carrier != "pedestrian":
+            raise DataError(f"foot_swing_share applies to the pedestrian only, not {carrier!r}")
+        lo, hi = (float(v) for v in foot_swing_share)
+        if not FOOT_SWING_SHARE_LIMITS[0] <= lo <= hi <= FOOT_SWING_SHARE_LIMITS[1]:
+            raise DataError(f"foot_swing_share must be lo <= hi within {FOOT_SWING_SHARE_LIMITS}, got {foot_swing_share}")
+        foot_swing_share = (lo, hi)
     ss = np.random.SeedSequence([int(seed), CARRIERS.index(carrier)])
     r_traj, r_mount, r_sensor = (np.random.default_rng(s) for s in ss.spawn(3))
     n = int(round(duration_s * rate_hz)) + 1
     dt = 1.0 / rate_hz
     kw = {"foot_prob": float(foot_prob), "handling_prob": float(handling_prob)} if carrier == "pedestrian" else {}
+    if foot_swing_share is not None:
+        kw["foot_swing_share"] = foot_swing_share
     if carrier == "vehicle":
         kw["vehicle_ride"] = vehicle_ride
     if drone_wind_mps > 0.0:
@@ -1062,10 +1092,12 @@ def simulate(carrier: str, duration_s: float, seed: int, rate_hz: float = RATE_H
 def simulate_sequence(carrier: str, duration_s: float, seed: int, name: str | None = None,
                       profile: str | None = None, domain: str = "nominal", static_s: float = 3.0,
                       foot_prob: float = 0.0, vehicle_ride: str = VEHICLE_RIDES[0],
-                      drone_wind_mps: float = 0.0, handling_prob: float = 0.0) -> Sequence:
+                      drone_wind_mps: float = 0.0, handling_prob: float = 0.0,
+                      foot_swing_share: tuple[float, float] | None = None) -> Sequence:
     """simulate() at 200 Hz packed as a canonical Sequence (init 'static' when static_s >= 1 s)."""
     res = simulate(carrier, duration_s, seed, RATE_HZ, profile, domain, static_s, foot_prob=foot_prob,
-                   vehicle_ride=vehicle_ride, drone_wind_mps=drone_wind_mps, handling_prob=handling_prob)
+                   vehicle_ride=vehicle_ride, drone_wind_mps=drone_wind_mps, handling_prob=handling_prob,
+                   foot_swing_share=foot_swing_share)
     # options at their defaults are left out of the conversion note: earlier sources unchanged
     fp = f", foot_prob={foot_prob:g}" if foot_prob else ""
     if handling_prob:
@@ -1074,6 +1106,8 @@ def simulate_sequence(carrier: str, duration_s: float, seed: int, name: str | No
         fp += f", vehicle_ride={vehicle_ride!r}"
     if drone_wind_mps:
         fp += f", drone_wind_mps={drone_wind_mps:g}"
+    if foot_swing_share is not None:
+        fp += f", foot_swing_share=({foot_swing_share[0]:g}, {foot_swing_share[1]:g})"
     name = name or f"{SIM_NAME_PREFIX}{carrier}_{seed}"
     m = res.mount_r_bi
     return Sequence(

@@ -384,6 +384,34 @@ def test_foot_swing_share_sets_the_moving_part_of_the_stride(share):
     assert f"foot_swing_share=({share:g}, 0.6)" in seq.source["conversion"]
 
 
+def test_foot_pivot_rolls_the_instep_over_toe_and_heel():
+    seed = 2
+    base, res = _foot(seed, 60.0), _foot(seed, 60.0, foot_pivot=True)
+    assert res.info["legs"] == base.info["legs"]  # the draws come after all the others
+    # the IMU state stays consistent: noise-free strapdown at 1 kHz reproduces it
+    hi = _foot(5, 25.0, rate_hz=1000.0, foot_pivot=True)
+    pos, vel, att = strapdown(hi, 10000, 10.0)
+    assert pos < 0.01 and vel < 0.003 and att < 0.005, (pos, vel, att)
+    # rolling over the toe lifts the instep before the swing: it moves vertically over more of each
+    # stride, and rises with the toes-down pitch, while a flat foot still stands still
+    r_wb = res.r_wi @ res.mount_r_bi.T
+    pitch = np.arcsin(np.clip(-r_wb[:, 2, 0], -1, 1))
+    for seg, v, _ in _walking_strides(res):
+        vz_b, vz = np.abs(base.v_w_mps[seg, 2]), np.abs(res.v_w_mps[seg, 2])
+        assert np.mean(vz > 0.02 * v) > np.mean(vz_b > 0.02 * v) + 0.15
+        z = res.p_w_m[seg, 2] - base.p_w_m[seg, 2]  # the pivot's own lift
+        up = pitch[seg] > np.radians(20.0)
+        assert z[up].min() > 0.02, z[up].min()
+        flat = np.abs(pitch[seg]) < np.radians(1.0)
+        assert np.abs(z[flat]).max() < 0.01
+        still = np.linalg.norm(res.v_w_mps[seg], axis=1) < 0.05
+        assert still.mean() >= 0.2, still.mean()
+    with pytest.raises(DataError):
+        simulate("quadruped", 10.0, seed=1, foot_pivot=True)
+    seq = simulate_sequence("pedestrian", 20.0, seed=seed, foot_prob=1.0, foot_pivot=True)
+    assert "foot_pivot=True" in seq.source["conversion"]
+
+
 def test_foot_swing_share_is_checked():
     for bad in [(0.5, 0.4), (0.2, 0.5), (0.5, 0.8)]:
         with pytest.raises(DataError):

@@ -174,23 +174,25 @@ def test_foot_mounted_allocation_and_build_flag(tmp_path):
               log=lambda *_: None, foot_prob=-0.1)
 
 
-def test_foot_swing_share_build_flag(tmp_path):
+@pytest.mark.parametrize("option", [{"foot_swing_share": (0.55, 0.6)}, {"foot_pivot": True}])
+def test_foot_build_flags_change_the_foot_mounted_walkers_only(tmp_path, option):
     with pytest.raises(DataError, match="foot-swing-share"):
         build(tmp_path / "bad", sim_hours=1.0 / 60, trajectory_min=1.0, use_real=False, data_root=None,
               seed=81, log=lambda *_: None, foot_swing_share=(0.6, 0.5))
     assert main(["--out", str(tmp_path / "cli"), "--no-real", "--sim-hours", "0", "--foot-swing-share", "0.5"]) == 1
     windows = {}
-    for share in (None, (0.55, 0.6)):
-        summary = build(tmp_path / str(share), sim_hours=2.0 / 60, trajectory_min=1.0, use_real=False,
-                        data_root=None, seed=81, log=lambda *_: None, foot_prob=0.5, foot_swing_share=share)
+    for name, kw in (("default", {}), ("option", option)):
+        summary = build(tmp_path / name, sim_hours=2.0 / 60, trajectory_min=1.0, use_real=False,
+                        data_root=None, seed=81, log=lambda *_: None, foot_prob=0.5, **kw)
+        share = kw.get("foot_swing_share")
         assert summary["sim_foot_swing_share"] == (None if share is None else list(share))
-        with np.load(tmp_path / str(share) / "train.npz") as z:
-            windows[share] = {str(q): z["imu_l0"][z["seq"] == q] for q in set(z["seq"].tolist())}
+        assert summary["sim_foot_pivot"] == kw.get("foot_pivot", False)
+        with np.load(tmp_path / name / "train.npz") as z:
+            windows[name] = {str(q): z["imu_l0"][z["seq"] == q] for q in set(z["seq"].tolist())}
     foot = {s["seq"] for s in summary["sources"] if s["mode"] == "foot"}
-    assert foot and windows[None].keys() == windows[(0.55, 0.6)].keys()
-    # only the foot-mounted walkers change
-    for name, w in windows[None].items():
-        same = np.array_equal(w, windows[(0.55, 0.6)][name])
+    assert foot and windows["default"].keys() == windows["option"].keys()
+    for name, w in windows["default"].items():
+        same = np.array_equal(w, windows["option"][name])
         assert same != (name in foot), name
 
 

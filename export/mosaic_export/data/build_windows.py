@@ -2,7 +2,8 @@
 
     python -m mosaic_export.data.build_windows --out export/.cache/windows [--sim-hours H]
         [--sim-trajectory-min M] [--foot-prob P] [--handling-prob P] [--vehicle-ride MODEL]
-        [--sim-drone-wind MPS] [--foot-swing-share LO,HI] [--no-real] [--data-root DIR] [--seed S]
+        [--sim-drone-wind MPS] [--foot-swing-share LO,HI] [--foot-pivot] [--no-real] [--data-root DIR]
+        [--seed S]
 
 Sources: every non-evaluation real recording in shared/data (loaders registry; the evaluation
 sequences never enter) plus `--sim-hours` of simulated data per carrier (the only quadruped source),
@@ -20,11 +21,12 @@ trajectories are the same under each).
 (sim.py `drone_wind_mps`; the same paths, default 0: calm as before).
 `--foot-swing-share LO,HI` draws the share of the stride during which a simulated foot-mounted
 walker's foot moves in [LO, HI] (sim.py `swing_bump_a`; default: the simulator's 0.41-0.46).
+`--foot-pivot` makes those walkers' feet roll about the toe and the heel (sim.py `_foot` pivot).
 Writes `train.npz` and `val.npz`
 (imu_l0 (N,500,9) f32: acc m/s^2 and gyro rad/s in L0, up_imu unitless, see data/windows.py;
 vel_l0 (N,500,3) f32, carrier (N,) int64 index into CARRIERS, weight (N,) f32, seq (N,) str,
 start (N,) int64 window start sample) and `summary.json` (windows and hours per carrier and
-source, `sim_foot_prob`, `sim_foot_swing_share`, `sim_handling_prob`, `sim_vehicle_ride`, and each simulated trajectory's
+source, `sim_foot_prob`, `sim_foot_swing_share`, `sim_foot_pivot`, `sim_handling_prob`, `sim_vehicle_ride`, and each simulated trajectory's
 motion mode).
 """
 
@@ -93,7 +95,7 @@ def sim_plan(hours_per_carrier: float, trajectory_min: float, seed: int) -> list
 def build(out: Path, sim_hours: float, trajectory_min: float, use_real: bool, data_root, seed: int,
           log=print, foot_prob: float = DEFAULT_FOOT_PROB, vehicle_ride: str = VEHICLE_RIDES[0],
           drone_wind_mps: float = 0.0, handling_prob: float = 0.0,
-          foot_swing_share: tuple[float, float] | None = None) -> dict:
+          foot_swing_share: tuple[float, float] | None = None, foot_pivot: bool = False) -> dict:
     foot_mounted(0, foot_prob)  # validates foot_prob before any work
     if foot_swing_share is not None:
         lo, hi = foot_swing_share
@@ -147,6 +149,8 @@ def build(out: Path, sim_hours: float, trajectory_min: float, use_real: bool, da
             kw["handling_prob"] = handling_prob  # 0 draws nothing
             if foot_swing_share is not None and kw["foot_prob"] > 0.0:
                 kw["foot_swing_share"] = foot_swing_share
+            if foot_pivot and kw["foot_prob"] > 0.0:
+                kw["foot_pivot"] = True
             n_ped += 1
         elif carrier == "vehicle":
             kw["vehicle_ride"] = vehicle_ride
@@ -170,6 +174,7 @@ def build(out: Path, sim_hours: float, trajectory_min: float, use_real: bool, da
         "sim_vehicle_ride": vehicle_ride, "sim_drone_wind_mps": drone_wind_mps,
         "sim_handling_prob": handling_prob, "seed": seed, "real_data": use_real,
         "sim_foot_swing_share": list(foot_swing_share) if foot_swing_share is not None else None,
+        "sim_foot_pivot": foot_pivot,
         "excluded_eval_recordings": excluded,
     }
     for split in ("train", "val"):
@@ -211,6 +216,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--foot-swing-share", default=None, metavar="LO,HI",
                     help="range of the share of a stride during which a simulated foot-mounted walker's foot "
                          "moves (sim.py swing_bump_a; default: the simulator's own draw, 0.41-0.46)")
+    ap.add_argument("--foot-pivot", action="store_true",
+                    help="simulated feet roll about the toe and the heel instead of turning about the IMU "
+                         "(sim.py _foot pivot; default: off)")
     ap.add_argument("--no-real", action="store_true", help="simulation only")
     ap.add_argument("--data-root", default=None, help="shared data folder (default $MOSAIC_DATA_ROOT, else shared/data beside the checkout)")
     ap.add_argument("--seed", type=int, default=DEFAULT_SEED)
@@ -225,7 +233,7 @@ def main(argv: list[str] | None = None) -> int:
             share = (lo, hi)
         build(Path(args.out), args.sim_hours, args.sim_trajectory_min, not args.no_real, args.data_root, args.seed,
               foot_prob=args.foot_prob, vehicle_ride=args.vehicle_ride, drone_wind_mps=args.sim_drone_wind,
-              handling_prob=args.handling_prob, foot_swing_share=share)
+              handling_prob=args.handling_prob, foot_swing_share=share, foot_pivot=args.foot_pivot)
     except DataError as e:
         print(f"error: {e}", file=sys.stderr)
         return 1

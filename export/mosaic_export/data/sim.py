@@ -501,11 +501,11 @@ def _walker_turn(rng: np.random.Generator, _t: float) -> tuple[float, dict]:
 
 def _pedestrian(n: int, dt: float, rng: np.random.Generator, static_s: float, vib: float,
                 foot_prob: float = 0.0, handling_prob: float = 0.0,
-                foot_swing_share: tuple[float, float] | None = None) -> Truth:
+                foot_swing_share: tuple[float, float] | None = None, foot_pivot: bool = False) -> Truth:
     # with foot_prob == 0 (handling_prob == 0) no extra number is drawn, so every earlier sequence is
     # unchanged
     if foot_prob > 0.0 and rng.random() < foot_prob:
-        return _foot(n, dt, rng, static_s, vib, foot_swing_share)
+        return _foot(n, dt, rng, static_s, vib, foot_swing_share, foot_pivot)
     t = np.arange(n) * dt
     total = n * dt
     handheld = rng.random() < 0.5
@@ -669,8 +669,23 @@ def swing_bump_a(share: float) -> float:
     return math.log(20.0) / (1.0 - math.cos(math.pi * share)) ** 2
 
 
+FOOT_PIVOT_TOE_M = (0.08, 0.14)
+"""Range of the distance (m) from the toe joint back to an instep IMU, along the foot."""
+FOOT_PIVOT_HEEL_M = (0.10, 0.16)
+"""Range of the distance (m) from the heel's contact point forward to an instep IMU, along the foot."""
+FOOT_IMU_HEIGHT_M = (0.04, 0.07)
+"""Range of the height (m) of an instep IMU above the sole."""
+
+
+def _pitch_about(theta: np.ndarray, rx: float, rz: float) -> tuple[np.ndarray, np.ndarray]:
+    """Displacement (x forward, z up; m) of a point at (rx, rz) from a pivot on the sole when the
+    foot pitches by theta (ZYX pitch, + = toes down) about that pivot instead of about the point."""
+    c, sn = np.cos(theta), np.sin(theta)
+    return rx * (c - 1.0) + rz * sn, -rx * sn + rz * (c - 1.0)
+
+
 def _foot(n: int, dt: float, rng: np.random.Generator, static_s: float, vib: float,
-          swing_share: tuple[float, float] | None = None) -> Truth:
+          swing_share: tuple[float, float] | None = None, pivot: bool = False) -> Truth:
     """Walking person with the IMU on the shoe (body x along the foot, y left, z up).
 
     A stride phase x (stride frequency = half the step frequency) drives everything; x = 0 is mid
@@ -684,7 +699,11 @@ def _foot(n: int, dt: float, rng: np.random.Generator, static_s: float, vib: flo
     yaw swings of 2-6 deg; a constant toe-out yaw of 3-12 deg. Left or right foot (mirrored roll,
     yaw and lateral swing). `swing_share` (lo, hi) draws the share of the stride the foot moves
     uniformly in [lo, hi] instead (`swing_bump_a`; the same one random number, so the rest of the
-    walk is the same): a wider bump is a shorter stance and a lower swing peak. Heel strikes while
+    walk is the same): a wider bump is a shorter stance and a lower swing peak. With `pivot` the foot
+    turns about its toe joint at heel-off and toe-off and about its heel at heel strike, as a foot
+    rolls over the ground, so an instep IMU (`FOOT_PIVOT_TOE_M`, `FOOT_PIVOT_HEEL_M`,
+    `FOOT_IMU_HEIGHT_M`: three more draws after all the others) rises and moves with the pitch
+    instead of turning in place. Heel strikes while
     walking add a narrow Gaussian displacement pulse
     (world frame: a 0.5-3 mm downward dip plus a smaller forward part, sigma 4-6 ms, 3-8 g peak
     acceleration at 1.2 m/s) centred on the nearest sample, through `smooth` so that position,
@@ -766,6 +785,12 @@ def _foot(n: int, dt: float, rng: np.random.Generator, static_s: float, vib: flo
     ro_v, ro_v1 = _skew_bump(x + 0.1 * math.pi, 4.0, 0.0)
     yo_v, yo_v1 = _skew_bump(x - 0.1 * math.pi, 4.0, 0.0)
     toe_out = side * math.radians(rng.uniform(3.0, 12.0))
+    if pivot:
+        d_toe, d_heel, h_imu = (rng.uniform(*r) for r in (FOOT_PIVOT_TOE_M, FOOT_PIVOT_HEEL_M, FOOT_IMU_HEIGHT_M))
+        tx, tz = _pitch_about(gg * a_to * to_v, -d_toe, h_imu)  # toes down about the toe joint
+        hx, hz = _pitch_about(-gg * a_hs * hs_v, d_heel, h_imu)  # toes up about the heel
+        piv = np.stack([(tx + hx) * np.cos(psi), (tx + hx) * np.sin(psi), tz + hz], axis=1)
+        d = tuple(a + b for a, b in zip(d, smooth(piv, 0.005, dt)))
     eo = (toe_out + gg * a_yaw * yo_v, gg * pitch, gg * a_roll * ro_v)
     eo1 = (gg1 * a_yaw * yo_v + gg * a_yaw * yo_v1 * x1, gg1 * pitch + gg * pitch1,
            gg1 * a_roll * ro_v + gg * a_roll * ro_v1 * x1)
@@ -1005,7 +1030,7 @@ def simulate(carrier: str, duration_s: float, seed: int, rate_hz: float = RATE_H
              domain: str = "nominal", static_s: float = 3.0, mount_r_bi: np.ndarray | None = None,
              vibration: float = 1.0, foot_prob: float = 0.0, vehicle_ride: str = VEHICLE_RIDES[0],
              drone_wind_mps: float = 0.0, handling_prob: float = 0.0,
-             foot_swing_share: tuple[float, float] | None = None) -> SimResult:
+             foot_swing_share: tuple[float, float] | None = None, foot_pivot: bool = False) -> SimResult:
     """Simulates one sequence of a carrier. Deterministic for a given argument set.
 
     profile: a `sensor_model.PROFILES` name (default: drawn among the nominal ones, or the low-cost
@@ -1026,7 +1051,8 @@ def simulate(carrier: str, duration_s: float, seed: int, rate_hz: float = RATE_H
     and turned by hand (`_handling`), in place of its ordinary stops and stair flights. 0 draws
     nothing, so sequences are as without the option.
     foot_swing_share (pedestrian only; None: the default draw): (lo, hi) range of the share of a
-    stride during which a foot-mounted IMU's foot moves (`_foot`, `swing_bump_a`).
+    stride during which a foot-mounted IMU's foot moves (`_foot`, `swing_bump_a`). foot_pivot
+    (pedestrian only): the foot rolls about its toe and heel (`_foot`, `pivot`).
     """
     if carrier not in CARRIERS:
         raise DataError(f"unknown carrier {carrier!r}; expected one of {CARRIERS}")
@@ -1066,6 +1092,10 @@ def simulate(carrier: str, duration_s: float, seed: int, rate_hz: float = RATE_H
     kw = {"foot_prob": float(foot_prob), "handling_prob": float(handling_prob)} if carrier == "pedestrian" else {}
     if foot_swing_share is not None:
         kw["foot_swing_share"] = foot_swing_share
+    if foot_pivot:
+        if carrier != "pedestrian":
+            raise DataError(f"foot_pivot applies to the pedestrian only, not {carrier!r}")
+        kw["foot_pivot"] = True
     if carrier == "vehicle":
         kw["vehicle_ride"] = vehicle_ride
     if drone_wind_mps > 0.0:
@@ -1093,11 +1123,11 @@ def simulate_sequence(carrier: str, duration_s: float, seed: int, name: str | No
                       profile: str | None = None, domain: str = "nominal", static_s: float = 3.0,
                       foot_prob: float = 0.0, vehicle_ride: str = VEHICLE_RIDES[0],
                       drone_wind_mps: float = 0.0, handling_prob: float = 0.0,
-                      foot_swing_share: tuple[float, float] | None = None) -> Sequence:
+                      foot_swing_share: tuple[float, float] | None = None, foot_pivot: bool = False) -> Sequence:
     """simulate() at 200 Hz packed as a canonical Sequence (init 'static' when static_s >= 1 s)."""
     res = simulate(carrier, duration_s, seed, RATE_HZ, profile, domain, static_s, foot_prob=foot_prob,
                    vehicle_ride=vehicle_ride, drone_wind_mps=drone_wind_mps, handling_prob=handling_prob,
-                   foot_swing_share=foot_swing_share)
+                   foot_swing_share=foot_swing_share, foot_pivot=foot_pivot)
     # options at their defaults are left out of the conversion note: earlier sources unchanged
     fp = f", foot_prob={foot_prob:g}" if foot_prob else ""
     if handling_prob:
@@ -1108,6 +1138,8 @@ def simulate_sequence(carrier: str, duration_s: float, seed: int, name: str | No
         fp += f", drone_wind_mps={drone_wind_mps:g}"
     if foot_swing_share is not None:
         fp += f", foot_swing_share=({foot_swing_share[0]:g}, {foot_swing_share[1]:g})"
+    if foot_pivot:
+        fp += ", foot_pivot=True"
     name = name or f"{SIM_NAME_PREFIX}{carrier}_{seed}"
     m = res.mount_r_bi
     return Sequence(

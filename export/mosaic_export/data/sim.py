@@ -703,8 +703,7 @@ def _foot(n: int, dt: float, rng: np.random.Generator, static_s: float, vib: flo
     turns about its toe joint at heel-off and toe-off and about its heel at heel strike, as a foot
     rolls over the ground, so an instep IMU (`FOOT_PIVOT_TOE_M`, `FOOT_PIVOT_HEEL_M`,
     `FOOT_IMU_HEIGHT_M`: three more draws after all the others) rises and moves with the pitch
-    instead of turning in place. Heel strikes while
-    walking add a narrow Gaussian displacement pulse
+    instead of turning in place. Heel strikes while walking add a narrow Gaussian displacement pulse
     (world frame: a 0.5-3 mm downward dip plus a smaller forward part, sigma 4-6 ms, 3-8 g peak
     acceleration at 1.2 m/s) centred on the nearest sample, through `smooth` so that position,
     velocity and acceleration stay exact. There is no vibration source: `vib` is ignored, as for
@@ -1085,6 +1084,8 @@ def simulate(carrier: str, duration_s: float, seed: int, rate_hz: float = RATE_H
         if not FOOT_SWING_SHARE_LIMITS[0] <= lo <= hi <= FOOT_SWING_SHARE_LIMITS[1]:
             raise DataError(f"foot_swing_share must be lo <= hi within {FOOT_SWING_SHARE_LIMITS}, got {foot_swing_share}")
         foot_swing_share = (lo, hi)
+    if foot_pivot and carrier != "pedestrian":
+        raise DataError(f"foot_pivot applies to the pedestrian only, not {carrier!r}")
     ss = np.random.SeedSequence([int(seed), CARRIERS.index(carrier)])
     r_traj, r_mount, r_sensor = (np.random.default_rng(s) for s in ss.spawn(3))
     n = int(round(duration_s * rate_hz)) + 1
@@ -1093,8 +1094,6 @@ def simulate(carrier: str, duration_s: float, seed: int, rate_hz: float = RATE_H
     if foot_swing_share is not None:
         kw["foot_swing_share"] = foot_swing_share
     if foot_pivot:
-        if carrier != "pedestrian":
-            raise DataError(f"foot_pivot applies to the pedestrian only, not {carrier!r}")
         kw["foot_pivot"] = True
     if carrier == "vehicle":
         kw["vehicle_ride"] = vehicle_ride

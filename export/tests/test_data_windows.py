@@ -176,7 +176,7 @@ def test_foot_mounted_allocation_and_build_flag(tmp_path):
 
 @pytest.mark.parametrize("option", [{"foot_swing_share": (0.55, 0.6)}, {"foot_pivot": True}])
 def test_foot_build_flags_change_the_foot_mounted_walkers_only(tmp_path, option):
-    with pytest.raises(DataError, match="foot-swing-share"):
+    with pytest.raises(DataError, match="foot swing share"):
         build(tmp_path / "bad", sim_hours=1.0 / 60, trajectory_min=1.0, use_real=False, data_root=None,
               seed=81, log=lambda *_: None, foot_swing_share=(0.6, 0.5))
     assert main(["--out", str(tmp_path / "cli"), "--no-real", "--sim-hours", "0", "--foot-swing-share", "0.5"]) == 1

@@ -26,8 +26,8 @@ Writes `train.npz` and `val.npz`
 (imu_l0 (N,500,9) f32: acc m/s^2 and gyro rad/s in L0, up_imu unitless, see data/windows.py;
 vel_l0 (N,500,3) f32, carrier (N,) int64 index into CARRIERS, weight (N,) f32, seq (N,) str,
 start (N,) int64 window start sample) and `summary.json` (windows and hours per carrier and
-source, `sim_foot_prob`, `sim_foot_swing_share`, `sim_foot_pivot`, `sim_handling_prob`, `sim_vehicle_ride`, and each simulated trajectory's
-motion mode).
+source, `sim_foot_prob`, `sim_foot_swing_share`, `sim_foot_pivot`, `sim_handling_prob`,
+`sim_vehicle_ride`, and each simulated trajectory's motion mode).
 """
 
 from __future__ import annotations
@@ -49,7 +49,7 @@ from .convert_eval import EVAL_SIM_SEEDS
 from .errors import DataError
 from .loaders import list_recordings
 from .resample import to_canonical
-from .sim import FOOT_SWING_SHARE_LIMITS, VEHICLE_RIDES, simulate_sequence
+from .sim import VEHICLE_RIDES, check_foot_swing_share, simulate_sequence
 from .windows import STRIDE, VAL_HEAD, VAL_TAIL, WINDOW, WindowCollector
 
 DEFAULT_SEED = 20_240_001
@@ -98,10 +98,7 @@ def build(out: Path, sim_hours: float, trajectory_min: float, use_real: bool, da
           foot_swing_share: tuple[float, float] | None = None, foot_pivot: bool = False) -> dict:
     foot_mounted(0, foot_prob)  # validates foot_prob before any work
     if foot_swing_share is not None:
-        lo, hi = foot_swing_share
-        if not FOOT_SWING_SHARE_LIMITS[0] <= lo <= hi <= FOOT_SWING_SHARE_LIMITS[1]:
-            raise DataError(f"--foot-swing-share must be LO,HI with LO <= HI within {FOOT_SWING_SHARE_LIMITS}, "
-                            f"got {lo:g},{hi:g}")
+        foot_swing_share = check_foot_swing_share(foot_swing_share)
     if not 0.0 <= handling_prob <= 1.0:
         raise DataError(f"--handling-prob must be within [0, 1], got {handling_prob}")
     if vehicle_ride not in VEHICLE_RIDES:
@@ -229,7 +226,7 @@ def main(argv: list[str] | None = None) -> int:
             try:
                 lo, hi = (float(v) for v in args.foot_swing_share.split(","))
             except ValueError:
-                raise DataError(f"--foot-swing-share must be LO,HI (two numbers), got {args.foot_swing_share!r}")
+                raise DataError(f"--foot-swing-share must be LO,HI (two numbers), got {args.foot_swing_share!r}") from None
             share = (lo, hi)
         build(Path(args.out), args.sim_hours, args.sim_trajectory_min, not args.no_real, args.data_root, args.seed,
               foot_prob=args.foot_prob, vehicle_ride=args.vehicle_ride, drone_wind_mps=args.sim_drone_wind,

@@ -660,6 +660,15 @@ FOOT_SWING_SHARE_LIMITS = (0.3, 0.7)
 """Accepted range of `foot_swing_share` values: the share of a stride during which the foot moves."""
 
 
+def check_foot_swing_share(share) -> tuple[float, float]:
+    """(lo, hi) as floats when lo <= hi within `FOOT_SWING_SHARE_LIMITS`, else a DataError."""
+    lo, hi = (float(v) for v in share)
+    if not FOOT_SWING_SHARE_LIMITS[0] <= lo <= hi <= FOOT_SWING_SHARE_LIMITS[1]:
+        raise DataError(f"foot swing share must be LO,HI with LO <= HI within {FOOT_SWING_SHARE_LIMITS}, "
+                        f"got {lo:g},{hi:g}")
+    return lo, hi
+
+
 def swing_bump_a(share: float) -> float:
     """Width parameter a of `_swing_bump` (power 2) whose bump exceeds 0.05 of its peak over `share`
     of the period: B > 0.05 where (1 - cos y)^2 < ln(20) / a, i.e. |y| < pi share. The default draw
@@ -1080,10 +1089,7 @@ def simulate(carrier: str, duration_s: float, seed: int, rate_hz: float = RATE_H
     if foot_swing_share is not None:
         if carrier != "pedestrian":
             raise DataError(f"foot_swing_share applies to the pedestrian only, not {carrier!r}")
-        lo, hi = (float(v) for v in foot_swing_share)
-        if not FOOT_SWING_SHARE_LIMITS[0] <= lo <= hi <= FOOT_SWING_SHARE_LIMITS[1]:
-            raise DataError(f"foot_swing_share must be lo <= hi within {FOOT_SWING_SHARE_LIMITS}, got {foot_swing_share}")
-        foot_swing_share = (lo, hi)
+        foot_swing_share = check_foot_swing_share(foot_swing_share)
     if foot_pivot and carrier != "pedestrian":
         raise DataError(f"foot_pivot applies to the pedestrian only, not {carrier!r}")
     ss = np.random.SeedSequence([int(seed), CARRIERS.index(carrier)])

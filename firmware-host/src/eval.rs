@@ -61,14 +61,14 @@ enum Which {
     Oracle,
 }
 
-fn rows_for(method: &str, reports: &[ReplayReport], which: Which) -> Vec<Row> {
+fn rows_for(method: &str, reports: &[&ReplayReport], which: Which) -> Vec<Row> {
     let pick = |r: &ReplayReport| match which {
         Which::Main => (r.ate_m, r.rte_10s_m),
         Which::DeadReckoning => (r.dead_reckoning_ate_m, r.dead_reckoning_rte_10s_m),
         Which::Oracle => (r.oracle_ate_m, r.oracle_rte_10s_m),
     };
     let mut by: BTreeMap<String, Vec<&ReplayReport>> = BTreeMap::new();
-    for r in reports.iter().filter(|r| r.ate_m.is_some() && pick(r).0.is_some()) {
+    for &r in reports.iter().filter(|r| r.ate_m.is_some() && pick(r).0.is_some()) {
         by.entry(r.carrier.clone()).or_default().push(r);
     }
     by.into_iter()
@@ -101,6 +101,15 @@ fn rows_for(method: &str, reports: &[ReplayReport], which: Which) -> Vec<Row> {
         .collect()
 }
 
+/// Two decimals, or a dash for a missing (non-finite) figure.
+fn two_decimals(v: f64) -> String {
+    if v.is_finite() {
+        format!("{v:.2}")
+    } else {
+        "–".into()
+    }
+}
+
 /// Method names of the network-aided rows and the IMU-only baseline rows.
 const MOSAIC: &str = "MosaicIMU";
 const DEAD_RECKONING: &str = "IMU dead reckoning";
@@ -127,7 +136,7 @@ fn dead_reckoning_ratios(rows: &[Row]) -> String {
 /// The per-carrier table of `rows` (sorted by carrier, in their order within one) and the
 /// dead-reckoning ratio line under it.
 fn rows_table(rows: &[Row]) -> String {
-    let f = |v: f64| if v.is_finite() { format!("{v:.2}") } else { "–".into() };
+    let f = two_decimals;
     let mut s = String::new();
     s.push_str("| carrier | method | seqs | distance [m] | ATE [m] | ATE / distance | RTE-10s [m] | z-drift [m] | real-time factor |\n");
     s.push_str("|---|---|---:|---:|---:|---:|---:|---:|---:|\n");
@@ -153,7 +162,7 @@ fn rows_table(rows: &[Row]) -> String {
 
 /// Renders the table as Markdown.
 pub fn markdown(rep: &EvalReport) -> String {
-    let f = |v: f64| if v.is_finite() { format!("{v:.2}") } else { "–".into() };
+    let f = two_decimals;
     let mut s = String::new();
     let adapter = match (&rep.adapter, &rep.adapter_carrier) {
         (Some(a), Some(c)) => format!(", adapter `{a}` on the {c} sequences (the others: the base model)"),
@@ -225,16 +234,19 @@ pub fn eval(
         reports.push(r);
         loaded.push(seq);
     }
-    let baseline_rows = |reports: &[ReplayReport]| {
+    let baseline_rows = |reports: &[&ReplayReport]| {
         let mut rows = rows_for(MOSAIC, reports, Which::Main);
         rows.extend(rows_for(DEAD_RECKONING, reports, Which::DeadReckoning));
         rows.extend(rows_for(ORACLE, reports, Which::Oracle));
         rows
     };
-    let mut rows = baseline_rows(&reports);
-    let recorded = |reports: &[ReplayReport]| -> Vec<ReplayReport> {
-        reports.iter().filter(|r| r.origin == Origin::Recorded).cloned().collect()
-    };
+    fn all(reports: &[ReplayReport]) -> Vec<&ReplayReport> {
+        reports.iter().collect()
+    }
+    fn recorded(reports: &[ReplayReport]) -> Vec<&ReplayReport> {
+        reports.iter().filter(|r| r.origin == Origin::Recorded).collect()
+    }
+    let mut rows = baseline_rows(&all(&reports));
     let mut recorded_rows = baseline_rows(&recorded(&reports));
     let mut abl = BTreeMap::new();
     for (name, dir) in ablations {
@@ -244,7 +256,7 @@ pub fn eval(
             eprintln!("[eval] ablation {name}: {}", seq.name);
             rs.push(replay(rt, &o, seq, &out.join("ablations").join(name).join(&seq.name))?);
         }
-        rows.extend(rows_for(name, &rs, Which::Main));
+        rows.extend(rows_for(name, &all(&rs), Which::Main));
         recorded_rows.extend(rows_for(name, &recorded(&rs), Which::Main));
         abl.insert(name.clone(), rs);
     }

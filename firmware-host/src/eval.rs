@@ -178,11 +178,11 @@ pub fn markdown(rep: &EvalReport) -> String {
         s.push_str("\nRecorded sequences only (the simulated ones left out; means per carrier):\n\n");
         s.push_str(&rows_table(&rep.recorded_rows));
     }
-    s.push_str("\nPer sequence (MosaicIMU; ATE floor: the same filter fed ground-truth velocities instead of the network's, `mosaic replay --oracle xyz`; zero-velocity updates: applied while the IMU read still, pedestrians and quadrupeds only; within 3 sigma: the samples whose position error is inside 3 times the filter's own position sigma, near 100 % for a consistent filter):\n\n| sequence | carrier | duration [s] | distance [m] | ATE [m] | RTE-10s [m] | dead reckoning ATE [m] | ATE floor [m] | tilt / heading RMS [deg] | within 3 sigma | updates accepted (inflated) / rejected | zero-velocity updates |\n|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n");
+    s.push_str("\nPer sequence (MosaicIMU; ATE floor: the same filter fed ground-truth velocities instead of the network's, `mosaic replay --oracle xyz`; zero-velocity updates: applied while the IMU read still, pedestrians and quadrupeds only, and in brackets the network segment updates left out because the segment had one; within 3 sigma: the samples whose position error is inside 3 times the filter's own position sigma, near 100 % for a consistent filter):\n\n| sequence | carrier | duration [s] | distance [m] | ATE [m] | RTE-10s [m] | dead reckoning ATE [m] | ATE floor [m] | tilt / heading RMS [deg] | within 3 sigma | updates accepted (inflated) / rejected | zero-velocity updates (segments left to them) |\n|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n");
     for r in &rep.sequences {
         let o = |v: Option<f64>| v.map_or("–".into(), f);
         s.push_str(&format!(
-            "| {} | {} | {:.1} | {} | {} | {} | {} | {} | {} / {} | {} | {} ({}) / {} | {} |\n",
+            "| {} | {} | {:.1} | {} | {} | {} | {} | {} | {} / {} | {} | {} ({}) / {} | {} ({}) |\n",
             r.sequence,
             r.carrier,
             r.duration_s,
@@ -197,7 +197,8 @@ pub fn markdown(rep: &EvalReport) -> String {
             r.updates_accepted,
             r.counters.updates_inflated,
             r.updates_rejected,
-            r.counters.zero_velocity_accepted
+            r.counters.zero_velocity_accepted,
+            r.counters.segments_skipped_still
         ));
     }
     s

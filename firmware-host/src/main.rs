@@ -87,6 +87,10 @@ enum Command {
         /// Turn the zero-velocity updates off (on by default for pedestrians and quadrupeds).
         #[arg(long)]
         no_zupt: bool,
+        /// Keep the network's segment updates over segments in which a zero-velocity update was
+        /// applied (by default those segments are left to the zero-velocity updates).
+        #[arg(long)]
+        keep_stance_segments: bool,
         #[command(flatten)]
         ort: OrtArgs,
     },
@@ -113,6 +117,10 @@ enum Command {
         /// Turn the zero-velocity updates off (on by default for pedestrians and quadrupeds).
         #[arg(long)]
         no_zupt: bool,
+        /// Keep the network's segment updates over segments in which a zero-velocity update was
+        /// applied (by default those segments are left to the zero-velocity updates).
+        #[arg(long)]
+        keep_stance_segments: bool,
         #[command(flatten)]
         ort: OrtArgs,
     },
@@ -204,7 +212,7 @@ fn main() -> Result<()> {
             println!("sessions opened on {} (adapter {})", rt.library().display(), model.adapter_enabled());
             Ok(())
         }
-        Command::Replay { model, seq, out, adapter, carrier, oracle, no_zupt, ort } => {
+        Command::Replay { model, seq, out, adapter, carrier, oracle, no_zupt, keep_stance_segments, ort } => {
             let rt = ort.runtime()?;
             let s = mosaic_runtime::sequence::Sequence::load(&seq, None)?;
             let opts = replay::ReplayOptions {
@@ -216,13 +224,25 @@ fn main() -> Result<()> {
                 oracle,
                 floor: oracle.is_none(),
                 zero_velocity: !no_zupt,
+                keep_stance_segments,
             };
             let r = replay::replay(&rt, &opts, &s, &out)?;
             replay::print_summary(&r);
             println!("wrote {}/{{trajectory.tum, dead_reckoning.tum, metrics.json, trajectory.png}}", out.display());
             Ok(())
         }
-        Command::Eval { model, suite, out, ablation, adapter, adapter_carrier, no_plots, no_zupt, ort } => {
+        Command::Eval {
+            model,
+            suite,
+            out,
+            ablation,
+            adapter,
+            adapter_carrier,
+            no_plots,
+            no_zupt,
+            keep_stance_segments,
+            ort,
+        } => {
             if let Some(c) = &adapter_carrier {
                 replay::carrier_by_name(c).map_err(|e| anyhow::anyhow!("--adapter-carrier: {e}"))?;
             }
@@ -247,6 +267,7 @@ fn main() -> Result<()> {
                 oracle: None,
                 floor: true,
                 zero_velocity: !no_zupt,
+                keep_stance_segments,
             };
             let rep = eval::eval(&rt, &opts, &suite, &out, &abl, adapter_carrier.as_deref())?;
             println!("{}", eval::markdown(&rep));
@@ -279,6 +300,7 @@ fn main() -> Result<()> {
                 oracle: None,
                 floor: true,
                 zero_velocity: true,
+                keep_stance_segments: false,
             };
             println!("MosaicIMU Edge demo: replaying {} with models/mosaic-v1", seq.display());
             let r = replay::replay(&rt, &opts, &s, &out)?;

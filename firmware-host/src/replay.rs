@@ -34,6 +34,10 @@ pub struct ReplayOptions {
     /// Zero-velocity updates for the carriers that use them (`PipelineConfig::zero_velocity`);
     /// `false` turns them off in every run of the replay (network, floor, dead reckoning).
     pub zero_velocity: bool,
+    /// Keep the network segment updates over segments with a zero-velocity update
+    /// (`--keep-stance-segments`; by default they are left out,
+    /// `ZuptConfig::skip_segments_with_stance`).
+    pub keep_stance_segments: bool,
 }
 
 impl ReplayOptions {
@@ -48,6 +52,7 @@ impl ReplayOptions {
             oracle: None,
             floor: false,
             zero_velocity: true,
+            keep_stance_segments: false,
         }
     }
 }
@@ -148,6 +153,9 @@ pub struct ReplayReport {
     /// Zero-velocity updates: `on`, or `off` with the reason (the carrier is not a legged one, or
     /// `--no-zupt`); their counts are in `counters`. Serialised as that text.
     pub zero_velocity: ZeroVelocityUse,
+    /// Network segment updates over a segment with a zero-velocity update: `skipped` (the
+    /// default; counted in `counters.segments_skipped_still`) or `kept (--keep-stance-segments)`.
+    pub stance_segments: &'static str,
     pub counters: PipelineCounters,
     pub mean_routing_weights: [f64; 4],
 }
@@ -396,6 +404,11 @@ pub fn replay(rt: &OrtRuntime, opts: &ReplayOptions, seq: &Sequence, out: &Path)
     } else {
         ZeroVelocityUse::OffForCarrier(CARRIERS[carrier])
     };
+    if opts.keep_stance_segments {
+        cfg.zero_velocity.skip_segments_with_stance = false;
+    }
+    let stance_segments =
+        if cfg.zero_velocity.skip_segments_with_stance { "skipped" } else { "kept (--keep-stance-segments)" };
     let (run, velocities) = match opts.oracle {
         Some(axes) => (run_oracle(seq, cfg.clone(), axes, opts.progress)?, format!("ground truth ({})", axes.label())),
         None => (run_pipeline(seq, Some(model), cfg.clone(), opts.progress)?, "network".to_string()),
@@ -438,6 +451,7 @@ pub fn replay(rt: &OrtRuntime, opts: &ReplayOptions, seq: &Sequence, out: &Path)
         adapter: opts.adapter.as_ref().map(|p| p.display().to_string()),
         velocities,
         zero_velocity,
+        stance_segments,
         counters: c,
         mean_routing_weights: run.mean_weights,
     };
@@ -509,8 +523,11 @@ pub fn print_summary(r: &ReplayReport) {
     );
     if r.zero_velocity == ZeroVelocityUse::On {
         println!(
-            "zero-velocity   {} updates (rejected {})",
-            r.counters.zero_velocity_accepted, r.counters.zero_velocity_rejected
+            "zero-velocity   {} updates (rejected {}); network segment updates over a stance {} ({})",
+            r.counters.zero_velocity_accepted,
+            r.counters.zero_velocity_rejected,
+            r.stance_segments,
+            r.counters.segments_skipped_still
         );
     } else {
         println!("zero-velocity   {}", r.zero_velocity);

@@ -295,7 +295,9 @@ fn replay_with_ground_truth_velocities_reports_the_filter_floor() {
 }
 
 /// The zero-velocity updates on the foot-mounted walk: on by default (counted in metrics.json,
-/// dead reckoning bounded), off with `--no-zupt`, and off for a drone whatever the flag.
+/// dead reckoning bounded), off with `--no-zupt`, and off for a drone whatever the flag. The
+/// network's segment updates over a stance are left out by default and kept with
+/// `--keep-stance-segments`.
 #[test]
 fn replay_reports_zero_velocity_updates_and_no_zupt_turns_them_off() {
     let d = tmp("zupt");
@@ -326,6 +328,17 @@ fn replay_reports_zero_velocity_updates_and_no_zupt_turns_them_off() {
     let dr = |m: &serde_json::Value| m["dead_reckoning_ate_m"].as_f64().unwrap();
     // Measured: 2.7 m against 44 m over the 44 m walk.
     assert!(dr(&on) * 5.0 < dr(&off), "dead reckoning {} m with, {} m without", dr(&on), dr(&off));
+    let skipped = |m: &serde_json::Value| m["counters"]["segments_skipped_still"].as_u64().unwrap();
+    let accepted = |m: &serde_json::Value| m["updates_accepted"].as_u64().unwrap();
+    let kept = run(&foot, &d.join("kept"), &["--keep-stance-segments"]);
+    assert_eq!(
+        (on["stance_segments"].as_str(), kept["stance_segments"].as_str()),
+        (Some("skipped"), Some("kept (--keep-stance-segments)"))
+    );
+    assert!(skipped(&on) > 10, "segments over a stance: {}", on["counters"]);
+    assert_eq!((skipped(&kept), skipped(&off)), (0, 0));
+    assert!(accepted(&kept) > accepted(&on) + 10, "kept {} against {} segment updates", accepted(&kept), accepted(&on));
+    assert_eq!(dr(&kept), dr(&on), "dead reckoning has no segment updates");
     let drone = run(&repo().join("data/eval/sim_drone_eval"), &d.join("drone"), &[]);
     assert_eq!(drone["zero_velocity"], "off (drone: for legged carriers only)");
     assert_eq!(count(&drone), 0);

@@ -189,6 +189,9 @@ pub struct PipelineCounters {
     /// Zero-velocity updates rejected by their gate (still IMU, but a confident non-zero velocity)
     /// or as degenerate.
     pub zero_velocity_rejected: u64,
+    /// Network segment updates not applied because a zero-velocity update was applied within the
+    /// segment ([`ZuptConfig::skip_segments_with_stance`]).
+    pub segments_skipped_still: u64,
 }
 
 /// What happened, for the event log ([`Pipeline::events`]).
@@ -268,7 +271,14 @@ pub struct Pipeline<const N: usize = 4> {
     last_saturated: Option<u64>,
     consecutive_rejections: u32,
     events: heapless::HistoryBuf<PipelineEvent, 64>,
+    /// Per recent clone: (its ring index, `zero_velocity_accepted` at that sample), so that the
+    /// zero-velocity updates within a segment are the difference between its two clones.
+    clone_zupts: heapless::HistoryBuf<(u64, u64), CLONE_ZUPT_HISTORY>,
 }
+
+/// Clones remembered for [`ZuptConfig::skip_segments_with_stance`]: a window's segments end at
+/// most three clones back (more if inference runs behind), and the filter keeps at most `N`.
+const CLONE_ZUPT_HISTORY: usize = 16;
 
 /// A window waiting for external velocities ([`PipelineConfig::external_velocity`]).
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -324,6 +334,7 @@ impl<const N: usize> Pipeline<N> {
             last_saturated: None,
             consecutive_rejections: 0,
             events: heapless::HistoryBuf::new(),
+            clone_zupts: heapless::HistoryBuf::new(),
             cfg,
         })
     }
@@ -505,11 +516,11 @@ impl<const N: usize> Pipeline<N> {
         let due = self.ring.push(*s, self.ekf.attitude());
         // Clone at segment boundaries: every seg_len samples from epoch_start + T/4.
         let rel = index.saturating_sub(self.epoch_start);
-        if rel >= self.quarter as u64
-            && (rel - self.quarter as u64) % self.seg_len as u64 == 0
-            && self.ekf.clone_pose(index).is_err()
-        {
-            self.counters.filter_faults += 1;
+        if rel >= self.quarter as u64 && (rel - self.quarter as u64) % self.seg_len as u64 == 0 {
+            self.clone_zupts.write((index, self.counters.zero_velocity_accepted));
+            if self.ekf.clone_pose(index).is_err() {
+                self.counters.filter_faults += 1;
+            }
         }
         let mut updated = false;
         if due {
@@ -537,6 +548,13 @@ impl<const N: usize> Pipeline<N> {
             }
             Err(_) => self.counters.zero_velocity_rejected += 1,
         }
+    }
+
+    /// Whether a zero-velocity update was applied after the clone at ring index `tag_i` and up to
+    /// the one at `tag_j` (false when either clone is no longer remembered).
+    fn zero_velocity_between(&self, tag_i: u64, tag_j: u64) -> bool {
+        let at = |tag: u64| self.clone_zupts.oldest_ordered().find(|(t, _)| *t == tag).map(|(_, n)| *n);
+        matches!((at(tag_i), at(tag_j)), (Some(a), Some(b)) if b > a)
     }
 
     fn pose_is_finite(&self) -> bool {
@@ -662,6 +680,10 @@ impl<const N: usize> Pipeline<N> {
             let (tag_i, tag_j) = (start + a as u64, start + b as u64);
             if !(self.ekf.has_clone(tag_i) && self.ekf.has_clone(tag_j)) {
                 self.counters.segments_missing_clone += 1;
+                continue;
+            }
+            if self.cfg.zero_velocity.skip_segments_with_stance && self.zero_velocity_between(tag_i, tag_j) {
+                self.counters.segments_skipped_still += 1;
                 continue;
             }
             let Ok((z_l0, var_l0)) = aggregate_uniform(vel_l0, var_l0, a..b) else {

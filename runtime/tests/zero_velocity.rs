@@ -263,3 +263,52 @@ fn a_glide_at_constant_speed_gets_no_updates_or_one_second_of_them_after_a_step(
         }
     }
 }
+
+/// A network segment update is left out exactly when a zero-velocity update was applied within
+/// its segment (after its first clone, up to its second), and only while
+/// `skip_segments_with_stance` is set: a stride-like stream, 1.5 s of motion then 0.5 s still,
+/// with external velocities applied to every window.
+#[test]
+fn a_segment_with_a_zero_velocity_update_gets_no_network_update() {
+    let sample = |k: i64| {
+        // Motion: a vertical oscillation of 2 m/s^2 at 10 Hz fails the stillness test on most samples.
+        let moving = k % 400 < 300;
+        let az = if moving { G + 2.0 * (2.0 * std::f64::consts::PI * k as f64 / 20.0).sin() } else { G };
+        mosaic_runtime::imu::ImuSample::new(k * DT_NS, [0.0, 0.0, az], [0.0, 0.0, 0.0])
+    };
+    let mut zupts = Vec::new();
+    for skip in [true, false] {
+        let mut cfg =
+            PipelineConfig { carrier: 1, updates: true, external_velocity: true, ..PipelineConfig::default() };
+        cfg.zero_velocity.skip_segments_with_stance = skip;
+        let mut p: Pipeline = Pipeline::new(None, cfg).expect("pipeline");
+        p.init_from_state(-DT_NS, UnitQuaternion::identity(), Vector3::zeros(), Vector3::zeros()).expect("init");
+        let vel = vec![0f32; p.window_len() * 3];
+        let var = vec![0.01f32; p.window_len() * 3];
+        let (mut zupt_at, mut segments) = (Vec::new(), Vec::new());
+        for k in 0..8000 {
+            let before = p.counters().zero_velocity_accepted;
+            p.push(&sample(k));
+            if p.counters().zero_velocity_accepted > before {
+                // The ring index of this sample (every sample is used after init_from_state).
+                zupt_at.push(k as u64);
+            }
+            if let Some(w) = p.pending_window() {
+                let (q, seg) = (w.len as u64 / 4, w.len as u64 / 4);
+                segments.push((w.start_index + q, w.start_index + q + seg));
+                segments.push((w.start_index + q + seg, w.start_index + q + 2 * seg));
+                p.apply_window(&vel, &var).expect("apply");
+            }
+        }
+        let c = p.counters();
+        let with_stance = segments.iter().filter(|(a, b)| zupt_at.iter().any(|&z| *a < z && z <= *b)).count() as u64;
+        eprintln!("skip {skip}: {} segments, {with_stance} with a stance update; {c:?}", segments.len());
+        assert!(c.zero_velocity_accepted > 100, "still periods after motion: {c:?}");
+        assert!(with_stance > 10 && with_stance * 4 < segments.len() as u64 * 3, "a mix of segments: {with_stance}");
+        let applied = c.updates_accepted + c.updates_rejected_gate + c.updates_rejected_invalid;
+        assert_eq!(applied + c.segments_skipped_still + c.segments_missing_clone, segments.len() as u64, "{c:?}");
+        assert_eq!(c.segments_skipped_still, if skip { with_stance } else { 0 }, "{c:?}");
+        zupts.push(c.zero_velocity_accepted);
+    }
+    assert_eq!(zupts[0], zupts[1], "the stillness detector reads the IMU alone");
+}

@@ -73,11 +73,22 @@ pub struct ZuptConfig {
     /// gate (131 m without the updates). A finite gate is for carriers where stillness may be
     /// constant motion.
     pub chi2_gate: f64,
+    /// A network segment update (the velocity between two clones) is not applied when a
+    /// zero-velocity update was applied within that segment: the still IMU has measured the
+    /// segment's motion directly, the stance of a foot or a stop. This is the usual aiding of a
+    /// foot-mounted INS, where the stance updates bound the drift of every stride. Chosen on the
+    /// filter-tuning suite (`convert_eval --set tune`): its walkers, trials and robot sum to
+    /// 29.70 m against 29.82 m with the segment updates kept (the simulated foot-mounted walker
+    /// 0.46 against 0.57 m; hand-held trials 1.38 / 1.83 / 15.54 m against 1.45 / 1.83 /
+    /// 15.48 m), and to 29.86 m when the rule takes the whole window instead of the segment.
+    /// The pipeline counts the segments left out in `segments_skipped_still`.
+    pub skip_segments_with_stance: bool,
 }
 
 impl Default for ZuptConfig {
     /// Pedestrian and quadruped; still for 0.1 s within 0.3 m/s^2 and 0.3 rad/s, after motion,
-    /// for at most 1 s; an update at 20 Hz with sigma 0.1 m/s; no gate.
+    /// for at most 1 s; an update at 20 Hz with sigma 0.1 m/s; no gate; no network segment
+    /// update over a segment that had one.
     fn default() -> Self {
         Self {
             carriers: [false, true, true, false],
@@ -88,6 +99,7 @@ impl Default for ZuptConfig {
             every_samples: 10,
             sigma_mps: 0.1,
             chi2_gate: f64::INFINITY,
+            skip_segments_with_stance: true,
         }
     }
 }

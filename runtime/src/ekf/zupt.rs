@@ -60,7 +60,8 @@ pub struct ZuptConfig {
     /// gave 29.5 m; 0.1 is the smallest that cost nothing. With the run-shape rules: 0.05 and
     /// 0.1 give 29.24 m, 0.2 gives 29.37 m; the simulated foot-mounted walker added to the suite
     /// since (`sim_pedestrian_foot_tune`, 0.89 m without the updates) gives 0.57 m at 0.05 and
-    /// 0.1, 0.65 m at 0.2.
+    /// 0.1, 0.65 m at 0.2. With `skip_segments_with_stance` the suite gives 29.69 / 29.70 /
+    /// 30.46 m at 0.05 / 0.1 / 0.2.
     pub sigma_mps: f64,
     /// Chi-square gate on the update's NIS (3 dof; e.g. 16.27 = 99.9 %); above it the update is
     /// rejected, never inflated. `f64::INFINITY` (the default) applies every update. On a legged

@@ -20,7 +20,7 @@ use mosaic_runtime::inference_worker::{InferenceWorker, Submit};
 use mosaic_runtime::metrics::{self, TrajPoint};
 use mosaic_runtime::model::{ModelOptions, MosaicModel};
 use mosaic_runtime::onnx::OrtRuntime;
-use mosaic_runtime::pipeline::{Pipeline, PipelineConfig, PoseEstimate};
+use mosaic_runtime::pipeline::{Pipeline, PipelineConfig, PipelineCounters, PoseEstimate};
 use mosaic_runtime::sequence::{InitMode, Sequence};
 
 #[global_allocator]
@@ -102,12 +102,22 @@ fn worker_applied_at_the_due_sample_matches_the_synchronous_pipeline_bit_for_bit
     let _s = serial();
     let rt = common::runtime(1);
     let bundle = Bundle::load(common::bundle_dir()).expect("bundle");
-    let seq = sequence();
-    let (sync_poses, sync_p) = synchronous(&rt, &bundle, &seq);
+    let euroc = worker_against_synchronous(&rt, &bundle, &sequence());
+    assert_eq!(euroc.zero_velocity_accepted, 0, "a drone: no zero-velocity updates");
+    // A foot-mounted walk: zero-velocity updates, and segments with a stance left to them.
+    let foot = Sequence::load(common::repo().join("data/eval/gaitmap_walk_right"), None).expect("sequence");
+    let c = worker_against_synchronous(&rt, &bundle, &foot);
+    assert!(c.zero_velocity_accepted > 50 && c.segments_skipped_still > 10, "{c:?}");
+}
 
-    let mut p: Pipeline = Pipeline::new(None, config(Some(&seq), &bundle, true)).expect("pipeline");
-    start(&mut p, &seq);
-    let mut worker = InferenceWorker::new(model(&rt, &bundle)).expect("worker");
+/// Runs `seq` through the inference worker (each result applied at its due sample) and through
+/// the synchronous pipeline, checks they agree bit for bit, and returns the worker run's counters.
+fn worker_against_synchronous(rt: &OrtRuntime, bundle: &Bundle, seq: &Sequence) -> PipelineCounters {
+    let (sync_poses, sync_p) = synchronous(rt, bundle, seq);
+
+    let mut p: Pipeline = Pipeline::new(None, config(Some(seq), bundle, true)).expect("pipeline");
+    start(&mut p, seq);
+    let mut worker = InferenceWorker::new(model(rt, bundle)).expect("worker");
     let mut first_update = None;
     let mut worst = 0f64;
     let mut compared = 0usize;
@@ -137,14 +147,17 @@ fn worker_applied_at_the_due_sample_matches_the_synchronous_pipeline_bit_for_bit
     let c = worker.counters();
     let (pc, sc) = (p.counters(), sync_p.counters());
     eprintln!("worker {c:?}\nasync {pc:?}\nsync {sc:?}\nworst difference {worst:e} over {compared} states");
-    assert!(first_update.is_some() && c.applied > 100, "windows applied: {c:?}");
+    assert!(first_update.is_some() && c.applied >= 20 && c.applied == pc.windows, "windows applied: {c:?}");
     assert_eq!((c.dropped_busy, c.dropped_missed, c.results_stale, c.failed), (0, 0, 0, 0), "{c:?}");
     assert_eq!(pc.windows, sc.windows);
     assert_eq!(pc.updates_accepted, sc.updates_accepted);
     assert_eq!(pc.updates_rejected_gate, sc.updates_rejected_gate);
     assert_eq!(pc.segments_missing_clone, sc.segments_missing_clone);
+    assert_eq!(pc.segments_skipped_still, sc.segments_skipped_still);
+    assert_eq!(pc.zero_velocity_accepted, sc.zero_velocity_accepted);
     assert_eq!(state_of_pipeline(&p), state_of_pipeline(&sync_p), "final state bit for bit");
     assert_eq!(worst, 0.0, "every state after the first update bit for bit");
+    pc
 }
 
 #[test]

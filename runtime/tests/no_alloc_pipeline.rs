@@ -17,10 +17,13 @@ use mosaic_runtime::pipeline::{Pipeline, PipelineConfig};
 #[global_allocator]
 static GLOBAL: Counting = Counting;
 
-/// The probe stream with a 3 m/s^2 vertical jolt for 0.1 s every second.
+/// The probe stream with a 3 m/s^2 vertical jolt: for 10 s, one of 0.1 s every second (still
+/// between them: stance-like), then for 10 s one of 10 ms every 0.1 s (never still for the
+/// detector's 0.1 s), and so on.
 fn with_jolts(i: usize) -> ImuSample {
     let mut s = moving_sample(i);
-    if i % 200 < 20 {
+    let stance_like = (i / 2000) % 2 == 0;
+    if (stance_like && i % 200 < 20) || (!stance_like && i % 20 < 2) {
         s.acc_mps2[2] += 3.0;
     }
     s
@@ -35,8 +38,9 @@ fn no_alloc_pipeline_10k_samples_with_adapter_and_theta_swap() {
     for (k, v) in alt.iter_mut().enumerate() {
         *v += 1e-3 * ((k % 7) as f32 - 3.0);
     }
-    // Pedestrian, with a footfall-like jolt every second: between the jolts the probe stream
-    // (0.2 rad/s, little acceleration) reads still, so the zero-velocity path runs too.
+    // Pedestrian, with footfall-like jolts: between the once-a-second jolts the probe stream
+    // (0.2 rad/s, little acceleration) reads still, so the zero-velocity path runs too and those
+    // segments are left to it; the 10 s of frequent jolts get network segment updates.
     let mut p: Pipeline =
         Pipeline::new(Some(model), PipelineConfig { carrier: 1, ..PipelineConfig::default() }).expect("pipeline");
     // Warm-up (static initialisation, first windows: ONNX Runtime's lazy set-up is init).
@@ -44,7 +48,8 @@ fn no_alloc_pipeline_10k_samples_with_adapter_and_theta_swap() {
     for i in 0..warm {
         let _ = p.push(&with_jolts(i));
     }
-    let windows_before = p.counters().windows;
+    let before = p.counters();
+    let windows_before = before.windows;
     assert!(windows_before >= 1, "warm-up ran a window");
     ALLOCS.store(0, Ordering::SeqCst);
     COUNTING.store(true, Ordering::SeqCst);
@@ -62,7 +67,14 @@ fn no_alloc_pipeline_10k_samples_with_adapter_and_theta_swap() {
     COUNTING.store(false, Ordering::SeqCst);
     let allocs = ALLOCS.load(Ordering::SeqCst);
     let windows = p.counters().windows - windows_before;
-    assert!(p.counters().zero_velocity_accepted > 100, "zero-velocity path not exercised: {:?}", p.counters());
+    let c = p.counters();
+    assert!(c.zero_velocity_accepted > 100, "zero-velocity path not exercised: {c:?}");
+    // Both kinds of segment: left to the zero-velocity updates, and updated by the network.
+    assert!(c.segments_skipped_still - before.segments_skipped_still >= 10, "{c:?}");
+    let tried = |c: &mosaic_runtime::pipeline::PipelineCounters| {
+        c.updates_accepted + c.updates_rejected_gate + c.updates_rejected_invalid
+    };
+    assert!(tried(&c) - tried(&before) >= 10, "segment updates not exercised: {c:?}");
     assert_eq!(poses, 10_000, "every sample gave a pose: {:?}", p.counters());
     assert!(windows >= 30, "windows run: {windows}");
     assert_eq!(allocs, 0, "Rust heap allocations after init over 10,000 samples / {windows} windows");

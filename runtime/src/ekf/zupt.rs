@@ -75,9 +75,10 @@ pub struct ZuptConfig {
     /// constant motion.
     pub chi2_gate: f64,
     /// A network segment update (the velocity between two clones) is not applied when a
-    /// zero-velocity update was applied within that segment: the still IMU has measured the
-    /// segment's motion directly, the stance of a foot or a stop. This is the usual aiding of a
-    /// foot-mounted INS, where the stance updates bound the drift of every stride. Chosen on the
+    /// zero-velocity update was applied within that segment: there the filter's velocity is tied
+    /// to rest during the stance of a foot or a stop, and between two stances the IMU integrates
+    /// a single stride, as in a foot-mounted INS. Prompted by the recorded foot-mounted walks
+    /// (read at 0.40 of their speed by the network, whose updates pulled them off). Chosen on the
     /// filter-tuning suite (`convert_eval --set tune`): its walkers, trials and robot sum to
     /// 29.70 m against 29.82 m with the segment updates kept (the simulated foot-mounted walker
     /// 0.46 against 0.57 m; hand-held trials 1.38 / 1.83 / 15.54 m against 1.45 / 1.83 /

@@ -234,7 +234,8 @@ fn zero_velocity_updates_are_off_for_carriers_that_hold_a_speed_still() {
 
 /// A walker standing on an escalator or a train reads still at a constant speed. A still period
 /// from the start of the stream is never taken for rest, and one that follows motion (stepping
-/// on) is used for at most `max_run_samples` (1 s).
+/// on) is used for at most `max_run_samples` (1 s); only the segments within that second are
+/// left to it (2 of 46 here), the others get the (true) external velocities.
 #[test]
 fn a_glide_at_constant_speed_gets_no_updates_or_one_second_of_them_after_a_step() {
     let v = Vector3::new(0.5, 0.0, 0.0);
@@ -243,22 +244,31 @@ fn a_glide_at_constant_speed_gets_no_updates_or_one_second_of_them_after_a_step(
         mosaic_runtime::imu::ImuSample::new(k * DT_NS, [0.0, 0.0, az], [0.0, 0.0, 0.0])
     };
     for step_on in [false, true] {
-        let cfg = PipelineConfig { carrier: 1, updates: false, ..PipelineConfig::default() };
+        // External velocities: the glide's own, as a network that reads it right would give.
+        let cfg = PipelineConfig { carrier: 1, external_velocity: true, ..PipelineConfig::default() };
         let mut p: Pipeline = Pipeline::new(None, cfg).expect("pipeline");
         p.init_from_state(-DT_NS, UnitQuaternion::identity(), v, Vector3::zeros()).expect("init");
+        let vel: Vec<f32> = (0..p.window_len()).flat_map(|_| [v.x as f32, v.y as f32, v.z as f32]).collect();
+        let var = vec![0.01f32; p.window_len() * 3];
         for k in 0..6000 {
             // The step: a 0.1 s jolt 2 s in (the jolt's vertical velocity error is left to the
             // filter; only the counts matter here).
             let jolt = step_on && (400..420).contains(&k);
             p.push(&sample(k, jolt));
+            if p.pending_window().is_some() {
+                p.apply_window(&vel, &var).expect("apply");
+            }
         }
         let c = p.counters();
         let n = c.zero_velocity_accepted + c.zero_velocity_rejected;
         if step_on {
             // 0.1 s to the first update, then one every 10 samples up to 1 s: 19.
             assert_eq!(n, 19, "{c:?}");
+            // That second spans at most three segments; the glide's other segments are updated.
+            assert!((1..=3).contains(&c.segments_skipped_still), "{c:?}");
+            assert!(c.updates_accepted + 3 >= 2 * c.windows, "{c:?}");
         } else {
-            assert_eq!(n, 0, "{c:?}");
+            assert_eq!((n, c.segments_skipped_still), (0, 0), "{c:?}");
             assert!((p.ekf().velocity_w_mps() - v).norm() < 1e-6, "the glide is left alone");
         }
     }

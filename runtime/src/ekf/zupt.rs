@@ -14,7 +14,9 @@
 //!   right after a restart, which may be a ride at constant speed from the start);
 //! - updates stop `max_run_samples` into a run (1 s by default; a foot's stance lasts 0.1-0.6 s
 //!   when walking). A longer still period is left to the network, which sees the whole window.
-//!   A walker who steps onto an escalator is pulled towards rest for at most that second.
+//!   A walker who steps onto an escalator is pulled towards rest for at most that second, and
+//!   the network's segment updates over it (two or three segments,
+//!   [`ZuptConfig::skip_segments_with_stance`]) are left out.
 //!
 //! The detector is a run-length counter: "the last `W` samples all passed" is "the current run
 //! of passing samples is at least `W` long", so it needs no buffer and costs two norms per sample.

@@ -2,8 +2,9 @@
 //! `mosaic replay` of the same sequence, for both wire protocols: the code path after decoding
 //! is the same `Pipeline::push`.
 //!
-//! The wire carries f32 readings, so the sequence used here is the first 20 s of the committed
-//! EuRoC V1_01 sequence with its readings rounded to f32 (replay reads exactly those values).
+//! The wire carries f32 readings, so the sequences used here are the first 20 s of the committed
+//! EuRoC V1_01 sequence and of the right foot-mounted walk with their readings rounded to f32
+//! (replay reads exactly those values).
 //! Xbus carries time since the first sample; its timestamps are compared relative to the start.
 #![cfg(unix)]
 #![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
@@ -22,9 +23,11 @@ fn mosaic() -> Command {
     c
 }
 
-fn f32_sequence(dir: &Path, n: usize) {
+/// The first `n` samples of a committed sequence's `imu.csv`, rounded to f32, with `meta` as its
+/// meta.json.
+fn f32_sequence_of(dir: &Path, source: &str, n: usize, meta: &str) {
     std::fs::create_dir_all(dir).unwrap();
-    let text = std::fs::read_to_string(repo().join("data/eval/euroc_V1_01_easy/imu.csv")).unwrap();
+    let text = std::fs::read_to_string(repo().join("data/eval").join(source).join("imu.csv")).unwrap();
     let mut out = String::new();
     for (i, line) in text.lines().enumerate().take(n + 1) {
         if i == 0 {
@@ -40,11 +43,38 @@ fn f32_sequence(dir: &Path, n: usize) {
         out.push('\n');
     }
     std::fs::write(dir.join("imu.csv"), out).unwrap();
-    std::fs::write(
-        dir.join("meta.json"),
-        r#"{"name":"euroc_f32_20s","carrier":"drone","init":"static","rate_hz":200,"gravity_mps2":9.81}"#,
-    )
-    .unwrap();
+    std::fs::write(dir.join("meta.json"), meta).unwrap();
+}
+
+fn f32_sequence(dir: &Path, n: usize) {
+    let meta = r#"{"name":"euroc_f32_20s","carrier":"drone","init":"static","rate_hz":200,"gravity_mps2":9.81}"#;
+    f32_sequence_of(dir, "euroc_V1_01_easy", n, meta);
+}
+
+/// Serves `seq` from `mosaic emulate --pty` with `protocol` into a TUM file; returns the serve
+/// process's stdout (JSON lines) and the TUM rows.
+fn serve_over_pty(seq: &Path, protocol: &str, out_tum: &Path, extra: &[&str]) -> (String, Vec<String>) {
+    let mut emu = mosaic()
+        .args(["emulate", "--pty", "--speed", "0", "--protocol", protocol, "--seq"])
+        .arg(seq)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut first = String::new();
+    BufReader::new(emu.stdout.take().unwrap()).read_line(&mut first).unwrap();
+    let pty = first.trim().to_string();
+    assert!(pty.starts_with("/dev/"), "emulate printed `{pty}`");
+    let serve = mosaic()
+        .args(["serve", "--exit-on-disconnect", "--quiet", "--protocol", protocol, "--port", &pty, "--tum"])
+        .arg(out_tum)
+        .args(extra)
+        .stderr(Stdio::null())
+        .output()
+        .unwrap();
+    let _ = emu.wait();
+    assert!(serve.status.success(), "serve ({protocol}) failed");
+    (String::from_utf8_lossy(&serve.stdout).into_owned(), tum(out_tum, false))
 }
 
 fn tum(path: &Path, relative_time: bool) -> Vec<String> {
@@ -102,27 +132,9 @@ fn pty_emulate_to_serve_equals_replay_for_both_protocols() {
     assert!(replay_abs.len() > 3000, "replay produced {} poses", replay_abs.len());
 
     for protocol in ["postcard", "xbus"] {
-        let mut emu = mosaic()
-            .args(["emulate", "--pty", "--speed", "0", "--protocol", protocol, "--seq"])
-            .arg(&seq)
-            .stdout(Stdio::piped())
-            .stderr(Stdio::null())
-            .spawn()
-            .unwrap();
-        let mut first = String::new();
-        BufReader::new(emu.stdout.take().unwrap()).read_line(&mut first).unwrap();
-        let pty = first.trim().to_string();
-        assert!(pty.starts_with("/dev/"), "emulate printed `{pty}`");
         let out_tum = dir.join(format!("serve_{protocol}.tum"));
-        let serve = mosaic()
-            .args(["serve", "--exit-on-disconnect", "--quiet", "--protocol", protocol, "--port", &pty, "--tum"])
-            .arg(&out_tum)
-            .stderr(Stdio::null())
-            .output()
-            .unwrap();
-        let _ = emu.wait();
-        assert!(serve.status.success(), "serve ({protocol}) failed");
-        json_lines_match_tum(&String::from_utf8_lossy(&serve.stdout), &tum(&out_tum, false), protocol);
+        let (stdout, rows) = serve_over_pty(&seq, protocol, &out_tum, &[]);
+        json_lines_match_tum(&stdout, &rows, protocol);
         let (got, want) =
             if protocol == "xbus" { (tum(&out_tum, true), &replay_rel) } else { (tum(&out_tum, false), &replay_abs) };
         assert_eq!(got.len(), want.len(), "{protocol}: pose count");
@@ -130,5 +142,37 @@ fn pty_emulate_to_serve_equals_replay_for_both_protocols() {
             assert_eq!(g, w, "{protocol}: pose {k} differs");
         }
     }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// The same on the first 20 s of the right foot-mounted walk served as a pedestrian: the
+/// zero-velocity updates run and segments with a stance are left to them, in serve as in replay.
+#[test]
+fn pty_serve_equals_replay_on_a_foot_mounted_walk() {
+    let dir = std::env::temp_dir().join(format!("mosaic-pty-serve-foot-{}", std::process::id()));
+    let seq = dir.join("seq");
+    let meta = r#"{"name":"foot_f32_20s","carrier":"pedestrian","init":"static","rate_hz":200,"gravity_mps2":9.81}"#;
+    f32_sequence_of(&seq, "gaitmap_walk_right", 4000, meta);
+    let st = mosaic()
+        .args(["replay", "--seq"])
+        .arg(&seq)
+        .arg("--out")
+        .arg(dir.join("replay"))
+        .stdout(Stdio::null())
+        .status()
+        .unwrap();
+    assert!(st.success(), "replay failed");
+    let m: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("replay/metrics.json")).unwrap()).unwrap();
+    let c = &m["counters"];
+    assert!(
+        c["zero_velocity_accepted"].as_u64().unwrap() > 20 && c["segments_skipped_still"].as_u64().unwrap() > 5,
+        "{c}"
+    );
+    let want = tum(&dir.join("replay/trajectory.tum"), false);
+    let (stdout, got) = serve_over_pty(&seq, "postcard", &dir.join("serve.tum"), &["--carrier", "pedestrian"]);
+    json_lines_match_tum(&stdout, &got, "postcard");
+    assert!(want.len() > 3000, "replay produced {} poses", want.len());
+    assert_eq!(got, want, "serve and replay of the foot-mounted walk differ");
     let _ = std::fs::remove_dir_all(&dir);
 }

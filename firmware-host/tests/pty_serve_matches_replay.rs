@@ -51,6 +51,12 @@ fn f32_sequence(dir: &Path, n: usize) {
     f32_sequence_of(dir, "euroc_V1_01_easy", n, meta);
 }
 
+/// `mosaic replay` of `seq` into `out` (trajectory.tum, metrics.json).
+fn replay_into(seq: &Path, out: &Path) {
+    let st = mosaic().args(["replay", "--seq"]).arg(seq).arg("--out").arg(out).stdout(Stdio::null()).status().unwrap();
+    assert!(st.success(), "replay of {} failed", seq.display());
+}
+
 /// Serves `seq` from `mosaic emulate --pty` with `protocol` into a TUM file; returns the serve
 /// process's stdout (JSON lines) and the TUM rows.
 fn serve_over_pty(seq: &Path, protocol: &str, out_tum: &Path, extra: &[&str]) -> (String, Vec<String>) {
@@ -118,15 +124,7 @@ fn pty_emulate_to_serve_equals_replay_for_both_protocols() {
     let dir = std::env::temp_dir().join(format!("mosaic-pty-serve-{}", std::process::id()));
     let seq = dir.join("seq");
     f32_sequence(&seq, 4000);
-    let st = mosaic()
-        .args(["replay", "--seq"])
-        .arg(&seq)
-        .arg("--out")
-        .arg(dir.join("replay"))
-        .stdout(Stdio::null())
-        .status()
-        .unwrap();
-    assert!(st.success(), "replay failed");
+    replay_into(&seq, &dir.join("replay"));
     let replay_abs = tum(&dir.join("replay/trajectory.tum"), false);
     let replay_rel = tum(&dir.join("replay/trajectory.tum"), true);
     assert!(replay_abs.len() > 3000, "replay produced {} poses", replay_abs.len());
@@ -135,8 +133,8 @@ fn pty_emulate_to_serve_equals_replay_for_both_protocols() {
         let out_tum = dir.join(format!("serve_{protocol}.tum"));
         let (stdout, rows) = serve_over_pty(&seq, protocol, &out_tum, &[]);
         json_lines_match_tum(&stdout, &rows, protocol);
-        let (got, want) =
-            if protocol == "xbus" { (tum(&out_tum, true), &replay_rel) } else { (tum(&out_tum, false), &replay_abs) };
+        // serve_over_pty's rows have absolute times; xbus carries time since its first sample.
+        let (got, want) = if protocol == "xbus" { (tum(&out_tum, true), &replay_rel) } else { (rows, &replay_abs) };
         assert_eq!(got.len(), want.len(), "{protocol}: pose count");
         for (k, (g, w)) in got.iter().zip(want.iter()).enumerate() {
             assert_eq!(g, w, "{protocol}: pose {k} differs");
@@ -153,15 +151,7 @@ fn pty_serve_equals_replay_on_a_foot_mounted_walk() {
     let seq = dir.join("seq");
     let meta = r#"{"name":"foot_f32_20s","carrier":"pedestrian","init":"static","rate_hz":200,"gravity_mps2":9.81}"#;
     f32_sequence_of(&seq, "gaitmap_walk_right", 4000, meta);
-    let st = mosaic()
-        .args(["replay", "--seq"])
-        .arg(&seq)
-        .arg("--out")
-        .arg(dir.join("replay"))
-        .stdout(Stdio::null())
-        .status()
-        .unwrap();
-    assert!(st.success(), "replay failed");
+    replay_into(&seq, &dir.join("replay"));
     let m: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(dir.join("replay/metrics.json")).unwrap()).unwrap();
     let c = &m["counters"];

@@ -154,7 +154,8 @@ pub struct ReplayReport {
     /// `--no-zupt`); their counts are in `counters`. Serialised as that text.
     pub zero_velocity: ZeroVelocityUse,
     /// Network segment updates over a segment with a zero-velocity update: `skipped` (the
-    /// default; counted in `counters.segments_skipped_still`) or `kept (--keep-stance-segments)`.
+    /// default; counted in `counters.segments_skipped_still`), `kept (--keep-stance-segments)`, or
+    /// `all kept (no zero-velocity updates)` where `zero_velocity` is off.
     pub stance_segments: &'static str,
     pub counters: PipelineCounters,
     pub mean_routing_weights: [f64; 4],
@@ -407,8 +408,11 @@ pub fn replay(rt: &OrtRuntime, opts: &ReplayOptions, seq: &Sequence, out: &Path)
     if opts.keep_stance_segments {
         cfg.zero_velocity.skip_segments_with_stance = false;
     }
-    let stance_segments =
-        if cfg.zero_velocity.skip_segments_with_stance { "skipped" } else { "kept (--keep-stance-segments)" };
+    let stance_segments = match (&zero_velocity, cfg.zero_velocity.skip_segments_with_stance) {
+        (ZeroVelocityUse::On, true) => "skipped",
+        (ZeroVelocityUse::On, false) => "kept (--keep-stance-segments)",
+        _ => "all kept (no zero-velocity updates)",
+    };
     let (run, velocities) = match opts.oracle {
         Some(axes) => (run_oracle(seq, cfg.clone(), axes, opts.progress)?, format!("ground truth ({})", axes.label())),
         None => (run_pipeline(seq, Some(model), cfg.clone(), opts.progress)?, "network".to_string()),

@@ -43,6 +43,10 @@ pub struct ServeArgs {
     /// riding a train reads still at speed).
     #[arg(long)]
     pub no_zupt: bool,
+    /// Keep the network's segment updates over segments in which a zero-velocity update was
+    /// applied (by default those segments are left to the zero-velocity updates, as in replay).
+    #[arg(long)]
+    pub keep_stance_segments: bool,
     /// Also write the trajectory as a TUM file.
     #[arg(long)]
     pub tum: Option<PathBuf>,
@@ -124,6 +128,9 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
     if args.no_zupt {
         cfg.zero_velocity = mosaic_runtime::ekf::ZuptConfig::off();
     }
+    if args.keep_stance_segments {
+        cfg.zero_velocity.skip_segments_with_stance = false;
+    }
     let mut pipe: Pipeline = Pipeline::new(Some(model), cfg)?;
     let mut src = open_until_ready(args)?;
     let stdout = std::io::stdout();
@@ -185,10 +192,10 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
             last_status = Instant::now();
             let s = src.stats();
             eprint!(
-                "\r[serve] {:.0} Hz  samples {}  dropped {}  corrupt {}  gaps {}  windows {}  window {:.1} ms (max {:.1})  updates {}/{}  zero-velocity {}   ",
+                "\r[serve] {:.0} Hz  samples {}  dropped {}  corrupt {}  gaps {}  windows {}  window {:.1} ms (max {:.1})  updates {}/{}  zero-velocity {} (segments left to it {})   ",
                 s.rate_hz, s.samples, s.dropped_frames, s.corrupt_frames, s.seq_gaps, c.windows, window_ms_last, window_ms_max,
                 c.updates_accepted, c.updates_accepted + c.updates_rejected_gate + c.updates_rejected_invalid,
-                c.zero_velocity_accepted
+                c.zero_velocity_accepted, c.segments_skipped_still
             );
             out.flush()?;
         }
@@ -199,7 +206,10 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
     }
     if !args.quiet {
         let c = pipe.counters();
-        eprintln!("[serve] {} poses, {} windows, updates accepted {}", n, c.windows, c.updates_accepted);
+        eprintln!(
+            "[serve] {} poses, {} windows, updates accepted {}, zero-velocity updates {} (segments left to them {})",
+            n, c.windows, c.updates_accepted, c.zero_velocity_accepted, c.segments_skipped_still
+        );
     }
     Ok(())
 }

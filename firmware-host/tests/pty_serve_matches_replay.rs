@@ -51,10 +51,18 @@ fn f32_sequence(dir: &Path, n: usize) {
     f32_sequence_of(dir, "euroc_V1_01_easy", n, meta);
 }
 
-/// `mosaic replay` of `seq` into `out` (trajectory.tum, metrics.json).
-fn replay_into(seq: &Path, out: &Path) {
-    let st = mosaic().args(["replay", "--seq"]).arg(seq).arg("--out").arg(out).stdout(Stdio::null()).status().unwrap();
-    assert!(st.success(), "replay of {} failed", seq.display());
+/// `mosaic replay` of `seq` into `out` (trajectory.tum, metrics.json), with `extra` arguments.
+fn replay_into(seq: &Path, out: &Path, extra: &[&str]) {
+    let st = mosaic()
+        .args(["replay", "--seq"])
+        .arg(seq)
+        .arg("--out")
+        .arg(out)
+        .args(extra)
+        .stdout(Stdio::null())
+        .status()
+        .unwrap();
+    assert!(st.success(), "replay {extra:?} of {} failed", seq.display());
 }
 
 /// Serves `seq` from `mosaic emulate --pty` with `protocol` into a TUM file; returns the serve
@@ -124,7 +132,7 @@ fn pty_emulate_to_serve_equals_replay_for_both_protocols() {
     let dir = std::env::temp_dir().join(format!("mosaic-pty-serve-{}", std::process::id()));
     let seq = dir.join("seq");
     f32_sequence(&seq, 4000);
-    replay_into(&seq, &dir.join("replay"));
+    replay_into(&seq, &dir.join("replay"), &[]);
     let replay_abs = tum(&dir.join("replay/trajectory.tum"), false);
     let replay_rel = tum(&dir.join("replay/trajectory.tum"), true);
     assert!(replay_abs.len() > 3000, "replay produced {} poses", replay_abs.len());
@@ -144,14 +152,15 @@ fn pty_emulate_to_serve_equals_replay_for_both_protocols() {
 }
 
 /// The same on the first 20 s of the right foot-mounted walk served as a pedestrian: the
-/// zero-velocity updates run and segments with a stance are left to them, in serve as in replay.
+/// zero-velocity updates run and segments with a stance are left to them, in serve as in replay;
+/// with `--keep-stance-segments` given to both they keep those segments' updates, and agree again.
 #[test]
 fn pty_serve_equals_replay_on_a_foot_mounted_walk() {
     let dir = std::env::temp_dir().join(format!("mosaic-pty-serve-foot-{}", std::process::id()));
     let seq = dir.join("seq");
     let meta = r#"{"name":"foot_f32_20s","carrier":"pedestrian","init":"static","rate_hz":200,"gravity_mps2":9.81}"#;
     f32_sequence_of(&seq, "gaitmap_walk_right", 4000, meta);
-    replay_into(&seq, &dir.join("replay"));
+    replay_into(&seq, &dir.join("replay"), &[]);
     let m: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(dir.join("replay/metrics.json")).unwrap()).unwrap();
     let c = &m["counters"];
@@ -164,5 +173,12 @@ fn pty_serve_equals_replay_on_a_foot_mounted_walk() {
     json_lines_match_tum(&stdout, &got, "postcard");
     assert!(want.len() > 3000, "replay produced {} poses", want.len());
     assert_eq!(got, want, "serve and replay of the foot-mounted walk differ");
+    let keep = ["--keep-stance-segments"];
+    replay_into(&seq, &dir.join("replay_kept"), &keep);
+    let want_kept = tum(&dir.join("replay_kept/trajectory.tum"), false);
+    assert_ne!(want_kept, want, "keeping the stance segments changed nothing");
+    let (_, got_kept) =
+        serve_over_pty(&seq, "postcard", &dir.join("serve_kept.tum"), &["--carrier", "pedestrian", keep[0]]);
+    assert_eq!(got_kept, want_kept, "serve and replay with --keep-stance-segments differ");
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -332,8 +332,8 @@ fn replay_reports_zero_velocity_updates_and_no_zupt_turns_them_off() {
     let accepted = |m: &serde_json::Value| m["updates_accepted"].as_u64().unwrap();
     let kept = run(&foot, &d.join("kept"), &["--keep-stance-segments"]);
     assert_eq!(
-        (on["stance_segments"].as_str(), kept["stance_segments"].as_str()),
-        (Some("skipped"), Some("kept (--keep-stance-segments)"))
+        (on["stance_segments"].as_str(), kept["stance_segments"].as_str(), off["stance_segments"].as_str()),
+        (Some("skipped"), Some("kept (--keep-stance-segments)"), Some("all kept (no zero-velocity updates)"))
     );
     assert!(skipped(&on) > 10, "segments over a stance: {}", on["counters"]);
     assert_eq!((skipped(&kept), skipped(&off)), (0, 0));
@@ -341,6 +341,7 @@ fn replay_reports_zero_velocity_updates_and_no_zupt_turns_them_off() {
     assert_eq!(dr(&kept), dr(&on), "dead reckoning has no segment updates");
     let drone = run(&repo().join("data/eval/sim_drone_eval"), &d.join("drone"), &[]);
     assert_eq!(drone["zero_velocity"], "off (drone: for legged carriers only)");
+    assert_eq!(drone["stance_segments"], "all kept (no zero-velocity updates)");
     assert_eq!(count(&drone), 0);
     let _ = std::fs::remove_dir_all(&d);
 }

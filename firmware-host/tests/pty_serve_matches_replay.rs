@@ -9,19 +9,13 @@
 #![cfg(unix)]
 #![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
+mod common;
+
 use std::io::{BufRead, BufReader};
-use std::path::{Path, PathBuf};
-use std::process::{Command, Stdio};
+use std::path::Path;
+use std::process::Stdio;
 
-fn repo() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
-}
-
-fn mosaic() -> Command {
-    let mut c = Command::new(env!("CARGO_BIN_EXE_mosaic"));
-    c.current_dir(repo()).env("MOSAIC_ORT_LIB", repo().join(".ort/libonnxruntime.so.1.32.0"));
-    c
-}
+use common::{mosaic, replay_with as replay_into, repo};
 
 /// The first `n` samples of a committed sequence's `imu.csv`, rounded to f32, with `meta` as its
 /// meta.json.
@@ -49,20 +43,6 @@ fn f32_sequence_of(dir: &Path, source: &str, n: usize, meta: &str) {
 fn f32_sequence(dir: &Path, n: usize) {
     let meta = r#"{"name":"euroc_f32_20s","carrier":"drone","init":"static","rate_hz":200,"gravity_mps2":9.81}"#;
     f32_sequence_of(dir, "euroc_V1_01_easy", n, meta);
-}
-
-/// `mosaic replay` of `seq` into `out` (trajectory.tum, metrics.json), with `extra` arguments.
-fn replay_into(seq: &Path, out: &Path, extra: &[&str]) {
-    let st = mosaic()
-        .args(["replay", "--seq"])
-        .arg(seq)
-        .arg("--out")
-        .arg(out)
-        .args(extra)
-        .stdout(Stdio::null())
-        .status()
-        .unwrap();
-    assert!(st.success(), "replay {extra:?} of {} failed", seq.display());
 }
 
 /// Serves `seq` from `mosaic emulate --pty` with `protocol` into a TUM file; returns the serve

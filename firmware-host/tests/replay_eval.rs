@@ -2,18 +2,12 @@
 //! ATE against evo's APE, and the evaluation suite.
 #![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
+mod common;
+
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 
-fn repo() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
-}
-
-fn mosaic() -> Command {
-    let mut c = Command::new(env!("CARGO_BIN_EXE_mosaic"));
-    c.current_dir(repo()).env("MOSAIC_ORT_LIB", repo().join(".ort/libonnxruntime.so.1.32.0"));
-    c
-}
+use common::{mosaic, replay_with, repo};
 
 fn tmp(tag: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("mosaic-{tag}-{}", std::process::id()));
@@ -23,8 +17,7 @@ fn tmp(tag: &str) -> PathBuf {
 }
 
 fn replay(seq: &Path, out: &Path) {
-    let st = mosaic().arg("replay").arg("--seq").arg(seq).arg("--out").arg(out).stdout(Stdio::null()).status().unwrap();
-    assert!(st.success(), "replay of {} failed", seq.display());
+    replay_with(seq, out, &[]);
 }
 
 #[test]
@@ -303,17 +296,7 @@ fn replay_reports_zero_velocity_updates_and_no_zupt_turns_them_off() {
     let d = tmp("zupt");
     let foot = repo().join("data/eval/gaitmap_walk_right");
     let run = |seq: &Path, out: &Path, extra: &[&str]| {
-        let st = mosaic()
-            .arg("replay")
-            .arg("--seq")
-            .arg(seq)
-            .arg("--out")
-            .arg(out)
-            .args(extra)
-            .stdout(Stdio::null())
-            .status()
-            .unwrap();
-        assert!(st.success(), "replay {extra:?} of {} failed", seq.display());
+        replay_with(seq, out, extra);
         let m: serde_json::Value =
             serde_json::from_str(&std::fs::read_to_string(out.join("metrics.json")).unwrap()).unwrap();
         m

@@ -3,18 +3,12 @@
 //! no non-finite pose, no panic.
 #![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
-use std::path::{Path, PathBuf};
-
-fn repo() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
-}
+mod common;
 
 #[test]
 fn fault_soak_one_hour_flat_memory_no_allocations_faults_counted() {
     let out = std::env::temp_dir().join(format!("mosaic-soak-{}", std::process::id()));
-    let st = std::process::Command::new(env!("CARGO_BIN_EXE_mosaic"))
-        .current_dir(repo())
-        .env("MOSAIC_ORT_LIB", repo().join(".ort/libonnxruntime.so.1.32.0"))
+    let st = common::mosaic()
         .args(["soak", "--hours", "1", "--out"])
         .arg(&out)
         .stdout(std::process::Stdio::null())

@@ -192,7 +192,7 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
             last_status = Instant::now();
             let s = src.stats();
             eprint!(
-                "\r[serve] {:.0} Hz  samples {}  dropped {}  corrupt {}  gaps {}  windows {}  window {:.1} ms (max {:.1})  updates {}/{}  zero-velocity {} (segments left to it {})   ",
+                "\r[serve] {:.0} Hz  samples {}  dropped {}  corrupt {}  gaps {}  windows {}  window {:.1} ms (max {:.1})  updates {}/{}  zero-velocity {} (segments left to them {})   ",
                 s.rate_hz, s.samples, s.dropped_frames, s.corrupt_frames, s.seq_gaps, c.windows, window_ms_last, window_ms_max,
                 c.updates_accepted, c.updates_accepted + c.updates_rejected_gate + c.updates_rejected_invalid,
                 c.zero_velocity_accepted, c.segments_skipped_still

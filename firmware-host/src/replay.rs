@@ -390,6 +390,18 @@ fn carrier_index(opts: &ReplayOptions, seq: &Sequence) -> Result<usize> {
     }
 }
 
+/// The zero-velocity settings of the command-line flags: `--no-zupt` turns the updates off,
+/// `--keep-stance-segments` keeps the network's segment updates over a stance. Shared by
+/// `replay`, `eval` and `serve`, so that they run the same filter.
+pub fn apply_zero_velocity_flags(cfg: &mut PipelineConfig, no_zupt: bool, keep_stance_segments: bool) {
+    if no_zupt {
+        cfg.zero_velocity = ZuptConfig::off();
+    }
+    if keep_stance_segments {
+        cfg.zero_velocity.skip_segments_with_stance = false;
+    }
+}
+
 /// Replays one sequence into `out` and returns its report.
 pub fn replay(rt: &OrtRuntime, opts: &ReplayOptions, seq: &Sequence, out: &Path) -> Result<ReplayReport> {
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
@@ -397,17 +409,14 @@ pub fn replay(rt: &OrtRuntime, opts: &ReplayOptions, seq: &Sequence, out: &Path)
     let carrier = carrier_index(opts, seq)?;
     let mut cfg = PipelineConfig { carrier, ..PipelineConfig::default() }.with_bundle_calibration(&bundle);
     cfg.ekf.gravity_mps2 = seq.gravity_mps2;
+    apply_zero_velocity_flags(&mut cfg, !opts.zero_velocity, opts.keep_stance_segments);
     let zero_velocity = if !opts.zero_velocity {
-        cfg.zero_velocity = ZuptConfig::off();
         ZeroVelocityUse::OffByFlag
     } else if cfg.zero_velocity.enabled_for(carrier) {
         ZeroVelocityUse::On
     } else {
         ZeroVelocityUse::OffForCarrier(CARRIERS[carrier])
     };
-    if opts.keep_stance_segments {
-        cfg.zero_velocity.skip_segments_with_stance = false;
-    }
     let stance_segments = match (&zero_velocity, cfg.zero_velocity.skip_segments_with_stance) {
         (ZeroVelocityUse::On, true) => "skipped",
         (ZeroVelocityUse::On, false) => "kept (--keep-stance-segments)",

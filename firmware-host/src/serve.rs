@@ -15,7 +15,7 @@ use mosaic_runtime::bundle::CARRIERS;
 use mosaic_runtime::pipeline::{Pipeline, PipelineConfig, PoseEstimate};
 
 use crate::emulate::WireProtocol;
-use crate::replay::{open_model, write_tum_line, ReplayOptions, TUM_HEADER};
+use crate::replay::{apply_zero_velocity_flags, open_model, write_tum_line, ReplayOptions, TUM_HEADER};
 use crate::serial::{SerialImuSource, SourceError};
 
 /// Arguments of `mosaic serve`.
@@ -125,12 +125,7 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
     let opts = ReplayOptions::quiet(&args.model, args.adapter.as_deref());
     let (bundle, model) = open_model(rt, &opts)?;
     let mut cfg = PipelineConfig { carrier, ..PipelineConfig::default() }.with_bundle_calibration(&bundle);
-    if args.no_zupt {
-        cfg.zero_velocity = mosaic_runtime::ekf::ZuptConfig::off();
-    }
-    if args.keep_stance_segments {
-        cfg.zero_velocity.skip_segments_with_stance = false;
-    }
+    apply_zero_velocity_flags(&mut cfg, args.no_zupt, args.keep_stance_segments);
     let mut pipe: Pipeline = Pipeline::new(Some(model), cfg)?;
     let mut src = open_until_ready(args)?;
     let stdout = std::io::stdout();

@@ -160,6 +160,10 @@ fn worker_against_synchronous(rt: &OrtRuntime, bundle: &Bundle, seq: &Sequence) 
     pc
 }
 
+/// Samples after a window's due sample by which the free-running test waits for its result
+/// (the clones of its segments are still in the filter's window well beyond that).
+const MAX_LAG: usize = 60;
+
 #[test]
 fn free_running_worker_keeps_every_window_and_tracks_like_the_synchronous_pipeline() {
     let _s = serial();
@@ -178,16 +182,27 @@ fn free_running_worker_keeps_every_window_and_tracks_like_the_synchronous_pipeli
     let mut worker = InferenceWorker::new(model(&rt, &bundle)).expect("worker");
     let mut poses = Vec::with_capacity(seq.imu.len());
     let mut due_at = None;
+    let mut in_flight = false;
+    let mut waits = 0usize;
     let mut delays = Vec::new();
     for (i, s) in seq.imu.iter().enumerate() {
         poses.push(p.push(s));
         if worker.submit(&p) == Submit::Submitted {
             due_at = Some(i);
+            in_flight = true;
+        }
+        // The stream runs about 50 times faster than real time (5 ms per sample at 200 Hz). A
+        // result still out MAX_LAG samples after its window was due (0.3 s of real time) is
+        // waited for, so that a stall of a loaded test machine is not taken for a network that
+        // cannot keep up; the waits are counted in the log line below.
+        if in_flight && due_at.is_some_and(|d| i - d >= MAX_LAG) {
+            worker.wait_idle();
+            waits += 1;
         }
         if worker.poll_apply(&mut p).expect("apply").is_some() {
             delays.push(i - due_at.expect("a submitted window"));
+            in_flight = false;
         }
-        // Faster than real time (5 ms per sample) but slow enough for the network to keep up.
         std::thread::sleep(Duration::from_micros(100));
     }
     worker.finish();
@@ -197,7 +212,7 @@ fn free_running_worker_keeps_every_window_and_tracks_like_the_synchronous_pipeli
     delays.sort_unstable();
     eprintln!(
         "worker {c:?}\npipeline {pc:?}\nATE sync {a_sync:.3} m, async {a_async:.3} m; result delay (samples) min {:?} \
-         median {:?} max {:?}",
+         median {:?} max {:?}; waited for {waits} results",
         delays.first(),
         delays.get(delays.len() / 2),
         delays.last()

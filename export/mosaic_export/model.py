@@ -509,10 +509,19 @@ def carrier_prior(carrier: torch.Tensor, on: float = 0.85) -> torch.Tensor:
     return q
 
 
-def nll_vel_terms(vel, var, target):
-    """Per-window (NLL, MSE): diagonal Gaussian NLL (1/T sum_t) and velocity MSE (1/T sum_t ||.||^2)."""
+def nll_vel_terms(vel, var, target, beta: float = 0.0):
+    """Per-window (NLL, MSE): diagonal Gaussian NLL (1/T sum_t) and velocity MSE (1/T sum_t ||.||^2).
+
+    `beta` > 0 weighs each NLL element by the predicted variance to the power beta, held constant
+    in the gradient (the beta-NLL of Seitzer et al., 2022): the NLL's pull on the mean is r / var,
+    so a window predicted as uncertain (a fast flight) moves the mean little; with beta = 1 the
+    mean's gradient is that of the MSE. The variance's optimum (var = r^2) is the same for every
+    beta. 0 (the default) is the plain NLL."""
     r = target - vel
-    nll = (0.5 * (r * r / var + torch.log(var))).sum(dim=2).mean(dim=1)
+    elem = 0.5 * (r * r / var + torch.log(var))
+    if beta != 0.0:
+        elem = elem * var.detach() ** beta
+    nll = elem.sum(dim=2).mean(dim=1)
     mse = (r * r).sum(dim=2).mean(dim=1)
     return nll, mse
 

@@ -3,7 +3,7 @@
     python -m mosaic_export.train --windows <dir with train.npz, val.npz> --out <run dir>
         [--variant mosaic|single_expert|onehot|single_carrier] [--epochs N] [--max-minutes M]
         [--resume] [--seed S] [--device cpu|cuda] [--batch B] [--in-ch 9|6] [--export models/<name>]
-        [--ema-decay D] [--real-weight F] [--context-dilations D1,D2,...]
+        [--ema-decay D] [--real-weight F] [--context-dilations D1,D2,...] [--nll-beta B]
 
 Windows files (from `python -m mosaic_export.data.build_windows`): `imu_l0 (N,500,9) f32` (acc m/s^2
 0:3 and gyro rad/s 3:6 in frame L0, up_imu 6:9: the world z axis in the IMU frame, unitless),
@@ -16,7 +16,9 @@ Loss (paper Eq. loss): weighted mean over windows of NLL + velocity MSE + lambda
 plus lambda_orth * mean |cos| between prototypes. Adam (weight decay 1e-4), lr 1e-3 cosine-annealed
 to 1e-5 over --epochs, batch 128. Augmentation on the fly: a random rotation about gravity (L0 z)
 applied to the window and its labels together (acc, gyro and velocity; up_imu is yaw invariant and
-passes through unchanged), and Gaussian noise on the acc and gyro channels.
+passes through unchanged), and Gaussian noise on the acc and gyro channels. `--nll-beta B` (off by
+default) weighs the training NLL by the detached predicted variance to the power B (beta-NLL), so
+that the mean of an uncertain window is pulled as hard as under the MSE; validation keeps B = 0.
 
 Variants (ablations of the paper's appendix):
   mosaic          K = 4 experts, Gumbel-Softmax routing in training, softmax at inference.
@@ -350,15 +352,17 @@ def carrier_mse_scale(data: "WindowSet") -> torch.Tensor:
 
 
 def batch_loss(net: MosaicNet, imu, vel, carrier, weight, lambda_orth: float, lambda_car: float, training: bool,
-               mse_scale: torch.Tensor | None = None):
+               mse_scale: torch.Tensor | None = None, nll_beta: float = 0.0):
     """Returns (total loss, dict of weighted-mean terms, per-window squared error mean, routing weights).
 
-    `mse_scale` (per carrier) normalises the velocity-MSE term; None leaves it in (m/s)^2."""
+    `mse_scale` (per carrier) normalises the velocity-MSE term; None leaves it in (m/s)^2.
+    `nll_beta` weighs the NLL by the detached predicted variance to that power (`nll_vel_terms`);
+    validation passes 0, so validation losses and the best checkpoint compare across settings."""
     variant = net.cfg.variant
     feat, u1, u2, logits = net.encode(imu)
     w = routing_weights(net, logits, carrier, training)
     v, s, _ = net.head(feat, u1, u2, w)
-    nll, mse = nll_vel_terms(v, s, vel)
+    nll, mse = nll_vel_terms(v, s, vel, beta=nll_beta)
     q = carrier_prior(carrier)
     if variant in ("single_expert", "single_carrier"):
         # router as a classifier only: features detached, cross-entropy on the label
@@ -550,6 +554,17 @@ def _carrier_list(value: str) -> list[str]:
     return names
 
 
+def _nll_beta(value: str) -> float:
+    """A beta-NLL exponent in [0, 1]; anything else is an argument error."""
+    try:
+        beta = float(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number in [0, 1], got {value!r}") from None
+    if not 0.0 <= beta <= 1.0:
+        raise argparse.ArgumentTypeError(f"expected a number in [0, 1], got {beta:g}")
+    return beta
+
+
 def _dilations(value: str) -> tuple[int, ...]:
     """Comma-separated positive integers ('' for none), checked by ModelConfig itself, so that a bad
     value fails here with the flag's name, before any data is read, by the one rule the config has."""
@@ -602,6 +617,10 @@ def parse_args(argv):
                          "best.pt and the export use the average; 0 = off (default)")
     ap.add_argument("--mse-norm", choices=("none", "carrier"), default="none",
                     help="carrier: divide the velocity MSE by each carrier's mean squared label speed")
+    ap.add_argument("--nll-beta", type=_nll_beta, default=0.0,
+                    help="weigh the training NLL by the detached predicted variance to this power, in [0, 1] "
+                         "(beta-NLL; 1: the mean learns as under the MSE alone); validation keeps the plain "
+                         "NLL; 0 = off (default)")
     ap.add_argument("--export", type=Path, default=None, help="bundle folder to export to at the end, e.g. models/mosaic-v1")
     ap.add_argument("--make-synthetic", type=int, default=None, metavar="N",
                     help="write N synthetic training windows (and N/4 validation) into --windows and exit")
@@ -713,7 +732,8 @@ def run(argv: list[str] | None = None) -> dict:
             if float(wt.sum()) <= 0:
                 continue
             loss, _, _, _ = batch_loss(net, imu.to(device), vel.to(device), car.to(device), wt.to(device),
-                                       args.lambda_orth, args.lambda_car, training=True, mse_scale=mse_scale)
+                                       args.lambda_orth, args.lambda_car, training=True, mse_scale=mse_scale,
+                                       nll_beta=args.nll_beta)
             if not torch.isfinite(loss):
                 raise TrainError(f"epoch {epoch}: non-finite training loss; lower --lr")
             opt.zero_grad(set_to_none=True)

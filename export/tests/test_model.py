@@ -173,6 +173,33 @@ def test_nll_and_mse_match_the_formula():
         assert abs(float(mse[b]) - ref_m / 5) < 1e-5
 
 
+def test_beta_nll_weighs_by_the_detached_variance():
+    torch.manual_seed(2)
+    v = torch.randn(2, 5, 3, requires_grad=True)
+    s = (torch.rand(2, 5, 3) + 0.1).requires_grad_(True)
+    y = torch.randn(2, 5, 3)
+    nll0, _ = nll_vel_terms(v, s, y)
+    nll1, _ = nll_vel_terms(v, s, y, beta=1.0)
+    r = (y - v).detach()
+    ref = (0.5 * (r * r / s.detach() + torch.log(s.detach())) * s.detach()).sum(dim=2).mean(dim=1)
+    assert torch.allclose(nll1, ref, atol=1e-6)
+    assert not torch.allclose(nll0, nll1)
+    # beta = 1: the mean's gradient is half the MSE's, whatever the variance
+    (gv,) = torch.autograd.grad(nll1.sum(), v, retain_graph=True)
+    assert torch.allclose(gv, -r / 5, atol=1e-6)
+    (gv0,) = torch.autograd.grad(nll0.sum(), v)
+    assert not torch.allclose(gv0, gv)
+    # the variance's gradient is the plain NLL's times var^beta, so its optimum stays at var = r^2:
+    # at var = r^2 + d it is 0.5 d / var^(2 - beta) per element (1/5: the mean over the 5 samples)
+    d = 1e-2
+    s_off = (r * r + d).requires_grad_(True)
+    for beta in (0.0, 0.5, 1.0):
+        n, _ = nll_vel_terms(v.detach(), s_off, y, beta=beta)
+        (gs,) = torch.autograd.grad(n.sum(), s_off)
+        scaled = gs * 5 * s_off.detach() ** (2 - beta)
+        assert torch.allclose(scaled, torch.full_like(scaled, 0.5 * d), rtol=1e-3, atol=1e-6), beta
+
+
 def test_carrier_prior_and_kl():
     q = carrier_prior(torch.tensor([2, 0]))
     assert torch.allclose(q.sum(dim=1), torch.ones(2))

@@ -300,6 +300,36 @@ def test_any_mounting_names_carriers():
         parse_args(base + ["--any-mounting", "pedestrain"])  # a typo must not silently disable it
 
 
+def test_nll_beta_flag_and_its_effect_on_the_training_loss_only():
+    from mosaic_export.train import parse_args
+
+    base = ["--windows", "w", "--out", "o"]
+    assert parse_args(base).nll_beta == 0.0
+    assert parse_args(base + ["--nll-beta", "0.5"]).nll_beta == 0.5
+    for bad in ("-0.1", "1.5", "half"):
+        with pytest.raises(SystemExit):
+            parse_args(base + ["--nll-beta", bad])
+    torch.manual_seed(0)
+    d = synthetic_windows(4, 2)
+    net = MosaicNet(ModelConfig())
+    imu, vel = torch.from_numpy(d["imu_l0"]), torch.from_numpy(d["vel_l0"])
+    car, wt = torch.from_numpy(d["carrier"]), torch.from_numpy(d["weight"])
+    out = {}
+    for beta in (0.0, 1.0):
+        net.zero_grad()
+        torch.manual_seed(1)  # same Gumbel draw
+        loss, terms, _, _ = batch_loss(net, imu, vel, car, wt, 0.1, 0.1, training=True, nll_beta=beta)
+        loss.backward()
+        out[beta] = (float(loss), terms["nll"], net.encoder.stem.conv.weight.grad.clone())
+    assert out[0.0][0] != pytest.approx(out[1.0][0])
+    assert out[0.0][1] != pytest.approx(out[1.0][1])
+    assert not torch.allclose(out[0.0][2], out[1.0][2])
+    # the default is the plain NLL
+    torch.manual_seed(1)
+    plain, _, _, _ = batch_loss(net, imu, vel, car, wt, 0.1, 0.1, training=True)
+    assert float(plain) == pytest.approx(out[0.0][0])
+
+
 def test_weight_average_follows_the_weights_and_resumes(tmp_path):
     from mosaic_export.train import WeightAverage
 

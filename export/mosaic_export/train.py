@@ -18,7 +18,8 @@ to 1e-5 over --epochs, batch 128. Augmentation on the fly: a random rotation abo
 applied to the window and its labels together (acc, gyro and velocity; up_imu is yaw invariant and
 passes through unchanged), and Gaussian noise on the acc and gyro channels. `--nll-beta B` (off by
 default) weighs the training NLL by the detached predicted variance to the power B (beta-NLL), so
-that the mean of an uncertain window is pulled as hard as under the MSE; validation keeps B = 0.
+that the mean of an uncertain window is pulled harder (B = 1: as by half the MSE, whatever the
+variance); validation keeps B = 0.
 
 Variants (ablations of the paper's appendix):
   mosaic          K = 4 experts, Gumbel-Softmax routing in training, softmax at inference.
@@ -619,7 +620,7 @@ def parse_args(argv):
                     help="carrier: divide the velocity MSE by each carrier's mean squared label speed")
     ap.add_argument("--nll-beta", type=_nll_beta, default=0.0,
                     help="weigh the training NLL by the detached predicted variance to this power, in [0, 1] "
-                         "(beta-NLL; 1: the mean learns as under the MSE alone); validation keeps the plain "
+                         "(beta-NLL; 1: the mean's gradient is half the MSE's); validation keeps the plain "
                          "NLL; 0 = off (default)")
     ap.add_argument("--export", type=Path, default=None, help="bundle folder to export to at the end, e.g. models/mosaic-v1")
     ap.add_argument("--make-synthetic", type=int, default=None, metavar="N",

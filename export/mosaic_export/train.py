@@ -502,6 +502,7 @@ def training_report(state: dict, best: dict, wall_s: float, manifest_hint: dict)
         f"device `{args['device']}`, {args.get('threads', torch.get_num_threads())} CPU threads",
         f"- optimiser: Adam lr {args['lr']} cosine to {args['lr_min']}, weight decay {args['weight_decay']}, "
         f"batch {args['batch']}; lambda_orth {args['lambda_orth']}, lambda_car {args['lambda_car']}; "
+        f"training NLL: {'beta-NLL, beta ' + format(args['nll_beta'], 'g') if args.get('nll_beta') else 'plain'}; "
         f"recorded windows' weight x{args.get('real_weight', 1.0):g} within their carrier; "
         f"weights: {'moving average, decay ' + str(args['ema_decay']) if args.get('ema_decay') else 'as trained (no averaging)'}; "
         f"augmentation: yaw rotation over {args.get('yaw_aug_deg', '360')} deg, IMU noise acc {args['acc_noise']} m/s^2, gyro {args['gyro_noise']} rad/s, low-pass on {args.get('lowpass_prob', 0.0):g} of the windows; up_imu re-mounted: any orientation for {', '.join(args.get('any_mounting', [])) or 'none'}, {args.get('mount_jitter_deg', 0.0):g} deg for the others",

@@ -253,6 +253,7 @@ def test_train_resume_and_export(tmp_path):
     assert "training_report.md" in m["files"] and "loss_curve.png" in m["files"]
     report = (bundle / "training_report.md").read_text()
     assert "velocity RMSE" in report and "Data mix" in report and m["provenance"]["git_commit"]
+    assert "training NLL: plain;" in report
     assert m["provenance"]["checkpoint_epoch"] in (1, 2, 3) and m["provenance"]["variant"] == "single_expert"
     assert m["params"]["base"] < 300_000  # one expert instead of four
     with pytest.raises(TrainError, match="trained as single_expert"):
@@ -328,6 +329,16 @@ def test_nll_beta_flag_and_its_effect_on_the_training_loss_only():
     torch.manual_seed(1)
     plain, _, _, _ = batch_loss(net, imu, vel, car, wt, 0.1, 0.1, training=True)
     assert float(plain) == pytest.approx(out[0.0][0])
+
+
+def test_nll_beta_run_names_it_in_the_training_report(tmp_path):
+    win = tmp_path / "windows"
+    write_synthetic_dir(win, 16, 8, seed=4)
+    bundle = tmp_path / "bundle"
+    run(["--windows", str(win), "--out", str(tmp_path / "run"), "--batch", "8", "--epochs", "1",
+         "--nll-beta", "0.5", "--export", str(bundle)])
+    assert "training NLL: beta-NLL, beta 0.5;" in (bundle / "training_report.md").read_text()
+    verify_bundle(bundle)
 
 
 def test_weight_average_follows_the_weights_and_resumes(tmp_path):

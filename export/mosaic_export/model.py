@@ -515,8 +515,8 @@ def nll_vel_terms(vel, var, target, beta: float = 0.0):
     `beta` > 0 weighs each NLL element by the predicted variance to the power beta, held constant
     in the gradient (the beta-NLL of Seitzer et al., 2022): the NLL's pull on the mean is r / var,
     so a window predicted as uncertain (a fast flight) moves the mean little; with beta = 1 the
-    mean's gradient is half the MSE's, whatever the variance. The variance's optimum (var = r^2) is the same for every
-    beta. 0 (the default) is the plain NLL."""
+    mean's gradient is half the MSE's, whatever the variance. The variance's optimum (var = r^2)
+    is the same for every beta. 0 (the default) is the plain NLL."""
     r = target - vel
     elem = 0.5 * (r * r / var + torch.log(var))
     if beta != 0.0:

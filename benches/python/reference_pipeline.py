@@ -535,6 +535,9 @@ def softplus(x):
 
 class Model:
     def __init__(self, bundle: Path, manifest: dict, threads: int, adapter: bool = False):
+        if manifest.get("yaw_average") is not None:
+            raise SystemExit(f"{bundle}: the manifest asks for yaw averaging (yaw_average), which this reference "
+                             "does not implement; compare on a bundle without it")
         g = manifest["graphs"]
         # input channels C of imu_l0 [1, T, C]: 6 (acc, gyro) or 9 (plus up_imu, world z in the IMU frame)
         self.in_ch = int(next(t for t in g["encoder"]["inputs"] if t["name"] == "imu_l0")["shape"][2])

@@ -194,6 +194,26 @@ def verify_bundle(bundle_dir: Path | str) -> dict:
         raise BundleError(f"manifest.json: malformed entry ({type(e).__name__}: {e})") from e
 
 
+MAX_YAW_COPIES = 64  # as the runtime's YawAverage::MAX_COPIES
+
+
+def yaw_average_of(manifest: dict) -> tuple[frozenset[int], int] | None:
+    """The manifest's `yaw_average` as (carrier indices, copies), or None when it has none.
+    Raises ValueError on unknown carriers, keys or a number of copies outside 2..64."""
+    spec = manifest.get("yaw_average")
+    if spec is None:
+        return None
+    if not isinstance(spec, dict) or set(spec) != {"carriers", "copies"}:
+        raise ValueError(f"yaw_average must have exactly the keys carriers and copies, got {spec!r}")
+    unknown = [c for c in spec["carriers"] if c not in CARRIERS]
+    if unknown:
+        raise ValueError(f"yaw_average: unknown carrier {unknown[0]!r} (one of {', '.join(CARRIERS)})")
+    copies = spec["copies"]
+    if not isinstance(copies, int) or not 2 <= copies <= MAX_YAW_COPIES:
+        raise ValueError(f"yaw_average needs 2..{MAX_YAW_COPIES} copies, got {copies!r}")
+    return frozenset(CARRIERS.index(c) for c in spec["carriers"]), copies
+
+
 def _verify(bundle_dir: Path, m: dict) -> dict:
     missing = [k for k in MANIFEST_KEYS if k not in m]
     if missing:
@@ -245,6 +265,10 @@ def _verify(bundle_dir: Path, m: dict) -> dict:
         raise BundleError(f"{graphs['encoder']['file']}: imu_l0 shape {imu} != [1, window {m['window']}, C] "
                           f"with C in {list(INPUT_CHANNELS)}")
     channels = int(imu[2])
+    try:
+        yaw_average_of(m)
+    except ValueError as e:
+        raise BundleError(f"manifest.json: {e}") from None
     _check_model_config(bundle_dir, files, channels)
     _check_fixture(bundle_dir, files, channels)
     _check_anchors(bundle_dir, m, channels)

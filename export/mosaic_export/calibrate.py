@@ -10,6 +10,12 @@ variance ratio; chi2_1's median is 0.455). Errors that are correlated in time, w
 variance cannot express, are absorbed in lambda. The model gets the bundle's C input channels (the
 first C of the windows file's 9: a 6-channel bundle sees acc and gyro only).
 
+The network runs as the runtime runs it, with the bundle's yaw averaging when its manifest has a
+`yaw_average` (`mosaic_export.runner`). `--yaw-average pedestrian:8` writes that setting (carriers
+joined by commas, then the number of rotated copies) before calibrating, `--yaw-average none`
+removes it; without the flag the manifest's setting is kept. `--lambda-from plain` fits Lambda_c
+on the windows run as given even so (the calibration records which: `calibration.yaw_average`).
+
 usage: python -m mosaic_export.calibrate --bundle models/mosaic-v1 --windows export/.cache/windows/val.npz
 """
 
@@ -22,13 +28,14 @@ from pathlib import Path
 import numpy as np
 
 from mosaic_export import CARRIERS
-from mosaic_export.runner import BundleRunner
+from mosaic_export.runner import BundleRunner, yaw_average_of
 
 CHI2_1_MEDIAN = 0.454936
 
 
-def calibrate(bundle: Path, windows: Path, max_windows: int = 4000) -> dict:
-    runner = BundleRunner(bundle)
+def calibrate(bundle: Path, windows: Path, max_windows: int = 4000, yaw_average: bool = True) -> dict:
+    """Lambda_c from `windows`; `yaw_average=False` runs them as given whatever the manifest asks."""
+    runner = BundleRunner(bundle, yaw_average=yaw_average)
     z = np.load(windows)
     imu, vel, car = z["imu_l0"], z["vel_l0"], z["carrier"]
     n = min(len(car), max_windows)
@@ -58,7 +65,26 @@ def calibrate(bundle: Path, windows: Path, max_windows: int = 4000) -> dict:
         lam.append([round(float(x), 4) for x in lk])
         stats[name] = {"segments": int(len(r)), "median_ratio": [round(float(x), 4) for x in np.median(r, axis=0)]}
     return {"lambda": lam, "carriers": list(CARRIERS), "calibration": {"windows": n, "source": str(windows), "per_carrier": stats,
+            "yaw_average": runner.manifest.get("yaw_average") if yaw_average else None,
             "method": "lambda^2 = median((z - z_true)^2 / n) / median(chi2_1) per carrier and axis, segments T/4..T/2 and T/2..3T/4"}}
+
+
+def parse_yaw_average(spec: str) -> dict | None:
+    """`CARRIER[,CARRIER...]:COPIES` -> the manifest's `yaw_average`; `none` -> None."""
+    if spec == "none":
+        return None
+    names, sep, copies = spec.rpartition(":")
+    if not sep or not names:
+        raise argparse.ArgumentTypeError(f"expected CARRIER[,CARRIER...]:COPIES or none, got {spec!r}")
+    try:
+        out = {"carriers": names.split(","), "copies": int(copies)}
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"the number of copies in {spec!r} is not an integer") from None
+    try:
+        yaw_average_of({"yaw_average": out})
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+    return out
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -66,9 +92,21 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--bundle", type=Path, required=True)
     ap.add_argument("--windows", type=Path, required=True, help="validation windows .npz (never evaluation data)")
     ap.add_argument("--max-windows", type=int, default=4000)
+    ap.add_argument("--yaw-average", type=parse_yaw_average, default=argparse.SUPPRESS, metavar="CARRIERS:COPIES",
+                    help="write the manifest's yaw averaging (e.g. pedestrian:8; none: off) and calibrate with it")
+    ap.add_argument("--lambda-from", choices=("runtime", "plain"), default="runtime",
+                    help="fit Lambda_c on the network as the runtime runs it (default) or on the windows as given")
     args = ap.parse_args(argv)
-    ekf = calibrate(args.bundle, args.windows, args.max_windows)
     mpath = args.bundle / "manifest.json"
+    if hasattr(args, "yaw_average"):
+        manifest = json.loads(mpath.read_text())
+        if args.yaw_average is None:
+            manifest.pop("yaw_average", None)
+        else:
+            manifest["yaw_average"] = args.yaw_average
+        mpath.write_text(json.dumps(manifest, indent=2) + "\n")
+        print(f"yaw averaging: {args.yaw_average or 'off'}")
+    ekf = calibrate(args.bundle, args.windows, args.max_windows, yaw_average=args.lambda_from == "runtime")
     manifest = json.loads(mpath.read_text())
     manifest["ekf"] = ekf
     mpath.write_text(json.dumps(manifest, indent=2) + "\n")

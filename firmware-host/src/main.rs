@@ -91,6 +91,10 @@ enum Command {
         /// applied (by default those segments are left to the zero-velocity updates).
         #[arg(long)]
         keep_stance_segments: bool,
+        /// Run every window as given, without the yaw averaging that the bundle's manifest asks
+        /// for (`yaw_average`).
+        #[arg(long)]
+        no_yaw_average: bool,
         #[command(flatten)]
         ort: OrtArgs,
     },
@@ -121,6 +125,10 @@ enum Command {
         /// applied (by default those segments are left to the zero-velocity updates).
         #[arg(long)]
         keep_stance_segments: bool,
+        /// Run every window as given, without the yaw averaging that the bundle's manifest asks
+        /// for (`yaw_average`).
+        #[arg(long)]
+        no_yaw_average: bool,
         #[command(flatten)]
         ort: OrtArgs,
     },
@@ -212,7 +220,18 @@ fn main() -> Result<()> {
             println!("sessions opened on {} (adapter {})", rt.library().display(), model.adapter_enabled());
             Ok(())
         }
-        Command::Replay { model, seq, out, adapter, carrier, oracle, no_zupt, keep_stance_segments, ort } => {
+        Command::Replay {
+            model,
+            seq,
+            out,
+            adapter,
+            carrier,
+            oracle,
+            no_zupt,
+            keep_stance_segments,
+            no_yaw_average,
+            ort,
+        } => {
             let rt = ort.runtime()?;
             let s = mosaic_runtime::sequence::Sequence::load(&seq, None)?;
             let opts = replay::ReplayOptions {
@@ -225,6 +244,7 @@ fn main() -> Result<()> {
                 floor: oracle.is_none(),
                 zero_velocity: !no_zupt,
                 keep_stance_segments,
+                yaw_average: !no_yaw_average,
             };
             let r = replay::replay(&rt, &opts, &s, &out)?;
             replay::print_summary(&r);
@@ -241,6 +261,7 @@ fn main() -> Result<()> {
             no_plots,
             no_zupt,
             keep_stance_segments,
+            no_yaw_average,
             ort,
         } => {
             if let Some(c) = &adapter_carrier {
@@ -268,6 +289,7 @@ fn main() -> Result<()> {
                 floor: true,
                 zero_velocity: !no_zupt,
                 keep_stance_segments,
+                yaw_average: !no_yaw_average,
             };
             let rep = eval::eval(&rt, &opts, &suite, &out, &abl, adapter_carrier.as_deref())?;
             println!("{}", eval::markdown(&rep));
@@ -301,6 +323,7 @@ fn main() -> Result<()> {
                 floor: true,
                 zero_velocity: true,
                 keep_stance_segments: false,
+                yaw_average: true,
             };
             println!("MosaicIMU Edge demo: replaying {} with models/mosaic-v1", seq.display());
             let r = replay::replay(&rt, &opts, &s, &out)?;

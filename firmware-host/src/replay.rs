@@ -10,7 +10,7 @@ use mosaic_runtime::bundle::{Bundle, CARRIERS};
 use mosaic_runtime::ekf::ZuptConfig;
 use mosaic_runtime::geometry::rz;
 use mosaic_runtime::metrics::{self, Metrics, TrajPoint};
-use mosaic_runtime::model::{ModelOptions, MosaicModel};
+use mosaic_runtime::model::{ModelOptions, MosaicModel, YawAverage};
 use mosaic_runtime::onnx::OrtRuntime;
 use mosaic_runtime::pipeline::{default_filter_config, Pipeline, PipelineConfig, PipelineCounters};
 use mosaic_runtime::sequence::{GtState, InitMode, Origin, Sequence};
@@ -38,6 +38,9 @@ pub struct ReplayOptions {
     /// (`--keep-stance-segments`; by default they are left out,
     /// `ZuptConfig::skip_segments_with_stance`).
     pub keep_stance_segments: bool,
+    /// Yaw averaging as the bundle's manifest asks (`yaw_average`; `false`: off,
+    /// `--no-yaw-average`); see `mosaic_runtime::model::YawAverage`.
+    pub yaw_average: bool,
 }
 
 impl ReplayOptions {
@@ -53,6 +56,7 @@ impl ReplayOptions {
             floor: false,
             zero_velocity: true,
             keep_stance_segments: false,
+            yaw_average: true,
         }
     }
 }
@@ -157,6 +161,9 @@ pub struct ReplayReport {
     /// default; counted in `counters.segments_skipped_still`), `kept (--keep-stance-segments)`, or
     /// `all kept (no zero-velocity updates)` where `zero_velocity` is off.
     pub stance_segments: &'static str,
+    /// Yaw averaging of the network's windows (`mosaic_runtime::model::YawAverage`): `off`
+    /// (the bundle asks for none), `off (--no-yaw-average)`, or the averaged carriers and copies.
+    pub yaw_average: String,
     pub counters: PipelineCounters,
     pub mean_routing_weights: [f64; 4],
 }
@@ -374,7 +381,10 @@ pub fn open_model(rt: &OrtRuntime, opts: &ReplayOptions) -> Result<(Bundle, Mosa
         Some(p) => Some(crate::adapt_io::load_theta(p, bundle.manifest.theta_len)?),
         None => None,
     };
-    let model = MosaicModel::new(rt, &bundle, ModelOptions { adapter: theta.is_some(), theta })?;
+    let mut model = MosaicModel::new(rt, &bundle, ModelOptions { adapter: theta.is_some(), theta })?;
+    if opts.yaw_average {
+        model.set_yaw_average(YawAverage::of_bundle(&bundle)?);
+    }
     Ok((bundle, model))
 }
 
@@ -422,6 +432,14 @@ pub fn replay(rt: &OrtRuntime, opts: &ReplayOptions, seq: &Sequence, out: &Path)
         (ZeroVelocityUse::On, false) => "kept (--keep-stance-segments)",
         _ => "all kept (no zero-velocity updates)",
     };
+    let yaw_average = match (model.yaw_average(), bundle.manifest.yaw_average.as_ref()) {
+        (Some(y), _) => {
+            let names: Vec<&str> = (0..CARRIERS.len()).filter(|&c| y.averages(c)).map(|c| CARRIERS[c]).collect();
+            format!("{}: {} copies", names.join(", "), y.copies())
+        }
+        (None, Some(_)) => "off (--no-yaw-average)".to_string(),
+        (None, None) => "off".to_string(),
+    };
     let (run, velocities) = match opts.oracle {
         Some(axes) => (run_oracle(seq, cfg.clone(), axes, opts.progress)?, format!("ground truth ({})", axes.label())),
         None => (run_pipeline(seq, Some(model), cfg.clone(), opts.progress)?, "network".to_string()),
@@ -465,6 +483,7 @@ pub fn replay(rt: &OrtRuntime, opts: &ReplayOptions, seq: &Sequence, out: &Path)
         velocities,
         zero_velocity,
         stance_segments,
+        yaw_average,
         counters: c,
         mean_routing_weights: run.mean_weights,
     };

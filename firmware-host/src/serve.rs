@@ -47,6 +47,10 @@ pub struct ServeArgs {
     /// applied (by default those segments are left to the zero-velocity updates, as in replay).
     #[arg(long)]
     pub keep_stance_segments: bool,
+    /// Run every window as given, without the yaw averaging that the bundle's manifest asks for
+    /// (`yaw_average`), as in replay.
+    #[arg(long)]
+    pub no_yaw_average: bool,
     /// Also write the trajectory as a TUM file.
     #[arg(long)]
     pub tum: Option<PathBuf>,
@@ -122,7 +126,10 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
         .iter()
         .position(|c| *c == args.carrier)
         .with_context(|| format!("unknown carrier `{}`", args.carrier))?;
-    let opts = ReplayOptions::quiet(&args.model, args.adapter.as_deref());
+    let opts = ReplayOptions {
+        yaw_average: !args.no_yaw_average,
+        ..ReplayOptions::quiet(&args.model, args.adapter.as_deref())
+    };
     let (bundle, model) = open_model(rt, &opts)?;
     let mut cfg = PipelineConfig { carrier, ..PipelineConfig::default() }.with_bundle_calibration(&bundle);
     apply_zero_velocity_flags(&mut cfg, args.no_zupt, args.keep_stance_segments);

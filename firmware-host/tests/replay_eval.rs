@@ -328,3 +328,47 @@ fn replay_reports_zero_velocity_updates_and_no_zupt_turns_them_off() {
     assert_eq!(count(&drone), 0);
     let _ = std::fs::remove_dir_all(&d);
 }
+
+fn copy_dir(src: &Path, dst: &Path) {
+    std::fs::create_dir_all(dst).unwrap();
+    for e in std::fs::read_dir(src).unwrap() {
+        let e = e.unwrap();
+        let to = dst.join(e.file_name());
+        if e.file_type().unwrap().is_dir() {
+            copy_dir(&e.path(), &to);
+        } else {
+            std::fs::copy(e.path(), &to).unwrap();
+        }
+    }
+}
+
+/// A bundle whose manifest asks for yaw averaging gets it in replay (named in metrics.json, a
+/// different trajectory), `--no-yaw-average` runs its windows as given (the shipped bundle's
+/// trajectory, bit for bit), and the shipped bundle reports it off.
+#[test]
+fn replay_applies_the_bundles_yaw_averaging_and_no_yaw_average_turns_it_off() {
+    let d = tmp("yaw");
+    let bundle = d.join("bundle");
+    copy_dir(&repo().join("models/mosaic-v1"), &bundle);
+    let mpath = bundle.join("manifest.json");
+    let mut m: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&mpath).unwrap()).unwrap();
+    m["yaw_average"] = serde_json::json!({"carriers": ["pedestrian"], "copies": 8});
+    std::fs::write(&mpath, serde_json::to_string_pretty(&m).unwrap()).unwrap();
+    let seq = repo().join("data/eval/sim_pedestrian_eval");
+    let model = bundle.to_str().unwrap();
+    let run = |out: &str, extra: &[&str]| {
+        replay_with(&seq, &d.join(out), extra);
+        let m: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(d.join(out).join("metrics.json")).unwrap()).unwrap();
+        (m, std::fs::read(d.join(out).join("trajectory.tum")).unwrap())
+    };
+    let (on, t_on) = run("on", &["--model", model]);
+    let (off, t_off) = run("off", &["--model", model, "--no-yaw-average"]);
+    let (shipped, t_shipped) = run("shipped", &[]);
+    assert_eq!(on["yaw_average"], "pedestrian: 8 copies");
+    assert_eq!(off["yaw_average"], "off (--no-yaw-average)");
+    assert_eq!(shipped["yaw_average"], "off");
+    assert_eq!(t_off, t_shipped, "--no-yaw-average runs the windows as given");
+    assert_ne!(t_on, t_shipped, "yaw averaging changed nothing");
+    let _ = std::fs::remove_dir_all(&d);
+}

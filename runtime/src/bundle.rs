@@ -122,6 +122,24 @@ pub struct Manifest {
     /// (raw f32 `[N, T, C]`, the encoder input layout), `windows` N, `carrier` (N carrier indices), provenance.
     #[serde(default)]
     pub anchors: serde_json::Value,
+    /// Yaw averaging at inference, when the bundle asks for it (absent: off); see
+    /// [`YawAverageSpec`].
+    #[serde(default)]
+    pub yaw_average: Option<YawAverageSpec>,
+}
+
+/// The manifest's `yaw_average`: windows that the router gives to one of `carriers` are run as
+/// `copies` copies rotated about L0 z (gravity) in steps of 360 deg / `copies`, and the network's
+/// velocities (rotated back) and variances are averaged
+/// ([`crate::model::MosaicModel::set_yaw_average`]). For carriers the network was trained on
+/// with yaw rotations over the whole circle, so that its answer should not depend on the yaw.
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct YawAverageSpec {
+    /// Carrier names (from `carriers`) whose windows are averaged.
+    pub carriers: Vec<String>,
+    /// Number of rotated copies, the window itself included (2..=64).
+    pub copies: usize,
 }
 
 /// Source-domain windows shipped with a bundle (see [`Manifest::anchors`]).
@@ -196,6 +214,9 @@ impl Bundle {
         }
         if m.window == 0 || m.stride == 0 || m.stride > m.window {
             return Err(Error::file(mpath, format!("window {} / stride {} invalid", m.window, m.stride)));
+        }
+        if let Some(y) = &m.yaw_average {
+            crate::model::YawAverage::from_spec(y).map_err(|e| Error::file(mpath, e.to_string()))?;
         }
         for g in REQUIRED_GRAPHS {
             if !m.graphs.contains_key(*g) {

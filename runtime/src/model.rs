@@ -10,8 +10,12 @@
 //! ```
 //! Velocity `v` is in the window frame L0 (m/s), variance `s` in (m/s)^2. All tensors and
 //! buffers are allocated in [`MosaicModel::new`]; [`MosaicModel::infer`] allocates nothing.
+//!
+//! With yaw averaging on ([`MosaicModel::set_yaw_average`]), a window whose top routing weight
+//! goes to one of the averaged carriers is run again as copies rotated about L0 z, and the
+//! outputs rotated back are averaged (see [`YawAverage`]).
 
-use crate::bundle::{Bundle, GraphSpec};
+use crate::bundle::{Bundle, GraphSpec, YawAverageSpec, CARRIERS};
 use crate::onnx::{GraphRunner, OrtRuntime};
 use crate::Error;
 
@@ -26,6 +30,73 @@ pub struct ModelOptions {
     pub adapter: bool,
     /// Adapter parameters to start with (length `theta_len`).
     pub theta: Option<Vec<f32>>,
+}
+
+/// Yaw averaging: which carriers' windows are averaged over how many rotated copies.
+///
+/// Copy `k` (0..copies) is the window with acc and gyro rotated about L0 z by
+/// `psi_k = 2 pi k / copies` (`R_z(psi_k)`; the up_imu channels are unchanged by a rotation about
+/// gravity). Its velocity is rotated back (`R_z(psi_k)^T v`), its x / y variances are the
+/// diagonal of `R_z^T diag(s) R_z` (`c^2 s_x + s^2 s_y`, `s^2 s_x + c^2 s_y`), and the result is
+/// the mean over the copies. A network trained with yaw rotations over the whole circle for a
+/// carrier should answer the same for every copy; the mean removes the part of its error that
+/// depends on the yaw. The routing, router logits, gate and encoder outputs the model reports are
+/// those of the window as given (copy 0).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct YawAverage {
+    carriers: [bool; K],
+    copies: usize,
+}
+
+impl YawAverage {
+    /// Largest number of copies accepted.
+    pub const MAX_COPIES: usize = 64;
+
+    /// Averages windows routed to a carrier with `carriers[c]` over `copies` (2..=64) copies.
+    pub fn new(carriers: [bool; K], copies: usize) -> Result<Self, Error> {
+        if !(2..=Self::MAX_COPIES).contains(&copies) {
+            return Err(Error::Config(format!("yaw averaging needs 2..={} copies, got {copies}", Self::MAX_COPIES)));
+        }
+        Ok(Self { carriers, copies })
+    }
+
+    /// From a manifest's `yaw_average` (carrier names from [`CARRIERS`]).
+    pub fn from_spec(spec: &YawAverageSpec) -> Result<Self, Error> {
+        let mut carriers = [false; K];
+        for name in &spec.carriers {
+            let Some(c) = CARRIERS.iter().position(|k| k == name) else {
+                return Err(Error::Config(format!("yaw_average: unknown carrier `{name}` (one of {CARRIERS:?})")));
+            };
+            carriers[c] = true;
+        }
+        Self::new(carriers, spec.copies)
+    }
+
+    /// The bundle's own setting (`None` when its manifest has no `yaw_average`).
+    pub fn of_bundle(bundle: &Bundle) -> Result<Option<Self>, Error> {
+        bundle.manifest.yaw_average.as_ref().map(Self::from_spec).transpose()
+    }
+
+    /// Number of copies, the window itself included.
+    pub fn copies(&self) -> usize {
+        self.copies
+    }
+
+    /// Whether windows routed to carrier `c` are averaged.
+    pub fn averages(&self, c: usize) -> bool {
+        self.carriers.get(c).copied().unwrap_or(false)
+    }
+}
+
+/// Index of the largest routing weight (the first on ties).
+fn top_carrier(w: &[f32; K]) -> usize {
+    let mut best = 0;
+    for (i, &x) in w.iter().enumerate() {
+        if x > w[best] {
+            best = i;
+        }
+    }
+    best
 }
 
 /// Numerically stable softmax over K logits.
@@ -119,13 +190,21 @@ pub struct MosaicModel {
     dvel: Vec<f32>,
     dvar: Vec<f32>,
     gate: [f32; 1],
+    // Yaw averaging: the setting, the window as given, the sums over copies, and how many
+    // copies the last window was run as.
+    yaw: Option<YawAverage>,
+    channels: usize,
+    input_copy: Vec<f32>,
+    vel_sum: Vec<f32>,
+    var_sum: Vec<f32>,
+    last_copies: usize,
 }
 
 impl MosaicModel {
     /// Opens the graphs of `bundle` and allocates every buffer.
     pub fn new(rt: &OrtRuntime, bundle: &Bundle, opts: ModelOptions) -> Result<Self, Error> {
         let m = &bundle.manifest;
-        let encoder = open_graph(rt, bundle, "encoder")?;
+        let mut encoder = open_graph(rt, bundle, "encoder")?;
         let head = open_graph(rt, bundle, "head")?;
         let (router, residual) = if opts.adapter {
             if !bundle.has_adapter() {
@@ -149,6 +228,7 @@ impl MosaicModel {
             (true, None) => bundle.theta_init()?,
         };
         let t = m.window;
+        let input_len = encoder.input_mut(0)?.len();
         let mut model = Self {
             window: t,
             beta: m.beta,
@@ -164,6 +244,12 @@ impl MosaicModel {
             dvel: vec![0.0; residual.as_ref().map_or(0, |r| r.output_len(0))],
             dvar: vec![0.0; residual.as_ref().map_or(0, |r| r.output_len(1))],
             gate: [0.0],
+            yaw: None,
+            channels: input_len / t.max(1),
+            input_copy: vec![0.0; input_len],
+            vel_sum: vec![0.0; t * 3],
+            var_sum: vec![0.0; t * 3],
+            last_copies: 0,
             encoder,
             head,
             router,
@@ -173,6 +259,11 @@ impl MosaicModel {
         };
         if model.encoder.output_len(3) != K || model.vel.len() != t * 3 || model.var.len() != t * 3 {
             return Err(Error::Contract("router_logits must be [1,4], vel_l0/var_l0 [1,T,3]".into()));
+        }
+        if model.channels < 6 || model.channels * t != input_len {
+            return Err(Error::Contract(format!(
+                "imu_l0 must be [1,T,C] with T = {t} and C >= 6, has {input_len} values"
+            )));
         }
         if model.adapter_on {
             model.set_theta(&theta)?;
@@ -228,8 +319,89 @@ impl MosaicModel {
         Ok(())
     }
 
-    /// Runs the graphs on the current input.
+    /// Turns yaw averaging on (`Some`) or off (`None`, the default of [`MosaicModel::new`]; the
+    /// bundle's own setting is [`YawAverage::of_bundle`]).
+    pub fn set_yaw_average(&mut self, yaw: Option<YawAverage>) {
+        self.yaw = yaw;
+    }
+
+    /// The yaw-averaging setting in use.
+    pub fn yaw_average(&self) -> Option<YawAverage> {
+        self.yaw
+    }
+
+    /// How many copies the last window was run as (1: not averaged; 0: no window yet).
+    pub fn last_copies(&self) -> usize {
+        self.last_copies
+    }
+
+    /// Runs the network on the current input: once, or with yaw averaging on and a top routing
+    /// weight on an averaged carrier, once per rotated copy (see [`YawAverage`]) and once more on
+    /// the window as given, which leaves the input and every reported output but the velocity
+    /// and variance as a single run would.
     pub fn infer(&mut self) -> Result<(), Error> {
+        self.last_copies = 0;
+        self.run_graphs()?;
+        self.last_copies = 1;
+        let Some(yaw) = self.yaw else {
+            return Ok(());
+        };
+        if !yaw.averages(top_carrier(&self.weights)) {
+            return Ok(());
+        }
+        self.input_copy.copy_from_slice(self.encoder.input_mut(0)?);
+        self.vel_sum.copy_from_slice(&self.vel);
+        self.var_sum.copy_from_slice(&self.var);
+        let rotated = self.run_rotated_copies(yaw.copies);
+        // The window as given goes back in whatever happened, and its run restores the outputs.
+        self.encoder.input_mut(0)?.copy_from_slice(&self.input_copy);
+        rotated?;
+        self.run_graphs()?;
+        let inv = 1.0 / yaw.copies as f32;
+        for (v, s) in self.vel.iter_mut().zip(&self.vel_sum) {
+            *v = s * inv;
+        }
+        for (v, s) in self.var.iter_mut().zip(&self.var_sum) {
+            *v = s * inv;
+        }
+        self.last_copies = yaw.copies;
+        Ok(())
+    }
+
+    /// Copies 1..copies: rotates `input_copy` into the encoder input, runs, and adds the outputs
+    /// rotated back to `vel_sum` / `var_sum`.
+    fn run_rotated_copies(&mut self, copies: usize) -> Result<(), Error> {
+        let ch = self.channels;
+        for k in 1..copies {
+            let psi = std::f64::consts::TAU * k as f64 / copies as f64;
+            let (s, c) = (psi.sin() as f32, psi.cos() as f32);
+            let input = self.encoder.input_mut(0)?;
+            for (dst, src) in input.chunks_exact_mut(ch).zip(self.input_copy.chunks_exact(ch)) {
+                dst.copy_from_slice(src);
+                for i in [0, 3] {
+                    // R_z(psi) on acc (0..3) and gyro (3..6).
+                    dst[i] = c * src[i] - s * src[i + 1];
+                    dst[i + 1] = s * src[i] + c * src[i + 1];
+                }
+            }
+            self.run_graphs()?;
+            let rows = self.vel.chunks_exact(3).zip(self.var.chunks_exact(3));
+            let sums = self.vel_sum.chunks_exact_mut(3).zip(self.var_sum.chunks_exact_mut(3));
+            for ((v, q), (vs, qs)) in rows.zip(sums) {
+                // R_z(psi)^T back to the window's own L0.
+                vs[0] += c * v[0] + s * v[1];
+                vs[1] += -s * v[0] + c * v[1];
+                vs[2] += v[2];
+                qs[0] += c * c * q[0] + s * s * q[1];
+                qs[1] += s * s * q[0] + c * c * q[1];
+                qs[2] += q[2];
+            }
+        }
+        Ok(())
+    }
+
+    /// One pass of the graphs (encoder, router correction, head, adapter residual).
+    fn run_graphs(&mut self) -> Result<(), Error> {
         let mut logits = [0f32; K];
         self.encoder.run(&mut [&mut self.feat, &mut self.skip1, &mut self.skip2, &mut logits])?;
         self.logits = logits;

@@ -193,3 +193,27 @@ fn bundle_anchor_entries_that_do_not_match_their_file_are_named() {
     assert!(Bundle::load(&dir).expect("loads").anchor_windows().expect("ok").is_none());
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn bundle_yaw_average_setting_is_checked_at_load() {
+    let d = copy_bundle("yaw");
+    let mut m = manifest(&d);
+    m["yaw_average"] = serde_json::json!({"carriers": ["pedestrian"], "copies": 8});
+    write_manifest(&d, &m);
+    let b = Bundle::load(&d).expect("a valid yaw_average loads");
+    let y = mosaic_runtime::model::YawAverage::of_bundle(&b).expect("setting").expect("present");
+    assert_eq!(y.copies(), 8);
+    assert!(y.averages(1) && !y.averages(0) && !y.averages(3));
+    for (bad, want) in [
+        (serde_json::json!({"carriers": ["walker"], "copies": 8}), "unknown carrier `walker`"),
+        (serde_json::json!({"carriers": ["pedestrian"], "copies": 1}), "2..=64 copies, got 1"),
+        (serde_json::json!({"carriers": ["pedestrian"], "copies": 65}), "2..=64 copies, got 65"),
+        (serde_json::json!({"carriers": ["pedestrian"], "copies": 8, "every": 2}), "unknown field `every`"),
+    ] {
+        m["yaw_average"] = bad;
+        write_manifest(&d, &m);
+        let e = load_err(&d);
+        assert!(e.contains("manifest.json") && e.contains(want), "{e}");
+    }
+    let _ = std::fs::remove_dir_all(&d);
+}

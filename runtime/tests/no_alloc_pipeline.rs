@@ -1,6 +1,6 @@
 //! Zero Rust heap allocations on the real-time path after initialisation: 10,000 samples with
-//! more than 30 windows through the full pipeline (network with adapter, EKF updates), including
-//! one theta swap between windows. Counted by a global allocator wrapper.
+//! more than 30 windows through the full pipeline (network with adapter and yaw averaging, EKF
+//! updates), including one theta swap between windows. Counted by a global allocator wrapper.
 #[path = "common/alloc_probe.rs"]
 mod alloc_probe;
 
@@ -11,7 +11,7 @@ use std::sync::atomic::Ordering;
 
 use mosaic_runtime::bundle::Bundle;
 use mosaic_runtime::imu::ImuSample;
-use mosaic_runtime::model::{ModelOptions, MosaicModel};
+use mosaic_runtime::model::{ModelOptions, MosaicModel, YawAverage};
 use mosaic_runtime::pipeline::{Pipeline, PipelineConfig};
 
 #[global_allocator]
@@ -33,7 +33,9 @@ fn with_jolts(i: usize) -> ImuSample {
 fn no_alloc_pipeline_10k_samples_with_adapter_and_theta_swap() {
     let rt = common::runtime(1);
     let bundle = Bundle::load(common::bundle_dir()).expect("bundle");
-    let model = MosaicModel::new(&rt, &bundle, ModelOptions { adapter: true, theta: None }).expect("model");
+    let mut model = MosaicModel::new(&rt, &bundle, ModelOptions { adapter: true, theta: None }).expect("model");
+    // Every window, whatever its routing, is run as 8 rotated copies.
+    model.set_yaw_average(Some(YawAverage::new([true; 4], 8).expect("yaw averaging")));
     let mut alt = bundle.theta_init().expect("theta");
     for (k, v) in alt.iter_mut().enumerate() {
         *v += 1e-3 * ((k % 7) as f32 - 3.0);
@@ -76,6 +78,7 @@ fn no_alloc_pipeline_10k_samples_with_adapter_and_theta_swap() {
     };
     assert!(tried(&c) - tried(&before) >= 10, "segment updates not exercised: {c:?}");
     assert_eq!(poses, 10_000, "every sample gave a pose: {:?}", p.counters());
+    assert_eq!(p.model_mut().map(|m| m.last_copies()), Some(8), "the windows were yaw-averaged");
     assert!(windows >= 30, "windows run: {windows}");
     assert_eq!(allocs, 0, "Rust heap allocations after init over 10,000 samples / {windows} windows");
 }

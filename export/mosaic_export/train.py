@@ -556,15 +556,16 @@ def _carrier_list(value: str) -> list[str]:
     return names
 
 
-def _nll_beta(value: str) -> float:
-    """A beta-NLL exponent in [0, 1]; anything else is an argument error."""
+def _unit_interval(value: str) -> float:
+    """A number in [0, 1] (the beta-NLL exponent, a fraction of windows); anything else is an
+    argument error."""
     try:
-        beta = float(value)
+        x = float(value)
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected a number in [0, 1], got {value!r}") from None
-    if not 0.0 <= beta <= 1.0:
-        raise argparse.ArgumentTypeError(f"expected a number in [0, 1], got {beta:g}")
-    return beta
+    if not 0.0 <= x <= 1.0:
+        raise argparse.ArgumentTypeError(f"expected a number in [0, 1], got {x:g}")
+    return x
 
 
 def _dilations(value: str) -> tuple[int, ...]:
@@ -602,7 +603,7 @@ def parse_args(argv):
     ap.add_argument("--yaw-aug-deg", default="360",
                     help="width of the random yaw augmentation, degrees (360: any heading; 0: none), for every "
                          "carrier or per carrier: 'pedestrian=360,default=30'")
-    ap.add_argument("--lowpass-prob", type=float, default=0.0,
+    ap.add_argument("--lowpass-prob", type=_unit_interval, default=0.0,
                     help="fraction of training windows low-passed at a random 20-60 Hz cutoff (sensors that "
                          "sample slower than 200 Hz; 0: none)")
     ap.add_argument("--any-mounting", default="pedestrian", type=_carrier_list,
@@ -619,7 +620,7 @@ def parse_args(argv):
                          "best.pt and the export use the average; 0 = off (default)")
     ap.add_argument("--mse-norm", choices=("none", "carrier"), default="none",
                     help="carrier: divide the velocity MSE by each carrier's mean squared label speed")
-    ap.add_argument("--nll-beta", type=_nll_beta, default=0.0,
+    ap.add_argument("--nll-beta", type=_unit_interval, default=0.0,
                     help="weigh the training NLL by the detached predicted variance to this power, in [0, 1] "
                          "(beta-NLL; 1: the mean's gradient is half the MSE's); validation keeps the plain "
                          "NLL; 0 = off (default)")

@@ -307,9 +307,11 @@ def test_nll_beta_flag_and_its_effect_on_the_training_loss_only():
     base = ["--windows", "w", "--out", "o"]
     assert parse_args(base).nll_beta == 0.0
     assert parse_args(base + ["--nll-beta", "0.5"]).nll_beta == 0.5
-    for bad in ("-0.1", "1.5", "half"):
-        with pytest.raises(SystemExit):
-            parse_args(base + ["--nll-beta", bad])
+    for flag in ("--nll-beta", "--lowpass-prob"):  # both take a number in [0, 1]
+        for bad in ("-0.1", "1.5", "half"):
+            with pytest.raises(SystemExit):
+                parse_args(base + [flag, bad])
+    assert parse_args(base + ["--lowpass-prob", "0.5"]).lowpass_prob == 0.5
     torch.manual_seed(0)
     d = synthetic_windows(4, 2)
     net = MosaicNet(ModelConfig())

@@ -10,14 +10,7 @@ use mosaic_runtime::model::{ModelOptions, MosaicModel};
 #[test]
 fn cross_language_rust_and_python_onnxruntime_agree() {
     let out = std::env::temp_dir().join(format!("mosaic-xlang-{}", std::process::id()));
-    let py = repo().join(".venv/bin/python");
-    let status = std::process::Command::new(&py)
-        .arg(repo().join("tests/python/ort_reference.py"))
-        .arg(bundle_dir())
-        .arg(&out)
-        .status()
-        .unwrap_or_else(|e| panic!("running {} (run scripts/setup.sh): {e}", py.display()));
-    assert!(status.success(), "python reference failed");
+    run_python_reference("ort_reference.py", &out, &[]);
 
     let rt = runtime(1);
     let bundle = Bundle::load(bundle_dir()).expect("bundle");

@@ -129,15 +129,7 @@ fn yaw_average_settings_are_checked() {
 #[test]
 fn yaw_average_matches_the_python_runner_that_calibrates_with_it() {
     let out = std::env::temp_dir().join(format!("mosaic-yaw-{}", std::process::id()));
-    let py = repo().join(".venv/bin/python");
-    let status = std::process::Command::new(&py)
-        .arg(repo().join("tests/python/yaw_reference.py"))
-        .arg(bundle_dir())
-        .arg(&out)
-        .arg("8")
-        .status()
-        .unwrap_or_else(|e| panic!("running {} (run scripts/setup.sh): {e}", py.display()));
-    assert!(status.success(), "python yaw reference failed");
+    run_python_reference("yaw_reference.py", &out, &["8"]);
     let bundle = Bundle::load(bundle_dir()).expect("bundle");
     let imu = fixture("imu_l0");
     let (n, k) = (imu.shape[0], bundle.manifest.window * 3);

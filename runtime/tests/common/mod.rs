@@ -24,6 +24,20 @@ pub fn runtime(threads: usize) -> OrtRuntime {
     }
 }
 
+/// Runs `tests/python/<script>` with the project's `.venv` on the default bundle, writing into
+/// `out`, with `extra` arguments after those two; panics unless it succeeds.
+pub fn run_python_reference(script: &str, out: &Path, extra: &[&str]) {
+    let py = repo().join(".venv/bin/python");
+    let status = std::process::Command::new(&py)
+        .arg(repo().join("tests/python").join(script))
+        .arg(bundle_dir())
+        .arg(out)
+        .args(extra)
+        .status()
+        .unwrap_or_else(|e| panic!("running {} (run scripts/setup.sh): {e}", py.display()));
+    assert!(status.success(), "tests/python/{script} failed");
+}
+
 /// A fixture array: (shape, values).
 pub struct Array {
     pub shape: Vec<usize>,

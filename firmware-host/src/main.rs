@@ -212,6 +212,10 @@ fn main() -> Result<()> {
                 println!("  {name:<20} {} -> {}", ins.join(", "), outs.join(", "));
             }
             println!("params {}  flops/window {}", m.params, m.flops_per_window);
+            match &m.yaw_average {
+                Some(y) => println!("yaw averaging: {} over {} rotated copies", y.carriers.join(", "), y.copies),
+                None => println!("yaw averaging: off"),
+            }
             let model = mosaic_runtime::model::MosaicModel::new(
                 &rt,
                 &b,

@@ -12,7 +12,7 @@
 //! buffers are allocated in [`MosaicModel::new`]; [`MosaicModel::infer`] allocates nothing.
 //!
 //! With yaw averaging on ([`MosaicModel::set_yaw_average`]), a window whose top routing weight
-//! goes to one of the averaged carriers is run again as copies rotated about L0 z, and the
+//! goes to one of the averaged carriers is also run as copies rotated about L0 z, and the
 //! outputs rotated back are averaged (see [`YawAverage`]).
 
 use crate::bundle::{Bundle, GraphSpec, YawAverageSpec, CARRIERS};
@@ -190,13 +190,14 @@ pub struct MosaicModel {
     dvel: Vec<f32>,
     dvar: Vec<f32>,
     gate: [f32; 1],
-    // Yaw averaging: the setting, the window as given, the sums over copies, and how many
-    // copies the last window was run as.
+    // Yaw averaging: the setting, the window as given, the sums over copies, the encoder outputs
+    // of the window as given while the copies run (swapped, not copied), and how many copies the
+    // last window was run as.
     yaw: Option<YawAverage>,
-    channels: usize,
     input_copy: Vec<f32>,
     vel_sum: Vec<f32>,
     var_sum: Vec<f32>,
+    held: [Vec<f32>; 3],
     last_copies: usize,
 }
 
@@ -245,10 +246,14 @@ impl MosaicModel {
             dvar: vec![0.0; residual.as_ref().map_or(0, |r| r.output_len(1))],
             gate: [0.0],
             yaw: None,
-            channels: input_len / t.max(1),
             input_copy: vec![0.0; input_len],
             vel_sum: vec![0.0; t * 3],
             var_sum: vec![0.0; t * 3],
+            held: [
+                vec![0.0; encoder.output_len(0)],
+                vec![0.0; encoder.output_len(1)],
+                vec![0.0; encoder.output_len(2)],
+            ],
             last_copies: 0,
             encoder,
             head,
@@ -260,7 +265,7 @@ impl MosaicModel {
         if model.encoder.output_len(3) != K || model.vel.len() != t * 3 || model.var.len() != t * 3 {
             return Err(Error::Contract("router_logits must be [1,4], vel_l0/var_l0 [1,T,3]".into()));
         }
-        if model.channels < 6 || model.channels * t != input_len {
+        if input_len < 6 * t || input_len % t.max(1) != 0 {
             return Err(Error::Contract(format!(
                 "imu_l0 must be [1,T,C] with T = {t} and C >= 6, has {input_len} values"
             )));
@@ -336,9 +341,9 @@ impl MosaicModel {
     }
 
     /// Runs the network on the current input: once, or with yaw averaging on and a top routing
-    /// weight on an averaged carrier, once per rotated copy (see [`YawAverage`]) and once more on
-    /// the window as given, which leaves the input and every reported output but the velocity
-    /// and variance as a single run would.
+    /// weight on an averaged carrier, once per copy (see [`YawAverage`]). The input and every
+    /// reported output but the velocity and variance are then those of the window as given, as
+    /// after a single run.
     pub fn infer(&mut self) -> Result<(), Error> {
         self.last_copies = 0;
         self.run_graphs()?;
@@ -352,11 +357,14 @@ impl MosaicModel {
         self.input_copy.copy_from_slice(self.encoder.input_mut(0)?);
         self.vel_sum.copy_from_slice(&self.vel);
         self.var_sum.copy_from_slice(&self.var);
+        let reported = (self.logits, self.delta, self.weights, self.gate);
+        self.swap_held();
         let rotated = self.run_rotated_copies(yaw.copies);
-        // The window as given goes back in whatever happened, and its run restores the outputs.
+        // The window as given and its outputs go back whatever happened.
+        self.swap_held();
+        (self.logits, self.delta, self.weights, self.gate) = reported;
         self.encoder.input_mut(0)?.copy_from_slice(&self.input_copy);
         rotated?;
-        self.run_graphs()?;
         let inv = 1.0 / yaw.copies as f32;
         for (v, s) in self.vel.iter_mut().zip(&self.vel_sum) {
             *v = s * inv;
@@ -368,10 +376,18 @@ impl MosaicModel {
         Ok(())
     }
 
+    /// Swaps the encoder outputs (feat, skip1, skip2) with the held buffers: no copy.
+    fn swap_held(&mut self) {
+        let [f, a, b] = &mut self.held;
+        std::mem::swap(&mut self.feat, f);
+        std::mem::swap(&mut self.skip1, a);
+        std::mem::swap(&mut self.skip2, b);
+    }
+
     /// Copies 1..copies: rotates `input_copy` into the encoder input, runs, and adds the outputs
     /// rotated back to `vel_sum` / `var_sum`.
     fn run_rotated_copies(&mut self, copies: usize) -> Result<(), Error> {
-        let ch = self.channels;
+        let ch = self.input_copy.len() / self.window;
         for k in 1..copies {
             let psi = std::f64::consts::TAU * k as f64 / copies as f64;
             let (s, c) = (psi.sin() as f32, psi.cos() as f32);

@@ -1,10 +1,17 @@
 //! `mosaic serve`: a serial IMU stream through the full pipeline, poses out as JSON lines.
 //!
-//! Every decoded sample goes through the same `Pipeline::push` as `mosaic replay`, so a recorded
-//! sequence played by `mosaic emulate` gives the same trajectory as its replay. Poses go to
-//! stdout, one JSON object per line (`t_ns`, `p_w_m`, `q_wxyz`, `v_w_mps`, `updated`), optionally
-//! to a TUM file; a one-line live status goes to stderr. A disconnect is survived: the port is
-//! reopened until it comes back (or, with `--exit-on-disconnect`, the command ends cleanly).
+//! Every decoded sample goes through the same `Pipeline::push` as `mosaic replay`. The network
+//! runs as deployed, on an [`InferenceWorker`] thread: at a window's due sample the reading thread
+//! copies the window over and reads on, and the window's segment updates are applied at the first
+//! sample after the result is back (1-2 samples at 200 Hz). A window that falls due while the
+//! worker is still busy with the previous one is dropped and counted. With `--inline` the reading
+//! thread runs the network itself at the due sample, as `mosaic replay` does, so a recorded
+//! sequence played by `mosaic emulate` gives the replay's trajectory bit for bit.
+//!
+//! Poses go to stdout, one JSON object per line (`t_ns`, `p_w_m`, `q_wxyz`, `v_w_mps`,
+//! `updated`), optionally to a TUM file; a one-line live status goes to stderr, and `--stats-json`
+//! writes the final counters. A disconnect is survived: the port is reopened until it comes back
+//! (or, with `--exit-on-disconnect`, the command ends cleanly).
 
 use std::io::Write;
 use std::path::PathBuf;
@@ -12,7 +19,8 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
 use mosaic_runtime::bundle::CARRIERS;
-use mosaic_runtime::pipeline::{Pipeline, PipelineConfig, PoseEstimate};
+use mosaic_runtime::inference_worker::{InferenceWorker, Submit, WorkerCounters};
+use mosaic_runtime::pipeline::{Pipeline, PipelineConfig, PipelineCounters, PoseEstimate};
 
 use crate::emulate::WireProtocol;
 use crate::replay::{apply_zero_velocity_flags, open_model, write_tum_line, ReplayOptions, TUM_HEADER};
@@ -51,9 +59,19 @@ pub struct ServeArgs {
     /// (`yaw_average`), as in replay.
     #[arg(long)]
     pub no_yaw_average: bool,
+    /// Run the network on the reading thread at each window's due sample, as `mosaic replay`
+    /// does (a recorded sequence then gives the replay's trajectory bit for bit), instead of on
+    /// an inference worker thread. The sample that makes a window due then waits for the whole
+    /// network.
+    #[arg(long)]
+    pub inline: bool,
     /// Also write the trajectory as a TUM file.
     #[arg(long)]
     pub tum: Option<PathBuf>,
+    /// Write the final counters (pipeline, inference worker, serial source) to this JSON file
+    /// when the command ends.
+    #[arg(long)]
+    pub stats_json: Option<PathBuf>,
     /// Print every N-th pose on stdout (1 = every sample).
     #[arg(long, default_value_t = 1)]
     pub every: u64,
@@ -120,6 +138,133 @@ fn open_until_ready(args: &ServeArgs) -> Result<SerialImuSource> {
     }
 }
 
+/// Where the network runs, and what the status line reports about it.
+enum Network {
+    /// On the reading thread, at the window's due sample.
+    Inline {
+        /// Time of the last window's due sample (ms), the network included.
+        window_ms_last: f64,
+        window_ms_max: f64,
+        windows_seen: u64,
+    },
+    /// On an inference worker thread.
+    Worker {
+        worker: InferenceWorker,
+        /// Sample count at which the window in flight was handed over.
+        due_at: Option<u64>,
+        /// Samples from a window's due sample to the first sample whose pose carries its update.
+        delay_last: u64,
+        delay_max: u64,
+    },
+}
+
+impl Network {
+    /// Before `push`: applies a result the worker has finished. True when a segment update of
+    /// it passed the gate (the pose of this sample then carries it).
+    fn apply_finished(&mut self, pipe: &mut Pipeline, samples: u64) -> Result<bool> {
+        let Network::Worker { worker, due_at, delay_last, delay_max } = self else { return Ok(false) };
+        let Some(accepted) = worker.poll_apply(pipe)? else { return Ok(false) };
+        if let Some(d) = due_at.take() {
+            // `d` counts the due sample itself; the update is in the pose of sample `samples`.
+            *delay_last = samples + 1 - d;
+            *delay_max = (*delay_max).max(*delay_last);
+        }
+        Ok(accepted)
+    }
+
+    /// After `push`: hands a window that has just fallen due to the worker, or (inline) notes
+    /// the time of the sample that ran the network.
+    fn after_push(&mut self, pipe: &Pipeline, samples: u64, t0: Instant) {
+        match self {
+            Network::Inline { window_ms_last, window_ms_max, windows_seen } => {
+                let windows = pipe.counters().windows;
+                if windows != *windows_seen {
+                    *windows_seen = windows;
+                    *window_ms_last = t0.elapsed().as_secs_f64() * 1e3;
+                    *window_ms_max = window_ms_max.max(*window_ms_last);
+                }
+            }
+            Network::Worker { worker, due_at, .. } => {
+                if worker.submit(pipe) == Submit::Submitted {
+                    *due_at = Some(samples);
+                }
+            }
+        }
+    }
+
+    fn worker_counters(&self) -> Option<WorkerCounters> {
+        match self {
+            Network::Inline { .. } => None,
+            Network::Worker { worker, .. } => Some(worker.counters()),
+        }
+    }
+
+    /// The status line's part about the network.
+    fn status(&self) -> String {
+        match self {
+            Network::Inline { window_ms_last, window_ms_max, .. } => {
+                format!("window {window_ms_last:.1} ms (max {window_ms_max:.1})")
+            }
+            Network::Worker { worker, delay_last, delay_max, .. } => {
+                let c = worker.counters();
+                format!(
+                    "update delay {delay_last} samples (max {delay_max})  windows dropped busy {} stale {} failed {}",
+                    c.dropped_busy + c.dropped_missed,
+                    c.results_stale,
+                    c.failed
+                )
+            }
+        }
+    }
+
+    /// Waits for the window in flight and stops the worker thread.
+    fn finish(&mut self) {
+        if let Network::Worker { worker, .. } = self {
+            worker.finish();
+        }
+    }
+}
+
+/// The `--stats-json` document: counters at the end of the run.
+fn write_stats(
+    path: &std::path::Path,
+    inline: bool,
+    pipe: &PipelineCounters,
+    worker: Option<WorkerCounters>,
+    src: &crate::serial::SourceStats,
+    poses: u64,
+) -> Result<()> {
+    let w = &src.wire;
+    let doc = serde_json::json!({
+        "network": if inline { "inline" } else { "worker" },
+        "poses": poses,
+        "pipeline": pipe,
+        "worker": worker,
+        "source": {
+            "samples": src.samples,
+            "device_rate_hz": src.device_rate_hz,
+            "dropped_frames": src.dropped_frames,
+            "corrupt_frames": src.corrupt_frames,
+            "seq_gaps": src.seq_gaps,
+            "non_finite": src.non_finite,
+            "timeouts": src.timeouts,
+            "reconnects": src.reconnects,
+            "wire": {
+                "bytes_in": w.bytes_in,
+                "bytes_framed": w.bytes_framed,
+                "bytes_skipped": w.bytes_skipped,
+                "frames_ok": w.frames_ok,
+                "checksum_errors": w.checksum_errors,
+                "malformed": w.malformed,
+                "oversize": w.oversize,
+                "other_messages": w.other_messages,
+            },
+        },
+    });
+    let text = serde_json::to_string_pretty(&doc)?;
+    std::fs::write(path, text + "\n").with_context(|| format!("writing {}", path.display()))
+}
+
 /// Runs the server until the stream ends (with `--exit-on-disconnect`) or forever.
 pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()> {
     let carrier = CARRIERS
@@ -133,7 +278,17 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
     let (bundle, model) = open_model(rt, &opts)?;
     let mut cfg = PipelineConfig { carrier, ..PipelineConfig::default() }.with_bundle_calibration(&bundle);
     apply_zero_velocity_flags(&mut cfg, args.no_zupt, args.keep_stance_segments);
-    let mut pipe: Pipeline = Pipeline::new(Some(model), cfg)?;
+    let (mut pipe, mut net): (Pipeline, Network) = if args.inline {
+        let net = Network::Inline { window_ms_last: 0.0, window_ms_max: 0.0, windows_seen: 0 };
+        (Pipeline::new(Some(model), cfg)?, net)
+    } else {
+        // The pipeline leaves due windows pending; the worker owns the model.
+        cfg.external_velocity = true;
+        cfg.window_without_model = (model.window(), model.window() / 2);
+        let pipe = Pipeline::new(None, cfg)?;
+        let worker = InferenceWorker::new(model)?;
+        (pipe, Network::Worker { worker, due_at: None, delay_last: 0, delay_max: 0 })
+    };
     let mut src = open_until_ready(args)?;
     let stdout = std::io::stdout();
     let mut out = std::io::BufWriter::new(stdout.lock());
@@ -147,10 +302,8 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
         None => None,
     };
     let mut n = 0u64;
+    let mut samples = 0u64;
     let mut last_status = Instant::now();
-    let mut window_ms_max = 0f64;
-    let mut window_ms_last = 0f64;
-    let mut windows_seen = 0u64;
     loop {
         let sample = match src.next_sample() {
             Ok(Some(s)) => s,
@@ -174,14 +327,12 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
             Err(e) => return Err(e.into()),
         };
         let t0 = Instant::now();
+        let applied = net.apply_finished(&mut pipe, samples)?;
         let pose = pipe.push(&sample);
-        let c = pipe.counters();
-        if c.windows != windows_seen {
-            windows_seen = c.windows;
-            window_ms_last = t0.elapsed().as_secs_f64() * 1e3;
-            window_ms_max = window_ms_max.max(window_ms_last);
-        }
-        if let Some(p) = pose {
+        samples += 1;
+        net.after_push(&pipe, samples, t0);
+        if let Some(mut p) = pose {
+            p.updated |= applied;
             if !args.no_stdout && n % args.every.max(1) == 0 {
                 write_pose(&mut out, &p)?;
             }
@@ -193,24 +344,30 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
         if !args.quiet && last_status.elapsed() >= Duration::from_secs(1) {
             last_status = Instant::now();
             let s = src.stats();
+            let c = pipe.counters();
             eprint!(
-                "\r[serve] {:.0} Hz  samples {}  dropped {}  corrupt {}  gaps {}  windows {}  window {:.1} ms (max {:.1})  updates {}/{}  zero-velocity {} (segments left to them {})   ",
-                s.rate_hz, s.samples, s.dropped_frames, s.corrupt_frames, s.seq_gaps, c.windows, window_ms_last, window_ms_max,
+                "\r[serve] {:.0} Hz  samples {}  dropped {}  corrupt {}  gaps {}  windows {}  {}  updates {}/{}  zero-velocity {} (segments left to them {})   ",
+                s.rate_hz, s.samples, s.dropped_frames, s.corrupt_frames, s.seq_gaps, c.windows, net.status(),
                 c.updates_accepted, c.updates_accepted + c.updates_rejected_gate + c.updates_rejected_invalid,
                 c.zero_velocity_accepted, c.segments_skipped_still
             );
             out.flush()?;
         }
     }
+    // A result still in flight when the stream ended is not applied: no sample follows it.
+    net.finish();
     out.flush()?;
     if let Some(mut f) = tum {
         f.flush()?;
     }
+    let c = pipe.counters();
+    if let Some(path) = &args.stats_json {
+        write_stats(path, args.inline, &c, net.worker_counters(), &src.stats(), n)?;
+    }
     if !args.quiet {
-        let c = pipe.counters();
         eprintln!(
-            "[serve] {} poses, {} windows, updates accepted {}, zero-velocity updates {} (segments left to them {})",
-            n, c.windows, c.updates_accepted, c.zero_velocity_accepted, c.segments_skipped_still
+            "[serve] {} poses, {} windows, updates accepted {}, zero-velocity updates {} (segments left to them {}), {}",
+            n, c.windows, c.updates_accepted, c.zero_velocity_accepted, c.segments_skipped_still, net.status()
         );
     }
     Ok(())

@@ -1,6 +1,9 @@
-//! `mosaic emulate --pty` -> `mosaic serve` over a pseudo-terminal gives the same trajectory as
-//! `mosaic replay` of the same sequence, for both wire protocols: the code path after decoding
-//! is the same `Pipeline::push`.
+//! `mosaic emulate --pty` -> `mosaic serve --inline` over a pseudo-terminal gives the same
+//! trajectory as `mosaic replay` of the same sequence, for both wire protocols: the code path
+//! after decoding is the same `Pipeline::push`, with the network run at each window's due sample.
+//! `mosaic serve` without `--inline` runs the network on an inference worker thread and applies
+//! each window's updates a few samples later; it is checked against the replay for every window
+//! applied and a trajectory within a few centimetres.
 //!
 //! The wire carries f32 readings, so the sequences used here are the first 20 s of the committed
 //! EuRoC V1_01 sequence and of the right foot-mounted walk with their readings rounded to f32
@@ -45,11 +48,19 @@ fn f32_sequence(dir: &Path, n: usize) {
     f32_sequence_of(dir, "euroc_V1_01_easy", n, meta);
 }
 
-/// Serves `seq` from `mosaic emulate --pty` with `protocol` into a TUM file; returns the serve
-/// process's stdout (JSON lines) and the TUM rows.
+/// Serves `seq` from `mosaic emulate --pty` with `protocol` into a TUM file, the network inline
+/// and the stream as fast as it goes; returns the serve process's stdout (JSON lines) and the TUM
+/// rows.
 fn serve_over_pty(seq: &Path, protocol: &str, out_tum: &Path, extra: &[&str]) -> (String, Vec<String>) {
+    let mut args = vec!["--inline"];
+    args.extend_from_slice(extra);
+    serve_over_pty_at(seq, protocol, "0", out_tum, &args)
+}
+
+/// [`serve_over_pty`] with emulate's `--speed` and without `--inline` unless `extra` has it.
+fn serve_over_pty_at(seq: &Path, protocol: &str, speed: &str, out_tum: &Path, extra: &[&str]) -> (String, Vec<String>) {
     let mut emu = mosaic()
-        .args(["emulate", "--pty", "--speed", "0", "--protocol", protocol, "--seq"])
+        .args(["emulate", "--pty", "--speed", speed, "--protocol", protocol, "--seq"])
         .arg(seq)
         .stdout(Stdio::piped())
         .stderr(Stdio::null())
@@ -160,5 +171,64 @@ fn pty_serve_equals_replay_on_a_foot_mounted_walk() {
     let (_, got_kept) =
         serve_over_pty(&seq, "postcard", &dir.join("serve_kept.tum"), &["--carrier", "pedestrian", keep[0]]);
     assert_eq!(got_kept, want_kept, "serve and replay with --keep-stance-segments differ");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// Without `--inline` the network runs on the inference worker thread. Streamed at 4x real time
+/// (1.25 ms per sample), every window is handed over and applied, none dropped or stale, with the
+/// same windows and segment updates as the replay, and the trajectory stays within centimetres of
+/// the replay's once an update is applied a few samples later than at its due sample (measured
+/// at 4x on these 20 s: median 2-9 cm per 250 samples, 5 cm at the end; dead reckoning drifts
+/// metres in that time).
+#[test]
+fn pty_serve_on_the_inference_worker_applies_every_window_and_tracks_the_replay() {
+    let dir = std::env::temp_dir().join(format!("mosaic-pty-serve-worker-{}", std::process::id()));
+    let seq = dir.join("seq");
+    f32_sequence(&seq, 4000);
+    replay_into(&seq, &dir.join("replay"), &[]);
+    let replay = tum(&dir.join("replay/trajectory.tum"), false);
+    let m: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("replay/metrics.json")).unwrap()).unwrap();
+    let want = &m["counters"];
+    let stats = dir.join("stats.json");
+    let stats_arg = stats.to_str().unwrap();
+    let (stdout, got) = serve_over_pty_at(&seq, "postcard", "4", &dir.join("serve.tum"), &["--stats-json", stats_arg]);
+    json_lines_match_tum(&stdout, &got, "postcard (worker)");
+    let s: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&stats).unwrap()).unwrap();
+    assert_eq!(s["network"], "worker", "{s}");
+    let (w, c) = (&s["worker"], &s["pipeline"]);
+    let n = |v: &serde_json::Value, k: &str| v[k].as_u64().unwrap_or_else(|| panic!("no {k} in {v}"));
+    assert!(n(want, "windows") >= 10, "the replay ran {} windows", n(want, "windows"));
+    assert_eq!(n(w, "submitted"), n(want, "windows"), "windows handed to the worker: {w}");
+    assert_eq!(n(w, "applied"), n(want, "windows"), "windows applied: {w}");
+    for k in ["dropped_busy", "dropped_missed", "results_stale", "failed"] {
+        assert_eq!(n(w, k), 0, "{k}: {w}");
+    }
+    for k in ["windows", "segments_missing_clone"] {
+        assert_eq!(n(c, k), n(want, k), "{k}: serve {c} against replay {want}");
+    }
+    let updates = |v: &serde_json::Value| n(v, "updates_accepted") + n(v, "updates_rejected_gate");
+    assert_eq!(updates(c), updates(want), "segment updates: serve {c} against replay {want}");
+    assert_eq!(n(&s, "poses"), got.len() as u64);
+
+    assert_eq!(got.len(), replay.len(), "pose count");
+    let pos = |row: &String| -> ([f64; 3], String) {
+        let f: Vec<&str> = row.split(' ').collect();
+        ([f[1].parse().unwrap(), f[2].parse().unwrap(), f[3].parse().unwrap()], f[0].to_string())
+    };
+    let mut d: Vec<f64> = got
+        .iter()
+        .zip(&replay)
+        .map(|(g, r)| {
+            let ((pg, tg), (pr, tr)) = (pos(g), pos(r));
+            assert_eq!(tg, tr, "pose times");
+            (0..3).map(|i| (pg[i] - pr[i]).powi(2)).sum::<f64>().sqrt()
+        })
+        .collect();
+    let last = *d.last().unwrap();
+    d.sort_by(f64::total_cmp);
+    let median = d[d.len() / 2];
+    eprintln!("worker against replay: median {median:.4} m, last {last:.4} m, max {:.4} m", d[d.len() - 1]);
+    assert!(median < 0.15 && last < 0.3, "worker trajectory off the replay: median {median} m, last {last} m");
     let _ = std::fs::remove_dir_all(&dir);
 }

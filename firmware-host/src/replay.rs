@@ -383,7 +383,7 @@ pub fn open_model(rt: &OrtRuntime, opts: &ReplayOptions) -> Result<(Bundle, Mosa
     };
     let mut model = MosaicModel::new(rt, &bundle, ModelOptions { adapter: theta.is_some(), theta })?;
     if opts.yaw_average {
-        model.set_yaw_average(YawAverage::of_bundle(&bundle)?);
+        model.set_yaw_average(YawAverage::of_bundle(&bundle)?)?;
     }
     Ok((bundle, model))
 }

@@ -9,7 +9,8 @@
 //!            v = v_o + alpha dv,  s = s_o + alpha softplus(ds)
 //! ```
 //! Velocity `v` is in the window frame L0 (m/s), variance `s` in (m/s)^2. All tensors and
-//! buffers are allocated in [`MosaicModel::new`]; [`MosaicModel::infer`] allocates nothing.
+//! buffers are allocated in [`MosaicModel::new`] (those of yaw averaging when it is first turned
+//! on); [`MosaicModel::infer`] allocates nothing.
 //!
 //! With yaw averaging on ([`MosaicModel::set_yaw_average`]), a window whose top routing weight
 //! goes to one of the averaged carriers is also run as copies rotated about L0 z, and the
@@ -246,14 +247,11 @@ impl MosaicModel {
             dvar: vec![0.0; residual.as_ref().map_or(0, |r| r.output_len(1))],
             gate: [0.0],
             yaw: None,
-            input_copy: vec![0.0; input_len],
-            vel_sum: vec![0.0; t * 3],
-            var_sum: vec![0.0; t * 3],
-            held: [
-                vec![0.0; encoder.output_len(0)],
-                vec![0.0; encoder.output_len(1)],
-                vec![0.0; encoder.output_len(2)],
-            ],
+            // Allocated when averaging is first turned on (`set_yaw_average`).
+            input_copy: Vec::new(),
+            vel_sum: Vec::new(),
+            var_sum: Vec::new(),
+            held: [Vec::new(), Vec::new(), Vec::new()],
             last_copies: 0,
             encoder,
             head,
@@ -326,8 +324,20 @@ impl MosaicModel {
 
     /// Turns yaw averaging on (`Some`) or off (`None`, the default of [`MosaicModel::new`]; the
     /// bundle's own setting is [`YawAverage::of_bundle`]).
-    pub fn set_yaw_average(&mut self, yaw: Option<YawAverage>) {
+    ///
+    /// The first time it is turned on this allocates the averaging buffers (the window as given,
+    /// the sums over copies and the held encoder outputs: 134 kB for mosaic-v1), so call it
+    /// at set-up; a model that never averages does not carry them.
+    pub fn set_yaw_average(&mut self, yaw: Option<YawAverage>) -> Result<(), Error> {
+        if yaw.is_some() && self.vel_sum.is_empty() {
+            let input_len = self.encoder.input_mut(0)?.len();
+            self.input_copy = vec![0.0; input_len];
+            self.vel_sum = vec![0.0; self.vel.len()];
+            self.var_sum = vec![0.0; self.var.len()];
+            self.held = [vec![0.0; self.feat.len()], vec![0.0; self.skip1.len()], vec![0.0; self.skip2.len()]];
+        }
         self.yaw = yaw;
+        Ok(())
     }
 
     /// The yaw-averaging setting in use.

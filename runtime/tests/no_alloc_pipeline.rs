@@ -35,7 +35,7 @@ fn no_alloc_pipeline_10k_samples_with_adapter_and_theta_swap() {
     let bundle = Bundle::load(common::bundle_dir()).expect("bundle");
     let mut model = MosaicModel::new(&rt, &bundle, ModelOptions { adapter: true, theta: None }).expect("model");
     // Every window, whatever its routing, is run as 8 rotated copies.
-    model.set_yaw_average(Some(YawAverage::new([true; 4], 8).expect("yaw averaging")));
+    model.set_yaw_average(Some(YawAverage::new([true; 4], 8).expect("yaw averaging"))).expect("yaw buffers");
     let mut alt = bundle.theta_init().expect("theta");
     for (k, v) in alt.iter_mut().enumerate() {
         *v += 1e-3 * ((k % 7) as f32 - 3.0);

@@ -13,7 +13,7 @@ const ALL: [bool; 4] = [true; 4];
 
 fn model(bundle: &Bundle, yaw: Option<YawAverage>) -> MosaicModel {
     let mut m = MosaicModel::new(&runtime(1), bundle, ModelOptions::default()).expect("model");
-    m.set_yaw_average(yaw);
+    m.set_yaw_average(yaw).expect("yaw buffers");
     m
 }
 
@@ -103,12 +103,12 @@ fn yaw_average_keeps_the_single_run_state_and_follows_the_routing() {
     };
     let mut only_top = [false; 4];
     only_top[top] = true;
-    avg.set_yaw_average(Some(YawAverage::new(only_top, 8).expect("setting")));
+    avg.set_yaw_average(Some(YawAverage::new(only_top, 8).expect("setting"))).expect("yaw buffers");
     run(&mut avg, x);
     assert_eq!(avg.last_copies(), 8);
     let mut others = [true; 4];
     others[top] = false;
-    avg.set_yaw_average(Some(YawAverage::new(others, 8).expect("setting")));
+    avg.set_yaw_average(Some(YawAverage::new(others, 8).expect("setting"))).expect("yaw buffers");
     run(&mut avg, x);
     assert_eq!(avg.last_copies(), 1);
 }

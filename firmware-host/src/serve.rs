@@ -65,6 +65,15 @@ pub struct ServeArgs {
     /// network.
     #[arg(long)]
     pub inline: bool,
+    /// Pin the reading thread and the network's worker thread to this CPU (0-based; one of the
+    /// CPUs the process may use). Threads the reading thread starts inherit it.
+    #[arg(long)]
+    pub cpu: Option<usize>,
+    /// Run the reading thread (the filter, and with `--inline` the network) under SCHED_FIFO at
+    /// this priority (1..=99). Needs CAP_SYS_NICE. The worker thread runs at SCHED_OTHER nice 10
+    /// in any case, so that the reading thread preempts it.
+    #[arg(long, value_parser = clap::value_parser!(i32).range(1..=99))]
+    pub fifo: Option<i32>,
     /// Also write the trajectory as a TUM file.
     #[arg(long)]
     pub tum: Option<PathBuf>,
@@ -225,18 +234,81 @@ impl Network {
     }
 }
 
+/// Where a thread runs, as read back from the kernel after its set-up.
+#[derive(Debug, Clone, serde::Serialize)]
+struct ThreadPlacement {
+    /// CPUs the thread may run on.
+    cpus: Vec<usize>,
+    /// Its scheduling policy, e.g. `SCHED_FIFO 50` (`unknown` where it cannot be read).
+    policy: String,
+}
+
+impl ThreadPlacement {
+    /// The calling thread's.
+    fn current() -> Self {
+        let policy = mosaic_sched::current_thread_policy().map_or_else(|| "unknown".to_string(), |p| p.describe());
+        Self { cpus: mosaic_sched::allowed_cpus(), policy }
+    }
+}
+
+impl std::fmt::Display for ThreadPlacement {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "CPUs {:?}, {}", self.cpus, self.policy)
+    }
+}
+
+/// Pins the reading thread (`--cpu`) and puts it under SCHED_FIFO (`--fifo`).
+fn place_reading_thread(args: &ServeArgs) -> Result<ThreadPlacement> {
+    if let Some(cpu) = args.cpu {
+        let allowed = mosaic_sched::allowed_cpus();
+        if !allowed.contains(&cpu) {
+            anyhow::bail!("--cpu {cpu}: this process may only use CPUs {allowed:?}");
+        }
+        mosaic_sched::pin_current_thread(&[cpu]).map_err(|e| anyhow::anyhow!("--cpu {cpu}: {e}"))?;
+    }
+    if let Some(prio) = args.fifo {
+        mosaic_sched::set_fifo(prio).map_err(|e| {
+            anyhow::anyhow!(
+                "--fifo {prio}: {e}; SCHED_FIFO needs CAP_SYS_NICE (run as root, `sudo setcap cap_sys_nice+ep` on the binary, or an rtprio limit in /etc/security/limits.conf)"
+            )
+        })?;
+    }
+    Ok(ThreadPlacement::current())
+}
+
+/// Starts the worker thread with `model`: pinned like the reading thread (inherited) and at
+/// SCHED_OTHER nice 10 (explicitly, since a SCHED_FIFO reading thread passes its policy on).
+/// Returns the worker, where it runs, and why its priority could not be lowered (not Linux).
+fn start_worker(
+    model: mosaic_runtime::model::MosaicModel,
+) -> Result<(InferenceWorker, ThreadPlacement, Option<String>)> {
+    let (tx, rx) = std::sync::mpsc::channel();
+    let worker = InferenceWorker::with_setup(model, move || {
+        let lowered = mosaic_sched::set_low_priority(mosaic_sched::LowPriority::Nice(10));
+        // The receiver waits for this message right after the set-up; it cannot be gone.
+        let _ = tx.send((ThreadPlacement::current(), lowered.err()));
+        Ok(())
+    })?;
+    let (placement, warning) = rx.recv().context("the inference worker thread did not report its placement")?;
+    Ok((worker, placement, warning))
+}
+
 /// The `--stats-json` document: counters at the end of the run.
 fn write_stats(
     path: &std::path::Path,
     inline: bool,
+    threads: &[(&str, &ThreadPlacement)],
     pipe: &PipelineCounters,
     worker: Option<WorkerCounters>,
     src: &crate::serial::SourceStats,
     poses: u64,
 ) -> Result<()> {
     let w = &src.wire;
+    let threads: serde_json::Map<String, serde_json::Value> =
+        threads.iter().map(|(name, p)| Ok(((*name).to_string(), serde_json::to_value(p)?))).collect::<Result<_>>()?;
     let doc = serde_json::json!({
         "network": if inline { "inline" } else { "worker" },
+        "threads": threads,
         "poses": poses,
         "pipeline": pipe,
         "worker": worker,
@@ -278,6 +350,8 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
     let (bundle, model) = open_model(rt, &opts)?;
     let mut cfg = PipelineConfig { carrier, ..PipelineConfig::default() }.with_bundle_calibration(&bundle);
     apply_zero_velocity_flags(&mut cfg, args.no_zupt, args.keep_stance_segments);
+    let reader = place_reading_thread(args)?;
+    let mut threads = vec![("reader", reader)];
     let (mut pipe, mut net): (Pipeline, Network) = if args.inline {
         let net = Network::Inline { window_ms_last: 0.0, window_ms_max: 0.0, windows_seen: 0 };
         (Pipeline::new(Some(model), cfg)?, net)
@@ -286,9 +360,17 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
         cfg.external_velocity = true;
         cfg.window_without_model = (model.window(), model.window() / 2);
         let pipe = Pipeline::new(None, cfg)?;
-        let worker = InferenceWorker::new(model)?;
+        let (worker, placement, warning) = start_worker(model)?;
+        if let Some(w) = warning {
+            eprintln!("[serve] the worker thread keeps the reading thread's priority: {w}");
+        }
+        threads.push(("worker", placement));
         (pipe, Network::Worker { worker, due_at: None, delay_last: 0, delay_max: 0 })
     };
+    if !args.quiet {
+        let list: Vec<String> = threads.iter().map(|(name, p)| format!("{name}: {p}")).collect();
+        eprintln!("[serve] threads: {}", list.join("; "));
+    }
     let mut src = open_until_ready(args)?;
     let stdout = std::io::stdout();
     let mut out = std::io::BufWriter::new(stdout.lock());
@@ -362,7 +444,8 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
     }
     let c = pipe.counters();
     if let Some(path) = &args.stats_json {
-        write_stats(path, args.inline, &c, net.worker_counters(), &src.stats(), n)?;
+        let threads: Vec<(&str, &ThreadPlacement)> = threads.iter().map(|(name, p)| (*name, p)).collect();
+        write_stats(path, args.inline, &threads, &c, net.worker_counters(), &src.stats(), n)?;
     }
     if !args.quiet {
         eprintln!(

@@ -174,7 +174,8 @@ fn pty_serve_equals_replay_on_a_foot_mounted_walk() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
-/// Without `--inline` the network runs on the inference worker thread. Streamed at 4x real time
+/// Without `--inline` the network runs on the inference worker thread, here with both threads
+/// pinned by `--cpu` (read back in `--stats-json`). Streamed at 4x real time
 /// (1.25 ms per sample), every window is handed over and applied, none dropped or stale, with the
 /// same windows and segment updates as the replay, and the trajectory stays within centimetres of
 /// the replay's once an update is applied a few samples later than at its due sample (measured
@@ -192,10 +193,20 @@ fn pty_serve_on_the_inference_worker_applies_every_window_and_tracks_the_replay(
     let want = &m["counters"];
     let stats = dir.join("stats.json");
     let stats_arg = stats.to_str().unwrap();
-    let (stdout, got) = serve_over_pty_at(&seq, "postcard", "4", &dir.join("serve.tum"), &["--stats-json", stats_arg]);
+    // Both threads pinned to the last CPU this test may use; the worker below the reading thread.
+    let cpu = *mosaic_sched::allowed_cpus().last().unwrap();
+    let cpu_arg = cpu.to_string();
+    let extra = ["--stats-json", stats_arg, "--cpu", &cpu_arg];
+    let (stdout, got) = serve_over_pty_at(&seq, "postcard", "4", &dir.join("serve.tum"), &extra);
     json_lines_match_tum(&stdout, &got, "postcard (worker)");
     let s: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&stats).unwrap()).unwrap();
     assert_eq!(s["network"], "worker", "{s}");
+    for t in ["reader", "worker"] {
+        assert_eq!(s["threads"][t]["cpus"], serde_json::json!([cpu]), "{t}: {}", s["threads"]);
+    }
+    if cfg!(target_os = "linux") {
+        assert_eq!(s["threads"]["worker"]["policy"], "SCHED_OTHER nice 10", "{}", s["threads"]);
+    }
     let (w, c) = (&s["worker"], &s["pipeline"]);
     let n = |v: &serde_json::Value, k: &str| v[k].as_u64().unwrap_or_else(|| panic!("no {k} in {v}"));
     assert!(n(want, "windows") >= 10, "the replay ran {} windows", n(want, "windows"));

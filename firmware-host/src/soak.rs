@@ -14,7 +14,8 @@ use std::time::Instant;
 
 use anyhow::{Context, Result};
 use mosaic_runtime::imu::ImuSample;
-use mosaic_runtime::pipeline::{Pipeline, PipelineConfig, PipelineCounters};
+use mosaic_runtime::inference_worker::{InferenceWorker, Submit, WorkerCounters};
+use mosaic_runtime::pipeline::{Pipeline, PipelineConfig, PipelineCounters, PoseEstimate};
 use nalgebra::{UnitQuaternion, Vector3};
 use serde::Serialize;
 
@@ -37,6 +38,34 @@ pub struct SoakArgs {
     /// Expected carrier.
     #[arg(long, default_value = "vehicle")]
     pub carrier: String,
+    /// Run the network on an inference worker thread, as `mosaic serve` does: each window is
+    /// handed over at its due sample and its result applied before the next sample, so the
+    /// stream still runs at full speed and the trajectory is the inline one (the thread hand-off
+    /// and its buffers are what the run exercises for hours).
+    #[arg(long)]
+    pub worker: bool,
+}
+
+/// The pipeline and, with `--worker`, the thread its network runs on.
+struct Estimator {
+    pipe: Pipeline,
+    worker: Option<InferenceWorker>,
+}
+
+impl Estimator {
+    /// Pushes one sample; a window that falls due goes to the worker and its result is applied
+    /// before this returns (the pose returned is the one before the update, as inline's is
+    /// after it: the next sample's pose carries the update either way).
+    fn push(&mut self, s: &ImuSample) -> Result<Option<PoseEstimate>> {
+        let pose = self.pipe.push(s);
+        if let Some(w) = self.worker.as_mut() {
+            if w.submit(&self.pipe) == Submit::Submitted {
+                w.wait_idle();
+                w.poll_apply(&mut self.pipe)?;
+            }
+        }
+        Ok(pose)
+    }
 }
 
 /// A small deterministic generator (SplitMix64), so the stream never allocates.
@@ -160,6 +189,10 @@ pub struct SoakReport {
     pub allocations_after_init: u64,
     pub faults_injected: u64,
     pub counters: PipelineCounters,
+    /// Where the network ran: `inline` or `worker` (`--worker`).
+    pub network: String,
+    /// The worker's counters (`--worker` only).
+    pub worker: Option<WorkerCounters>,
     pub final_position_error_m: f64,
     pub max_position_error_m: f64,
     pub final_distance_m: f64,
@@ -175,8 +208,14 @@ pub fn run(args: &SoakArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<Soa
         mosaic_runtime::bundle::CARRIERS.iter().position(|c| *c == args.carrier).context("unknown carrier")?;
     let opts = ReplayOptions::quiet(&args.model, None);
     let (bundle, model) = open_model(rt, &opts)?;
-    let cfg = PipelineConfig { carrier, ..PipelineConfig::default() }.with_bundle_calibration(&bundle);
-    let mut pipe: Pipeline = Pipeline::new(Some(model), cfg)?;
+    let mut cfg = PipelineConfig { carrier, ..PipelineConfig::default() }.with_bundle_calibration(&bundle);
+    let mut pipe = if args.worker {
+        cfg.external_velocity = true;
+        cfg.window_without_model = (model.window(), model.window() / 2);
+        Estimator { pipe: Pipeline::new(None, cfg)?, worker: Some(InferenceWorker::new(model)?) }
+    } else {
+        Estimator { pipe: Pipeline::new(Some(model), cfg)?, worker: None }
+    };
     let mut stream = Stream::new(args.seed);
     let total = (args.hours * 3600.0 / DT) as u64;
     let every = (600.0 / DT) as u64; // 10 simulated minutes
@@ -209,13 +248,13 @@ pub fn run(args: &SoakArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<Soa
                 0 => s.acc_mps2[0] = f64::NAN,
                 1 => {
                     if let Some(p) = prev_sample {
-                        push_counted(&mut pipe, &p, &mut allocs_inside);
+                        push_counted(&mut pipe, &p, &mut allocs_inside)?;
                     }
                 }
                 2 => {
                     let mut old = s;
                     old.t_ns -= 50_000_000;
-                    push_counted(&mut pipe, &old, &mut allocs_inside);
+                    push_counted(&mut pipe, &old, &mut allocs_inside)?;
                 }
                 3 => stall_left = 40,
                 4 => stall_left = 600,
@@ -228,7 +267,7 @@ pub fn run(args: &SoakArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<Soa
         }
         prev_sample = Some(s);
         let a0 = crate::alloc_count::allocations();
-        let pose = pipe.push(&s);
+        let pose = pipe.push(&s)?;
         if k > warmup {
             allocs_inside += crate::alloc_count::allocations() - a0;
         }
@@ -272,18 +311,21 @@ pub fn run(args: &SoakArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<Soa
         rss_growth_kib_after_warmup: rss_end as i64 - rss_warm as i64,
         allocations_after_init: allocs_inside,
         faults_injected: faults,
-        counters: pipe.counters(),
+        counters: pipe.pipe.counters(),
+        network: if args.worker { "worker" } else { "inline" }.to_string(),
+        worker: pipe.worker.as_ref().map(InferenceWorker::counters),
         final_position_error_m: last_err,
         max_position_error_m: max_err,
         final_distance_m: distance,
         non_finite_poses: non_finite,
         series,
         command: format!(
-            "mosaic soak --hours {} --model {} --seed {} --carrier {}",
+            "mosaic soak --hours {} --model {} --seed {} --carrier {}{}",
             args.hours,
             args.model.display(),
             args.seed,
-            args.carrier
+            args.carrier,
+            if args.worker { " --worker" } else { "" }
         ),
     };
     std::fs::write(args.out.join("soak_report.json"), serde_json::to_string_pretty(&report)? + "\n")?;
@@ -306,14 +348,18 @@ pub fn run(args: &SoakArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<Soa
         report.final_distance_m
     )?;
     writeln!(md, "\nCounters: `{}`", serde_json::to_string(&report.counters)?)?;
+    if let Some(w) = &report.worker {
+        writeln!(md, "\nInference worker: `{}`", serde_json::to_string(w)?)?;
+    }
     Ok(report)
 }
 
 /// Pushes a fault sample (its pose, if any, is not scored), counting allocations.
-fn push_counted(pipe: &mut Pipeline, s: &ImuSample, allocs: &mut u64) {
+fn push_counted(pipe: &mut Estimator, s: &ImuSample, allocs: &mut u64) -> Result<()> {
     let a0 = crate::alloc_count::allocations();
-    let _ = pipe.push(s);
+    let _ = pipe.push(s)?;
     *allocs += crate::alloc_count::allocations() - a0;
+    Ok(())
 }
 
 fn stream_saturate(s: &mut ImuSample) {

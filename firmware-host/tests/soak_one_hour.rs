@@ -5,19 +5,25 @@
 
 mod common;
 
-#[test]
-fn fault_soak_one_hour_flat_memory_no_allocations_faults_counted() {
-    let out = std::env::temp_dir().join(format!("mosaic-soak-{}", std::process::id()));
+/// Runs `mosaic soak --hours 1` with `extra` into `out` and returns its report.
+fn soak(out: &std::path::Path, extra: &[&str]) -> serde_json::Value {
     let st = common::mosaic()
         .args(["soak", "--hours", "1", "--out"])
-        .arg(&out)
+        .arg(out)
+        .args(extra)
         .stdout(std::process::Stdio::null())
         .stderr(std::process::Stdio::null())
         .status()
         .unwrap();
-    assert!(st.success(), "soak exited with {st}");
-    let r: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(out.join("soak_report.json")).unwrap()).unwrap();
+    assert!(st.success(), "soak {extra:?} exited with {st}");
+    serde_json::from_str(&std::fs::read_to_string(out.join("soak_report.json")).unwrap()).unwrap()
+}
+
+#[test]
+fn fault_soak_one_hour_flat_memory_no_allocations_faults_counted() {
+    let out = std::env::temp_dir().join(format!("mosaic-soak-{}", std::process::id()));
+    let r = soak(&out, &[]);
+    assert_eq!(r["network"], "inline");
     assert_eq!(r["allocations_after_init"], 0, "{r}");
     assert_eq!(r["non_finite_poses"], 0);
     assert!(
@@ -34,4 +40,27 @@ fn fault_soak_one_hour_flat_memory_no_allocations_faults_counted() {
     assert!(c["windows"].as_u64().unwrap() > 2500, "{c}");
     assert!(r["final_position_error_m"].as_f64().unwrap().is_finite());
     let _ = std::fs::remove_dir_all(&out);
+}
+
+/// The same hour with the network on the inference worker thread (`--worker`, the deployed
+/// arrangement): each of the hour's windows crosses to the worker and back, none dropped or
+/// stale, no allocation after start-up on either thread, and since each result is applied at its
+/// due sample the filter makes exactly the inline run's decisions and ends at the same error.
+#[test]
+fn fault_soak_one_hour_on_the_inference_worker_makes_the_inline_decisions() {
+    let dir = std::env::temp_dir().join(format!("mosaic-soak-worker-{}", std::process::id()));
+    let inline = soak(&dir.join("inline"), &[]);
+    let worker = soak(&dir.join("worker"), &["--worker"]);
+    assert_eq!(worker["network"], "worker");
+    assert_eq!(worker["allocations_after_init"], 0, "{worker}");
+    assert_eq!(worker["non_finite_poses"], 0);
+    let w = &worker["worker"];
+    let windows = worker["counters"]["windows"].as_u64().unwrap();
+    assert!(windows > 2500 && w["applied"].as_u64() == Some(windows), "{w}");
+    for k in ["dropped_busy", "dropped_missed", "results_stale", "failed"] {
+        assert_eq!(w[k], 0, "{k}: {w}");
+    }
+    assert_eq!(worker["counters"], inline["counters"], "the worker run's filter decisions differ");
+    assert_eq!(worker["final_position_error_m"], inline["final_position_error_m"]);
+    let _ = std::fs::remove_dir_all(&dir);
 }

@@ -569,7 +569,7 @@ fn stream_online(
     let mut latency_us: Vec<u32> = Vec::with_capacity(n);
     let mut window_us: Vec<u32> = Vec::with_capacity(n / 200 + 8);
     let mut points = Vec::with_capacity(n);
-    let mut p_sigma_m = Vec::with_capacity(n);
+    let mut p_cov_m2 = Vec::with_capacity(n);
     let mut misses = 0u64;
     let (mut samples_in_round, mut windows_in_round, mut misses_in_round) = (0u64, 0u64, 0u64);
     let mut wsum = [0f64; 4];
@@ -620,7 +620,7 @@ fn stream_online(
         }
         if let Some(pose) = pose {
             points.push((i, TrajPoint { t_ns: pose.t_ns, p_w_m: pose.p_w_m, q_wb: pose.q_wb }));
-            p_sigma_m.push(pose.p_sigma_m.norm());
+            p_cov_m2.push(pose.p_cov_m2);
         }
         let t_s = (s.t_ns - t_first) as f64 * 1e-9;
         if t_s >= next_progress {
@@ -666,7 +666,7 @@ fn stream_online(
         feed: feed.counters(),
     };
     let mean_weights = if wn > 0 { wsum.map(|v| v / wn as f64) } else { [0.0; 4] };
-    Ok((Run { points, p_sigma_m, counters: p.counters(), wall_s, mean_weights }, stats))
+    Ok((Run { points, p_cov_m2, counters: p.counters(), wall_s, mean_weights }, stats))
 }
 
 /// `mosaic adapt-demo`.

@@ -178,11 +178,11 @@ pub fn markdown(rep: &EvalReport) -> String {
         s.push_str("\nRecorded sequences only (the simulated ones left out; means per carrier):\n\n");
         s.push_str(&rows_table(&rep.recorded_rows));
     }
-    s.push_str("\nPer sequence (MosaicIMU; ATE floor: the same filter fed ground-truth velocities instead of the network's, `mosaic replay --oracle xyz`; zero-velocity updates: applied while the IMU read still, pedestrians and quadrupeds only, and in brackets the network segment updates left out because the segment had one; within 3 sigma: the samples whose position error is inside 3 times the filter's own position sigma, near 100 % for a consistent filter):\n\n| sequence | carrier | duration [s] | distance [m] | ATE [m] | RTE-10s [m] | dead reckoning ATE [m] | ATE floor [m] | tilt / heading RMS [deg] | within 3 sigma | updates accepted (inflated) / rejected | zero-velocity updates (segments left to them) |\n|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n");
+    s.push_str("\nPer sequence (MosaicIMU; ATE floor: the same filter fed ground-truth velocities instead of the network's, `mosaic replay --oracle xyz`; zero-velocity updates: applied while the IMU read still, pedestrians and quadrupeds only, and in brackets the network segment updates left out because the segment had one; within 3 sigma: the samples whose position error is inside 3 times the filter's own position sigma, near 100 % for a consistent filter; NEES: the mean over samples of the position error's e^T P^-1 e with the filter's position covariance P, 3 for a consistent filter):\n\n| sequence | carrier | duration [s] | distance [m] | ATE [m] | RTE-10s [m] | dead reckoning ATE [m] | ATE floor [m] | tilt / heading RMS [deg] | within 3 sigma / NEES | updates accepted (inflated) / rejected | zero-velocity updates (segments left to them) |\n|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n");
     for r in &rep.sequences {
         let o = |v: Option<f64>| v.map_or("–".into(), f);
         s.push_str(&format!(
-            "| {} | {} | {:.1} | {} | {} | {} | {} | {} | {} / {} | {} | {} ({}) / {} | {} ({}) |\n",
+            "| {} | {} | {:.1} | {} | {} | {} | {} | {} | {} / {} | {} / {} | {} ({}) / {} | {} ({}) |\n",
             r.sequence,
             r.carrier,
             r.duration_s,
@@ -194,6 +194,7 @@ pub fn markdown(rep: &EvalReport) -> String {
             r.tilt_rms_deg.map_or("–".into(), |v| format!("{v:.1}")),
             r.heading_rms_deg.map_or("–".into(), |v| format!("{v:.1}")),
             r.position_within_3sigma.map_or("–".into(), |v| format!("{:.0}%", 100.0 * v)),
+            r.position_anees.map_or("–".into(), anees_text),
             r.updates_accepted,
             r.counters.updates_inflated,
             r.updates_rejected,
@@ -202,6 +203,15 @@ pub fn markdown(rep: &EvalReport) -> String {
         ));
     }
     s
+}
+
+/// A mean NEES in the table: one decimal below 100, whole numbers above.
+fn anees_text(v: f64) -> String {
+    if v < 100.0 {
+        format!("{v:.1}")
+    } else {
+        format!("{v:.0}")
+    }
 }
 
 /// Runs the suite with the main model and each ablation bundle (name, folder). With

@@ -135,9 +135,12 @@ pub struct ReplayReport {
     /// RMS heading error against ground truth after the start alignment, degrees.
     pub heading_rms_deg: Option<f64>,
     /// Fraction of samples whose position error is within 3 times the filter's own position
-    /// sigma (`metrics::within_sigma`): near 1 for a consistent filter, well below for an
-    /// overconfident one.
+    /// sigma (square root of the position covariance's trace; `metrics::position_consistency`):
+    /// near 1 for a consistent filter, well below for an overconfident one.
     pub position_within_3sigma: Option<f64>,
+    /// Mean position NEES over the samples (`metrics::position_consistency`): 3 for a consistent
+    /// filter, larger for an overconfident one.
+    pub position_anees: Option<f64>,
     pub dead_reckoning_ate_m: Option<f64>,
     pub dead_reckoning_rte_10s_m: Option<f64>,
     /// ATE (m) with ground-truth velocities on all axes instead of the network: the filter's
@@ -197,8 +200,8 @@ impl Serialize for ZeroVelocityUse {
 /// A run's trajectory: one point per IMU sample after initialisation, with its IMU index.
 pub struct Run {
     pub points: Vec<(usize, TrajPoint)>,
-    /// Per point: the filter's position sigma, sqrt of the position covariance's trace, m.
-    pub p_sigma_m: Vec<f64>,
+    /// Per point: the filter's position covariance, world frame, m^2.
+    pub p_cov_m2: Vec<nalgebra::Matrix3<f64>>,
     pub counters: PipelineCounters,
     pub wall_s: f64,
     pub mean_weights: [f64; 4],
@@ -273,7 +276,7 @@ fn run_with(
         None
     };
     let mut points = Vec::with_capacity(seq.imu.len());
-    let mut p_sigma_m = Vec::with_capacity(seq.imu.len());
+    let mut p_cov_m2 = Vec::with_capacity(seq.imu.len());
     let mut wsum = [0f64; 4];
     let mut wn = 0u64;
     let mut last_windows = 0;
@@ -289,7 +292,7 @@ fn run_with(
                 r_fw_gw = gt.get(i).map(|g| rz(metrics::yaw(&pose.q_wb) - metrics::yaw(&g.q_wb)));
             }
             points.push((i, TrajPoint { t_ns: pose.t_ns, p_w_m: pose.p_w_m, q_wb: pose.q_wb }));
-            p_sigma_m.push(pose.p_sigma_m.norm());
+            p_cov_m2.push(pose.p_cov_m2);
         }
         if let (Some(axes), Some(w)) = (oracle, p.pending_window()) {
             let r = r_fw_gw.unwrap_or_else(nalgebra::Matrix3::identity);
@@ -317,7 +320,7 @@ fn run_with(
         b.finish_and_clear();
     }
     let mean_weights = if wn > 0 { wsum.map(|v| v / wn as f64) } else { [0.0; 4] };
-    Ok(Run { points, p_sigma_m, counters: p.counters(), wall_s, mean_weights })
+    Ok(Run { points, p_cov_m2, counters: p.counters(), wall_s, mean_weights })
 }
 
 /// ATE, RTE and z-drift of a run against the sequence's ground truth (`None` without it).
@@ -454,7 +457,7 @@ pub fn replay(rt: &OrtRuntime, opts: &ReplayOptions, seq: &Sequence, out: &Path)
     // One pairing with the ground truth serves the metrics and the consistency check.
     let paired = run.paired_with(seq);
     let m = paired.as_ref().map(|(e, g)| metrics::compute(e, g, 200.0));
-    let within_3sigma = paired.as_ref().and_then(|(e, g)| metrics::within_sigma(e, g, &run.p_sigma_m, 3.0));
+    let consistency = paired.as_ref().and_then(|(e, g)| metrics::position_consistency(e, g, &run.p_cov_m2));
     let mdr = metrics_of(&dr, seq);
     let c = run.counters;
     let report = ReplayReport {
@@ -468,7 +471,8 @@ pub fn replay(rt: &OrtRuntime, opts: &ReplayOptions, seq: &Sequence, out: &Path)
         z_drift_m: m.map(|m| m.z_drift_m),
         tilt_rms_deg: m.map(|m| m.tilt_rms_deg),
         heading_rms_deg: m.map(|m| m.heading_rms_deg),
-        position_within_3sigma: within_3sigma,
+        position_within_3sigma: consistency.map(|c| c.within_3sigma),
+        position_anees: consistency.map(|c| c.anees),
         dead_reckoning_ate_m: mdr.map(|m| m.ate_m),
         dead_reckoning_rte_10s_m: mdr.and_then(|m| m.rte_10s_m),
         oracle_ate_m: floor.map(|m| m.ate_m),
@@ -548,6 +552,9 @@ pub fn print_summary(r: &ReplayReport) {
             "consistency     position error within 3 sigma of the filter's covariance at {:.1} % of samples",
             100.0 * w
         );
+    }
+    if let Some(a) = r.position_anees {
+        println!("NEES            position {a:.1} on average (3 for a consistent filter)");
     }
     println!(
         "windows         {}   updates accepted {} (inflated {}) rejected {}",

@@ -46,6 +46,7 @@ fn replay_is_bit_identical_twice_and_writes_all_outputs() {
         "tilt_rms_deg",
         "heading_rms_deg",
         "position_within_3sigma",
+        "position_anees",
         "dead_reckoning_ate_m",
         "dead_reckoning_rte_10s_m",
         "realtime_factor",
@@ -260,6 +261,10 @@ fn replay_with_ground_truth_velocities_reports_the_filter_floor() {
     // Fed velocities whose noise it is told, the filter's covariance covers its error.
     let inside = m["position_within_3sigma"].as_f64().unwrap();
     assert!(inside >= 0.99, "oracle run: position error within 3 sigma at only {inside}");
+    // Its noise (1 (m/s)^2 per sample) is generous for ground truth, so the NEES stays below
+    // the consistent 3.
+    let anees = m["position_anees"].as_f64().unwrap();
+    assert!(anees > 0.0 && anees < 3.0, "oracle run: position NEES {anees} on average");
     // The network replay reports the same floor next to its own ATE.
     replay(&euroc, &d.join("net"));
     let n = read(&d.join("net"));
@@ -267,6 +272,8 @@ fn replay_with_ground_truth_velocities_reports_the_filter_floor() {
     assert!((n["oracle_ate_m"].as_f64().unwrap() - ate).abs() <= 1e-9 * ate.max(1.0), "{n}");
     let net_inside = n["position_within_3sigma"].as_f64().unwrap();
     assert!((0.0..=1.0).contains(&net_inside), "{n}");
+    let net_anees = n["position_anees"].as_f64().unwrap();
+    assert!(net_anees.is_finite() && net_anees > 0.0, "{n}");
     let comma = repo().join("data/eval/comma2k19_example1");
     for axes in ["xyz", "yz"] {
         let st = mosaic()

@@ -15,8 +15,13 @@
 //! - **Heading RMS** (deg): RMS over samples of the rotation about world z of the attitude error
 //!   `R_gt R_est^T` (its twist about z), relative to its value at the first sample (the same start
 //!   alignment as the ATE's).
+//! - **Position consistency** ([`position_consistency`]): with `e` the start-aligned position error
+//!   and `P` the filter's position covariance turned by the same alignment, the share of samples
+//!   with `|e| <= 3 sqrt(trace P)` ("within 3 sigma"), and the position ANEES, the mean over
+//!   samples of the NEES `e^T P^-1 e` (3 degrees of freedom: 3 for a consistent filter, larger
+//!   for an overconfident one).
 
-use nalgebra::{Rotation3, UnitQuaternion, Vector3};
+use nalgebra::{Cholesky, Matrix3, Rotation3, UnitQuaternion, Vector3};
 
 use crate::sequence::GtState;
 
@@ -50,10 +55,19 @@ fn rz(psi: f64) -> Rotation3<f64> {
     Rotation3::from_matrix_unchecked(crate::geometry::rz(psi))
 }
 
+/// The rotation of the start alignment: about z by ground truth's yaw minus the estimate's at the
+/// first sample (identity without samples).
+fn start_rotation(est: &[TrajPoint], gt: &[GtState]) -> Rotation3<f64> {
+    match (est.first(), gt.first()) {
+        (Some(e0), Some(g0)) => rz(yaw(&g0.q_wb) - yaw(&e0.q_wb)),
+        _ => Rotation3::identity(),
+    }
+}
+
 /// Aligns the estimate's start pose (position and yaw) onto ground truth's.
 pub fn align_start(est: &[TrajPoint], gt: &[GtState]) -> Vec<TrajPoint> {
     let (Some(e0), Some(g0)) = (est.first(), gt.first()) else { return est.to_vec() };
-    let r = rz(yaw(&g0.q_wb) - yaw(&e0.q_wb));
+    let r = start_rotation(est, gt);
     let rq = UnitQuaternion::from_rotation_matrix(&r);
     est.iter()
         .map(|e| TrajPoint { t_ns: e.t_ns, p_w_m: g0.p_w_m + r * (e.p_w_m - e0.p_w_m), q_wb: rq * e.q_wb })
@@ -124,19 +138,49 @@ fn attitude_rms_deg(est: &[TrajPoint], gt: &[GtState]) -> (f64, f64) {
     ((tilt2 / n as f64).sqrt().to_degrees(), (head2 / n as f64).sqrt().to_degrees())
 }
 
-/// Fraction (0..1) of samples whose start-aligned position error is within `k` times the
-/// filter's own position sigma there, `sigma_m[i]` = sqrt(trace of the position covariance), m:
-/// the filter's consistency. For a consistent filter the error's mean square equals that trace, so
-/// at k = 3 it is rarely exceeded (a 1-D Gaussian leaves 0.27 % outside, a 3-D one fewer); a
-/// fraction well below 1 is an overconfident filter. `None` without paired samples.
-pub fn within_sigma(est: &[TrajPoint], gt: &[GtState], sigma_m: &[f64], k: f64) -> Option<f64> {
-    let n = est.len().min(gt.len()).min(sigma_m.len());
+/// How well the filter's position covariance covers its position error (module doc).
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct Consistency {
+    /// Share of samples with `|e| <= 3 sqrt(trace P)`.
+    pub within_3sigma: f64,
+    /// Mean position NEES `e^T P^-1 e` over the samples whose `P` is positive definite (3 for a
+    /// consistent filter).
+    pub anees: f64,
+    /// Samples whose `P` was not positive definite (left out of the ANEES).
+    pub singular: usize,
+}
+
+/// Position consistency of `est` (with the filter's position covariance `cov_w_m2` per sample,
+/// world frame, m^2) against `gt`, after the start alignment of the ATE; `None` without samples
+/// or without a single positive-definite covariance.
+pub fn position_consistency(est: &[TrajPoint], gt: &[GtState], cov_w_m2: &[Matrix3<f64>]) -> Option<Consistency> {
+    let n = est.len().min(gt.len()).min(cov_w_m2.len());
     if n == 0 {
         return None;
     }
-    let al = align_start(&est[..n], &gt[..n]);
-    let inside = al.iter().zip(gt).zip(sigma_m).filter(|((e, g), s)| (e.p_w_m - g.p_w_m).norm() <= k * **s).count();
-    Some(inside as f64 / n as f64)
+    let (est, gt) = (&est[..n], &gt[..n]);
+    let r = start_rotation(est, gt);
+    let (mut inside, mut nees_sum, mut used) = (0usize, 0.0, 0usize);
+    for ((e, g), p) in align_start(est, gt).iter().zip(gt).zip(cov_w_m2) {
+        let err = e.p_w_m - g.p_w_m;
+        // The covariance in the aligned frame: R P R^T (the trace is unchanged).
+        let p_al = r.matrix() * p * r.matrix().transpose();
+        if err.norm() <= 3.0 * p_al.trace().max(0.0).sqrt() {
+            inside += 1;
+        }
+        if let Some(ch) = Cholesky::new(p_al) {
+            let nees = err.dot(&ch.solve(&err));
+            if nees.is_finite() {
+                nees_sum += nees;
+                used += 1;
+            }
+        }
+    }
+    (used > 0).then(|| Consistency {
+        within_3sigma: inside as f64 / n as f64,
+        anees: nees_sum / used as f64,
+        singular: n - used,
+    })
 }
 
 /// RTE over `delta` samples with windows starting every `every` samples (see module doc).
@@ -191,22 +235,39 @@ mod tests {
     }
 
     #[test]
-    fn within_sigma_counts_errors_inside_k_sigma() {
+    fn position_consistency_turns_the_covariance_with_the_alignment() {
+        // Ground truth heads along x at yaw 0. The estimate is the same line in a frame turned by
+        // 90 degrees (so it runs along y at yaw 90 degrees), 1 m off across the track from the
+        // second sample on. Its covariance is 4 m^2 along the track and 0.25 m^2 across it
+        // (y and x in the estimate's frame): NEES = 1^2 / 0.25 = 4.
         let gt = gt_line(100, 0.0);
-        // Position error 0 at the start, then 1 m along z; sigma 0.5 m for the first half, 0.2 m after.
+        let turn = UnitQuaternion::from_euler_angles(0.0, 0.0, std::f64::consts::FRAC_PI_2);
         let est: Vec<TrajPoint> = gt
             .iter()
             .enumerate()
-            .map(|(i, g)| TrajPoint {
-                t_ns: g.t_ns,
-                p_w_m: g.p_w_m + Vector3::new(0.0, 0.0, if i == 0 { 0.0 } else { 1.0 }),
-                q_wb: g.q_wb,
+            .map(|(i, g)| {
+                let off = if i == 0 { Vector3::zeros() } else { Vector3::new(0.0, 1.0, 0.0) };
+                TrajPoint { t_ns: g.t_ns, p_w_m: turn * (g.p_w_m + off), q_wb: turn * g.q_wb }
             })
             .collect();
-        let sigma: Vec<f64> = (0..100).map(|i| if i < 50 { 0.5 } else { 0.2 }).collect();
-        assert_eq!(within_sigma(&est, &gt, &sigma, 3.0), Some(0.5), "1 m is inside 1.5 m, outside 0.6 m");
-        assert_eq!(within_sigma(&est, &gt, &sigma, 6.0), Some(1.0));
-        assert_eq!(within_sigma(&est, &gt, &[], 3.0), None);
+        let cov = vec![Matrix3::from_diagonal(&Vector3::new(0.25, 4.0, 1.0)); 100];
+        let c = position_consistency(&est, &gt, &cov).expect("samples");
+        assert!((c.anees - 4.0 * 99.0 / 100.0).abs() < 1e-9, "{c:?}");
+        assert_eq!((c.within_3sigma, c.singular), (1.0, 0));
+        // Unturned, the same covariance would put the 4 m^2 across the track: NEES 0.25.
+        let cov_wrong = vec![Matrix3::from_diagonal(&Vector3::new(4.0, 0.25, 1.0)); 100];
+        let w = position_consistency(&est, &gt, &cov_wrong).expect("samples");
+        assert!((w.anees - 0.25 * 99.0 / 100.0).abs() < 1e-9, "{w:?}");
+        // 3 sqrt(trace P) = 0.52 m < 1 m: only the first sample (no error yet) is within 3 sigma.
+        let tight = vec![Matrix3::from_diagonal(&Vector3::repeat(0.01)); 100];
+        let t = position_consistency(&est, &gt, &tight).expect("samples");
+        assert!((t.within_3sigma - 0.01).abs() < 1e-12 && (t.anees - 99.0).abs() < 1e-9, "{t:?}");
+        // A singular covariance is left out and counted; none at all gives no figure.
+        let mut some_zero = cov.clone();
+        some_zero[10] = Matrix3::zeros();
+        assert_eq!(position_consistency(&est, &gt, &some_zero).expect("samples").singular, 1);
+        assert_eq!(position_consistency(&est, &gt, &vec![Matrix3::zeros(); 100]), None);
+        assert_eq!(position_consistency(&est, &gt, &[]), None);
     }
 
     #[test]

@@ -16,7 +16,7 @@
 //! the gap when the filter accepts it, otherwise the filter is re-initialised from its current
 //! state). Filter faults are reported as events; poses are never non-finite.
 
-use nalgebra::{UnitQuaternion, Vector3};
+use nalgebra::{Matrix3, UnitQuaternion, Vector3};
 
 use crate::ekf::measurement::aggregate_uniform;
 use crate::ekf::propagation::{POS, THETA, VEL};
@@ -151,6 +151,10 @@ pub struct PoseEstimate {
     /// 1-sigma of the position error per world axis (x, y, z), m: square roots of the filter
     /// covariance's diagonal. What a consumer fusing this pose with other sensors weights it by.
     pub p_sigma_m: Vector3<f64>,
+    /// Position covariance, world frame, m^2: the filter's 3x3 position block (`p_sigma_m` is
+    /// the square root of its diagonal). For consistency checks (NEES) and for fusing the pose
+    /// with its correlations.
+    pub p_cov_m2: Matrix3<f64>,
     /// 1-sigma of the velocity error per world axis, m/s.
     pub v_sigma_mps: Vector3<f64>,
     /// 1-sigma of the attitude error about each world axis, rad (the filter's error state is the
@@ -410,6 +414,7 @@ impl<const N: usize> Pipeline<N> {
             q_wb: self.ekf.attitude(),
             v_w_mps: self.ekf.velocity_w_mps(),
             p_sigma_m: sigma(POS),
+            p_cov_m2: self.ekf.covariance_current().fixed_view::<3, 3>(POS, POS).into_owned(),
             v_sigma_mps: sigma(VEL),
             att_sigma_rad: sigma(THETA),
             phase: self.phase,

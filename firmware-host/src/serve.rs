@@ -96,13 +96,14 @@ pub struct ServeArgs {
 }
 
 /// One JSON line per pose (README, "Serial streaming"): world frame z up, SI units, 1-sigma
-/// uncertainties from the filter's covariance diagonal.
+/// uncertainties from the filter's covariance diagonal, and the position covariance's upper
+/// triangle (xx, xy, xz, yy, yz, zz).
 fn write_pose(out: &mut impl Write, p: &PoseEstimate) -> std::io::Result<()> {
     let q = p.q_wb.quaternion();
-    let (ps, vs, a) = (&p.p_sigma_m, &p.v_sigma_mps, &p.att_sigma_rad);
+    let (ps, vs, a, c) = (&p.p_sigma_m, &p.v_sigma_mps, &p.att_sigma_rad, &p.p_cov_m2);
     writeln!(
         out,
-        "{{\"t_ns\":{},\"p_w_m\":[{:.6},{:.6},{:.6}],\"q_wxyz\":[{:.9},{:.9},{:.9},{:.9}],\"v_w_mps\":[{:.6},{:.6},{:.6}],\"p_sigma_m\":[{:.6},{:.6},{:.6}],\"v_sigma_mps\":[{:.6},{:.6},{:.6}],\"att_sigma_rad\":[{:.6},{:.6},{:.6}],\"updated\":{}}}",
+        "{{\"t_ns\":{},\"p_w_m\":[{:.6},{:.6},{:.6}],\"q_wxyz\":[{:.9},{:.9},{:.9},{:.9}],\"v_w_mps\":[{:.6},{:.6},{:.6}],\"p_sigma_m\":[{:.6},{:.6},{:.6}],\"p_cov_m2\":[{:.6e},{:.6e},{:.6e},{:.6e},{:.6e},{:.6e}],\"v_sigma_mps\":[{:.6},{:.6},{:.6}],\"att_sigma_rad\":[{:.6},{:.6},{:.6}],\"updated\":{}}}",
         p.t_ns,
         p.p_w_m.x,
         p.p_w_m.y,
@@ -117,6 +118,12 @@ fn write_pose(out: &mut impl Write, p: &PoseEstimate) -> std::io::Result<()> {
         ps.x,
         ps.y,
         ps.z,
+        c[(0, 0)],
+        c[(0, 1)],
+        c[(0, 2)],
+        c[(1, 1)],
+        c[(1, 2)],
+        c[(2, 2)],
         vs.x,
         vs.y,
         vs.z,

@@ -112,6 +112,13 @@ fn json_lines_match_tum(stdout: &str, tum_rows: &[String], protocol: &str) {
         for k in ["p_sigma_m", "v_sigma_mps", "att_sigma_rad"] {
             assert!(v3(j, k).iter().all(|s| s.is_finite() && *s > 0.0), "{protocol}: {k} in {j}");
         }
+        // The covariance's diagonal is the square of p_sigma_m (printed to 1e-6 m).
+        let cov: Vec<f64> = j["p_cov_m2"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
+        let s = v3(j, "p_sigma_m");
+        for (d, sigma) in [(cov[0], s[0]), (cov[3], s[1]), (cov[5], s[2])] {
+            assert!((d.sqrt() - sigma).abs() <= 1e-6, "{protocol}: p_cov_m2 {cov:?} against p_sigma_m {s:?}");
+        }
+        assert!(cov[1] * cov[1] <= cov[0] * cov[3] * (1.0 + 1e-5), "{protocol}: p_cov_m2 {cov:?} not PSD");
     }
     let horizontal = |j: &serde_json::Value| v3(j, "p_sigma_m")[0].hypot(v3(j, "p_sigma_m")[1]);
     let (first, last) = (lines.first().unwrap(), lines.last().unwrap());

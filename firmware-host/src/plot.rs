@@ -1,4 +1,5 @@
-//! Trajectory plots (PNG): top view and height over time, estimate vs ground truth vs dead reckoning.
+//! Plots (PNG): the trajectory (top view and height over time, estimate vs ground truth vs dead
+//! reckoning) and the position error per axis against the filter's own 3-sigma bounds.
 
 use std::path::Path;
 
@@ -80,6 +81,61 @@ pub fn trajectory_png(path: &Path, title: &str, tracks: &[Track<'_>], range_from
         let color = t.color;
         let pts = t.points.iter().filter(|p| p.3.is_finite()).map(|p| (p.0, p.3));
         h.draw_series(LineSeries::new(pts, color.stroke_width(2)))?;
+    }
+    root.present().with_context(|| format!("writing {}", path.display()))?;
+    Ok(())
+}
+
+/// One sample of the error figure: time (s), position error per world axis (m) and the filter's
+/// 1-sigma per axis (m).
+pub type ErrorSample = (f64, [f64; 3], [f64; 3]);
+
+/// Draws the position error of each world axis over time with the filter's +-3 sigma bounds: the
+/// consistency plot of a filter (the error should stay inside its bounds about 99.7 % of the time).
+pub fn errors_png(path: &Path, title: &str, samples: &[ErrorSample]) -> Result<()> {
+    let root = BitMapBackend::new(path, (1400, 900)).into_drawing_area();
+    root.fill(&WHITE)?;
+    let root = root.titled(title, ("sans-serif", 22))?;
+    let (t0, t1) = match (samples.first(), samples.last()) {
+        (Some(a), Some(b)) if b.0 > a.0 => (a.0, b.0),
+        _ => (0.0, 1.0),
+    };
+    let red = RGBColor(220, 60, 30);
+    let grey = RGBColor(110, 110, 110);
+    for (axis, area) in root.split_evenly((3, 1)).iter().enumerate() {
+        let name = ["x", "y", "z"][axis];
+        let reach = samples
+            .iter()
+            .flat_map(|s| [s.1[axis].abs(), 3.0 * s.2[axis]])
+            .filter(|v| v.is_finite())
+            .fold(0.1_f64, f64::max)
+            * 1.05;
+        let mut c = ChartBuilder::on(area)
+            .margin(8)
+            .x_label_area_size(30)
+            .y_label_area_size(60)
+            .build_cartesian_2d(t0..t1, -reach..reach)?;
+        c.configure_mesh().x_desc("t [s]").y_desc(format!("{name} error [m]")).draw()?;
+        for sign in [3.0, -3.0] {
+            let bound = samples.iter().filter(|s| s.2[axis].is_finite()).map(|s| (s.0, sign * s.2[axis]));
+            let series = c.draw_series(LineSeries::new(bound, grey.stroke_width(1)))?;
+            if sign > 0.0 {
+                series
+                    .label("+-3 sigma (filter)")
+                    .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], grey.stroke_width(2)));
+            }
+        }
+        let err = samples.iter().filter(|s| s.1[axis].is_finite()).map(|s| (s.0, s.1[axis]));
+        c.draw_series(LineSeries::new(err, red.stroke_width(2)))?
+            .label("estimate - ground truth (start-aligned)")
+            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], red.stroke_width(3)));
+        if axis == 0 {
+            c.configure_series_labels()
+                .background_style(WHITE.mix(0.85))
+                .border_style(BLACK)
+                .position(SeriesLabelPosition::UpperLeft)
+                .draw()?;
+        }
     }
     root.present().with_context(|| format!("writing {}", path.display()))?;
     Ok(())

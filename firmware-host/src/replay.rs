@@ -457,7 +457,11 @@ pub fn replay(rt: &OrtRuntime, opts: &ReplayOptions, seq: &Sequence, out: &Path)
     // One pairing with the ground truth serves the metrics and the consistency check.
     let paired = run.paired_with(seq);
     let m = paired.as_ref().map(|(e, g)| metrics::compute(e, g, 200.0));
-    let consistency = paired.as_ref().and_then(|(e, g)| metrics::position_consistency(e, g, &run.p_cov_m2));
+    let errors = paired.as_ref().map(|(e, g)| metrics::position_errors(e, g, &run.p_cov_m2));
+    let consistency = errors.as_deref().and_then(metrics::consistency_of);
+    if let Some(errors) = &errors {
+        write_errors_csv(&out.join("errors.csv"), seq, errors)?;
+    }
     let mdr = metrics_of(&dr, seq);
     let c = run.counters;
     let report = ReplayReport {
@@ -496,8 +500,46 @@ pub fn replay(rt: &OrtRuntime, opts: &ReplayOptions, seq: &Sequence, out: &Path)
     if opts.plot {
         let label = if opts.oracle.is_some() { "ground-truth velocities + EKF" } else { "MosaicIMU + EKF" };
         plot_run(out, seq, &run, &dr, label)?;
+        if let Some(errors) = &errors {
+            let t0 = seq.imu.first().map_or(0, |s| s.t_ns);
+            let samples: Vec<crate::plot::ErrorSample> = errors
+                .iter()
+                .map(|e| {
+                    let s = e.sigma_m();
+                    ((e.t_ns - t0) as f64 * 1e-9, [e.err_m.x, e.err_m.y, e.err_m.z], [s.x, s.y, s.z])
+                })
+                .collect();
+            let title = format!("{} ({}): position error and the filter's 3 sigma", seq.name, seq.carrier_name());
+            crate::plot::errors_png(&out.join("errors.png"), &title, &samples)?;
+        }
     }
     Ok(report)
+}
+
+/// Writes the per-sample position error against ground truth (start-aligned, as the ATE) with the
+/// filter's own sigma per axis and the NEES: `errors.csv`, one row per IMU sample after
+/// initialisation.
+fn write_errors_csv(path: &Path, seq: &Sequence, errors: &[metrics::PositionError]) -> Result<()> {
+    let t0 = seq.imu.first().map_or(0, |s| s.t_ns);
+    let mut f =
+        std::io::BufWriter::new(std::fs::File::create(path).with_context(|| format!("creating {}", path.display()))?);
+    writeln!(f, "t_s,err_x_m,err_y_m,err_z_m,sigma_x_m,sigma_y_m,sigma_z_m,nees")?;
+    for e in errors {
+        let s = e.sigma_m();
+        let nees = e.nees.map_or(String::new(), |v| format!("{v:.6e}"));
+        writeln!(
+            f,
+            "{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{nees}",
+            (e.t_ns - t0) as f64 * 1e-9,
+            e.err_m.x,
+            e.err_m.y,
+            e.err_m.z,
+            s.x,
+            s.y,
+            s.z
+        )?;
+    }
+    f.flush().with_context(|| format!("writing {}", path.display()))
 }
 
 fn plot_run(out: &Path, seq: &Sequence, run: &Run, dr: &Run, label: &'static str) -> Result<()> {

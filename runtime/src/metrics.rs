@@ -150,36 +150,60 @@ pub struct Consistency {
     pub singular: usize,
 }
 
+/// One sample's start-aligned position error with the filter's own uncertainty of it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PositionError {
+    pub t_ns: i64,
+    /// Estimate minus ground truth after the start alignment, ground truth's world frame, m.
+    pub err_m: Vector3<f64>,
+    /// The filter's position covariance turned by the same alignment, m^2.
+    pub cov_m2: Matrix3<f64>,
+    /// `err^T cov^-1 err`; `None` when `cov` is not positive definite.
+    pub nees: Option<f64>,
+}
+
+impl PositionError {
+    /// Per-axis 1-sigma of the aligned covariance, m.
+    pub fn sigma_m(&self) -> Vector3<f64> {
+        self.cov_m2.diagonal().map(|v| v.max(0.0).sqrt())
+    }
+}
+
+/// The per-sample position errors of `est` against `gt` after the ATE's start alignment, with the
+/// filter's covariance `cov_w_m2` (world frame, m^2) turned the same way: `R P R^T`.
+pub fn position_errors(est: &[TrajPoint], gt: &[GtState], cov_w_m2: &[Matrix3<f64>]) -> Vec<PositionError> {
+    let n = est.len().min(gt.len()).min(cov_w_m2.len());
+    let (est, gt) = (&est[..n], &gt[..n]);
+    let r = start_rotation(est, gt);
+    align_start(est, gt)
+        .iter()
+        .zip(gt)
+        .zip(cov_w_m2)
+        .map(|((e, g), p)| {
+            let err_m = e.p_w_m - g.p_w_m;
+            let cov_m2 = r.matrix() * p * r.matrix().transpose();
+            let nees = Cholesky::new(cov_m2).map(|ch| err_m.dot(&ch.solve(&err_m))).filter(|v| v.is_finite());
+            PositionError { t_ns: e.t_ns, err_m, cov_m2, nees }
+        })
+        .collect()
+}
+
 /// Position consistency of `est` (with the filter's position covariance `cov_w_m2` per sample,
 /// world frame, m^2) against `gt`, after the start alignment of the ATE; `None` without samples
 /// or without a single positive-definite covariance.
 pub fn position_consistency(est: &[TrajPoint], gt: &[GtState], cov_w_m2: &[Matrix3<f64>]) -> Option<Consistency> {
-    let n = est.len().min(gt.len()).min(cov_w_m2.len());
-    if n == 0 {
-        return None;
-    }
-    let (est, gt) = (&est[..n], &gt[..n]);
-    let r = start_rotation(est, gt);
-    let (mut inside, mut nees_sum, mut used) = (0usize, 0.0, 0usize);
-    for ((e, g), p) in align_start(est, gt).iter().zip(gt).zip(cov_w_m2) {
-        let err = e.p_w_m - g.p_w_m;
-        // The covariance in the aligned frame: R P R^T (the trace is unchanged).
-        let p_al = r.matrix() * p * r.matrix().transpose();
-        if err.norm() <= 3.0 * p_al.trace().max(0.0).sqrt() {
-            inside += 1;
-        }
-        if let Some(ch) = Cholesky::new(p_al) {
-            let nees = err.dot(&ch.solve(&err));
-            if nees.is_finite() {
-                nees_sum += nees;
-                used += 1;
-            }
-        }
-    }
-    (used > 0).then(|| Consistency {
-        within_3sigma: inside as f64 / n as f64,
-        anees: nees_sum / used as f64,
-        singular: n - used,
+    consistency_of(&position_errors(est, gt, cov_w_m2))
+}
+
+/// [`position_consistency`] of an error series already computed.
+pub fn consistency_of(errors: &[PositionError]) -> Option<Consistency> {
+    // The trace is unchanged by the alignment's rotation.
+    let inside = errors.iter().filter(|e| e.err_m.norm() <= 3.0 * e.cov_m2.trace().max(0.0).sqrt()).count();
+    let nees: Vec<f64> = errors.iter().filter_map(|e| e.nees).collect();
+    (!nees.is_empty()).then(|| Consistency {
+        within_3sigma: inside as f64 / errors.len() as f64,
+        anees: nees.iter().sum::<f64>() / nees.len() as f64,
+        singular: errors.len() - nees.len(),
     })
 }
 

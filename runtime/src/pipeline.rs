@@ -567,16 +567,27 @@ impl<const N: usize> Pipeline<N> {
             && self.ekf.attitude().coords.iter().all(|v| v.is_finite())
     }
 
+    /// Re-initialises the filter from its own state (a long gap, a run of over-gate updates). The
+    /// position keeps the uncertainty it had: a restart learns nothing about where the carrier is,
+    /// and the reported `p_sigma_m` must not fall to the initial sigma (1 mm by default) at every
+    /// restart. From a non-finite state the filter starts over at the origin with the initial
+    /// sigmas.
     fn restart_filter(&mut self, t_ns: i64) -> Result<(), EkfError> {
         self.counters.filter_restarts += 1;
-        let (q, v, p) = if self.pose_is_finite() {
+        let finite_pose = self.pose_is_finite();
+        let (q, v, p) = if finite_pose {
             (self.ekf.attitude(), self.ekf.velocity_w_mps(), self.ekf.position_w_m())
         } else {
             (UnitQuaternion::identity(), Vector3::zeros(), Vector3::zeros())
         };
+        let p_cov: Matrix3<f64> = self.ekf.covariance_current().fixed_view::<3, 3>(POS, POS).into_owned();
         let (bg, ba) = (self.ekf.gyro_bias_rps(), self.ekf.acc_bias_mps2());
         let finite = |x: &Vector3<f64>| if x.iter().all(|v| v.is_finite()) { *x } else { Vector3::zeros() };
         self.ekf.init_from_state(t_ns, q, v, p, finite(&bg), finite(&ba))?;
+        if finite_pose {
+            // A covariance that is not a valid one (after a fault) is left out: initial sigma only.
+            let _ = self.ekf.add_position_covariance(&p_cov);
+        }
         self.restart_epoch();
         Ok(())
     }

@@ -152,6 +152,22 @@ fn fault_gaps_short_bridged_long_restart_window_and_filter() {
     assert!(c.updates_accepted > 20, "updates resume after the gaps: {c:?}");
     // Across a 2 s gap the filter coasts on its last velocity: error stays bounded.
     assert!(o.final_err_m < 3.0, "final error {} m", o.final_err_m);
+    // A restart learns nothing about the position: its sigma after each gap keeps the size it had
+    // (without that it falls back to the initial 1 mm, a hundredth of it). The last pose before
+    // the gap is taken before that window's update, which `run` applies after the push and which
+    // can shrink the covariance, hence half of it as the bound.
+    let mut restarts_seen = 0;
+    for w in o.poses.windows(2) {
+        if w[1].t_ns - w[0].t_ns > 100_000_000 {
+            restarts_seen += 1;
+            let (before, after) = (w[0].p_sigma_m, w[1].p_sigma_m);
+            assert!(before.norm() > 0.1, "the position sigma had grown before the gap: {before:?}");
+            assert!(after.norm() >= 0.5 * before.norm(), "position sigma {before:?} -> {after:?} across a gap");
+            let cov_diag = w[1].p_cov_m2.diagonal().map(f64::sqrt);
+            assert!((cov_diag - after).amax() < 1e-12, "p_cov_m2 {cov_diag:?} against p_sigma_m {after:?}");
+        }
+    }
+    assert_eq!(restarts_seen, 2, "both gaps seen in the poses");
 }
 
 #[test]

@@ -252,7 +252,7 @@ fn main() -> Result<()> {
             };
             let r = replay::replay(&rt, &opts, &s, &out)?;
             replay::print_summary(&r);
-            println!("wrote {}/{{trajectory.tum, dead_reckoning.tum, metrics.json, trajectory.png}}", out.display());
+            replay::print_written(&out, &r);
             Ok(())
         }
         Command::Eval {
@@ -332,7 +332,7 @@ fn main() -> Result<()> {
             println!("MosaicIMU Edge demo: replaying {} with models/mosaic-v1", seq.display());
             let r = replay::replay(&rt, &opts, &s, &out)?;
             replay::print_summary(&r);
-            println!("wrote {}/{{trajectory.tum, dead_reckoning.tum, metrics.json, trajectory.png}}", out.display());
+            replay::print_written(&out, &r);
             Ok(())
         }
     }

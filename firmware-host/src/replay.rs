@@ -573,6 +573,13 @@ fn plot_run(out: &Path, seq: &Sequence, run: &Run, dr: &Run, label: &'static str
     crate::plot::trajectory_png(&out.join("trajectory.png"), &title, &tracks, &range_from)
 }
 
+/// Prints which files a plotted replay wrote into `out` (the error series and plot need ground
+/// truth).
+pub fn print_written(out: &Path, r: &ReplayReport) {
+    let errors = if r.ate_m.is_some() { ", errors.csv, errors.png" } else { "" };
+    println!("wrote {}/{{trajectory.tum, dead_reckoning.tum, metrics.json, trajectory.png{errors}}}", out.display());
+}
+
 /// Prints a replay summary.
 pub fn print_summary(r: &ReplayReport) {
     let f = |v: Option<f64>| v.map_or("n/a".to_string(), |x| format!("{x:.3}"));

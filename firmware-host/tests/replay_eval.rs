@@ -274,6 +274,18 @@ fn replay_with_ground_truth_velocities_reports_the_filter_floor() {
     assert!((0.0..=1.0).contains(&net_inside), "{n}");
     let net_anees = n["position_anees"].as_f64().unwrap();
     assert!(net_anees.is_finite() && net_anees > 0.0, "{n}");
+    // errors.csv holds the series behind both figures: its RMS error is the ATE, its mean NEES the
+    // ANEES (to the printed digits).
+    let csv = std::fs::read_to_string(d.join("net/errors.csv")).unwrap();
+    let mut lines = csv.lines();
+    assert_eq!(lines.next(), Some("t_s,err_x_m,err_y_m,err_z_m,sigma_x_m,sigma_y_m,sigma_z_m,nees"));
+    let rows: Vec<Vec<f64>> = lines.map(|l| l.split(',').map(|v| v.parse().unwrap()).collect()).collect();
+    let rms = (rows.iter().map(|r| r[1] * r[1] + r[2] * r[2] + r[3] * r[3]).sum::<f64>() / rows.len() as f64).sqrt();
+    let net_ate = n["ate_m"].as_f64().unwrap();
+    assert!((rms - net_ate).abs() < 1e-5 * net_ate, "errors.csv RMS {rms} against ATE {net_ate}");
+    let mean_nees = rows.iter().map(|r| r[7]).sum::<f64>() / rows.len() as f64;
+    assert!((mean_nees - net_anees).abs() < 1e-4 * net_anees, "errors.csv NEES {mean_nees} against {net_anees}");
+    assert!(d.join("net/errors.png").exists() || !d.join("net/trajectory.png").exists());
     let comma = repo().join("data/eval/comma2k19_example1");
     for axes in ["xyz", "yz"] {
         let st = mosaic()

@@ -9,6 +9,7 @@ cargo build --release --locked -p mosaic-firmware-host
 ./target/release/mosaic eval --suite data/eval --model models/mosaic-v1 --out out/eval "$@"
 mkdir -p docs/img
 cp out/eval/euroc_V1_01_easy/trajectory.png docs/img/euroc_V1_01_easy_trajectory.png
+cp out/eval/euroc_V1_01_easy/errors.png docs/img/euroc_V1_01_easy_errors.png
 python3 - <<'PY'
 import pathlib, re
 readme = pathlib.Path("README.md")

@@ -654,14 +654,7 @@ class Pipeline:
             q, v, p = np.array([1.0, 0, 0, 0]), np.zeros(3), np.zeros(3)
         bg = e.bg if np.all(np.isfinite(e.bg)) else np.zeros(3)
         ba = e.ba if np.all(np.isfinite(e.ba)) else np.zeros(3)
-        finite_pose = self.pose_finite()
-        p_cov = e.P[6:9, 6:9].copy()
         e.init_from_state(t_ns, q, v, p, bg, ba)
-        # As pipeline.rs: the position keeps the covariance it had (Ekf::add_position_covariance),
-        # when it is a finite positive semi-definite one.
-        sym = 0.5 * (p_cov + p_cov.T)
-        if finite_pose and np.all(np.isfinite(sym)) and np.all(np.linalg.eigvalsh(sym) >= -1e-12 * max(abs(np.trace(sym)), 1e-12)):
-            e.P[6:9, 6:9] += sym
         self.restart_epoch()
 
     def push(self, t_ns, acc, gyro):

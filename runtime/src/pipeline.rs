@@ -274,6 +274,9 @@ pub struct Pipeline<const N: usize = 4> {
     /// Ring index of the last saturated sample, if any.
     last_saturated: Option<u64>,
     consecutive_rejections: u32,
+    /// Position uncertainty carried over filter restarts, world frame, m^2 (see `restart_filter`):
+    /// added to the filter's own position covariance in every pose.
+    carried_p_cov_m2: Matrix3<f64>,
     events: heapless::HistoryBuf<PipelineEvent, 64>,
     /// Per recent clone: (its ring index, `zero_velocity_accepted` at that sample), so that the
     /// zero-velocity updates within a segment are the difference between its two clones.
@@ -337,6 +340,7 @@ impl<const N: usize> Pipeline<N> {
             pending: None,
             last_saturated: None,
             consecutive_rejections: 0,
+            carried_p_cov_m2: Matrix3::zeros(),
             events: heapless::HistoryBuf::new(),
             clone_zupts: heapless::HistoryBuf::new(),
             cfg,
@@ -355,6 +359,7 @@ impl<const N: usize> Pipeline<N> {
             .init_from_state(t_ns, q_wb, v_w_mps, p_w_m, Vector3::zeros(), Vector3::zeros())
             .map_err(Error::Filter)?;
         self.restart_epoch();
+        self.carried_p_cov_m2 = Matrix3::zeros();
         self.last_t_ns = Some(t_ns);
         self.phase = Phase::Running;
         Ok(())
@@ -408,13 +413,14 @@ impl<const N: usize> Pipeline<N> {
         // A covariance diagonal is non-negative; max(0) keeps a rounding-level negative from a NaN.
         let sigma =
             |at: usize| Vector3::new(d[at].max(0.0).sqrt(), d[at + 1].max(0.0).sqrt(), d[at + 2].max(0.0).sqrt());
+        let p_cov_m2 = self.ekf.covariance_current().fixed_view::<3, 3>(POS, POS) + self.carried_p_cov_m2;
         PoseEstimate {
             t_ns,
             p_w_m: self.ekf.position_w_m(),
             q_wb: self.ekf.attitude(),
             v_w_mps: self.ekf.velocity_w_mps(),
-            p_sigma_m: sigma(POS),
-            p_cov_m2: self.ekf.covariance_current().fixed_view::<3, 3>(POS, POS).into_owned(),
+            p_sigma_m: p_cov_m2.diagonal().map(|v| v.max(0.0).sqrt()),
+            p_cov_m2,
             v_sigma_mps: sigma(VEL),
             att_sigma_rad: sigma(THETA),
             phase: self.phase,
@@ -484,6 +490,7 @@ impl<const N: usize> Pipeline<N> {
         if self.ekf.init_static(&est).is_ok() {
             self.phase = Phase::Running;
             self.restart_epoch();
+            self.carried_p_cov_m2 = Matrix3::zeros();
         }
     }
 
@@ -567,11 +574,16 @@ impl<const N: usize> Pipeline<N> {
             && self.ekf.attitude().coords.iter().all(|v| v.is_finite())
     }
 
-    /// Re-initialises the filter from its own state (a long gap, a run of over-gate updates). The
-    /// position keeps the uncertainty it had: a restart learns nothing about where the carrier is,
-    /// and the reported `p_sigma_m` must not fall to the initial sigma (1 mm by default) at every
-    /// restart. From a non-finite state the filter starts over at the origin with the initial
-    /// sigmas.
+    /// Re-initialises the filter from its own state (a long gap, a run of over-gate updates).
+    ///
+    /// The filter starts over with its initial sigmas, 1 mm for the position by default, but a
+    /// restart learns nothing about where the carrier is: the position uncertainty the filter
+    /// had is carried (`carried_p_cov_m2`) and added to its own in every pose, so the reported
+    /// `p_sigma_m` / `p_cov_m2` do not collapse at each restart. It stays outside the filter:
+    /// its measurements see the position only through clone differences, so a common offset
+    /// would change nothing there, while a variance grown over hours next to velocity and
+    /// attitude terms would cost the filter's arithmetic its precision. From a non-finite state
+    /// the filter starts over at the origin and nothing is carried for that epoch.
     fn restart_filter(&mut self, t_ns: i64) -> Result<(), EkfError> {
         self.counters.filter_restarts += 1;
         let finite_pose = self.pose_is_finite();
@@ -584,9 +596,8 @@ impl<const N: usize> Pipeline<N> {
         let (bg, ba) = (self.ekf.gyro_bias_rps(), self.ekf.acc_bias_mps2());
         let finite = |x: &Vector3<f64>| if x.iter().all(|v| v.is_finite()) { *x } else { Vector3::zeros() };
         self.ekf.init_from_state(t_ns, q, v, p, finite(&bg), finite(&ba))?;
-        if finite_pose {
-            // A covariance that is not a valid one (after a fault) is left out: initial sigma only.
-            let _ = self.ekf.add_position_covariance(&p_cov);
+        if finite_pose && p_cov.iter().all(|v| v.is_finite()) && p_cov.diagonal().iter().all(|v| *v >= 0.0) {
+            self.carried_p_cov_m2 += (p_cov + p_cov.transpose()) * 0.5;
         }
         self.restart_epoch();
         Ok(())

@@ -543,28 +543,3 @@ fn ekf_long_run_far_from_origin_stays_healthy() {
     assert_eq!(ekf.counters().faults, 0);
     assert!(ekf.check_health().is_ok());
 }
-
-#[test]
-fn position_covariance_is_added_before_the_first_clone_only() {
-    let cfg = EkfConfig::default();
-    let init = cfg.init_sigma_pos_m * cfg.init_sigma_pos_m;
-    let mut ekf = started(cfg);
-    let extra = Matrix3::new(4.0, 1.0, 0.0, 1.0, 2.0, 0.0, 0.0, 0.0, 0.5);
-    ekf.add_position_covariance(&extra).unwrap();
-    let block = ekf.covariance_current().fixed_view::<3, 3>(6, 6).into_owned();
-    assert!((block - (extra + Matrix3::identity() * init)).amax() < 1e-15, "{block}");
-    // Velocity and attitude blocks untouched, no cross terms created.
-    let p = ekf.covariance_current();
-    assert!((p[(3, 3)] - cfg.init_sigma_vel_mps.powi(2)).abs() < 1e-15);
-    assert_eq!(p.fixed_view::<3, 3>(6, 3).amax(), 0.0);
-    // Not a covariance: refused, nothing changed.
-    for bad in [Matrix3::repeat(f64::NAN), Matrix3::from_diagonal(&Vector3::new(-1.0, 0.0, 0.0))] {
-        assert!(matches!(ekf.add_position_covariance(&bad), Err(EkfError::InvalidConfig(_))));
-        assert_eq!(ekf.covariance_current().fixed_view::<3, 3>(6, 6).into_owned(), block);
-    }
-    // Once a clone exists its correlation with the position would be left wrong: refused.
-    let (a, w) = still();
-    ekf.propagate(DT_NS, a, w).unwrap();
-    ekf.clone_pose(1).unwrap();
-    assert!(matches!(ekf.add_position_covariance(&extra), Err(EkfError::InvalidConfig(_))));
-}

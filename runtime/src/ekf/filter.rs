@@ -253,29 +253,6 @@ impl<const N: usize> Ekf<N> {
         Ok(())
     }
 
-    /// Adds `p_cov_m2` (world frame, m^2) to the current state's position covariance, right after
-    /// an initialisation (no clones yet). For a restart from the filter's own state: the restart
-    /// re-opens attitude, velocity and biases, but learns nothing about where the carrier is, so
-    /// the position keeps the uncertainty it had (instead of the initial sigma alone). Position
-    /// enters the measurements only through differences between clones, which this common
-    /// offset leaves unchanged. `p_cov_m2` must be a finite, positive semi-definite matrix (it is
-    /// symmetrised); otherwise the covariance is left as it was and an error returned.
-    pub fn add_position_covariance(&mut self, p_cov_m2: &Matrix3<f64>) -> Result<(), EkfError> {
-        self.ensure_running()?;
-        if self.clone_count() > 0 {
-            return Err(EkfError::InvalidConfig("add_position_covariance: only before the first clone"));
-        }
-        let sym = (p_cov_m2 + p_cov_m2.transpose()) * 0.5;
-        // Positive semi-definite up to rounding: a zero matrix passes, a negative direction not.
-        let eps = 1e-12 * sym.trace().abs().max(1e-12);
-        if !sym.iter().all(|v| v.is_finite()) || Cholesky::new(sym + Matrix3::identity() * eps).is_none() {
-            return Err(EkfError::InvalidConfig("add_position_covariance: not a finite covariance"));
-        }
-        let block = self.p_cc.fixed_view::<3, 3>(POS, POS) + sym;
-        self.p_cc.fixed_view_mut::<3, 3>(POS, POS).copy_from(&block);
-        Ok(())
-    }
-
     /// Starts the filter from a static initialisation (velocity 0 with the configured static
     /// velocity sigma, position 0, yaw 0, accelerometer bias 0; gyroscope bias from the still
     /// period with `static_init_sigma_gyro_bias_rps` when `est.bias_from_still`).

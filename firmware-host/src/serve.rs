@@ -215,22 +215,9 @@ impl Network {
         }
     }
 
-    /// The status line's part about the network.
-    fn status(&self) -> String {
-        match self {
-            Network::Inline { window_ms_last, window_ms_max, .. } => {
-                format!("window {window_ms_last:.1} ms (max {window_ms_max:.1})")
-            }
-            Network::Worker { worker, delay_last, delay_max, .. } => {
-                let c = worker.counters();
-                format!(
-                    "update delay {delay_last} samples (max {delay_max})  windows dropped busy {} stale {} failed {}",
-                    c.dropped_busy + c.dropped_missed,
-                    c.results_stale,
-                    c.failed
-                )
-            }
-        }
+    /// The status line's part about the network (formatted in place: no allocation in the loop).
+    fn status(&self) -> NetworkStatus<'_> {
+        NetworkStatus(self)
     }
 
     /// Waits for the window in flight and stops the worker thread.
@@ -298,6 +285,29 @@ fn start_worker(
     })?;
     let (placement, warning) = rx.recv().context("the inference worker thread did not report its placement")?;
     Ok((worker, placement, warning))
+}
+
+/// [`Network::status`].
+struct NetworkStatus<'a>(&'a Network);
+
+impl std::fmt::Display for NetworkStatus<'_> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self.0 {
+            Network::Inline { window_ms_last, window_ms_max, .. } => {
+                write!(f, "window {window_ms_last:.1} ms (max {window_ms_max:.1})")
+            }
+            Network::Worker { worker, delay_last, delay_max, .. } => {
+                let c = worker.counters();
+                write!(
+                    f,
+                    "update delay {delay_last} samples (max {delay_max})  windows dropped busy {} stale {} failed {}",
+                    c.dropped_busy + c.dropped_missed,
+                    c.results_stale,
+                    c.failed
+                )
+            }
+        }
+    }
 }
 
 /// The `--stats-json` document: counters at the end of the run.

@@ -314,41 +314,20 @@ impl std::fmt::Display for NetworkStatus<'_> {
 fn write_stats(
     path: &std::path::Path,
     inline: bool,
-    threads: &[(&str, &ThreadPlacement)],
+    threads: &[(&str, ThreadPlacement)],
     pipe: &PipelineCounters,
     worker: Option<WorkerCounters>,
     src: &crate::serial::SourceStats,
     poses: u64,
 ) -> Result<()> {
-    let w = &src.wire;
-    let threads: serde_json::Map<String, serde_json::Value> =
-        threads.iter().map(|(name, p)| Ok(((*name).to_string(), serde_json::to_value(p)?))).collect::<Result<_>>()?;
+    let threads: std::collections::BTreeMap<&str, &ThreadPlacement> = threads.iter().map(|(n, p)| (*n, p)).collect();
     let doc = serde_json::json!({
         "network": if inline { "inline" } else { "worker" },
-        "threads": threads,
+        "threads": serde_json::to_value(threads)?,
         "poses": poses,
-        "pipeline": pipe,
-        "worker": worker,
-        "source": {
-            "samples": src.samples,
-            "device_rate_hz": src.device_rate_hz,
-            "dropped_frames": src.dropped_frames,
-            "corrupt_frames": src.corrupt_frames,
-            "seq_gaps": src.seq_gaps,
-            "non_finite": src.non_finite,
-            "timeouts": src.timeouts,
-            "reconnects": src.reconnects,
-            "wire": {
-                "bytes_in": w.bytes_in,
-                "bytes_framed": w.bytes_framed,
-                "bytes_skipped": w.bytes_skipped,
-                "frames_ok": w.frames_ok,
-                "checksum_errors": w.checksum_errors,
-                "malformed": w.malformed,
-                "oversize": w.oversize,
-                "other_messages": w.other_messages,
-            },
-        },
+        "pipeline": serde_json::to_value(pipe)?,
+        "worker": serde_json::to_value(worker)?,
+        "source": serde_json::to_value(src)?,
     });
     let text = serde_json::to_string_pretty(&doc)?;
     std::fs::write(path, text + "\n").with_context(|| format!("writing {}", path.display()))
@@ -374,9 +353,7 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
         (Pipeline::new(Some(model), cfg)?, net)
     } else {
         // The pipeline leaves due windows pending; the worker owns the model.
-        cfg.external_velocity = true;
-        cfg.window_without_model = (model.window(), model.window() / 2);
-        let pipe = Pipeline::new(None, cfg)?;
+        let pipe = Pipeline::new(None, cfg.for_model_elsewhere(&model))?;
         let (worker, placement, warning) = start_worker(model)?;
         if let Some(w) = warning {
             eprintln!("[serve] the worker thread keeps the reading thread's priority: {w}");
@@ -461,7 +438,6 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
     }
     let c = pipe.counters();
     if let Some(path) = &args.stats_json {
-        let threads: Vec<(&str, &ThreadPlacement)> = threads.iter().map(|(name, p)| (*name, p)).collect();
         write_stats(path, args.inline, &threads, &c, net.worker_counters(), &src.stats(), n)?;
     }
     if !args.quiet {

@@ -190,7 +190,7 @@ pub struct SoakReport {
     pub faults_injected: u64,
     pub counters: PipelineCounters,
     /// Where the network ran: `inline` or `worker` (`--worker`).
-    pub network: String,
+    pub network: &'static str,
     /// The worker's counters (`--worker` only).
     pub worker: Option<WorkerCounters>,
     pub final_position_error_m: f64,
@@ -208,11 +208,10 @@ pub fn run(args: &SoakArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<Soa
         mosaic_runtime::bundle::CARRIERS.iter().position(|c| *c == args.carrier).context("unknown carrier")?;
     let opts = ReplayOptions::quiet(&args.model, None);
     let (bundle, model) = open_model(rt, &opts)?;
-    let mut cfg = PipelineConfig { carrier, ..PipelineConfig::default() }.with_bundle_calibration(&bundle);
+    let cfg = PipelineConfig { carrier, ..PipelineConfig::default() }.with_bundle_calibration(&bundle);
     let mut pipe = if args.worker {
-        cfg.external_velocity = true;
-        cfg.window_without_model = (model.window(), model.window() / 2);
-        Estimator { pipe: Pipeline::new(None, cfg)?, worker: Some(InferenceWorker::new(model)?) }
+        let pipe = Pipeline::new(None, cfg.for_model_elsewhere(&model))?;
+        Estimator { pipe, worker: Some(InferenceWorker::new(model)?) }
     } else {
         Estimator { pipe: Pipeline::new(Some(model), cfg)?, worker: None }
     };
@@ -312,7 +311,7 @@ pub fn run(args: &SoakArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<Soa
         allocations_after_init: allocs_inside,
         faults_injected: faults,
         counters: pipe.pipe.counters(),
-        network: if args.worker { "worker" } else { "inline" }.to_string(),
+        network: if args.worker { "worker" } else { "inline" },
         worker: pipe.worker.as_ref().map(InferenceWorker::counters),
         final_position_error_m: last_err,
         max_position_error_m: max_err,

@@ -101,6 +101,15 @@ pub fn default_filter_config() -> EkfConfig {
 }
 
 impl PipelineConfig {
+    /// For a network that runs elsewhere, on `model` (an [`crate::inference_worker::InferenceWorker`]
+    /// thread): external-velocity mode with that model's window geometry, as `Pipeline::new`
+    /// takes it from a model it owns (T, T/2).
+    pub fn for_model_elsewhere(mut self, model: &crate::model::MosaicModel) -> Self {
+        self.external_velocity = true;
+        self.window_without_model = (model.window(), model.window() / 2);
+        self
+    }
+
     /// Applies a bundle's filter calibration (per-carrier Lambda_c) when its manifest has one.
     pub fn with_bundle_calibration(mut self, bundle: &crate::bundle::Bundle) -> Self {
         if let Some(l) = bundle.ekf_lambda() {

@@ -94,7 +94,7 @@ pub(crate) fn floats_bits_eq(a: &[f32; 3], b: &[f32; 3]) -> bool {
 }
 
 /// Counters every decoder keeps. They only grow (a decoder never resets them).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize)]
 pub struct WireStats {
     /// Bytes offered to the decoder.
     pub bytes_in: u64,

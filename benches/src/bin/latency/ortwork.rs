@@ -654,13 +654,10 @@ fn deadline_run(work: Workload<'_>, opts: &Opts, scenario: DeadlineScenario<'_>)
         model.infer()?;
     }
     let theta_len = model.theta().len();
-    let window = model.window();
     let (mut p, mut worker) = match inference {
         Inference::Inline => (start_pipeline(model, seq, carrier, bundle)?, None),
         Inference::Worker(low) => {
-            let mut cfg = pipeline_config(seq, carrier, bundle);
-            cfg.external_velocity = true;
-            cfg.window_without_model = (window, window / 2);
+            let cfg = pipeline_config(seq, carrier, bundle).for_model_elsewhere(&model);
             let mut p: Pipeline = Pipeline::new(None, cfg)?;
             init_reference(&mut p, seq)?;
             let worker = InferenceWorker::with_setup(model, move || {

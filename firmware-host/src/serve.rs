@@ -19,6 +19,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
 use mosaic_runtime::bundle::CARRIERS;
+use mosaic_runtime::ekf::StaticInitProblem;
 use mosaic_runtime::inference_worker::{InferenceWorker, Submit, WorkerCounters};
 use mosaic_runtime::pipeline::{Pipeline, PipelineConfig, PipelineCounters, PoseEstimate};
 
@@ -310,6 +311,38 @@ impl std::fmt::Display for NetworkStatus<'_> {
     }
 }
 
+/// The two mistakes of a new IMU set-up that leave `serve` running without what it is for, each
+/// reported once on stderr, even with `--quiet`: a specific force that is not gravity (no
+/// initialisation, so no poses) and a stream at another rate than the model's (no network
+/// updates, so the poses are dead reckoning).
+#[derive(Debug, Default)]
+struct SetupWarnings {
+    rate: bool,
+    gravity: bool,
+}
+
+impl SetupWarnings {
+    fn check(&mut self, pipe: &Pipeline, s: &crate::serial::SourceStats, model_rate_hz: f64) {
+        if !self.rate && pipe.counters().windows_skipped_rate > 0 {
+            self.rate = true;
+            eprintln!(
+                "\n[serve] warning: the IMU's timestamps give {:.0} Hz (arriving at {:.0} Hz) but the model's \
+                 windows need {model_rate_hz} Hz: windows skipped, no network updates until the rate matches \
+                 (counter windows_skipped_rate; timestamps are in ns)",
+                s.device_rate_hz, s.rate_hz
+            );
+        }
+        if let (false, Some(problem @ StaticInitProblem::GravityMismatch { .. })) = (self.gravity, pipe.init_problem())
+        {
+            self.gravity = true;
+            eprintln!(
+                "\n[serve] warning: cannot initialise, {problem}: the stream must carry m/s^2 and rad/s \
+                 (an accelerometer in g reads about 1)"
+            );
+        }
+    }
+}
+
 /// The `--stats-json` document: counters at the end of the run.
 fn write_stats(
     path: &std::path::Path,
@@ -346,6 +379,7 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
     let (bundle, model) = open_model(rt, &opts)?;
     let mut cfg = PipelineConfig { carrier, ..PipelineConfig::default() }.with_bundle_calibration(&bundle);
     apply_zero_velocity_flags(&mut cfg, args.no_zupt, args.keep_stance_segments);
+    let model_rate_hz = cfg.model_rate_hz;
     let reader = place_reading_thread(args)?;
     let mut threads = vec![("reader", reader)];
     let (mut pipe, mut net): (Pipeline, Network) = if args.inline {
@@ -380,6 +414,7 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
     let mut n = 0u64;
     let mut samples = 0u64;
     let mut last_status = Instant::now();
+    let mut warnings = SetupWarnings::default();
     loop {
         let sample = match src.next_sample() {
             Ok(Some(s)) => s,
@@ -417,10 +452,19 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
             }
             n += 1;
         }
-        if !args.quiet && last_status.elapsed() >= Duration::from_secs(1) {
+        if last_status.elapsed() >= Duration::from_secs(1) {
             last_status = Instant::now();
             let s = src.stats();
             let c = pipe.counters();
+            warnings.check(&pipe, &s, model_rate_hz);
+            let init_problem = pipe.init_problem();
+            if args.quiet {
+                continue;
+            }
+            if let Some(problem) = init_problem {
+                eprint!("\r[serve] {:.0} Hz  samples {}  initialising: {problem}   ", s.rate_hz, s.samples);
+                continue;
+            }
             eprint!(
                 "\r[serve] {:.0} Hz  samples {}  dropped {}  corrupt {}  gaps {}  windows {}  {}  updates {}/{}  zero-velocity {} (segments left to them {})   ",
                 s.rate_hz, s.samples, s.dropped_frames, s.corrupt_frames, s.seq_gaps, c.windows, net.status(),
@@ -430,6 +474,8 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
             out.flush()?;
         }
     }
+    // A stream shorter than a status period still gets its warnings.
+    warnings.check(&pipe, &src.stats(), model_rate_hz);
     // A result still in flight when the stream ended is not applied: no sample follows it.
     net.finish();
     out.flush()?;

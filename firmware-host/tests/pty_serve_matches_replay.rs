@@ -3,7 +3,8 @@
 //! after decoding is the same `Pipeline::push`, with the network run at each window's due sample.
 //! `mosaic serve` without `--inline` runs the network on an inference worker thread and applies
 //! each window's updates a few samples later; it is checked against the replay for every window
-//! applied and a trajectory within a few centimetres.
+//! applied and a trajectory within a few centimetres. Two set-up mistakes, an accelerometer in g
+//! and a stream at 400 Hz, are checked for serve's warnings and counters.
 //!
 //! The wire carries f32 readings, so the sequences used here are the first 20 s of the committed
 //! EuRoC V1_01 sequence and of the right foot-mounted walk with their readings rounded to f32
@@ -248,5 +249,84 @@ fn pty_serve_on_the_inference_worker_applies_every_window_and_tracks_the_replay(
     let median = d[d.len() / 2];
     eprintln!("worker against replay: median {median:.4} m, last {last:.4} m, max {:.4} m", d[d.len() - 1]);
     assert!(median < 0.15 && last < 0.3, "worker trajectory off the replay: median {median} m, last {last} m");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// Serves `seq` (emulate as fast as it goes, `--quiet`) and returns stdout, stderr and the
+/// `--stats-json` document.
+fn serve_capturing_stderr(seq: &Path, stats: &Path) -> (String, String, serde_json::Value) {
+    let mut emu = mosaic()
+        .args(["emulate", "--pty", "--speed", "0", "--protocol", "postcard", "--seq"])
+        .arg(seq)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut first = String::new();
+    BufReader::new(emu.stdout.take().unwrap()).read_line(&mut first).unwrap();
+    let serve = mosaic()
+        .args(["serve", "--exit-on-disconnect", "--quiet", "--protocol", "postcard", "--carrier", "drone"])
+        .args(["--port", first.trim(), "--stats-json"])
+        .arg(stats)
+        .output()
+        .unwrap();
+    let _ = emu.wait();
+    assert!(serve.status.success(), "serve failed: {}", String::from_utf8_lossy(&serve.stderr));
+    let doc = serde_json::from_str(&std::fs::read_to_string(stats).unwrap()).unwrap();
+    (String::from_utf8_lossy(&serve.stdout).into_owned(), String::from_utf8_lossy(&serve.stderr).into_owned(), doc)
+}
+
+/// Rewrites a sequence's `imu.csv` row by row: `f(t_ns, values)`.
+fn rewrite_imu(seq: &Path, f: impl Fn(i64, &mut [f64]) -> i64) {
+    let text = std::fs::read_to_string(seq.join("imu.csv")).unwrap();
+    let mut out = String::new();
+    for (i, line) in text.lines().enumerate() {
+        if i == 0 {
+            out.push_str(line);
+        } else {
+            let mut cols = line.split(',');
+            let t: i64 = cols.next().unwrap().parse().unwrap();
+            let mut v: Vec<f64> = cols.map(|c| c.parse().unwrap()).collect();
+            let t = f(t, &mut v);
+            out.push_str(&t.to_string());
+            v.iter().for_each(|x| out.push_str(&format!(",{x}")));
+        }
+        out.push('\n');
+    }
+    std::fs::write(seq.join("imu.csv"), out).unwrap();
+}
+
+#[test]
+fn pty_serve_warns_about_an_accelerometer_in_g_and_a_stream_at_another_rate() {
+    let dir = std::env::temp_dir().join(format!("mosaic-pty-setup-{}", std::process::id()));
+    // The accelerometer in g: no initialisation, no poses, and a warning that says so.
+    let in_g = dir.join("in_g");
+    f32_sequence(&in_g, 1000);
+    rewrite_imu(&in_g, |t, v| {
+        v[..3].iter_mut().for_each(|a| *a /= 9.81);
+        t
+    });
+    let (stdout, stderr, doc) = serve_capturing_stderr(&in_g, &dir.join("in_g.json"));
+    assert!(stdout.is_empty(), "poses from an IMU that never initialised: {stdout}");
+    assert!(stderr.contains("cannot initialise, mean specific force 0.9"), "{stderr}");
+    assert!(stderr.contains("an accelerometer in g"), "{stderr}");
+    assert_eq!(doc["poses"], 0, "{doc}");
+    // 20 s of samples stamped 2.5 ms apart (a 400 Hz IMU): poses, but no window updates.
+    let fast = dir.join("fast");
+    f32_sequence(&fast, 4000);
+    let t0 = std::cell::Cell::new(None);
+    rewrite_imu(&fast, |t, _| {
+        let first = *t0.get().get_or_insert(t);
+        t0.set(Some(first));
+        first + (t - first) / 2
+    });
+    let (stdout, stderr, doc) = serve_capturing_stderr(&fast, &dir.join("fast.json"));
+    assert!(stdout.lines().count() > 3000, "poses from the 400 Hz stream: {}", stdout.lines().count());
+    assert!(stderr.contains("timestamps give 400 Hz"), "{stderr}");
+    assert!(stderr.contains("windows need 200 Hz"), "{stderr}");
+    let c = &doc["pipeline"];
+    assert!(c["windows_skipped_rate"].as_u64().unwrap() >= 10, "{doc}");
+    assert_eq!(c["updates_accepted"], 0, "{doc}");
+    assert!(!stderr.contains("cannot initialise"), "{stderr}");
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -14,13 +14,17 @@
 //! Non-finite samples and samples whose timestamp does not advance are dropped and counted.
 //! A gap longer than `max_gap_s` restarts the window (the ring is cleared; propagation bridges
 //! the gap when the filter accepts it, otherwise the filter is re-initialised from its current
-//! state). Filter faults are reported as events; poses are never non-finite.
+//! state). A window whose time span is not the model's (a stream at another rate than the
+//! manifest's `rate_hz`) gives no update. Filter faults are reported as events; poses are never
+//! non-finite.
 
 use nalgebra::{Matrix3, UnitQuaternion, Vector3};
 
 use crate::ekf::measurement::aggregate_uniform;
 use crate::ekf::propagation::{POS, THETA, VEL};
-use crate::ekf::{Ekf, EkfConfig, EkfError, StaticInit, StillnessDetector, UpdateOutcome, ZuptConfig};
+use crate::ekf::{
+    Ekf, EkfConfig, EkfError, StaticInit, StaticInitProblem, StillnessDetector, UpdateOutcome, ZuptConfig,
+};
 use crate::imu::ImuSample;
 use crate::model::MosaicModel;
 use crate::ring::SampleRing;
@@ -70,6 +74,15 @@ pub struct PipelineConfig {
     /// ([`crate::ekf::zupt`]; default: pedestrian and quadruped). They use the IMU alone, so dead
     /// reckoning (`updates = false`) keeps them; [`ZuptConfig::off`] turns them off.
     pub zero_velocity: ZuptConfig,
+    /// IMU rate the network was trained at, Hz (the bundle's `rate_hz`, which
+    /// [`PipelineConfig::with_bundle_calibration`] copies): a window's T samples should span
+    /// (T - 1) / `model_rate_hz` seconds.
+    pub model_rate_hz: f64,
+    /// A window whose time span is off (T - 1) / `model_rate_hz` by more than this fraction gives
+    /// no update, counted in `windows_skipped_rate` (event `RateMismatch`): the stream is not at
+    /// the model's rate (a 400 Hz IMU would hand the network 1.25 s of motion as 2.5 s), or the
+    /// window lost a tenth of its time to bridged gaps. The filter still propagates every sample.
+    pub window_span_tolerance: f64,
 }
 
 /// Filter tuning used by the pipeline: the EKF defaults with
@@ -110,11 +123,13 @@ impl PipelineConfig {
         self
     }
 
-    /// Applies a bundle's filter calibration (per-carrier Lambda_c) when its manifest has one.
+    /// Applies a bundle's filter calibration (per-carrier Lambda_c) when its manifest has one,
+    /// and its IMU rate (`model_rate_hz`).
     pub fn with_bundle_calibration(mut self, bundle: &crate::bundle::Bundle) -> Self {
         if let Some(l) = bundle.ekf_lambda() {
             self.ekf.lambda = l;
         }
+        self.model_rate_hz = bundle.manifest.rate_hz;
         self
     }
 }
@@ -134,6 +149,8 @@ impl Default for PipelineConfig {
             max_consecutive_rejections: 8,
             static_init_timeout_s: 3.0,
             zero_velocity: ZuptConfig::default(),
+            model_rate_hz: 200.0,
+            window_span_tolerance: 0.1,
         }
     }
 }
@@ -196,6 +213,8 @@ pub struct PipelineCounters {
     pub filter_faults: u64,
     pub saturated_samples: u64,
     pub windows_skipped_saturation: u64,
+    /// Windows not used because their time span is not the model's ([`PipelineConfig::window_span_tolerance`]).
+    pub windows_skipped_rate: u64,
     pub rejection_resets: u64,
     /// Zero-velocity updates applied (the IMU read still; see [`PipelineConfig::zero_velocity`]).
     pub zero_velocity_accepted: u64,
@@ -221,12 +240,19 @@ pub enum EventKind {
     FilterRestart,
     /// A saturated reading was seen: windows containing it are not used for updates.
     Saturated,
+    /// A window's time span is not the model's (the stream is not at the model's IMU rate): it
+    /// gives no update. Logged at the first such window after one that matched.
+    RateMismatch,
     /// Too many consecutive updates over the gate (rejected or inflated): covariance
     /// re-initialised around the state.
     RejectionReset,
     /// No still half-second within `static_init_timeout_s`: initialised from the last half-second's mean
     /// specific force anyway (roll/pitch less accurate; gyro bias left to the filter).
     StaticInitRelaxed,
+    /// Static initialisation cannot start even relaxed: the mean specific force is not gravity
+    /// (an accelerometer in g or in raw counts, say). Logged once; [`Pipeline::init_problem`]
+    /// gives the measured magnitude.
+    StaticInitGravityMismatch,
     /// The filter detected a health fault and applied its recovery policy.
     FilterFault,
     /// The network failed on a window (the window was skipped).
@@ -265,6 +291,10 @@ pub struct Pipeline<const N: usize = 4> {
     ring: SampleRing<RING_CAP>,
     static_init: StaticInit<STATIC_CAP>,
     static_first_t_ns: Option<i64>,
+    /// Why the last static-initialisation attempt failed (None once running).
+    init_problem: Option<StaticInitProblem>,
+    /// `StaticInitGravityMismatch` has been logged.
+    gravity_mismatch_logged: bool,
     /// Stillness detector for the zero-velocity updates (fed only when they are enabled).
     still: StillnessDetector,
     phase: Phase,
@@ -282,6 +312,8 @@ pub struct Pipeline<const N: usize = 4> {
     pending: Option<(u64, f64)>,
     /// Ring index of the last saturated sample, if any.
     last_saturated: Option<u64>,
+    /// The last window's span was off the model's (`RateMismatch` already logged).
+    rate_mismatched: bool,
     consecutive_rejections: u32,
     /// Position uncertainty carried over filter restarts, world frame, m^2 (see `restart_filter`):
     /// added to the filter's own position covariance in every pose.
@@ -290,6 +322,14 @@ pub struct Pipeline<const N: usize = 4> {
     /// Per recent clone: (its ring index, `zero_velocity_accepted` at that sample), so that the
     /// zero-velocity updates within a segment are the difference between its two clones.
     clone_zupts: heapless::HistoryBuf<(u64, u64), CLONE_ZUPT_HISTORY>,
+}
+
+/// The static-initialisation problem inside a filter error, if it is one.
+fn problem_of(e: EkfError) -> Option<StaticInitProblem> {
+    match e {
+        EkfError::StaticInit(p) => Some(p),
+        _ => None,
+    }
 }
 
 /// Clones remembered for [`ZuptConfig::skip_segments_with_stance`]: a window's segments end at
@@ -327,6 +367,15 @@ impl<const N: usize> Pipeline<N> {
         if cfg.carrier >= 4 {
             return Err(Error::Config(format!("carrier index {} out of range 0..4", cfg.carrier)));
         }
+        if !(cfg.model_rate_hz.is_finite() && cfg.model_rate_hz > 0.0) {
+            return Err(Error::Config(format!("model_rate_hz {} must be a positive rate", cfg.model_rate_hz)));
+        }
+        if !(cfg.window_span_tolerance > 0.0 && cfg.window_span_tolerance < 1.0) {
+            return Err(Error::Config(format!(
+                "window_span_tolerance {} must be a fraction in (0, 1)",
+                cfg.window_span_tolerance
+            )));
+        }
         let ring = SampleRing::new(window, stride).map_err(|e| Error::Config(e.to_string()))?;
         let ekf = Ekf::new(cfg.ekf).map_err(Error::Filter)?;
         cfg.zero_velocity.validate().map_err(Error::Filter)?;
@@ -337,6 +386,8 @@ impl<const N: usize> Pipeline<N> {
             ring,
             static_init: StaticInit::new(0.5, 0.1, 1.5),
             static_first_t_ns: None,
+            init_problem: None,
+            gravity_mismatch_logged: false,
             phase: Phase::Initialising,
             window,
             seg_len: (window / 2) / spw,
@@ -348,6 +399,7 @@ impl<const N: usize> Pipeline<N> {
             last_window: None,
             pending: None,
             last_saturated: None,
+            rate_mismatched: false,
             consecutive_rejections: 0,
             carried_p_cov_m2: Matrix3::zeros(),
             events: heapless::HistoryBuf::new(),
@@ -383,6 +435,17 @@ impl<const N: usize> Pipeline<N> {
     /// The current phase.
     pub fn phase(&self) -> Phase {
         self.phase
+    }
+    /// While initialising: why the static initialisation has not started yet (too few samples,
+    /// not still, or a specific force that is not gravity, with the measured values). None once
+    /// running. A stream that stays in [`Phase::Initialising`] with
+    /// [`StaticInitProblem::GravityMismatch`] is in the wrong units (the wire and
+    /// [`ImuSample`] carry m/s^2 and rad/s).
+    pub fn init_problem(&self) -> Option<StaticInitProblem> {
+        match self.phase {
+            Phase::Initialising => self.init_problem,
+            Phase::Running => None,
+        }
     }
     /// Counters so far (filter counters folded in).
     pub fn counters(&self) -> PipelineCounters {
@@ -470,17 +533,20 @@ impl<const N: usize> Pipeline<N> {
 
     fn try_static_init(&mut self, s: &ImuSample) {
         let first = *self.static_first_t_ns.get_or_insert(s.t_ns);
-        if self.static_init.push(s.t_ns, &s.acc(), &s.gyro()).is_err() {
+        if let Err(e) = self.static_init.push(s.t_ns, &s.acc(), &s.gyro()) {
             self.static_init.clear();
+            self.init_problem = problem_of(e);
             return;
         }
         if self.static_init.len() < STATIC_CAP {
+            self.init_problem =
+                Some(StaticInitProblem::NotEnoughSamples { have: self.static_init.len(), need: STATIC_CAP });
             return;
         }
         let g = self.cfg.ekf.gravity_mps2;
         let est = match self.static_init.estimate(g) {
             Ok(est) => est,
-            Err(_) if (s.t_ns - first) as f64 * 1e-9 >= self.cfg.static_init_timeout_s => {
+            Err(strict) if (s.t_ns - first) as f64 * 1e-9 >= self.cfg.static_init_timeout_s => {
                 // Never still (e.g. a start in motion): gravity from the mean of the last
                 // half-second; the gyro bias is not trusted, starts at zero with the unknown-bias sigma.
                 match self.static_init.estimate_with(g, f64::INFINITY, f64::INFINITY, RELAXED_GRAVITY_TOLERANCE_MPS2) {
@@ -490,11 +556,25 @@ impl<const N: usize> Pipeline<N> {
                         self.event(s.t_ns, EventKind::StaticInitRelaxed);
                         est
                     }
-                    Err(_) => return,
+                    Err(relaxed) => {
+                        let relaxed = problem_of(relaxed);
+                        let gravity = matches!(relaxed, Some(StaticInitProblem::GravityMismatch { .. }));
+                        if gravity && !self.gravity_mismatch_logged {
+                            self.gravity_mismatch_logged = true;
+                            self.event(s.t_ns, EventKind::StaticInitGravityMismatch);
+                        }
+                        // The relaxed attempt's problem when it is the gravity (it will not pass
+                        // by waiting), else the strict one's (why the IMU is not still).
+                        self.init_problem = if gravity { relaxed } else { problem_of(strict) };
+                        return;
+                    }
                 }
             }
             // Not still yet: keep sliding over the newest samples.
-            Err(_) => return,
+            Err(e) => {
+                self.init_problem = problem_of(e);
+                return;
+            }
         };
         if self.ekf.init_static(&est).is_ok() {
             self.phase = Phase::Running;
@@ -624,6 +704,15 @@ impl<const N: usize> Pipeline<N> {
             self.counters.windows_skipped_saturation += 1;
             return false;
         }
+        if !self.window_span_matches_model() {
+            self.counters.windows_skipped_rate += 1;
+            if !self.rate_mismatched {
+                self.rate_mismatched = true;
+                self.event(self.last_t_ns.unwrap_or(0), EventKind::RateMismatch);
+            }
+            return false;
+        }
+        self.rate_mismatched = false;
         let Some(model) = self.model.as_mut() else {
             if self.cfg.external_velocity {
                 // The ring's own psi0 (as `fill_window_l0` returns it), so that velocities computed
@@ -664,6 +753,17 @@ impl<const N: usize> Pipeline<N> {
         let any = self.apply_segments(start, psi0, model.vel_l0(), model.var_l0());
         self.model = Some(model);
         any
+    }
+
+    /// Whether the due window's samples span (T - 1) / `model_rate_hz` within
+    /// `window_span_tolerance`.
+    fn window_span_matches_model(&self) -> bool {
+        let (Some(first), Some(last_t_ns)) = (self.ring.window_start(), self.last_t_ns) else {
+            return false;
+        };
+        let span_s = (last_t_ns - first.sample.t_ns) as f64 * 1e-9;
+        let nominal_s = (self.window - 1) as f64 / self.cfg.model_rate_hz;
+        (span_s / nominal_s - 1.0).abs() <= self.cfg.window_span_tolerance
     }
 
     /// The window waiting for external velocities, if any.

@@ -9,9 +9,11 @@
 //! | gap <= 50 ms | bridged by propagation over the longer interval |
 //! | gap > 50 ms | window restarted (ring cleared); > 100 ms also re-initialises the filter from its own state |
 //! | rate jitter | accepted: propagation uses each sample's own interval |
+//! | stream not at the model's rate | propagated; windows whose span is off by > 10 % give no update |
 //! | saturated reading | propagated, counted; windows containing it give no update |
 //! | bias jump | absorbed by the bias states; persistent gate rejections re-initialise the covariance |
 //! | stalled stream | on resumption a gap: window restart and filter re-initialisation |
+//! | specific force not gravity at start (accelerometer in g) | no initialisation; `init_problem` says why, event |
 
 use mosaic_runtime::imu::ImuSample;
 use mosaic_runtime::pipeline::{EventKind, Pipeline, PipelineConfig, PoseEstimate};
@@ -179,7 +181,54 @@ fn fault_rate_jitter_is_accepted() {
     }
     let o = run(&s);
     let c = o.pipeline.counters();
-    assert_eq!(c.dropped_time_not_advancing + c.gaps, 0, "{c:?}");
+    assert_eq!(c.dropped_time_not_advancing + c.gaps + c.windows_skipped_rate, 0, "{c:?}");
+    assert!(o.final_err_m < 1.0, "final error {} m", o.final_err_m);
+}
+
+/// `seconds` of the circle sampled at `rate_hz` from t = 1 s.
+fn stream_at(seconds: f64, rate_hz: f64) -> Vec<ImuSample> {
+    (0..(seconds * rate_hz) as usize).map(|i| imu(1.0 + i as f64 / rate_hz)).collect()
+}
+
+#[test]
+fn fault_stream_at_another_rate_gives_no_window_updates() {
+    // A 400 Hz IMU fills a 500-sample window in 1.25 s, a 100 Hz one in 5 s: the network would
+    // read time-warped motion, so those windows are skipped while the filter integrates every
+    // sample at its own interval. 150 / 300 Hz are outside the 10 % tolerance too.
+    for rate_hz in [100.0, 150.0, 300.0, 400.0] {
+        let o = run(&stream_at(40.0, rate_hz));
+        let c = o.pipeline.counters();
+        assert!(c.windows_skipped_rate >= 10, "{rate_hz} Hz: {c:?}");
+        assert_eq!(c.updates_accepted + c.updates_rejected_gate + c.updates_rejected_invalid, 0, "{rate_hz} Hz: {c:?}");
+        assert_eq!(c.samples_used as usize, o.poses.len(), "{rate_hz} Hz: every sample propagated");
+        let logged = o.pipeline.events().filter(|e| e.kind == EventKind::RateMismatch).count();
+        assert_eq!(logged, 1, "{rate_hz} Hz: one event for the run of mismatched windows");
+    }
+    // Within the tolerance (a crystal 5 % off) the windows are used.
+    let o = run(&stream_at(40.0, 210.0));
+    let c = o.pipeline.counters();
+    assert_eq!(c.windows_skipped_rate, 0, "{c:?}");
+    assert!(c.updates_accepted > 50, "{c:?}");
+}
+
+#[test]
+fn fault_rate_change_mid_stream_skips_only_the_mismatched_windows() {
+    // 30 s at 200 Hz, then the IMU is switched to 400 Hz for 20 s, then back to 200 Hz.
+    let mut s = stream(30.0);
+    let t1 = 1.0 + 30.0;
+    s.extend((0..8000).map(|i| imu(t1 + i as f64 / 400.0)));
+    let t2 = t1 + 20.0;
+    s.extend((0..6000).map(|i| imu(t2 + i as f64 / 200.0)));
+    let o = run(&s);
+    let c = o.pipeline.counters();
+    // 20,000 samples make (20,000 - 500) / 250 + 1 = 79 due windows. 8,000 samples at 400 Hz hold
+    // 31 window strides; the windows straddling the switches are partly warped and skipped as
+    // well when their span is off by more than 10 %.
+    assert_eq!(c.windows + c.windows_skipped_rate, 79, "{c:?}");
+    assert!((31..=35).contains(&c.windows_skipped_rate), "{c:?}");
+    assert!(c.updates_accepted >= 80, "updates before and after the fast part: {c:?}");
+    let logged = o.pipeline.events().filter(|e| e.kind == EventKind::RateMismatch).count();
+    assert_eq!(logged, 1, "{c:?}");
     assert!(o.final_err_m < 1.0, "final error {} m", o.final_err_m);
 }
 
@@ -220,4 +269,61 @@ fn fault_stalled_stream_resumes() {
     assert!(c.filter_restarts >= 1, "{c:?}");
     assert!(o.poses.len() == s.len(), "every sample after the stall gives a pose");
     assert!(o.final_err_m < 8.0, "final error {} m", o.final_err_m);
+}
+
+#[test]
+fn fault_rate_settings_out_of_range_are_refused() {
+    for (rate, tol) in [(0.0, 0.1), (f64::NAN, 0.1), (-200.0, 0.1), (200.0, 0.0), (200.0, 1.0), (200.0, f64::NAN)] {
+        let cfg = PipelineConfig { model_rate_hz: rate, window_span_tolerance: tol, ..PipelineConfig::default() };
+        let err = Pipeline::<4>::new(None, cfg).err().map(|e| e.to_string()).unwrap_or_default();
+        assert!(
+            err.contains("model_rate_hz") || err.contains("window_span_tolerance"),
+            "rate {rate} Hz, tolerance {tol}: {err:?}"
+        );
+    }
+    assert!(Pipeline::<4>::new(None, PipelineConfig::default()).is_ok());
+}
+
+#[test]
+fn fault_accelerometer_in_g_is_diagnosed_at_initialisation() {
+    use mosaic_runtime::ekf::StaticInitProblem;
+    use mosaic_runtime::pipeline::Phase;
+    // A still, level IMU whose accelerometer reports in g: it never initialises (a 1 m/s^2
+    // "gravity" would tilt and then accelerate the filter), and says why.
+    let still = |scale: f64| -> Vec<ImuSample> {
+        (0..1200)
+            .map(|i| ImuSample::new(1_000_000_000 + i * DT_NS, [0.0, 0.0, 9.81 * scale], [0.0, 0.0, 0.0]))
+            .collect()
+    };
+    let mut p: Pipeline = Pipeline::new(None, PipelineConfig::default()).expect("pipeline");
+    let poses = still(1.0 / 9.81).iter().filter_map(|s| p.push(s)).count();
+    assert_eq!(poses, 0);
+    assert_eq!(p.phase(), Phase::Initialising);
+    match p.init_problem() {
+        Some(StaticInitProblem::GravityMismatch { measured_mps2, expected_mps2 }) => {
+            assert!((measured_mps2 - 1.0).abs() < 1e-9, "{measured_mps2}");
+            assert!((expected_mps2 - 9.81).abs() < 1e-9, "{expected_mps2}");
+        }
+        other => panic!("expected a gravity mismatch, got {other:?}"),
+    }
+    let logged = p.events().filter(|e| e.kind == EventKind::StaticInitGravityMismatch).count();
+    assert_eq!(logged, 1, "logged once for the whole wait");
+    // Before the relaxed start's timeout (3 s) the strict attempt's reason is reported.
+    let mut q: Pipeline = Pipeline::new(None, PipelineConfig::default()).expect("pipeline");
+    let early = still(1.0 / 9.81);
+    early[..150].iter().for_each(|s| {
+        q.push(s);
+    });
+    assert!(matches!(q.init_problem(), Some(StaticInitProblem::GravityMismatch { .. })), "{:?}", q.init_problem());
+    let mut r: Pipeline = Pipeline::new(None, PipelineConfig::default()).expect("pipeline");
+    early[..50].iter().for_each(|s| {
+        r.push(s);
+    });
+    assert_eq!(r.init_problem(), Some(StaticInitProblem::NotEnoughSamples { have: 50, need: 100 }));
+    // The same stream in m/s^2 initialises after half a second and has no problem to report.
+    let mut m: Pipeline = Pipeline::new(None, PipelineConfig::default()).expect("pipeline");
+    let poses = still(1.0).iter().filter_map(|s| m.push(s)).count();
+    assert_eq!(poses, 1200 - 100);
+    assert_eq!(m.init_problem(), None);
+    assert!(!m.events().any(|e| e.kind == EventKind::StaticInitGravityMismatch));
 }

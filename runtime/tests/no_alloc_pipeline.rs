@@ -1,6 +1,7 @@
 //! Zero Rust heap allocations on the real-time path after initialisation: 10,000 samples with
 //! more than 30 windows through the full pipeline (network with adapter and yaw averaging, EKF
-//! updates), including one theta swap between windows. Counted by a global allocator wrapper.
+//! updates), including one theta swap between windows, then a stretch at another IMU rate (its
+//! windows skipped). Counted by a global allocator wrapper.
 #[path = "common/alloc_probe.rs"]
 mod alloc_probe;
 
@@ -66,10 +67,19 @@ fn no_alloc_pipeline_10k_samples_with_adapter_and_theta_swap() {
             }
         }
     }
+    let windows = p.counters().windows - windows_before;
+    // Then the IMU is switched to 400 Hz: its windows are skipped for their span and the
+    // mismatch is logged, on the same allocation-free path.
+    let t_switch = with_jolts(warm + 10_000 - 1).t_ns;
+    for k in 1..=2_000usize {
+        let mut s = with_jolts(warm + 10_000 + k);
+        s.t_ns = t_switch + k as i64 * 2_500_000;
+        let _ = p.push(&s);
+    }
     COUNTING.store(false, Ordering::SeqCst);
     let allocs = ALLOCS.load(Ordering::SeqCst);
-    let windows = p.counters().windows - windows_before;
     let c = p.counters();
+    assert!(c.windows_skipped_rate >= 6, "the 400 Hz part's windows: {c:?}");
     assert!(c.zero_velocity_accepted > 100, "zero-velocity path not exercised: {c:?}");
     // Both kinds of segment: left to the zero-velocity updates, and updated by the network.
     assert!(c.segments_skipped_still - before.segments_skipped_still >= 10, "{c:?}");
@@ -80,5 +90,5 @@ fn no_alloc_pipeline_10k_samples_with_adapter_and_theta_swap() {
     assert_eq!(poses, 10_000, "every sample gave a pose: {:?}", p.counters());
     assert_eq!(p.model_mut().map(|m| m.last_copies()), Some(8), "the windows were yaw-averaged");
     assert!(windows >= 30, "windows run: {windows}");
-    assert_eq!(allocs, 0, "Rust heap allocations after init over 10,000 samples / {windows} windows");
+    assert_eq!(allocs, 0, "Rust heap allocations after init over 12,000 samples / {windows} windows");
 }

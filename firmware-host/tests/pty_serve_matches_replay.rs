@@ -60,6 +60,21 @@ fn serve_over_pty(seq: &Path, protocol: &str, out_tum: &Path, extra: &[&str]) ->
 
 /// [`serve_over_pty`] with emulate's `--speed` and without `--inline` unless `extra` has it.
 fn serve_over_pty_at(seq: &Path, protocol: &str, speed: &str, out_tum: &Path, extra: &[&str]) -> (String, Vec<String>) {
+    let (mut emu, pty) = emulate(seq, protocol, speed);
+    let serve = mosaic()
+        .args(["serve", "--exit-on-disconnect", "--quiet", "--protocol", protocol, "--port", &pty, "--tum"])
+        .arg(out_tum)
+        .args(extra)
+        .stderr(Stdio::null())
+        .output()
+        .unwrap();
+    let _ = emu.wait();
+    assert!(serve.status.success(), "serve ({protocol}) failed");
+    (String::from_utf8_lossy(&serve.stdout).into_owned(), tum(out_tum, false))
+}
+
+/// Starts `mosaic emulate --pty` on `seq`; returns the process and the pty path it printed.
+fn emulate(seq: &Path, protocol: &str, speed: &str) -> (std::process::Child, String) {
     let mut emu = mosaic()
         .args(["emulate", "--pty", "--speed", speed, "--protocol", protocol, "--seq"])
         .arg(seq)
@@ -71,16 +86,7 @@ fn serve_over_pty_at(seq: &Path, protocol: &str, speed: &str, out_tum: &Path, ex
     BufReader::new(emu.stdout.take().unwrap()).read_line(&mut first).unwrap();
     let pty = first.trim().to_string();
     assert!(pty.starts_with("/dev/"), "emulate printed `{pty}`");
-    let serve = mosaic()
-        .args(["serve", "--exit-on-disconnect", "--quiet", "--protocol", protocol, "--port", &pty, "--tum"])
-        .arg(out_tum)
-        .args(extra)
-        .stderr(Stdio::null())
-        .output()
-        .unwrap();
-    let _ = emu.wait();
-    assert!(serve.status.success(), "serve ({protocol}) failed");
-    (String::from_utf8_lossy(&serve.stdout).into_owned(), tum(out_tum, false))
+    (emu, pty)
 }
 
 fn tum(path: &Path, relative_time: bool) -> Vec<String> {
@@ -255,18 +261,10 @@ fn pty_serve_on_the_inference_worker_applies_every_window_and_tracks_the_replay(
 /// Serves `seq` (emulate as fast as it goes, `--quiet`) and returns stdout, stderr and the
 /// `--stats-json` document.
 fn serve_capturing_stderr(seq: &Path, stats: &Path) -> (String, String, serde_json::Value) {
-    let mut emu = mosaic()
-        .args(["emulate", "--pty", "--speed", "0", "--protocol", "postcard", "--seq"])
-        .arg(seq)
-        .stdout(Stdio::piped())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
-    let mut first = String::new();
-    BufReader::new(emu.stdout.take().unwrap()).read_line(&mut first).unwrap();
+    let (mut emu, pty) = emulate(seq, "postcard", "0");
     let serve = mosaic()
         .args(["serve", "--exit-on-disconnect", "--quiet", "--protocol", "postcard", "--carrier", "drone"])
-        .args(["--port", first.trim(), "--stats-json"])
+        .args(["--port", &pty, "--stats-json"])
         .arg(stats)
         .output()
         .unwrap();

@@ -20,8 +20,10 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, Result};
 use mosaic_runtime::bundle::CARRIERS;
 use mosaic_runtime::ekf::StaticInitProblem;
+use mosaic_runtime::imu::ImuSample;
 use mosaic_runtime::inference_worker::{InferenceWorker, Submit, WorkerCounters};
 use mosaic_runtime::pipeline::{Pipeline, PipelineConfig, PipelineCounters, PoseEstimate};
+use mosaic_runtime::resample::Resampler;
 
 use crate::emulate::WireProtocol;
 use crate::replay::{apply_zero_velocity_flags, open_model, write_tum_line, ReplayOptions, TUM_HEADER};
@@ -75,6 +77,12 @@ pub struct ServeArgs {
     /// in any case, so that the reading thread preempts it.
     #[arg(long, value_parser = clap::value_parser!(i32).range(1..=99))]
     pub fifo: Option<i32>,
+    /// The IMU's output data rate (Hz) when it is not the model's (the manifest's `rate_hz`,
+    /// 200 Hz): the stream is then low-passed (above the model's rate) and interpolated onto the
+    /// model's sample grid, as the training data were (`mosaic_runtime::resample`). Without it the
+    /// stream is taken to be at the model's rate, and windows of another span give no update.
+    #[arg(long)]
+    pub imu_rate_hz: Option<f64>,
     /// Also write the trajectory as a TUM file.
     #[arg(long)]
     pub tum: Option<PathBuf>,
@@ -327,8 +335,8 @@ impl SetupWarnings {
             self.rate = true;
             eprintln!(
                 "\n[serve] warning: the IMU's timestamps give {:.0} Hz (arriving at {:.0} Hz) but the model's \
-                 windows need {model_rate_hz} Hz: windows skipped, no network updates until the rate matches \
-                 (counter windows_skipped_rate; timestamps are in ns)",
+                 windows need {model_rate_hz} Hz: windows skipped, no network updates (counter \
+                 windows_skipped_rate). Give the IMU's rate with --imu-rate-hz to resample it; timestamps are in ns",
                 s.device_rate_hz, s.rate_hz
             );
         }
@@ -343,26 +351,44 @@ impl SetupWarnings {
     }
 }
 
+/// The resampler for `--imu-rate-hz`, or none when the stream is at the model's rate (within
+/// 1 %, where the training data were not resampled either).
+fn resampler_for(imu_rate_hz: Option<f64>, model_rate_hz: f64, max_gap_s: f64) -> Result<Option<Resampler>> {
+    let Some(rate) = imu_rate_hz else { return Ok(None) };
+    if (rate / model_rate_hz - 1.0).abs() <= 0.01 {
+        return Ok(None);
+    }
+    let r = Resampler::new(rate, model_rate_hz, max_gap_s).with_context(|| format!("--imu-rate-hz {rate}"))?;
+    let filter = if r.filters() {
+        format!(
+            "low-passed at {} Hz, delay {:.2} ms compensated, then ",
+            mosaic_runtime::resample::ANTI_ALIAS_HZ,
+            r.delay_ns() as f64 * 1e-6
+        )
+    } else {
+        String::new()
+    };
+    eprintln!("[serve] the {rate} Hz stream is {filter}interpolated onto the model's {model_rate_hz} Hz grid");
+    Ok(Some(r))
+}
+
 /// The `--stats-json` document: counters at the end of the run.
-fn write_stats(
-    path: &std::path::Path,
-    inline: bool,
-    threads: &[(&str, ThreadPlacement)],
-    pipe: &PipelineCounters,
-    worker: Option<WorkerCounters>,
-    src: &crate::serial::SourceStats,
+#[derive(serde::Serialize)]
+struct StatsDoc<'a> {
+    /// "inline" or "worker".
+    network: &'static str,
+    /// Each thread's CPUs and policy as read back from the kernel.
+    threads: std::collections::BTreeMap<&'a str, &'a ThreadPlacement>,
     poses: u64,
-) -> Result<()> {
-    let threads: std::collections::BTreeMap<&str, &ThreadPlacement> = threads.iter().map(|(n, p)| (*n, p)).collect();
-    let doc = serde_json::json!({
-        "network": if inline { "inline" } else { "worker" },
-        "threads": serde_json::to_value(threads)?,
-        "poses": poses,
-        "pipeline": serde_json::to_value(pipe)?,
-        "worker": serde_json::to_value(worker)?,
-        "source": serde_json::to_value(src)?,
-    });
-    let text = serde_json::to_string_pretty(&doc)?;
+    pipeline: PipelineCounters,
+    worker: Option<WorkerCounters>,
+    source: crate::serial::SourceStats,
+    /// With `--imu-rate-hz`.
+    resampler: Option<mosaic_runtime::resample::ResampleCounters>,
+}
+
+fn write_stats(path: &std::path::Path, doc: &StatsDoc<'_>) -> Result<()> {
+    let text = serde_json::to_string_pretty(doc)?;
     std::fs::write(path, text + "\n").with_context(|| format!("writing {}", path.display()))
 }
 
@@ -380,6 +406,7 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
     let mut cfg = PipelineConfig { carrier, ..PipelineConfig::default() }.with_bundle_calibration(&bundle);
     apply_zero_velocity_flags(&mut cfg, args.no_zupt, args.keep_stance_segments);
     let model_rate_hz = cfg.model_rate_hz;
+    let mut resampler = resampler_for(args.imu_rate_hz, model_rate_hz, cfg.max_gap_s)?;
     let reader = place_reading_thread(args)?;
     let mut threads = vec![("reader", reader)];
     let (mut pipe, mut net): (Pipeline, Network) = if args.inline {
@@ -437,20 +464,34 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
             }
             Err(e) => return Err(e.into()),
         };
-        let t0 = Instant::now();
-        let applied = net.apply_finished(&mut pipe, samples)?;
-        let pose = pipe.push(&sample);
-        samples += 1;
-        net.after_push(&pipe, samples, t0);
-        if let Some(mut p) = pose {
-            p.updated |= applied;
-            if !args.no_stdout && n % args.every.max(1) == 0 {
-                write_pose(&mut out, &p)?;
+        // The sample as it came, or the model-grid samples it completes.
+        let (one, resampled);
+        let grid: &[ImuSample] = match resampler.as_mut() {
+            Some(r) => {
+                resampled = r.push(&sample);
+                &resampled
             }
-            if let Some(f) = tum.as_mut() {
-                write_tum_line(f, p.t_ns, &p.p_w_m, &p.q_wb)?;
+            None => {
+                one = [sample];
+                &one
             }
-            n += 1;
+        };
+        for sample in grid {
+            let t0 = Instant::now();
+            let applied = net.apply_finished(&mut pipe, samples)?;
+            let pose = pipe.push(sample);
+            samples += 1;
+            net.after_push(&pipe, samples, t0);
+            if let Some(mut p) = pose {
+                p.updated |= applied;
+                if !args.no_stdout && n % args.every.max(1) == 0 {
+                    write_pose(&mut out, &p)?;
+                }
+                if let Some(f) = tum.as_mut() {
+                    write_tum_line(f, p.t_ns, &p.p_w_m, &p.q_wb)?;
+                }
+                n += 1;
+            }
         }
         if last_status.elapsed() >= Duration::from_secs(1) {
             last_status = Instant::now();
@@ -484,7 +525,16 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
     }
     let c = pipe.counters();
     if let Some(path) = &args.stats_json {
-        write_stats(path, args.inline, &threads, &c, net.worker_counters(), &src.stats(), n)?;
+        let doc = StatsDoc {
+            network: if args.inline { "inline" } else { "worker" },
+            threads: threads.iter().map(|(name, p)| (*name, p)).collect(),
+            poses: n,
+            pipeline: c,
+            worker: net.worker_counters(),
+            source: src.stats(),
+            resampler: resampler.as_ref().map(Resampler::counters),
+        };
+        write_stats(path, &doc)?;
     }
     if !args.quiet {
         eprintln!(

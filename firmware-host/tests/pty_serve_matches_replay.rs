@@ -4,7 +4,8 @@
 //! `mosaic serve` without `--inline` runs the network on an inference worker thread and applies
 //! each window's updates a few samples later; it is checked against the replay for every window
 //! applied and a trajectory within a few centimetres. Two set-up mistakes, an accelerometer in g
-//! and a stream at 400 Hz, are checked for serve's warnings and counters.
+//! and a stream at 400 Hz, are checked for serve's warnings and counters, and the 400 Hz stream
+//! for `--imu-rate-hz`, which resamples it.
 //!
 //! The wire carries f32 readings, so the sequences used here are the first 20 s of the committed
 //! EuRoC V1_01 sequence and of the right foot-mounted walk with their readings rounded to f32
@@ -260,12 +261,13 @@ fn pty_serve_on_the_inference_worker_applies_every_window_and_tracks_the_replay(
 
 /// Serves `seq` (emulate as fast as it goes, `--quiet`) and returns stdout, stderr and the
 /// `--stats-json` document.
-fn serve_capturing_stderr(seq: &Path, stats: &Path) -> (String, String, serde_json::Value) {
+fn serve_capturing_stderr(seq: &Path, stats: &Path, extra: &[&str]) -> (String, String, serde_json::Value) {
     let (mut emu, pty) = emulate(seq, "postcard", "0");
     let serve = mosaic()
         .args(["serve", "--exit-on-disconnect", "--quiet", "--protocol", "postcard", "--carrier", "drone"])
         .args(["--port", &pty, "--stats-json"])
         .arg(stats)
+        .args(extra)
         .output()
         .unwrap();
     let _ = emu.wait();
@@ -295,7 +297,7 @@ fn rewrite_imu(seq: &Path, f: impl Fn(i64, &mut [f64]) -> i64) {
 }
 
 #[test]
-fn pty_serve_warns_about_an_accelerometer_in_g_and_a_stream_at_another_rate() {
+fn pty_serve_warns_about_an_accelerometer_in_g_and_a_stream_at_another_rate_and_resamples_it_when_told() {
     let dir = std::env::temp_dir().join(format!("mosaic-pty-setup-{}", std::process::id()));
     // The accelerometer in g: no initialisation, no poses, and a warning that says so.
     let in_g = dir.join("in_g");
@@ -304,7 +306,7 @@ fn pty_serve_warns_about_an_accelerometer_in_g_and_a_stream_at_another_rate() {
         v[..3].iter_mut().for_each(|a| *a /= 9.81);
         t
     });
-    let (stdout, stderr, doc) = serve_capturing_stderr(&in_g, &dir.join("in_g.json"));
+    let (stdout, stderr, doc) = serve_capturing_stderr(&in_g, &dir.join("in_g.json"), &[]);
     assert!(stdout.is_empty(), "poses from an IMU that never initialised: {stdout}");
     assert!(stderr.contains("cannot initialise, mean specific force 0.9"), "{stderr}");
     assert!(stderr.contains("an accelerometer in g"), "{stderr}");
@@ -318,7 +320,7 @@ fn pty_serve_warns_about_an_accelerometer_in_g_and_a_stream_at_another_rate() {
         t0.set(Some(first));
         first + (t - first) / 2
     });
-    let (stdout, stderr, doc) = serve_capturing_stderr(&fast, &dir.join("fast.json"));
+    let (stdout, stderr, doc) = serve_capturing_stderr(&fast, &dir.join("fast.json"), &[]);
     assert!(stdout.lines().count() > 3000, "poses from the 400 Hz stream: {}", stdout.lines().count());
     assert!(stderr.contains("timestamps give 400 Hz"), "{stderr}");
     assert!(stderr.contains("windows need 200 Hz"), "{stderr}");
@@ -326,5 +328,18 @@ fn pty_serve_warns_about_an_accelerometer_in_g_and_a_stream_at_another_rate() {
     assert!(c["windows_skipped_rate"].as_u64().unwrap() >= 10, "{doc}");
     assert_eq!(c["updates_accepted"], 0, "{doc}");
     assert!(!stderr.contains("cannot initialise"), "{stderr}");
+    assert!(doc["resampler"].is_null(), "{doc}");
+    // Told the rate, serve resamples the stream onto the model's grid: every window runs.
+    let (stdout, stderr, doc) =
+        serve_capturing_stderr(&fast, &dir.join("fast_resampled.json"), &["--imu-rate-hz", "400", "--inline"]);
+    assert!(stderr.contains("the 400 Hz stream is low-passed at 90 Hz"), "{stderr}");
+    assert!(!stderr.contains("warning"), "{stderr}");
+    let (c, r) = (&doc["pipeline"], &doc["resampler"]);
+    assert_eq!(r["samples_in"], 4000, "{doc}");
+    assert!(r["samples_out"].as_u64().unwrap().abs_diff(2000) <= 1, "{doc}");
+    assert_eq!(c["windows_skipped_rate"], 0, "{doc}");
+    assert!(c["windows"].as_u64().unwrap() >= 5, "{doc}");
+    assert!(c["updates_accepted"].as_u64().unwrap() >= 10, "{doc}");
+    assert_eq!(stdout.lines().count() as u64, doc["poses"].as_u64().unwrap());
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -40,6 +40,14 @@ pub(crate) mod fm {
     pub fn exp(x: f64) -> f64 {
         ComplexField::exp(x)
     }
+    #[inline]
+    pub fn tan(x: f64) -> f64 {
+        ComplexField::tan(x)
+    }
+    #[inline]
+    pub fn round(x: f64) -> f64 {
+        ComplexField::round(x)
+    }
 }
 
 /// Angles below this (radians) use Taylor series in [`so3_exp`], [`so3_log`] and

@@ -1,7 +1,8 @@
 //! Zero Rust heap allocations on the real-time path after initialisation: 10,000 samples with
 //! more than 30 windows through the full pipeline (network with adapter and yaw averaging, EKF
 //! updates), including one theta swap between windows, then a stretch at another IMU rate (its
-//! windows skipped). Counted by a global allocator wrapper.
+//! windows skipped) and the same rate through the resampler. Counted by a global allocator
+//! wrapper.
 #[path = "common/alloc_probe.rs"]
 mod alloc_probe;
 
@@ -14,6 +15,7 @@ use mosaic_runtime::bundle::Bundle;
 use mosaic_runtime::imu::ImuSample;
 use mosaic_runtime::model::{ModelOptions, MosaicModel, YawAverage};
 use mosaic_runtime::pipeline::{Pipeline, PipelineConfig};
+use mosaic_runtime::resample::Resampler;
 
 #[global_allocator]
 static GLOBAL: Counting = Counting;
@@ -54,6 +56,7 @@ fn no_alloc_pipeline_10k_samples_with_adapter_and_theta_swap() {
     let before = p.counters();
     let windows_before = before.windows;
     assert!(windows_before >= 1, "warm-up ran a window");
+    let mut resampler = Resampler::new(400.0, 200.0, 0.05).expect("resampler");
     ALLOCS.store(0, Ordering::SeqCst);
     COUNTING.store(true, Ordering::SeqCst);
     let mut poses = 0u64;
@@ -69,17 +72,29 @@ fn no_alloc_pipeline_10k_samples_with_adapter_and_theta_swap() {
     }
     let windows = p.counters().windows - windows_before;
     // Then the IMU is switched to 400 Hz: its windows are skipped for their span and the
-    // mismatch is logged, on the same allocation-free path.
+    // mismatch is logged, on the same allocation-free path; then the same IMU through the
+    // resampler, whose windows run again.
     let t_switch = with_jolts(warm + 10_000 - 1).t_ns;
-    for k in 1..=2_000usize {
+    let at_400_hz = |k: usize| {
         let mut s = with_jolts(warm + 10_000 + k);
         s.t_ns = t_switch + k as i64 * 2_500_000;
-        let _ = p.push(&s);
+        s
+    };
+    for k in 1..=2_000usize {
+        let _ = p.push(&at_400_hz(k));
+    }
+    let skipped = p.counters();
+    for k in 2_001..=6_000usize {
+        for s in &resampler.push(&at_400_hz(k)) {
+            let _ = p.push(s);
+        }
     }
     COUNTING.store(false, Ordering::SeqCst);
     let allocs = ALLOCS.load(Ordering::SeqCst);
     let c = p.counters();
-    assert!(c.windows_skipped_rate >= 6, "the 400 Hz part's windows: {c:?}");
+    assert!(skipped.windows_skipped_rate >= 6, "the 400 Hz part's windows: {skipped:?}");
+    assert!(c.windows >= skipped.windows + 5, "the resampled part's windows: {c:?}");
+    assert_eq!(resampler.counters().samples_out, 2_000, "{:?}", resampler.counters());
     assert!(c.zero_velocity_accepted > 100, "zero-velocity path not exercised: {c:?}");
     // Both kinds of segment: left to the zero-velocity updates, and updated by the network.
     assert!(c.segments_skipped_still - before.segments_skipped_still >= 10, "{c:?}");
@@ -90,5 +105,5 @@ fn no_alloc_pipeline_10k_samples_with_adapter_and_theta_swap() {
     assert_eq!(poses, 10_000, "every sample gave a pose: {:?}", p.counters());
     assert_eq!(p.model_mut().map(|m| m.last_copies()), Some(8), "the windows were yaw-averaged");
     assert!(windows >= 30, "windows run: {windows}");
-    assert_eq!(allocs, 0, "Rust heap allocations after init over 12,000 samples / {windows} windows");
+    assert_eq!(allocs, 0, "Rust heap allocations after init over 16,000 samples / {windows} windows");
 }

@@ -167,6 +167,10 @@ pub struct ReplayReport {
     /// Yaw averaging of the network's windows (`mosaic_runtime::model::YawAverage`): `off`
     /// (the bundle asks for none), `off (--no-yaw-average)`, or the averaged carriers and copies.
     pub yaw_average: String,
+    /// The sequence's IMU rate (median interval, Hz) when it was not the model's and the replay
+    /// resampled it onto the model's grid (`mosaic_runtime::resample`); absent otherwise.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub resampled_from_hz: Option<f64>,
     pub counters: PipelineCounters,
     pub mean_routing_weights: [f64; 4],
 }
@@ -421,6 +425,22 @@ pub fn replay(rt: &OrtRuntime, opts: &ReplayOptions, seq: &Sequence, out: &Path)
     let (bundle, model) = open_model(rt, opts)?;
     let carrier = carrier_index(opts, seq)?;
     let mut cfg = PipelineConfig { carrier, ..PipelineConfig::default() }.with_bundle_calibration(&bundle);
+    // A recording at another rate than the model's (an ASL folder at 400 Hz, say) is put on the
+    // model's grid as a live stream would be (`serve --imu-rate-hz`); canonical sequences are
+    // at 200 Hz already.
+    let rate = seq.imu_rate_hz();
+    let resampled;
+    let (seq, resampled_from_hz) = match rate {
+        Some(r) if (r / cfg.model_rate_hz - 1.0).abs() > 0.01 => {
+            resampled = seq.resampled(cfg.model_rate_hz, cfg.max_gap_s)?;
+            eprintln!(
+                "[replay] {}: IMU at {r:.1} Hz, resampled onto the model's {} Hz grid",
+                seq.name, cfg.model_rate_hz
+            );
+            (&resampled, Some(r))
+        }
+        _ => (seq, None),
+    };
     cfg.ekf.gravity_mps2 = seq.gravity_mps2;
     apply_zero_velocity_flags(&mut cfg, !opts.zero_velocity, opts.keep_stance_segments);
     let zero_velocity = if !opts.zero_velocity {
@@ -492,6 +512,7 @@ pub fn replay(rt: &OrtRuntime, opts: &ReplayOptions, seq: &Sequence, out: &Path)
         zero_velocity,
         stance_segments,
         yaw_average,
+        resampled_from_hz,
         counters: c,
         mean_routing_weights: run.mean_weights,
     };

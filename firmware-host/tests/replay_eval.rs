@@ -391,3 +391,78 @@ fn replay_applies_the_bundles_yaw_averaging_and_no_yaw_average_turns_it_off() {
     assert_ne!(t_on, t_shipped, "yaw averaging changed nothing");
     let _ = std::fs::remove_dir_all(&d);
 }
+
+/// The first `seconds` of a canonical sequence: a truncated canonical copy, and an EuRoC/ASL
+/// folder with the IMU linearly interpolated at `rate_hz` and the ground truth as a TUM file.
+fn asl_copy_at(src: &Path, seconds: usize, rate_hz: f64, canonical: &Path, asl: &Path) {
+    let n = seconds * 200;
+    std::fs::create_dir_all(canonical).unwrap();
+    for f in ["imu.csv", "gt.csv"] {
+        let text = std::fs::read_to_string(src.join(f)).unwrap();
+        let head: Vec<&str> = text.lines().take(n + 1).collect();
+        std::fs::write(canonical.join(f), head.join("\n") + "\n").unwrap();
+    }
+    std::fs::copy(src.join("meta.json"), canonical.join("meta.json")).unwrap();
+    let rows = |f: &str| -> Vec<(i64, Vec<f64>)> {
+        let text = std::fs::read_to_string(canonical.join(f)).unwrap();
+        text.lines()
+            .skip(1)
+            .map(|l| {
+                let mut c = l.split(',');
+                let t = c.next().unwrap().parse().unwrap();
+                (t, c.map(|v| v.parse().unwrap()).collect())
+            })
+            .collect()
+    };
+    let imu = rows("imu.csv");
+    std::fs::create_dir_all(asl.join("mav0/imu0")).unwrap();
+    std::fs::create_dir_all(asl.join("mav0/groundtruth")).unwrap();
+    // ASL columns: t [ns], gyro x y z [rad/s], accel x y z [m/s^2].
+    let mut out = String::from("#timestamp [ns],w_RS_S_x,w_RS_S_y,w_RS_S_z,a_RS_S_x,a_RS_S_y,a_RS_S_z\n");
+    let (t0, t_end) = (imu[0].0, imu[imu.len() - 1].0);
+    let mut j = 0;
+    for k in 0.. {
+        let t = t0 + (k as f64 * 1e9 / rate_hz).round() as i64;
+        if t > t_end {
+            break;
+        }
+        while imu[j + 1].0 < t {
+            j += 1;
+        }
+        let w = (t - imu[j].0) as f64 / (imu[j + 1].0 - imu[j].0) as f64;
+        let v: Vec<f64> = (0..6).map(|c| imu[j].1[c] + w * (imu[j + 1].1[c] - imu[j].1[c])).collect();
+        out.push_str(&format!("{t},{},{},{},{},{},{}\n", v[3], v[4], v[5], v[0], v[1], v[2]));
+    }
+    std::fs::write(asl.join("mav0/imu0/data.csv"), out).unwrap();
+    // TUM: t_s x y z qx qy qz qw (gt.csv: p, then q_w q_x q_y q_z, then v).
+    let tum: String = rows("gt.csv")
+        .iter()
+        .map(|(t, r)| {
+            format!("{:.9} {} {} {} {} {} {} {}\n", *t as f64 * 1e-9, r[0], r[1], r[2], r[4], r[5], r[6], r[3])
+        })
+        .collect();
+    std::fs::write(asl.join("mav0/groundtruth/gt.txt"), tum).unwrap();
+}
+
+#[test]
+fn replay_resamples_a_recording_at_another_rate_onto_the_models_grid() {
+    let d = tmp("asl400");
+    let (canonical, asl) = (d.join("canonical"), d.join("asl400"));
+    asl_copy_at(&repo().join("data/eval/euroc_V1_01_easy"), 60, 400.0, &canonical, &asl);
+    replay(&canonical, &d.join("out_200"));
+    replay_with(&asl, &d.join("out_400"), &["--carrier", "drone"]);
+    let metrics = |dir: &str| -> serde_json::Value {
+        serde_json::from_str(&std::fs::read_to_string(d.join(dir).join("metrics.json")).unwrap()).unwrap()
+    };
+    let (m200, m400) = (metrics("out_200"), metrics("out_400"));
+    assert!(m200.get("resampled_from_hz").is_none(), "{m200}");
+    assert!((m400["resampled_from_hz"].as_f64().unwrap() - 400.0).abs() < 0.5, "{m400}");
+    assert_eq!(m400["counters"]["windows_skipped_rate"], 0, "{m400}");
+    assert_eq!(m400["windows"], m200["windows"], "the same windows");
+    let (a200, a400) = (m200["ate_m"].as_f64().unwrap(), m400["ate_m"].as_f64().unwrap());
+    assert!((a400 - a200).abs() <= 0.15 * a200 + 0.05, "ATE {a400} m at 400 Hz against {a200} m at 200 Hz");
+    // The resampled IMU has the 200 Hz sample count, and so has the trajectory.
+    let poses = |dir: &str| std::fs::read_to_string(d.join(dir).join("trajectory.tum")).unwrap().lines().count();
+    assert!(poses("out_400").abs_diff(poses("out_200")) <= 2, "{} against {}", poses("out_400"), poses("out_200"));
+    let _ = std::fs::remove_dir_all(&d);
+}

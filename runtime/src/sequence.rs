@@ -12,6 +12,7 @@ use nalgebra::{Quaternion, UnitQuaternion, Vector3};
 
 use crate::bundle::CARRIERS;
 use crate::imu::ImuSample;
+use crate::resample::Resampler;
 use crate::Error;
 
 /// Ground-truth state at one IMU timestamp (world frame, z up).
@@ -101,6 +102,30 @@ impl Sequence {
         self.carrier.and_then(|c| CARRIERS.get(c).copied()).unwrap_or("unknown")
     }
 
+    /// The IMU rate from the median sample interval, Hz (None with fewer than two samples or no
+    /// advancing time).
+    pub fn imu_rate_hz(&self) -> Option<f64> {
+        let mut dt: Vec<i64> = self.imu.windows(2).map(|w| w[1].t_ns - w[0].t_ns).filter(|d| *d > 0).collect();
+        if dt.is_empty() {
+            return None;
+        }
+        let mid = dt.len() / 2;
+        let (_, median, _) = dt.select_nth_unstable(mid);
+        Some(1e9 / *median as f64)
+    }
+
+    /// This sequence at `rate_hz`: the IMU through [`Resampler`] (from its median rate; gaps over
+    /// `max_gap_s` restart it) and the ground truth interpolated at the new sample times
+    /// (position and velocity linearly, attitude by slerp; held at the ends).
+    pub fn resampled(&self, rate_hz: f64, max_gap_s: f64) -> Result<Self, Error> {
+        let from = self.imu_rate_hz().ok_or_else(|| Error::Config(format!("{}: too few IMU samples", self.name)))?;
+        let mut r =
+            Resampler::new(from, rate_hz, max_gap_s).map_err(|e| Error::Config(format!("{}: {e}", self.name)))?;
+        let imu: Vec<ImuSample> = self.imu.iter().flat_map(|s| r.push(s)).collect();
+        let gt = self.gt.as_ref().map(|gt| gt_at(gt, &imu));
+        Ok(Self { imu, gt, ..self.clone() })
+    }
+
     fn load_canonical(dir: &Path) -> Result<Self, Error> {
         let meta_path = dir.join("meta.json");
         let meta: serde_json::Value = if meta_path.is_file() {
@@ -187,6 +212,36 @@ impl Sequence {
             origin: Origin::Recorded,
         })
     }
+}
+
+/// `gt` (sorted by time) interpolated at each sample's time.
+fn gt_at(gt: &[GtState], imu: &[ImuSample]) -> Vec<GtState> {
+    let mut k = 0usize;
+    imu.iter()
+        .map(|s| {
+            while k + 2 < gt.len() && gt[k + 1].t_ns <= s.t_ns {
+                k += 1;
+            }
+            match (gt.get(k), gt.get(k + 1)) {
+                (Some(a), Some(b)) if b.t_ns > a.t_ns => {
+                    let u = ((s.t_ns - a.t_ns) as f64 / (b.t_ns - a.t_ns) as f64).clamp(0.0, 1.0);
+                    GtState {
+                        t_ns: s.t_ns,
+                        p_w_m: a.p_w_m + (b.p_w_m - a.p_w_m) * u,
+                        q_wb: a.q_wb.slerp(&b.q_wb, u),
+                        v_w_mps: a.v_w_mps + (b.v_w_mps - a.v_w_mps) * u,
+                    }
+                }
+                (Some(a), _) => GtState { t_ns: s.t_ns, ..*a },
+                _ => GtState {
+                    t_ns: s.t_ns,
+                    p_w_m: Vector3::zeros(),
+                    q_wb: UnitQuaternion::identity(),
+                    v_w_mps: Vector3::zeros(),
+                },
+            }
+        })
+        .collect()
 }
 
 /// A timestamped pose (t_ns, position m, attitude) as read from a ground-truth file.

@@ -419,6 +419,22 @@ pub fn apply_zero_velocity_flags(cfg: &mut PipelineConfig, no_zupt: bool, keep_s
     }
 }
 
+/// `seq` resampled onto the model's grid (`cfg.model_rate_hz`) when its IMU is at another rate,
+/// with a note on stderr; None when it is at the model's rate. Shared by `replay`, `eval` and
+/// `adapt`.
+pub fn at_model_rate(seq: &Sequence, cfg: &PipelineConfig) -> Result<Option<Sequence>> {
+    let resampled = seq.resampled_unless_at(cfg.model_rate_hz, cfg.max_gap_s)?;
+    if resampled.is_some() {
+        eprintln!(
+            "[{}] IMU at {:.1} Hz, resampled onto the model's {} Hz grid",
+            seq.name,
+            seq.imu_rate_hz().unwrap_or(f64::NAN),
+            cfg.model_rate_hz
+        );
+    }
+    Ok(resampled)
+}
+
 /// Replays one sequence into `out` and returns its report.
 pub fn replay(rt: &OrtRuntime, opts: &ReplayOptions, seq: &Sequence, out: &Path) -> Result<ReplayReport> {
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
@@ -428,18 +444,10 @@ pub fn replay(rt: &OrtRuntime, opts: &ReplayOptions, seq: &Sequence, out: &Path)
     // A recording at another rate than the model's (an ASL folder at 400 Hz, say) is put on the
     // model's grid as a live stream would be (`serve --imu-rate-hz`); canonical sequences are
     // at 200 Hz already.
-    let rate = seq.imu_rate_hz();
-    let resampled;
-    let (seq, resampled_from_hz) = match rate {
-        Some(r) if (r / cfg.model_rate_hz - 1.0).abs() > 0.01 => {
-            resampled = seq.resampled(cfg.model_rate_hz, cfg.max_gap_s)?;
-            eprintln!(
-                "[replay] {}: IMU at {r:.1} Hz, resampled onto the model's {} Hz grid",
-                seq.name, cfg.model_rate_hz
-            );
-            (&resampled, Some(r))
-        }
-        _ => (seq, None),
+    let resampled = at_model_rate(seq, &cfg)?;
+    let (seq, resampled_from_hz) = match &resampled {
+        Some(r) => (r, seq.imu_rate_hz()),
+        None => (seq, None),
     };
     cfg.ekf.gravity_mps2 = seq.gravity_mps2;
     apply_zero_velocity_flags(&mut cfg, !opts.zero_velocity, opts.keep_stance_segments);

@@ -114,6 +114,15 @@ impl Sequence {
         Some(1e9 / *median as f64)
     }
 
+    /// [`Sequence::resampled`] when the IMU is not at `rate_hz` (its median rate more than 1 %
+    /// off), else None: a model's input rate from any recording.
+    pub fn resampled_unless_at(&self, rate_hz: f64, max_gap_s: f64) -> Result<Option<Self>, Error> {
+        match self.imu_rate_hz() {
+            Some(r) if (r / rate_hz - 1.0).abs() > 0.01 => self.resampled(rate_hz, max_gap_s).map(Some),
+            _ => Ok(None),
+        }
+    }
+
     /// This sequence at `rate_hz`: the IMU through [`Resampler`] (from its median rate; gaps over
     /// `max_gap_s` restart it) and the ground truth interpolated at the new sample times
     /// (position and velocity linearly, attitude by slerp; held at the ends).

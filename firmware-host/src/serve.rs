@@ -319,18 +319,41 @@ impl std::fmt::Display for NetworkStatus<'_> {
     }
 }
 
-/// The two mistakes of a new IMU set-up that leave `serve` running without what it is for, each
+/// Two mistakes of a new IMU set-up that leave `serve` running without what it is for, each
 /// reported once on stderr, even with `--quiet`: a specific force that is not gravity (no
 /// initialisation, so no poses) and a stream at another rate than the model's (no network
 /// updates, so the poses are dead reckoning).
+/// With `--imu-rate-hz`, a third: the timestamps say another rate than the one given (the
+/// resampler's low-pass is then designed for the wrong rate).
 #[derive(Debug, Default)]
 struct SetupWarnings {
     rate: bool,
     gravity: bool,
+    given_rate: bool,
 }
 
 impl SetupWarnings {
-    fn check(&mut self, pipe: &Pipeline, s: &crate::serial::SourceStats, model_rate_hz: f64) {
+    fn check(
+        &mut self,
+        pipe: &Pipeline,
+        s: &crate::serial::SourceStats,
+        model_rate_hz: f64,
+        resampler: Option<&Resampler>,
+    ) {
+        if let (false, Some(r)) = (self.given_rate, resampler) {
+            let c = r.counters();
+            if c.samples_in >= 200 && c.intervals_off_rate > c.samples_in / 2 {
+                self.given_rate = true;
+                eprintln!(
+                    "\n[serve] warning: --imu-rate-hz {} but the IMU's timestamps give {:.0} Hz ({} of {} intervals \
+                     more than 10 % off): give the rate the IMU runs at",
+                    r.input_rate_hz(),
+                    s.device_rate_hz,
+                    c.intervals_off_rate,
+                    c.samples_in
+                );
+            }
+        }
         if !self.rate && pipe.counters().windows_skipped_rate > 0 {
             self.rate = true;
             eprintln!(
@@ -497,7 +520,7 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
             last_status = Instant::now();
             let s = src.stats();
             let c = pipe.counters();
-            warnings.check(&pipe, &s, model_rate_hz);
+            warnings.check(&pipe, &s, model_rate_hz, resampler.as_ref());
             let init_problem = pipe.init_problem();
             if args.quiet {
                 continue;
@@ -516,7 +539,7 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
         }
     }
     // A stream shorter than a status period still gets its warnings.
-    warnings.check(&pipe, &src.stats(), model_rate_hz);
+    warnings.check(&pipe, &src.stats(), model_rate_hz, resampler.as_ref());
     // A result still in flight when the stream ended is not applied: no sample follows it.
     net.finish();
     out.flush()?;

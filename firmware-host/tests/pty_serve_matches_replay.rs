@@ -341,5 +341,9 @@ fn pty_serve_warns_about_an_accelerometer_in_g_and_a_stream_at_another_rate_and_
     assert!(c["windows"].as_u64().unwrap() >= 5, "{doc}");
     assert!(c["updates_accepted"].as_u64().unwrap() >= 10, "{doc}");
     assert_eq!(stdout.lines().count() as u64, doc["poses"].as_u64().unwrap());
+    // Told the wrong rate, it says what the timestamps give.
+    let (_, stderr, _) =
+        serve_capturing_stderr(&fast, &dir.join("fast_250.json"), &["--imu-rate-hz", "250", "--inline"]);
+    assert!(stderr.contains("--imu-rate-hz 250 but the IMU's timestamps give 400 Hz"), "{stderr}");
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -187,6 +187,11 @@ impl Resampler {
         })
     }
 
+    /// The input rate the resampler was made for, Hz.
+    pub fn input_rate_hz(&self) -> f64 {
+        1e9 / self.input_dt_ns
+    }
+
     /// Whether the anti-alias low-pass runs (the input is faster than the grid).
     pub fn filters(&self) -> bool {
         self.low_pass.is_some()

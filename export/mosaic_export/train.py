@@ -244,13 +244,18 @@ def lowpass(imu: torch.Tensor, cutoff_hz: torch.Tensor, rate_hz: float = 200.0, 
 
 def augment(imu: torch.Tensor, vel: torch.Tensor, gen: torch.Generator, acc_sigma: float, gyro_sigma: float,
             yaw_range_rad: float | torch.Tensor = 2 * math.pi, lowpass_prob: float = 0.0,
-            lowpass_hz: tuple[float, float] = (20.0, 60.0)):
+            lowpass_hz: tuple[float, float] = (20.0, 60.0), acc_bias_sigma: float = 0.0,
+            gyro_bias_sigma: float = 0.0):
     """Random yaw rotation about L0 z of IMU and labels together (uniform over `yaw_range_rad`
     centred on 0; the full circle by default; a tensor gives each window its own width), then with
     probability `lowpass_prob` per window a low-pass of the IMU with a cutoff uniform in
-    `lowpass_hz`, then Gaussian IMU noise. All three act on acc and gyro (channels 0:6) only; the
-    up_imu channels (6:9, when present) pass through unchanged: a rotation about world z leaves the
-    world z axis seen from the body as it is."""
+    `lowpass_hz`, then Gaussian IMU noise, then (when its sigma is not 0) a constant offset per
+    window and axis, N(0, sigma^2), on acc and on gyro: a sensor bias the network sees, since the
+    runtime hands it the raw IMU (held constant in L0, which is the body-frame bias where the
+    device does not turn within the window). All of them act on acc and gyro (channels 0:6) only;
+    the up_imu channels (6:9, when present) pass through unchanged: a rotation about world z
+    leaves the world z axis seen from the body as it is. With both bias sigmas 0 the generator is
+    drawn exactly as without them."""
     b = imu.shape[0]
     width = torch.as_tensor(yaw_range_rad, dtype=torch.float32).expand(b)
     psi = torch.rand(b, generator=gen) * width
@@ -271,6 +276,10 @@ def augment(imu: torch.Tensor, vel: torch.Tensor, gen: torch.Generator, acc_sigm
             acc, gyr = both[..., 0:3], both[..., 3:6]
     acc = acc + acc_sigma * torch.randn(acc.shape, generator=gen)
     gyr = gyr + gyro_sigma * torch.randn(gyr.shape, generator=gen)
+    if acc_bias_sigma > 0:
+        acc = acc + acc_bias_sigma * torch.randn(b, 1, 3, generator=gen)
+    if gyro_bias_sigma > 0:
+        gyr = gyr + gyro_bias_sigma * torch.randn(b, 1, 3, generator=gen)
     return torch.cat([acc, gyr, imu[:, :, 6:]], dim=2), v
 
 
@@ -505,7 +514,7 @@ def training_report(state: dict, best: dict, wall_s: float, manifest_hint: dict)
         f"training NLL: {'beta-NLL, beta ' + format(args['nll_beta'], 'g') if args.get('nll_beta') else 'plain'}; "
         f"recorded windows' weight x{args.get('real_weight', 1.0):g} within their carrier; "
         f"weights: {'moving average, decay ' + str(args['ema_decay']) if args.get('ema_decay') else 'as trained (no averaging)'}; "
-        f"augmentation: yaw rotation over {args.get('yaw_aug_deg', '360')} deg, IMU noise acc {args['acc_noise']} m/s^2, gyro {args['gyro_noise']} rad/s, low-pass on {args.get('lowpass_prob', 0.0):g} of the windows; up_imu re-mounted: any orientation for {', '.join(args.get('any_mounting', [])) or 'none'}, {args.get('mount_jitter_deg', 0.0):g} deg for the others",
+        f"augmentation: yaw rotation over {args.get('yaw_aug_deg', '360')} deg, IMU noise acc {args['acc_noise']} m/s^2, gyro {args['gyro_noise']} rad/s, low-pass on {args.get('lowpass_prob', 0.0):g} of the windows, bias offsets acc {args.get('acc_bias_aug', 0.0):g} m/s^2, gyro {args.get('gyro_bias_aug', 0.0):g} rad/s; up_imu re-mounted: any orientation for {', '.join(args.get('any_mounting', [])) or 'none'}, {args.get('mount_jitter_deg', 0.0):g} deg for the others",
         f"- seed {args['seed']}; command: `{state.get('command', '')}`",
         f"- data: {state['training_data']}",
         "",
@@ -556,6 +565,17 @@ def _carrier_list(value: str) -> list[str]:
     return names
 
 
+def _non_negative(value: str) -> float:
+    """A finite number >= 0 (a sigma); anything else is an argument error."""
+    try:
+        x = float(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {value!r}") from None
+    if not (math.isfinite(x) and x >= 0.0):
+        raise argparse.ArgumentTypeError(f"expected a finite number >= 0, got {x:g}")
+    return x
+
+
 def _unit_interval(value: str) -> float:
     """A number in [0, 1] (the beta-NLL exponent, a fraction of windows); anything else is an
     argument error."""
@@ -603,6 +623,10 @@ def parse_args(argv):
     ap.add_argument("--yaw-aug-deg", default="360",
                     help="width of the random yaw augmentation, degrees (360: any heading; 0: none), for every "
                          "carrier or per carrier: 'pedestrian=360,default=30'")
+    ap.add_argument("--acc-bias-aug", type=_non_negative, default=0.0, metavar="SIGMA",
+                    help="constant accelerometer offset per window and axis, N(0, SIGMA^2), m/s^2 (0: none)")
+    ap.add_argument("--gyro-bias-aug", type=_non_negative, default=0.0, metavar="SIGMA",
+                    help="constant gyroscope offset per window and axis, N(0, SIGMA^2), rad/s (0: none)")
     ap.add_argument("--lowpass-prob", type=_unit_interval, default=0.0,
                     help="fraction of training windows low-passed at a random 20-60 Hz cutoff (sensors that "
                          "sample slower than 200 Hz; 0: none)")
@@ -730,7 +754,8 @@ def run(argv: list[str] | None = None) -> dict:
             idx = perm[i:i + args.batch]
             car, wt = train.carrier[idx], train.weight[idx]
             imu, vel = augment(train.imu_l0[idx], train.vel_l0[idx], gen, args.acc_noise, args.gyro_noise,
-                               yaw_width_rad[car], args.lowpass_prob)
+                               yaw_width_rad[car], args.lowpass_prob, acc_bias_sigma=args.acc_bias_aug,
+                               gyro_bias_sigma=args.gyro_bias_aug)
             imu = augment_mounting(imu, gen, mount_sigma_rad[car])
             if float(wt.sum()) <= 0:
                 continue

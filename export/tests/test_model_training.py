@@ -446,3 +446,21 @@ def test_context_dilations_train_export_and_resume_check(tmp_path):
     del ck["model_config"]["ctx_dilations"]
     torch.save(ck, out0 / "last.pt")
     assert [h["epoch"] for h in run(plain + ["--epochs", "2", "--resume"])["history"]] == [1, 2]
+
+
+def test_augment_bias_offsets_are_constant_per_window_and_off_by_default():
+    d = synthetic_windows(256, 3)
+    imu, vel = torch.from_numpy(d["imu_l0"]), torch.from_numpy(d["vel_l0"])
+    plain, pv = augment(imu, vel, torch.Generator().manual_seed(5), 0.0, 0.0, yaw_range_rad=0.0)
+    zero, zv = augment(imu, vel, torch.Generator().manual_seed(5), 0.0, 0.0, yaw_range_rad=0.0,
+                       acc_bias_sigma=0.0, gyro_bias_sigma=0.0)
+    assert torch.equal(plain, zero) and torch.equal(pv, zv), "sigma 0 draws nothing"
+    biased, bv = augment(imu, vel, torch.Generator().manual_seed(5), 0.0, 0.0, yaw_range_rad=0.0,
+                         acc_bias_sigma=0.2, gyro_bias_sigma=0.01)
+    off = biased - plain
+    assert torch.equal(bv, pv), "labels keep the true velocity"
+    # one offset per window and axis, the same at every sample
+    assert float((off[:, :, 0:6] - off[:, :1, 0:6]).abs().max()) < 1e-5
+    acc_sd, gyr_sd = float(off[:, 0, 0:3].std()), float(off[:, 0, 3:6].std())
+    assert 0.17 < acc_sd < 0.23 and 0.0085 < gyr_sd < 0.0115, (acc_sd, gyr_sd)
+    assert torch.equal(off[..., 6:9], torch.zeros_like(off[..., 6:9])), "up_imu untouched"

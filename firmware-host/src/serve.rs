@@ -384,7 +384,7 @@ fn resampler_for(imu_rate_hz: Option<f64>, model_rate_hz: f64, max_gap_s: f64) -
     let r = Resampler::new(rate, model_rate_hz, max_gap_s).with_context(|| format!("--imu-rate-hz {rate}"))?;
     let filter = if r.filters() {
         format!(
-            "low-passed at {} Hz, delay {:.2} ms compensated, then ",
+            "low-passed at {} Hz (twice, as the training data), delay {:.2} ms compensated, then ",
             mosaic_runtime::resample::ANTI_ALIAS_HZ,
             r.delay_ns() as f64 * 1e-6
         )

@@ -9,11 +9,12 @@
 //! conversion sample by sample:
 //!
 //! - faster than the grid (more than 1 % above): the same Butterworth low-pass (two biquads,
-//!   bilinear transform with the corner pre-warped, the coefficients `scipy.signal.butter` gives),
-//!   run causally. The offline filter runs forwards and backwards and has no delay; the causal one
-//!   delays the signal by its group delay (at 0 Hz: 2.5 ms for a 250 Hz input, 3.8 ms at 400 Hz,
-//!   4.5 ms at 1 kHz), so the filtered sample at `t` is placed at `t - delay` (at 20 Hz the delay
-//!   is longer by under 0.2 ms);
+//!   bilinear transform with the corner pre-warped, the coefficients `scipy.signal.butter` gives).
+//!   The offline conversion runs it forwards and backwards (`sosfiltfilt`): no delay, and the
+//!   magnitude response squared (-6 dB at 90 Hz). Here it runs forwards twice, which gives the
+//!   same magnitude and twice the filter's group delay (at 0 Hz: 4.9 ms for a 250 Hz input,
+//!   7.6 ms at 400 Hz, 9.0 ms at 1 kHz), so the filtered sample at `t` is placed at `t - delay`
+//!   (at 20 Hz the delay is longer by under 0.4 ms);
 //! - then linear interpolation onto the grid `t0 + k / rate_hz`, `t0` the first sample's placed
 //!   time.
 //!
@@ -104,12 +105,16 @@ impl Biquad {
     }
 }
 
-/// Fourth-order Butterworth low-pass on the six IMU channels.
+/// Sections of the low-pass: the fourth-order Butterworth's two, run twice.
+const SECTIONS: usize = 4;
+
+/// The fourth-order Butterworth low-pass run twice in a row on the six IMU channels: the magnitude
+/// response of the export's forward-backward pass, |H|^2.
 #[derive(Debug, Clone, Copy, PartialEq)]
 struct LowPass {
-    sections: [Biquad; 2],
+    sections: [Biquad; SECTIONS],
     /// Per channel, per section.
-    state: [[[f64; 2]; 2]; 6],
+    state: [[[f64; 2]; SECTIONS]; 6],
     /// Group delay at 0 Hz, ns.
     delay_ns: i64,
 }
@@ -119,9 +124,10 @@ impl LowPass {
         let k = fm::tan(core::f64::consts::PI * corner_hz / rate_hz);
         // s^2 + 2 sin((2i - 1) pi / 8) s + 1, i = 1, 2: the fourth-order Butterworth polynomial.
         let q = |i: f64| 2.0 * fm::sin((2.0 * i - 1.0) * core::f64::consts::PI / 8.0);
-        let sections = [Biquad::low_pass(q(1.0), k), Biquad::low_pass(q(2.0), k)];
-        let delay_samples = sections[0].dc_delay() + sections[1].dc_delay();
-        Self { sections, state: [[[0.0; 2]; 2]; 6], delay_ns: fm::round(delay_samples * 1e9 / rate_hz) as i64 }
+        let (s1, s2) = (Biquad::low_pass(q(1.0), k), Biquad::low_pass(q(2.0), k));
+        let sections = [s1, s2, s1, s2];
+        let delay_samples: f64 = sections.iter().map(Biquad::dc_delay).sum();
+        Self { sections, state: [[[0.0; 2]; SECTIONS]; 6], delay_ns: fm::round(delay_samples * 1e9 / rate_hz) as i64 }
     }
 
     fn reset_to(&mut self, x: &[f64; 6]) {
@@ -197,7 +203,7 @@ impl Resampler {
         self.low_pass.is_some()
     }
 
-    /// The low-pass's group delay at 0 Hz that the output times are corrected by, ns (0 without
+    /// The low-pass's group delay at 0 Hz (both passes) that the output times are corrected by, ns (0 without
     /// the low-pass).
     pub fn delay_ns(&self) -> i64 {
         self.low_pass.map_or(0, |l| l.delay_ns)
@@ -281,16 +287,16 @@ mod tests {
     }
 
     #[test]
-    fn low_pass_is_the_fourth_order_butterworth() {
+    fn low_pass_is_the_fourth_order_butterworth_twice() {
         for fs in [250.0, 400.0, 1000.0] {
             let lp = LowPass::butterworth4(90.0, fs);
             assert!((gain(&lp, 0.0, fs) - 1.0).abs() < 1e-12, "{fs}: DC gain");
-            assert!((gain(&lp, 90.0, fs) - 0.5f64.sqrt()).abs() < 1e-9, "{fs}: -3 dB at the corner");
-            // Below the corner flat, above it falling with the bilinear transform's warping:
-            // |H| = 1 / sqrt(1 + (tan(pi f / fs) / tan(pi fc / fs))^8).
+            assert!((gain(&lp, 90.0, fs) - 0.5).abs() < 1e-9, "{fs}: -6 dB at the corner, as forward-backward");
+            // Below the corner flat, above it falling with the bilinear transform's warping: the
+            // Butterworth's |H| = 1 / sqrt(1 + (tan(pi f / fs) / tan(pi fc / fs))^8), squared.
             for f in [20.0, 60.0, 110.0] {
                 let r = (core::f64::consts::PI * f / fs).tan() / (core::f64::consts::PI * 90.0 / fs).tan();
-                let want = 1.0 / (1.0 + r.powi(8)).sqrt();
+                let want = 1.0 / (1.0 + r.powi(8));
                 assert!(
                     (gain(&lp, f, fs) - want).abs() < 1e-9,
                     "{fs} Hz input, {f} Hz: {} vs {want}",
@@ -303,7 +309,8 @@ mod tests {
         let lp = LowPass::butterworth4(90.0, 400.0);
         let b0 = lp.sections[0].b[0] * lp.sections[1].b[0];
         assert!((b0 - 0.067_504_806).abs() < 1e-8, "overall b0 {b0}");
-        for (s, (a1, a2)) in lp.sections.iter().zip([(-0.227_050_29, 0.451_408_34), (-0.163_591_17, 0.045_748_88)]) {
+        let scipy = [(-0.227_050_29, 0.451_408_34), (-0.163_591_17, 0.045_748_88)];
+        for (s, (a1, a2)) in lp.sections.iter().zip(scipy.iter().chain(&scipy)) {
             assert!((s.a[0] - a1).abs() < 1e-8 && (s.a[1] - a2).abs() < 1e-8, "{:?} against ({a1}, {a2})", s.a);
         }
     }
@@ -333,7 +340,7 @@ mod tests {
             let expected = (10.0 * 200.0) as usize;
             assert!(out.len().abs_diff(expected) <= 2, "{rate} Hz: {} samples", out.len());
             // After the filter settles, the samples are the signal at their time: the delay is
-            // compensated (uncompensated, the 2.5 ms at 250 Hz leave an error of 0.13).
+            // compensated (uncompensated, the 4.9 ms at 250 Hz leave an error of about 0.25).
             let err = out[200..].iter().map(|s| (s.acc_mps2[0] - sine(s.t_ns as f64 * 1e-9)).abs()).fold(0.0, f64::max);
             let bound = if rate < 200.0 { 0.03 } else { 0.01 };
             assert!(err < bound, "{rate} Hz: max error {err}");
@@ -351,8 +358,8 @@ mod tests {
         let tone = |t: f64| (2.0 * core::f64::consts::PI * 140.0 * t).sin();
         let (_, out) = run(1000.0, 5.0, tone);
         let rms = (out[100..].iter().map(|s| s.acc_mps2[0].powi(2)).sum::<f64>() / (out.len() - 100) as f64).sqrt();
-        let want = 0.5f64.sqrt() / (1.0 + (140.0f64 / 90.0).powi(8)).sqrt();
-        assert!(rms < 1.3 * want, "rms {rms}, the Butterworth leaves {want}");
+        let want = 0.5f64.sqrt() / (1.0 + (140.0f64 / 90.0).powi(8));
+        assert!(rms < 1.3 * want, "rms {rms}, the Butterworth twice leaves {want}");
         let (_, out) = run(1000.0, 5.0, |t| (2.0 * core::f64::consts::PI * 20.0 * t).sin());
         let rms = (out[100..].iter().map(|s| s.acc_mps2[0].powi(2)).sum::<f64>() / (out.len() - 100) as f64).sqrt();
         assert!((rms - 0.5f64.sqrt()).abs() < 0.01, "20 Hz passes: rms {rms}");

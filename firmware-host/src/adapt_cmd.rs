@@ -171,10 +171,13 @@ pub fn run_adapt(a: &AdaptArgs) -> Result<()> {
     let p_len = bundle.manifest.theta_len;
     let shift = parse_shift(&a.shift, None)?;
     let mut seqs = Vec::new();
-    let at_rate = PipelineConfig::default().with_bundle_calibration(&bundle);
+    let max_gap_s = PipelineConfig::default().max_gap_s;
     for d in &a.seq {
         let s = Sequence::load(d, None)?;
-        let s = replay::at_model_rate(&s, &at_rate)?.unwrap_or(s);
+        let s = match replay::at_model_rate(&s, bundle.manifest.rate_hz, max_gap_s)? {
+            Some((resampled, _)) => resampled,
+            None => s,
+        };
         seqs.push(match &shift {
             Some(sh) => sh.apply(&s),
             None => s,

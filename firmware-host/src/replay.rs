@@ -419,18 +419,13 @@ pub fn apply_zero_velocity_flags(cfg: &mut PipelineConfig, no_zupt: bool, keep_s
     }
 }
 
-/// `seq` resampled onto the model's grid (`cfg.model_rate_hz`) when its IMU is at another rate,
-/// with a note on stderr; None when it is at the model's rate. Shared by `replay`, `eval` and
-/// `adapt`.
-pub fn at_model_rate(seq: &Sequence, cfg: &PipelineConfig) -> Result<Option<Sequence>> {
-    let resampled = seq.resampled_unless_at(cfg.model_rate_hz, cfg.max_gap_s)?;
-    if resampled.is_some() {
-        eprintln!(
-            "[{}] IMU at {:.1} Hz, resampled onto the model's {} Hz grid",
-            seq.name,
-            seq.imu_rate_hz().unwrap_or(f64::NAN),
-            cfg.model_rate_hz
-        );
+/// `seq` resampled onto the model's grid (`model_rate_hz`) when its IMU is at another rate, with
+/// that rate (median interval, Hz) and a note on stderr; None when it is at the model's rate.
+/// Shared by `replay`, `eval` and `adapt`.
+pub fn at_model_rate(seq: &Sequence, model_rate_hz: f64, max_gap_s: f64) -> Result<Option<(Sequence, f64)>> {
+    let resampled = seq.resampled_unless_at(model_rate_hz, max_gap_s)?;
+    if let Some((_, from)) = &resampled {
+        eprintln!("[{}] IMU at {from:.1} Hz, resampled onto the model's {model_rate_hz} Hz grid", seq.name);
     }
     Ok(resampled)
 }
@@ -444,9 +439,9 @@ pub fn replay(rt: &OrtRuntime, opts: &ReplayOptions, seq: &Sequence, out: &Path)
     // A recording at another rate than the model's (an ASL folder at 400 Hz, say) is put on the
     // model's grid as a live stream would be (`serve --imu-rate-hz`); canonical sequences are
     // at 200 Hz already.
-    let resampled = at_model_rate(seq, &cfg)?;
+    let resampled = at_model_rate(seq, cfg.model_rate_hz, cfg.max_gap_s)?;
     let (seq, resampled_from_hz) = match &resampled {
-        Some(r) => (r, seq.imu_rate_hz()),
+        Some((r, from)) => (r, Some(*from)),
         None => (seq, None),
     };
     cfg.ekf.gravity_mps2 = seq.gravity_mps2;

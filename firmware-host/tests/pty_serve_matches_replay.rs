@@ -27,22 +27,23 @@ use common::{mosaic, replay_with as replay_into, repo};
 fn f32_sequence_of(dir: &Path, source: &str, n: usize, meta: &str) {
     std::fs::create_dir_all(dir).unwrap();
     let text = std::fs::read_to_string(repo().join("data/eval").join(source).join("imu.csv")).unwrap();
-    let mut out = String::new();
-    for (i, line) in text.lines().enumerate().take(n + 1) {
-        if i == 0 {
-            out.push_str(line);
-        } else {
-            let mut f = line.split(',');
-            out.push_str(f.next().unwrap());
-            for v in f {
-                let x: f64 = v.parse().unwrap();
-                out.push_str(&format!(",{}", f64::from(x as f32)));
-            }
-        }
-        out.push('\n');
-    }
-    std::fs::write(dir.join("imu.csv"), out).unwrap();
+    let head: Vec<&str> = text.lines().take(n + 1).collect();
+    std::fs::write(dir.join("imu.csv"), head.join("\n") + "\n").unwrap();
+    rewrite_imu(dir, |t, v| {
+        v.iter_mut().for_each(|x| *x = f64::from(*x as f32));
+        t
+    });
     std::fs::write(dir.join("meta.json"), meta).unwrap();
+}
+
+/// A temporary folder `<tag>-<pid>` with EuRoC's first 20 s as an f32 sequence (`seq/`) and its
+/// replay (`replay/`); returns the folder and the sequence.
+fn euroc_20s_replayed(tag: &str) -> (std::path::PathBuf, std::path::PathBuf) {
+    let dir = std::env::temp_dir().join(format!("{tag}-{}", std::process::id()));
+    let seq = dir.join("seq");
+    f32_sequence(&seq, 4000);
+    replay_into(&seq, &dir.join("replay"), &[]);
+    (dir, seq)
 }
 
 fn f32_sequence(dir: &Path, n: usize) {
@@ -135,10 +136,7 @@ fn json_lines_match_tum(stdout: &str, tum_rows: &[String], protocol: &str) {
 
 #[test]
 fn pty_emulate_to_serve_equals_replay_for_both_protocols() {
-    let dir = std::env::temp_dir().join(format!("mosaic-pty-serve-{}", std::process::id()));
-    let seq = dir.join("seq");
-    f32_sequence(&seq, 4000);
-    replay_into(&seq, &dir.join("replay"), &[]);
+    let (dir, seq) = euroc_20s_replayed("mosaic-pty-serve");
     let replay_abs = tum(&dir.join("replay/trajectory.tum"), false);
     let replay_rel = tum(&dir.join("replay/trajectory.tum"), true);
     assert!(replay_abs.len() > 3000, "replay produced {} poses", replay_abs.len());
@@ -198,10 +196,7 @@ fn pty_serve_equals_replay_on_a_foot_mounted_walk() {
 /// metres in that time).
 #[test]
 fn pty_serve_on_the_inference_worker_applies_every_window_and_tracks_the_replay() {
-    let dir = std::env::temp_dir().join(format!("mosaic-pty-serve-worker-{}", std::process::id()));
-    let seq = dir.join("seq");
-    f32_sequence(&seq, 4000);
-    replay_into(&seq, &dir.join("replay"), &[]);
+    let (dir, seq) = euroc_20s_replayed("mosaic-pty-serve-worker");
     let replay = tum(&dir.join("replay/trajectory.tum"), false);
     let m: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(dir.join("replay/metrics.json")).unwrap()).unwrap();

@@ -114,25 +114,31 @@ impl Sequence {
         Some(1e9 / *median as f64)
     }
 
-    /// [`Sequence::resampled`] when the IMU is not at `rate_hz` (its median rate more than 1 %
-    /// off), else None: a model's input rate from any recording.
-    pub fn resampled_unless_at(&self, rate_hz: f64, max_gap_s: f64) -> Result<Option<Self>, Error> {
-        match self.imu_rate_hz() {
-            Some(r) if (r / rate_hz - 1.0).abs() > 0.01 => self.resampled(rate_hz, max_gap_s).map(Some),
-            _ => Ok(None),
-        }
-    }
-
-    /// This sequence at `rate_hz`: the IMU through [`Resampler`] (from its median rate; gaps over
-    /// `max_gap_s` restart it) and the ground truth interpolated at the new sample times
-    /// (position and velocity linearly, attitude by slerp; held at the ends).
-    pub fn resampled(&self, rate_hz: f64, max_gap_s: f64) -> Result<Self, Error> {
-        let from = self.imu_rate_hz().ok_or_else(|| Error::Config(format!("{}: too few IMU samples", self.name)))?;
+    /// This sequence at `rate_hz` when its IMU is at another rate (its median rate more than 1 %
+    /// off), with that median rate; None when it is at `rate_hz` already (or has too few samples
+    /// to tell). The IMU goes through [`Resampler`] (gaps over `max_gap_s` restart it) and the
+    /// ground truth is interpolated at the new sample times (position and velocity linearly,
+    /// attitude by slerp; held at the ends): a model's input rate from any recording.
+    pub fn resampled_unless_at(&self, rate_hz: f64, max_gap_s: f64) -> Result<Option<(Self, f64)>, Error> {
+        let from = match self.imu_rate_hz() {
+            Some(r) if (r / rate_hz - 1.0).abs() > 0.01 => r,
+            _ => return Ok(None),
+        };
         let mut r =
             Resampler::new(from, rate_hz, max_gap_s).map_err(|e| Error::Config(format!("{}: {e}", self.name)))?;
         let imu: Vec<ImuSample> = self.imu.iter().flat_map(|s| r.push(s)).collect();
         let gt = self.gt.as_ref().map(|gt| gt_at(gt, &imu));
-        Ok(Self { imu, gt, ..self.clone() })
+        let seq = Self {
+            name: self.name.clone(),
+            dir: self.dir.clone(),
+            carrier: self.carrier,
+            imu,
+            gt,
+            init: self.init,
+            gravity_mps2: self.gravity_mps2,
+            origin: self.origin,
+        };
+        Ok(Some((seq, from)))
     }
 
     fn load_canonical(dir: &Path) -> Result<Self, Error> {
@@ -292,22 +298,9 @@ fn read_asl_gt(path: &Path) -> Result<Vec<Pose>, Error> {
 
 /// Interpolates poses at the IMU timestamps (clamped at the ends); velocity by central differences.
 fn resample_gt(poses: &[Pose], imu: &[ImuSample]) -> Vec<GtState> {
-    let mut out = Vec::with_capacity(imu.len());
-    let mut k = 0usize;
-    for s in imu {
-        while k + 2 < poses.len() && poses[k + 1].0 <= s.t_ns {
-            k += 1;
-        }
-        let (p, q) = match (poses.get(k), poses.get(k + 1)) {
-            (Some(a), Some(b)) if b.0 > a.0 => {
-                let u = ((s.t_ns - a.0) as f64 / (b.0 - a.0) as f64).clamp(0.0, 1.0);
-                (a.1 + (b.1 - a.1) * u, a.2.slerp(&b.2, u))
-            }
-            (Some(a), _) => (a.1, a.2),
-            _ => (Vector3::zeros(), UnitQuaternion::identity()),
-        };
-        out.push(GtState { t_ns: s.t_ns, p_w_m: p, q_wb: q, v_w_mps: Vector3::zeros() });
-    }
+    let states: Vec<GtState> =
+        poses.iter().map(|&(t_ns, p_w_m, q_wb)| GtState { t_ns, p_w_m, q_wb, v_w_mps: Vector3::zeros() }).collect();
+    let mut out = gt_at(&states, imu);
     for i in 0..out.len() {
         let a = i.saturating_sub(1);
         let b = (i + 1).min(out.len() - 1);

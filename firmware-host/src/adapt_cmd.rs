@@ -671,7 +671,10 @@ fn stream_online(
         feed: feed.counters(),
     };
     let mean_weights = if wn > 0 { wsum.map(|v| v / wn as f64) } else { [0.0; 4] };
-    Ok((Run { points, p_cov_m2, counters: p.counters(), wall_s, mean_weights }, stats))
+    Ok((
+        Run { points, p_cov_m2, counters: p.counters(), wall_s, mean_weights, gyro_units: p.gyro_units_problem() },
+        stats,
+    ))
 }
 
 /// `mosaic adapt-demo`.

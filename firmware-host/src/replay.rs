@@ -14,6 +14,7 @@ use mosaic_runtime::model::{ModelOptions, MosaicModel, YawAverage};
 use mosaic_runtime::onnx::OrtRuntime;
 use mosaic_runtime::pipeline::{default_filter_config, Pipeline, PipelineConfig, PipelineCounters};
 use mosaic_runtime::sequence::{GtState, InitMode, Origin, Sequence};
+use mosaic_runtime::units::GyroUnitsEvidence;
 use serde::Serialize;
 
 /// Options shared by replay and eval.
@@ -173,6 +174,10 @@ pub struct ReplayReport {
     pub resampled_from_hz: Option<f64>,
     pub counters: PipelineCounters,
     pub mean_routing_weights: [f64; 4],
+    /// Why the gyroscope does not look like rad/s (`mosaic_runtime::units`), when the pipeline
+    /// said so; absent otherwise.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub gyro_units_suspect: Option<GyroUnitsEvidence>,
 }
 
 /// Whether a run used zero-velocity updates, and why not when it did not.
@@ -209,6 +214,8 @@ pub struct Run {
     pub counters: PipelineCounters,
     pub wall_s: f64,
     pub mean_weights: [f64; 4],
+    /// The pipeline's gyroscope-units verdict at the end of the run.
+    pub gyro_units: Option<GyroUnitsEvidence>,
 }
 
 /// Streams `seq` through a pipeline, sample by sample.
@@ -324,7 +331,7 @@ fn run_with(
         b.finish_and_clear();
     }
     let mean_weights = if wn > 0 { wsum.map(|v| v / wn as f64) } else { [0.0; 4] };
-    Ok(Run { points, p_cov_m2, counters: p.counters(), wall_s, mean_weights })
+    Ok(Run { points, p_cov_m2, counters: p.counters(), wall_s, mean_weights, gyro_units: p.gyro_units_problem() })
 }
 
 /// ATE, RTE and z-drift of a run against the sequence's ground truth (`None` without it).
@@ -518,6 +525,7 @@ pub fn replay(rt: &OrtRuntime, opts: &ReplayOptions, seq: &Sequence, out: &Path)
         resampled_from_hz,
         counters: c,
         mean_routing_weights: run.mean_weights,
+        gyro_units_suspect: run.gyro_units,
     };
     let json = serde_json::to_string_pretty(&report)?;
     std::fs::write(out.join("metrics.json"), json + "\n")?;
@@ -609,6 +617,9 @@ pub fn print_summary(r: &ReplayReport) {
     let f = |v: Option<f64>| v.map_or("n/a".to_string(), |x| format!("{x:.3}"));
     println!("sequence        {} ({}, {:.1} s, init {})", r.sequence, r.carrier, r.duration_s, r.init);
     println!("velocities      {}", r.velocities);
+    if let Some(e) = &r.gyro_units_suspect {
+        println!("warning         the gyroscope does not look like rad/s: {e}");
+    }
     println!("path length     {} m", f(r.path_length_m));
     println!("ATE             {} m   (dead reckoning {} m)", f(r.ate_m), f(r.dead_reckoning_ate_m));
     println!("RTE-10s         {} m   (dead reckoning {} m)", f(r.rte_10s_m), f(r.dead_reckoning_rte_10s_m));

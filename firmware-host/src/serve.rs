@@ -330,6 +330,7 @@ struct SetupWarnings {
     rate: bool,
     gravity: bool,
     given_rate: bool,
+    gyro_units: bool,
 }
 
 impl SetupWarnings {
@@ -361,6 +362,13 @@ impl SetupWarnings {
                  windows need {model_rate_hz} Hz: windows skipped, no network updates (counter \
                  windows_skipped_rate). Give the IMU's rate with --imu-rate-hz to resample it; timestamps are in ns",
                 s.device_rate_hz, s.rate_hz
+            );
+        }
+        if let (false, Some(evidence)) = (self.gyro_units, pipe.gyro_units_problem()) {
+            self.gyro_units = true;
+            eprintln!(
+                "\n[serve] warning: the gyroscope does not look like rad/s: {evidence}. A gyroscope in deg/s \
+                 turns the filter 57 times too fast: convert it before the wire (rad/s = deg/s x pi/180)"
             );
         }
         if let (false, Some(problem @ StaticInitProblem::GravityMismatch { .. })) = (self.gravity, pipe.init_problem())
@@ -408,6 +416,8 @@ struct StatsDoc<'a> {
     source: crate::serial::SourceStats,
     /// With `--imu-rate-hz`.
     resampler: Option<mosaic_runtime::resample::ResampleCounters>,
+    /// Why the gyroscope does not look like rad/s, when the pipeline said so.
+    gyro_units_suspect: Option<mosaic_runtime::units::GyroUnitsEvidence>,
 }
 
 fn write_stats(path: &std::path::Path, doc: &StatsDoc<'_>) -> Result<()> {
@@ -556,6 +566,7 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
             worker: net.worker_counters(),
             source: src.stats(),
             resampler: resampler.as_ref().map(Resampler::counters),
+            gyro_units_suspect: pipe.gyro_units_problem(),
         };
         write_stats(path, &doc)?;
     }

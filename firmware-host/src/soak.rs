@@ -197,6 +197,10 @@ pub struct SoakReport {
     pub max_position_error_m: f64,
     pub final_distance_m: f64,
     pub non_finite_poses: u64,
+    /// Why the gyroscope did not look like rad/s, had the pipeline said so (it should not: the
+    /// soak's IMU is in rad/s); absent otherwise.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub gyro_units_suspect: Option<mosaic_runtime::units::GyroUnitsEvidence>,
     pub series: Vec<SoakPoint>,
     pub command: String,
 }
@@ -317,6 +321,7 @@ pub fn run(args: &SoakArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<Soa
         max_position_error_m: max_err,
         final_distance_m: distance,
         non_finite_poses: non_finite,
+        gyro_units_suspect: pipe.pipe.gyro_units_problem(),
         series,
         command: format!(
             "mosaic soak --hours {} --model {} --seed {} --carrier {}{}",

@@ -292,7 +292,8 @@ fn rewrite_imu(seq: &Path, f: impl Fn(i64, &mut [f64]) -> i64) {
 }
 
 #[test]
-fn pty_serve_warns_about_an_accelerometer_in_g_and_a_stream_at_another_rate_and_resamples_it_when_told() {
+fn pty_serve_warns_about_an_accelerometer_in_g_a_gyroscope_in_deg_per_s_and_a_stream_at_another_rate_and_resamples_it_when_told(
+) {
     let dir = std::env::temp_dir().join(format!("mosaic-pty-setup-{}", std::process::id()));
     // The accelerometer in g: no initialisation, no poses, and a warning that says so.
     let in_g = dir.join("in_g");
@@ -306,6 +307,22 @@ fn pty_serve_warns_about_an_accelerometer_in_g_and_a_stream_at_another_rate_and_
     assert!(stderr.contains("cannot initialise, mean specific force 0.9"), "{stderr}");
     assert!(stderr.contains("an accelerometer in g"), "{stderr}");
     assert_eq!(doc["poses"], 0, "{doc}");
+    assert!(doc["gyro_units_suspect"].is_null(), "{doc}");
+    // The gyroscope in deg/s: poses (nothing else stops it), and a warning with the evidence.
+    let in_deg = dir.join("in_deg");
+    f32_sequence(&in_deg, 6000);
+    rewrite_imu(&in_deg, |t, v| {
+        v[3..].iter_mut().for_each(|w| *w = w.to_degrees());
+        t
+    });
+    let (stdout, stderr, doc) = serve_capturing_stderr(&in_deg, &dir.join("in_deg.json"), &[]);
+    assert!(stdout.lines().count() > 5000, "poses: {}", stdout.lines().count());
+    assert!(
+        stderr.contains("the gyroscope does not look like rad/s: 10 gyroscope readings above 36 rad/s"),
+        "{stderr}"
+    );
+    assert_eq!(stderr.matches("does not look like rad/s").count(), 1, "{stderr}");
+    assert_eq!(doc["gyro_units_suspect"]["OverRange"]["samples"], 10, "{doc}");
     // 20 s of samples stamped 2.5 ms apart (a 400 Hz IMU): poses, but no window updates.
     let fast = dir.join("fast");
     f32_sequence(&fast, 4000);
@@ -324,6 +341,7 @@ fn pty_serve_warns_about_an_accelerometer_in_g_and_a_stream_at_another_rate_and_
     assert_eq!(c["updates_accepted"], 0, "{doc}");
     assert!(!stderr.contains("cannot initialise"), "{stderr}");
     assert!(doc["resampler"].is_null(), "{doc}");
+    assert!(doc["gyro_units_suspect"].is_null(), "{doc}");
     // Told the rate, serve resamples the stream onto the model's grid: every window runs.
     let (stdout, stderr, doc) =
         serve_capturing_stderr(&fast, &dir.join("fast_resampled.json"), &["--imu-rate-hz", "400", "--inline"]);

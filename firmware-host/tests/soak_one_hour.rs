@@ -26,6 +26,7 @@ fn fault_soak_one_hour_flat_memory_no_allocations_faults_counted() {
     assert_eq!(r["network"], "inline");
     assert_eq!(r["allocations_after_init"], 0, "{r}");
     assert_eq!(r["non_finite_poses"], 0);
+    assert!(r["gyro_units_suspect"].is_null(), "{r}");
     assert!(
         r["rss_growth_kib_after_warmup"].as_i64().unwrap() < 1024,
         "RSS grew: {}",

@@ -17,8 +17,8 @@
 //! external-velocity mode), which keeps the real-time thread's per-sample work to the filter.
 //!
 //! The `std` feature (default) adds ONNX Runtime sessions, model bundles and files. Without it the
-//! crate is `no_std`: [`imu`], [`geometry`], [`resample`], [`ring`], [`ekf`] and [`wire`] build for a
-//! microcontroller.
+//! crate is `no_std`: [`imu`], [`geometry`], [`resample`], [`units`], [`ring`], [`ekf`] and
+//! [`wire`] build for a microcontroller.
 #![cfg_attr(not(feature = "std"), no_std)]
 #![deny(unsafe_code)]
 
@@ -28,6 +28,7 @@ pub mod geometry;
 pub mod imu;
 pub mod resample;
 pub mod ring;
+pub mod units;
 pub mod wire;
 
 #[cfg(feature = "std")]

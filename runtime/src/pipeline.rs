@@ -15,8 +15,9 @@
 //! A gap longer than `max_gap_s` restarts the window (the ring is cleared; propagation bridges
 //! the gap when the filter accepts it, otherwise the filter is re-initialised from its current
 //! state). A window whose time span is not the model's (a stream at another rate than the
-//! manifest's `rate_hz`) gives no update. Filter faults are reported as events; poses are never
-//! non-finite.
+//! manifest's `rate_hz`) gives no update. A gyroscope that does not look like it reads rad/s
+//! (`crate::units`) is reported once (`GyroUnitsSuspect`). Filter faults are reported as events;
+//! poses are never non-finite.
 
 use nalgebra::{Matrix3, UnitQuaternion, Vector3};
 
@@ -28,6 +29,7 @@ use crate::ekf::{
 use crate::imu::ImuSample;
 use crate::model::MosaicModel;
 use crate::ring::SampleRing;
+use crate::units::{GyroUnitsCheck, GyroUnitsEvidence};
 use crate::Error;
 
 /// Ring capacity (samples): at least the model's window.
@@ -257,6 +259,9 @@ pub enum EventKind {
     FilterFault,
     /// The network failed on a window (the window was skipped).
     ModelError,
+    /// The gyroscope does not look like it reads rad/s (deg/s, say: [`crate::units`]). Logged
+    /// once; [`Pipeline::gyro_units_problem`] gives the evidence. The stream is used as it comes.
+    GyroUnitsSuspect,
 }
 
 /// One logged event.
@@ -295,6 +300,8 @@ pub struct Pipeline<const N: usize = 4> {
     init_problem: Option<StaticInitProblem>,
     /// `StaticInitGravityMismatch` has been logged.
     gravity_mismatch_logged: bool,
+    /// Whether the gyroscope reads rad/s, judged from every sample in either phase.
+    gyro_units: GyroUnitsCheck,
     /// Stillness detector for the zero-velocity updates (fed only when they are enabled).
     still: StillnessDetector,
     phase: Phase,
@@ -388,6 +395,7 @@ impl<const N: usize> Pipeline<N> {
             static_first_t_ns: None,
             init_problem: None,
             gravity_mismatch_logged: false,
+            gyro_units: GyroUnitsCheck::for_carrier(cfg.carrier, cfg.ekf.gravity_mps2),
             phase: Phase::Initialising,
             window,
             seg_len: (window / 2) / spw,
@@ -446,6 +454,12 @@ impl<const N: usize> Pipeline<N> {
             Phase::Initialising => self.init_problem,
             Phase::Running => None,
         }
+    }
+    /// Why the gyroscope looks like it is not in rad/s (a deg/s gyroscope read as rad/s turns the
+    /// filter 57 times too fast), once [`crate::units::GyroUnitsCheck`] has seen enough motion
+    /// to say so; None otherwise. The pipeline goes on with the stream as it comes.
+    pub fn gyro_units_problem(&self) -> Option<GyroUnitsEvidence> {
+        self.gyro_units.verdict()
     }
     /// Counters so far (filter counters folded in).
     pub fn counters(&self) -> PipelineCounters {
@@ -522,6 +536,9 @@ impl<const N: usize> Pipeline<N> {
             }
         }
         self.last_t_ns = Some(s.t_ns);
+        if self.gyro_units.push(s).is_some() {
+            self.event(s.t_ns, EventKind::GyroUnitsSuspect);
+        }
         match self.phase {
             Phase::Initialising => {
                 self.try_static_init(s);

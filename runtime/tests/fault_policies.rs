@@ -14,6 +14,7 @@
 //! | bias jump | absorbed by the bias states; persistent gate rejections re-initialise the covariance |
 //! | stalled stream | on resumption a gap: window restart and filter re-initialisation |
 //! | specific force not gravity at start (accelerometer in g) | no initialisation; `init_problem` says why, event |
+//! | gyroscope in deg/s | used as it comes; `gyro_units_problem` says why, event once |
 
 use mosaic_runtime::imu::ImuSample;
 use mosaic_runtime::pipeline::{EventKind, Pipeline, PipelineConfig, PoseEstimate};
@@ -52,7 +53,12 @@ struct Outcome {
 /// Runs `samples` through a pipeline initialised at the truth, answering every window with the
 /// true velocities in its L0 frame.
 fn run(samples: &[ImuSample]) -> Outcome {
-    let cfg = PipelineConfig { carrier: 1, external_velocity: true, ..PipelineConfig::default() };
+    run_as(samples, 1)
+}
+
+/// As [`run`], for another carrier index.
+fn run_as(samples: &[ImuSample], carrier: usize) -> Outcome {
+    let cfg = PipelineConfig { carrier, external_velocity: true, ..PipelineConfig::default() };
     let mut p: Pipeline = Pipeline::new(None, cfg).expect("pipeline");
     let t0 = samples[0].t_ns as f64 * 1e-9;
     let (p0, q0, v0) = truth(t0);
@@ -326,4 +332,57 @@ fn fault_accelerometer_in_g_is_diagnosed_at_initialisation() {
     assert_eq!(poses, 1200 - 100);
     assert_eq!(m.init_problem(), None);
     assert!(!m.events().any(|e| e.kind == EventKind::StaticInitGravityMismatch));
+}
+
+/// The circling body rolling by +-0.2 rad with a 3 s period from level at the first sample (rates
+/// up to 0.47 rad/s), its
+/// gyroscope scaled by `gyro_scale` (57.3: deg/s).
+fn rolling(seconds: f64, gyro_scale: f64) -> Vec<ImuSample> {
+    let (amp, w_roll, w) = (0.2, 2.0 * std::f64::consts::PI / 3.0, SPEED / R_M);
+    (0..(seconds * RATE) as usize)
+        .map(|i| {
+            let t = 1.0 + i as f64 / RATE;
+            let (p, q_yaw, _) = truth(t);
+            let roll = amp * (w_roll * (t - 1.0)).sin();
+            let q = q_yaw * UnitQuaternion::from_euler_angles(roll, 0.0, 0.0);
+            let acc_w = Vector3::new(-w * w * p.x, -w * w * p.y, 0.0) + Vector3::new(0.0, 0.0, 9.81);
+            let f_b = q.inverse() * acc_w;
+            // Body rates of R = Rz(yaw) Rx(roll): the roll rate about x plus the yaw rate seen
+            // through the roll.
+            let g_b = UnitQuaternion::from_euler_angles(roll, 0.0, 0.0).inverse() * Vector3::new(0.0, 0.0, w)
+                + Vector3::new(amp * w_roll * (w_roll * (t - 1.0)).cos(), 0.0, 0.0);
+            let g_b = g_b * gyro_scale;
+            ImuSample::new((t * 1e9).round() as i64, [f_b.x, f_b.y, f_b.z], [g_b.x, g_b.y, g_b.z])
+        })
+        .collect()
+}
+
+#[test]
+fn fault_gyroscope_in_degrees_per_second_is_reported() {
+    use mosaic_runtime::units::GyroUnitsEvidence;
+    // In rad/s the rolling stream tracks and raises nothing. (As a vehicle: the pedestrian's
+    // stillness detector takes this constant-speed, gently rolling body for a still one.)
+    let o = run_as(&rolling(60.0, 1.0), 0);
+    assert!(o.final_err_m < 0.5, "rolling final error {} m", o.final_err_m);
+    assert_eq!(o.pipeline.gyro_units_problem(), None);
+    assert!(!has_event(&o.pipeline, EventKind::GyroUnitsSuspect));
+    // In deg/s (never over 36 "rad/s": the tilt test): reported once, with its evidence.
+    let o = run_as(&rolling(60.0, 180.0 / std::f64::consts::PI), 0);
+    match o.pipeline.gyro_units_problem() {
+        Some(GyroUnitsEvidence::TiltMismatch { median_ratio, .. }) => assert!(median_ratio < 0.05, "{median_ratio}"),
+        other => panic!("expected the tilt evidence, got {other:?}"),
+    }
+    let events = o.pipeline.events().filter(|e| e.kind == EventKind::GyroUnitsSuspect).count();
+    assert_eq!(events, 1);
+    // A turn about the vertical alone cannot tell the units apart: the plain circle in deg/s
+    // (11.5 "rad/s" of yaw) is not flagged, a limit of the check.
+    let circle: Vec<ImuSample> = stream(60.0)
+        .into_iter()
+        .map(|s| ImuSample::new(s.t_ns, s.acc_mps2, s.gyro_rps.map(|g| g * 180.0 / std::f64::consts::PI)))
+        .collect();
+    let mut p: Pipeline = Pipeline::new(None, PipelineConfig::default()).expect("pipeline");
+    circle.iter().for_each(|s| {
+        p.push(s);
+    });
+    assert_eq!(p.gyro_units_problem(), None);
 }

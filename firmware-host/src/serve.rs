@@ -23,7 +23,7 @@ use mosaic_runtime::ekf::StaticInitProblem;
 use mosaic_runtime::imu::ImuSample;
 use mosaic_runtime::inference_worker::{InferenceWorker, Submit, WorkerCounters};
 use mosaic_runtime::pipeline::{Pipeline, PipelineConfig, PipelineCounters, PoseEstimate};
-use mosaic_runtime::resample::Resampler;
+use mosaic_runtime::resample::{RateProbe, Resampler, PROBE_INTERVALS};
 
 use crate::emulate::WireProtocol;
 use crate::replay::{apply_zero_velocity_flags, open_model, write_tum_line, ReplayOptions, TUM_HEADER};
@@ -79,10 +79,12 @@ pub struct ServeArgs {
     pub fifo: Option<i32>,
     /// The IMU's output data rate (Hz) when it is not the model's (the manifest's `rate_hz`,
     /// 200 Hz): the stream is then low-passed (above the model's rate) and interpolated onto the
-    /// model's sample grid, as the training data were (`mosaic_runtime::resample`). Without it the
-    /// stream is taken to be at the model's rate, and windows of another span give no update.
-    #[arg(long)]
-    pub imu_rate_hz: Option<f64>,
+    /// model's sample grid, as the training data were (`mosaic_runtime::resample`). `auto`
+    /// measures it from the device timestamps (the median of the first 128 intervals; those
+    /// samples are held, then used). Without it the stream is taken to be at the model's rate, and
+    /// windows of another span give no update.
+    #[arg(long, value_parser = parse_imu_rate)]
+    pub imu_rate_hz: Option<ImuRate>,
     /// Also write the trajectory as a TUM file.
     #[arg(long)]
     pub tum: Option<PathBuf>,
@@ -360,7 +362,7 @@ impl SetupWarnings {
             eprintln!(
                 "\n[serve] warning: the IMU's timestamps give {:.0} Hz (arriving at {:.0} Hz) but the model's \
                  windows need {model_rate_hz} Hz: windows skipped, no network updates (counter \
-                 windows_skipped_rate). Give the IMU's rate with --imu-rate-hz to resample it; timestamps are in ns",
+                 windows_skipped_rate). Give the IMU's rate with --imu-rate-hz (or auto) to resample it; timestamps are in ns",
                 s.device_rate_hz, s.rate_hz
             );
         }
@@ -379,6 +381,46 @@ impl SetupWarnings {
                  (an accelerometer in g reads about 1)"
             );
         }
+    }
+}
+
+/// `--imu-rate-hz`: a rate, or `auto`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum ImuRate {
+    /// The IMU's output data rate, Hz.
+    Hz(f64),
+    /// Measured from the device timestamps ([`RateProbe`]).
+    Auto,
+}
+
+fn parse_imu_rate(s: &str) -> std::result::Result<ImuRate, String> {
+    if s.eq_ignore_ascii_case("auto") {
+        return Ok(ImuRate::Auto);
+    }
+    s.parse::<f64>().map(ImuRate::Hz).map_err(|_| format!("`{s}`: a rate in Hz, or `auto`"))
+}
+
+/// `--imu-rate-hz auto` until the rate is known: the probe and the samples it has seen.
+struct AutoRate {
+    probe: RateProbe,
+    held: Vec<ImuSample>,
+}
+
+impl AutoRate {
+    fn new() -> Self {
+        // Every sample but the first gives an interval, unless its stamp does not advance.
+        Self { probe: RateProbe::new(), held: Vec::with_capacity(2 * PROBE_INTERVALS) }
+    }
+
+    /// Holds `s`; the measured rate once the probe has it.
+    fn take(&mut self, s: ImuSample) -> Option<f64> {
+        // A stream whose stamps do not advance would be held without end: past twice the probe's
+        // intervals the oldest held sample is let go (the pipeline would drop such samples).
+        if self.held.len() == self.held.capacity() {
+            self.held.remove(0);
+        }
+        self.held.push(s);
+        self.probe.push(s.t_ns)
     }
 }
 
@@ -439,7 +481,15 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
     let mut cfg = PipelineConfig { carrier, ..PipelineConfig::default() }.with_bundle_calibration(&bundle);
     apply_zero_velocity_flags(&mut cfg, args.no_zupt, args.keep_stance_segments);
     let model_rate_hz = cfg.model_rate_hz;
-    let mut resampler = resampler_for(args.imu_rate_hz, model_rate_hz, cfg.max_gap_s)?;
+    let max_gap_s = cfg.max_gap_s;
+    let (mut resampler, mut auto_rate) = match args.imu_rate_hz {
+        None => (None, None),
+        Some(ImuRate::Hz(rate)) => (resampler_for(Some(rate), model_rate_hz, max_gap_s)?, None),
+        Some(ImuRate::Auto) => (None, Some(AutoRate::new())),
+    };
+    // Samples held while the rate was measured, fed before the next ones from the source.
+    let mut backlog =
+        std::collections::VecDeque::with_capacity(if auto_rate.is_some() { 2 * PROBE_INTERVALS } else { 0 });
     let reader = place_reading_thread(args)?;
     let mut threads = vec![("reader", reader)];
     let (mut pipe, mut net): (Pipeline, Network) = if args.inline {
@@ -476,27 +526,43 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
     let mut last_status = Instant::now();
     let mut warnings = SetupWarnings::default();
     loop {
-        let sample = match src.next_sample() {
-            Ok(Some(s)) => s,
-            Ok(None) => continue,
-            Err(e) if e.is_disconnect() => {
-                if args.exit_on_disconnect {
-                    if !args.quiet {
-                        eprintln!("\n[serve] {e}: stream ended");
+        let sample = match backlog.pop_front() {
+            Some(s) => s,
+            None => match src.next_sample() {
+                Ok(Some(s)) => s,
+                Ok(None) => continue,
+                Err(e) if e.is_disconnect() => {
+                    if args.exit_on_disconnect {
+                        if !args.quiet {
+                            eprintln!("\n[serve] {e}: stream ended");
+                        }
+                        break;
                     }
-                    break;
-                }
-                eprintln!("\n[serve] {e}; reconnecting");
-                loop {
-                    match src.reconnect() {
-                        Ok(()) => break,
-                        Err(_) => std::thread::sleep(Duration::from_millis(500)),
+                    eprintln!("\n[serve] {e}; reconnecting");
+                    loop {
+                        match src.reconnect() {
+                            Ok(()) => break,
+                            Err(_) => std::thread::sleep(Duration::from_millis(500)),
+                        }
                     }
+                    continue;
                 }
-                continue;
-            }
-            Err(e) => return Err(e.into()),
+                Err(e) => return Err(e.into()),
+            },
         };
+        if let Some(auto) = auto_rate.as_mut() {
+            let Some(rate) = auto.take(sample) else { continue };
+            eprintln!(
+                "[serve] --imu-rate-hz auto: the IMU's timestamps give {rate} Hz (median of {PROBE_INTERVALS} intervals)"
+            );
+            resampler = resampler_for(Some(rate), model_rate_hz, max_gap_s)?;
+            if resampler.is_none() {
+                eprintln!("[serve] the {rate} Hz stream is the model's rate: used as it comes");
+            }
+            backlog.extend(auto.held.drain(..));
+            auto_rate = None;
+            continue;
+        }
         // The sample as it came, or the model-grid samples it completes.
         let (one, resampled);
         let grid: &[ImuSample] = match resampler.as_mut() {
@@ -547,6 +613,13 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
             );
             out.flush()?;
         }
+    }
+    if let Some(auto) = auto_rate.filter(|a| !a.held.is_empty()) {
+        eprintln!(
+            "\n[serve] warning: the stream ended after {} samples, before --imu-rate-hz auto had {PROBE_INTERVALS} \
+             intervals to measure: none was used",
+            auto.held.len()
+        );
     }
     // A stream shorter than a status period still gets its warnings.
     warnings.check(&pipe, &src.stats(), model_rate_hz, resampler.as_ref());

@@ -291,9 +291,11 @@ fn rewrite_imu(seq: &Path, f: impl Fn(i64, &mut [f64]) -> i64) {
     std::fs::write(seq.join("imu.csv"), out).unwrap();
 }
 
+/// The set-up mistakes `serve` warns about (an accelerometer in g, a gyroscope in deg/s, a stream
+/// at another rate, an `--imu-rate-hz` that the timestamps contradict), and its resampling at a
+/// rate given or measured (`--imu-rate-hz auto`).
 #[test]
-fn pty_serve_warns_about_an_accelerometer_in_g_a_gyroscope_in_deg_per_s_and_a_stream_at_another_rate_and_resamples_it_when_told(
-) {
+fn pty_serve_warns_about_set_up_mistakes_and_resamples_when_told_or_asked_to_measure() {
     let dir = std::env::temp_dir().join(format!("mosaic-pty-setup-{}", std::process::id()));
     // The accelerometer in g: no initialisation, no poses, and a warning that says so.
     let in_g = dir.join("in_g");
@@ -354,6 +356,34 @@ fn pty_serve_warns_about_an_accelerometer_in_g_a_gyroscope_in_deg_per_s_and_a_st
     assert!(c["windows"].as_u64().unwrap() >= 5, "{doc}");
     assert!(c["updates_accepted"].as_u64().unwrap() >= 10, "{doc}");
     assert_eq!(stdout.lines().count() as u64, doc["poses"].as_u64().unwrap());
+    // Told to measure the rate, it finds 400 Hz and does the same, with every sample used.
+    let (stdout, stderr, doc) =
+        serve_capturing_stderr(&fast, &dir.join("fast_auto.json"), &["--imu-rate-hz", "auto", "--inline"]);
+    assert!(stderr.contains("--imu-rate-hz auto: the IMU's timestamps give 400 Hz"), "{stderr}");
+    assert!(stderr.contains("the 400 Hz stream is low-passed at 90 Hz"), "{stderr}");
+    assert!(!stderr.contains("warning"), "{stderr}");
+    assert_eq!(doc["resampler"]["samples_in"], 4000, "{doc}");
+    assert_eq!(doc["pipeline"]["windows_skipped_rate"], 0, "{doc}");
+    assert!(doc["pipeline"]["updates_accepted"].as_u64().unwrap() >= 10, "{doc}");
+    assert_eq!(stdout.lines().count() as u64, doc["poses"].as_u64().unwrap());
+    // On a 200 Hz stream it measures the model's rate and changes nothing: the same poses as
+    // without the flag, every sample in.
+    let at_model = dir.join("at_model");
+    f32_sequence(&at_model, 1000);
+    let (plain, _, plain_doc) = serve_capturing_stderr(&at_model, &dir.join("plain.json"), &["--inline"]);
+    let (auto, stderr, auto_doc) =
+        serve_capturing_stderr(&at_model, &dir.join("auto.json"), &["--inline", "--imu-rate-hz", "auto"]);
+    assert!(stderr.contains("the 200 Hz stream is the model's rate: used as it comes"), "{stderr}");
+    assert!(auto_doc["resampler"].is_null(), "{auto_doc}");
+    assert_eq!(auto_doc["pipeline"]["samples_in"], 1000, "{auto_doc}");
+    assert_eq!(auto, plain);
+    assert_eq!(auto_doc["pipeline"], plain_doc["pipeline"]);
+    // A stream too short to measure says so.
+    let short = dir.join("short");
+    f32_sequence(&short, 100);
+    let (stdout, stderr, _) = serve_capturing_stderr(&short, &dir.join("short.json"), &["--imu-rate-hz", "auto"]);
+    assert!(stdout.is_empty(), "{stdout}");
+    assert!(stderr.contains("the stream ended after 100 samples, before --imu-rate-hz auto had 128"), "{stderr}");
     // Told the wrong rate, it says what the timestamps give.
     let (_, stderr, _) =
         serve_capturing_stderr(&fast, &dir.join("fast_250.json"), &["--imu-rate-hz", "250", "--inline"]);

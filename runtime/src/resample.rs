@@ -149,6 +149,64 @@ impl LowPass {
     }
 }
 
+/// Advancing intervals a [`RateProbe`] measures before it answers.
+pub const PROBE_INTERVALS: usize = 128;
+
+/// Measures an IMU's output rate from its timestamps: the median of the first
+/// [`PROBE_INTERVALS`] intervals that advance (a dropped sample or a late one moves the median
+/// little). For a stream whose rate is not known in advance (`serve --imu-rate-hz auto`): hold the
+/// samples until [`RateProbe::push`] answers, then feed them, and the rest, to a [`Resampler`] at
+/// that rate (or straight on, when it is the grid's). Allocation-free.
+#[derive(Debug, Clone, Default)]
+pub struct RateProbe {
+    intervals_ns: heapless::Vec<i64, PROBE_INTERVALS>,
+    last_t_ns: Option<i64>,
+    rate_hz: Option<f64>,
+}
+
+impl RateProbe {
+    /// An empty probe.
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// Takes one timestamp (ns). Returns the rate (Hz, rounded to 0.01 Hz) at the timestamp that
+    /// completes the measurement, and `None` before and after it ([`RateProbe::rate_hz`] keeps it).
+    pub fn push(&mut self, t_ns: i64) -> Option<f64> {
+        if self.rate_hz.is_some() {
+            return None;
+        }
+        match self.last_t_ns.replace(t_ns) {
+            Some(last) if t_ns > last => {
+                // Never full here: the probe answers, and closes, when it fills.
+                let _ = self.intervals_ns.push(t_ns - last);
+            }
+            // The first sample, or one that does not advance: no interval to take.
+            _ => return None,
+        }
+        if !self.intervals_ns.is_full() {
+            return None;
+        }
+        let mut sorted = [0_i64; PROBE_INTERVALS];
+        sorted.copy_from_slice(&self.intervals_ns);
+        sorted.sort_unstable();
+        let median_ns = (sorted[PROBE_INTERVALS / 2 - 1] + sorted[PROBE_INTERVALS / 2]) as f64 / 2.0;
+        let rate = fm::round(1e11 / median_ns) / 100.0;
+        self.rate_hz = Some(rate);
+        Some(rate)
+    }
+
+    /// The measured rate, Hz, once [`PROBE_INTERVALS`] intervals were seen.
+    pub fn rate_hz(&self) -> Option<f64> {
+        self.rate_hz
+    }
+
+    /// Advancing intervals taken so far.
+    pub fn intervals(&self) -> usize {
+        self.intervals_ns.len()
+    }
+}
+
 /// Resamples a stream at `input_rate_hz` onto the model's grid (module docs).
 #[derive(Debug, Clone)]
 pub struct Resampler {
@@ -274,6 +332,39 @@ impl Resampler {
 #[allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_rate_probe_takes_the_median_interval() {
+        // 400 Hz with up to +-100 us of jitter, a sample dropped every tenth, two repeated stamps.
+        let mut p = RateProbe::new();
+        let mut t = 1_000_000_000_i64;
+        let mut answer = None;
+        let mut pushed = 0;
+        for i in 0..200 {
+            let jitter_ns = ((i * 7919) % 201 - 100) * 1_000;
+            t += 2_500_000 * if i % 10 == 9 { 2 } else { 1 } + jitter_ns;
+            let stamps: &[i64] = if i == 50 || i == 51 { &[t, t] } else { &[t] };
+            for &t in stamps {
+                pushed += 1;
+                if let Some(r) = p.push(t) {
+                    assert!(answer.is_none(), "answered twice");
+                    answer = Some((r, pushed));
+                }
+            }
+        }
+        let (rate, at) = answer.expect("a rate");
+        // Intervals of 2.4-2.6 ms, a tenth twice as long: the median stays within 1 % of 2.5 ms
+        // (the long tenth moves it to the 56th percentile of the short ones, 2.51 ms).
+        assert!((rate - 400.0).abs() < 4.0, "{rate}");
+        assert_eq!(p.rate_hz(), Some(rate));
+        assert_eq!(p.intervals(), PROBE_INTERVALS);
+        // The first stamp and the two repeats give no interval.
+        assert_eq!(at, PROBE_INTERVALS + 1 + 2);
+        // A slow rate: 104 Hz.
+        let mut q = RateProbe::new();
+        let r = (0..=PROBE_INTERVALS as i64).filter_map(|k| q.push(k * 9_615_385)).next();
+        assert_eq!(r, Some(104.0));
+    }
 
     /// |H(e^{j 2 pi f / fs})| of the low-pass.
     fn gain(lp: &LowPass, f: f64, fs: f64) -> f64 {

@@ -249,6 +249,7 @@ impl GyroUnitsCheck {
 }
 
 #[cfg(test)]
+#[allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 mod tests {
     use super::*;
     use crate::geometry::so3_exp;

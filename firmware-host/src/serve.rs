@@ -408,7 +408,8 @@ struct AutoRate {
 
 impl AutoRate {
     fn new() -> Self {
-        // Every sample but the first gives an interval, unless its stamp does not advance.
+        // Room for the probe's intervals twice over: every sample but the first gives one, unless
+        // its stamp does not advance.
         Self { probe: RateProbe::new(), held: Vec::with_capacity(2 * PROBE_INTERVALS) }
     }
 
@@ -426,8 +427,7 @@ impl AutoRate {
 
 /// The resampler for `--imu-rate-hz`, or none when the stream is at the model's rate (within
 /// 1 %, where the training data were not resampled either).
-fn resampler_for(imu_rate_hz: Option<f64>, model_rate_hz: f64, max_gap_s: f64) -> Result<Option<Resampler>> {
-    let Some(rate) = imu_rate_hz else { return Ok(None) };
+fn resampler_for(rate: f64, model_rate_hz: f64, max_gap_s: f64) -> Result<Option<Resampler>> {
     if (rate / model_rate_hz - 1.0).abs() <= 0.01 {
         return Ok(None);
     }
@@ -484,7 +484,7 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
     let max_gap_s = cfg.max_gap_s;
     let (mut resampler, mut auto_rate) = match args.imu_rate_hz {
         None => (None, None),
-        Some(ImuRate::Hz(rate)) => (resampler_for(Some(rate), model_rate_hz, max_gap_s)?, None),
+        Some(ImuRate::Hz(rate)) => (resampler_for(rate, model_rate_hz, max_gap_s)?, None),
         Some(ImuRate::Auto) => (None, Some(AutoRate::new())),
     };
     // Samples held while the rate was measured, fed before the next ones from the source.
@@ -555,7 +555,7 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
             eprintln!(
                 "[serve] --imu-rate-hz auto: the IMU's timestamps give {rate} Hz (median of {PROBE_INTERVALS} intervals)"
             );
-            resampler = resampler_for(Some(rate), model_rate_hz, max_gap_s)?;
+            resampler = resampler_for(rate, model_rate_hz, max_gap_s)?;
             if resampler.is_none() {
                 eprintln!("[serve] the {rate} Hz stream is the model's rate: used as it comes");
             }

@@ -400,6 +400,10 @@ fn parse_imu_rate(s: &str) -> std::result::Result<ImuRate, String> {
     s.parse::<f64>().map(ImuRate::Hz).map_err(|_| format!("`{s}`: a rate in Hz, or `auto`"))
 }
 
+/// A measured rate above this is not an IMU's (the fastest output 32 kHz) but timestamps in
+/// another unit than ns: a 200 Hz IMU stamped in microseconds reads as 200 kHz.
+const MAX_MEASURED_RATE_HZ: f64 = 40_000.0;
+
 /// `--imu-rate-hz auto` until the rate is known: the probe and the samples it has seen.
 struct AutoRate {
     probe: RateProbe,
@@ -555,9 +559,18 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
             eprintln!(
                 "[serve] --imu-rate-hz auto: the IMU's timestamps give {rate} Hz (median of {PROBE_INTERVALS} intervals)"
             );
-            resampler = resampler_for(rate, model_rate_hz, max_gap_s)?;
-            if resampler.is_none() {
-                eprintln!("[serve] the {rate} Hz stream is the model's rate: used as it comes");
+            if rate > MAX_MEASURED_RATE_HZ {
+                // Not resampled: the pipeline's rate check then skips the windows and says so.
+                eprintln!(
+                    "\n[serve] warning: --imu-rate-hz auto: {rate} Hz is faster than any IMU (over \
+                     {MAX_MEASURED_RATE_HZ} Hz): the timestamps must be in ns (microseconds read as ns give 1000 \
+                     times the rate); not resampled"
+                );
+            } else {
+                resampler = resampler_for(rate, model_rate_hz, max_gap_s)?;
+                if resampler.is_none() {
+                    eprintln!("[serve] the {rate} Hz stream is the model's rate: used as it comes");
+                }
             }
             backlog.extend(auto.held.drain(..));
             auto_rate = None;

@@ -378,6 +378,14 @@ fn pty_serve_warns_about_set_up_mistakes_and_resamples_when_told_or_asked_to_mea
     assert_eq!(auto_doc["pipeline"]["samples_in"], 1000, "{auto_doc}");
     assert_eq!(auto, plain);
     assert_eq!(auto_doc["pipeline"], plain_doc["pipeline"]);
+    // Stamped in microseconds, it measures 200 kHz, says what that means and resamples nothing.
+    let in_us = dir.join("in_us");
+    f32_sequence(&in_us, 1000);
+    rewrite_imu(&in_us, |t, _| t / 1000);
+    let (_, stderr, doc) = serve_capturing_stderr(&in_us, &dir.join("in_us.json"), &["--imu-rate-hz", "auto"]);
+    assert!(stderr.contains("auto: 200000 Hz is faster than any IMU"), "{stderr}");
+    assert!(stderr.contains("microseconds read as ns"), "{stderr}");
+    assert!(doc["resampler"].is_null(), "{doc}");
     // A stream too short to measure says so.
     let short = dir.join("short");
     f32_sequence(&short, 100);

@@ -355,6 +355,10 @@ fn read_timed_rows(path: &Path, header: Option<&[&str]>, cols: usize) -> Result<
         }
         out.push((t, row));
     }
+    if out.is_empty() {
+        // A replay of no samples would "succeed" with no trajectory and no metrics.
+        return Err(Error::file(path, "no data rows"));
+    }
     Ok(out)
 }
 
@@ -386,6 +390,12 @@ mod tests {
         std::fs::write(dir.join("gt.csv"), "t_ns,p_x_m\n1,2\n").expect("write");
         let e = Sequence::load(&dir, None).expect_err("bad header");
         assert!(e.to_string().contains("gt.csv"), "{e}");
+        // A header without rows is refused, naming the file.
+        std::fs::remove_file(dir.join("gt.csv")).expect("remove");
+        std::fs::write(dir.join("imu.csv"), "t_ns,acc_x_mps2,acc_y_mps2,acc_z_mps2,gyro_x_rps,gyro_y_rps,gyro_z_rps\n")
+            .expect("write");
+        let e = Sequence::load(&dir, None).expect_err("no rows");
+        assert!(e.to_string().contains("imu.csv") && e.to_string().contains("no data rows"), "{e}");
         let _ = std::fs::remove_dir_all(&dir);
     }
 }

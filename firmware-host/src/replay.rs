@@ -7,7 +7,7 @@ use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
 use mosaic_runtime::bundle::{Bundle, CARRIERS};
-use mosaic_runtime::ekf::ZuptConfig;
+use mosaic_runtime::ekf::{StaticInitProblem, ZuptConfig};
 use mosaic_runtime::geometry::rz;
 use mosaic_runtime::metrics::{self, Metrics, TrajPoint};
 use mosaic_runtime::model::{ModelOptions, MosaicModel, YawAverage};
@@ -329,6 +329,17 @@ fn run_with(
     let wall_s = t0.elapsed().as_secs_f64();
     if let Some(b) = bar {
         b.finish_and_clear();
+    }
+    if points.is_empty() {
+        // Metrics of no trajectory are no result: say why instead.
+        let why = match p.init_problem() {
+            Some(problem @ StaticInitProblem::GravityMismatch { .. }) => {
+                format!("{problem} (sequences carry m/s^2 and rad/s; an accelerometer in g reads about 1)")
+            }
+            Some(problem) => problem.to_string(),
+            None => "no sample was used".to_string(),
+        };
+        bail!("{}: no pose, the filter never initialised: {why}", seq.name);
     }
     let mean_weights = if wn > 0 { wsum.map(|v| v / wn as f64) } else { [0.0; 4] };
     Ok(Run { points, p_cov_m2, counters: p.counters(), wall_s, mean_weights, gyro_units: p.gyro_units_problem() })

@@ -73,6 +73,56 @@ fn replay_without_ground_truth_writes_trajectory_and_omits_metrics() {
     let m: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(d.join("out/metrics.json")).unwrap()).unwrap();
     assert!(m["ate_m"].is_null() && m["rte_10s_m"].is_null(), "metrics omitted: {m}");
+    assert!(m.get("gyro_units_suspect").is_none(), "a gyroscope in rad/s: {m}");
+    let _ = std::fs::remove_dir_all(&d);
+}
+
+/// The first `rows` samples of sim_drone_eval (no ground truth) with each IMU row rewritten by
+/// `f` (specific force m/s^2, rate rad/s), into `seq`.
+fn drone_copy_with(seq: &Path, rows: usize, f: impl Fn(&mut [f64])) {
+    std::fs::create_dir_all(seq).unwrap();
+    let text = std::fs::read_to_string(repo().join("data/eval/sim_drone_eval/imu.csv")).unwrap();
+    let mut out = String::new();
+    for (i, line) in text.lines().take(rows + 1).enumerate() {
+        if i == 0 {
+            out.push_str(line);
+        } else {
+            let (t, rest) = line.split_once(',').unwrap();
+            let mut v: Vec<f64> = rest.split(',').map(|c| c.parse().unwrap()).collect();
+            f(&mut v);
+            out.push_str(t);
+            v.iter().for_each(|x| out.push_str(&format!(",{x}")));
+        }
+        out.push('\n');
+    }
+    std::fs::write(seq.join("imu.csv"), out).unwrap();
+    std::fs::write(seq.join("meta.json"), r#"{"name":"units","carrier":"drone","init":"static"}"#).unwrap();
+}
+
+/// Wrong units in a recording: an accelerometer in g gives no pose, and replay fails saying why
+/// rather than writing empty metrics; a gyroscope in deg/s replays, with a warning and the
+/// evidence in `metrics.json`.
+#[test]
+fn replay_says_when_a_recording_is_in_the_wrong_units() {
+    let d = tmp("units");
+    drone_copy_with(&d.join("in_g"), 2000, |v| v[..3].iter_mut().for_each(|a| *a /= 9.81));
+    let out = mosaic().args(["replay", "--seq"]).arg(d.join("in_g")).arg("--out").arg(d.join("o_g")).output().unwrap();
+    assert!(!out.status.success(), "replay of an IMU that never initialised succeeded");
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(stderr.contains("units: no pose, the filter never initialised: mean specific force 0.99"), "{stderr}");
+    assert!(stderr.contains("an accelerometer in g reads about 1"), "{stderr}");
+    drone_copy_with(&d.join("in_deg"), 2000, |v| v[3..].iter_mut().for_each(|w| *w = w.to_degrees()));
+    let out =
+        mosaic().args(["replay", "--seq"]).arg(d.join("in_deg")).arg("--out").arg(d.join("o_deg")).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        stdout.contains("warning         the gyroscope does not look like rad/s: 10 gyroscope readings"),
+        "{stdout}"
+    );
+    let m: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(d.join("o_deg/metrics.json")).unwrap()).unwrap();
+    assert_eq!(m["gyro_units_suspect"]["OverRange"]["samples"], 10, "{m}");
     let _ = std::fs::remove_dir_all(&d);
 }
 

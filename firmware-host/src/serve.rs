@@ -23,7 +23,7 @@ use mosaic_runtime::ekf::StaticInitProblem;
 use mosaic_runtime::imu::ImuSample;
 use mosaic_runtime::inference_worker::{InferenceWorker, Submit, WorkerCounters};
 use mosaic_runtime::pipeline::{Pipeline, PipelineConfig, PipelineCounters, PoseEstimate};
-use mosaic_runtime::resample::{RateProbe, Resampler, PROBE_INTERVALS};
+use mosaic_runtime::resample::{RateProbe, Resampler, MAX_INPUT_HZ, PROBE_INTERVALS};
 
 use crate::emulate::WireProtocol;
 use crate::replay::{apply_zero_velocity_flags, open_model, write_tum_line, ReplayOptions, TUM_HEADER};
@@ -400,10 +400,6 @@ fn parse_imu_rate(s: &str) -> std::result::Result<ImuRate, String> {
     s.parse::<f64>().map(ImuRate::Hz).map_err(|_| format!("`{s}`: a rate in Hz, or `auto`"))
 }
 
-/// A measured rate above this is not an IMU's (the fastest output 32 kHz) but timestamps in
-/// another unit than ns: a 200 Hz IMU stamped in microseconds reads as 200 kHz.
-const MAX_MEASURED_RATE_HZ: f64 = 40_000.0;
-
 /// `--imu-rate-hz auto` until the rate is known: the probe and the samples it has seen.
 struct AutoRate {
     probe: RateProbe,
@@ -559,11 +555,11 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
             eprintln!(
                 "[serve] --imu-rate-hz auto: the IMU's timestamps give {rate} Hz (median of {PROBE_INTERVALS} intervals)"
             );
-            if rate > MAX_MEASURED_RATE_HZ {
+            if rate > MAX_INPUT_HZ {
                 // Not resampled: the pipeline's rate check then skips the windows and says so.
                 eprintln!(
                     "\n[serve] warning: --imu-rate-hz auto: {rate} Hz is faster than any IMU (over \
-                     {MAX_MEASURED_RATE_HZ} Hz): the timestamps must be in ns (microseconds read as ns give 1000 \
+                     {MAX_INPUT_HZ} Hz): the timestamps must be in ns (microseconds read as ns give 1000 \
                      times the rate); not resampled"
                 );
             } else {

@@ -78,8 +78,8 @@ fn replay_without_ground_truth_writes_trajectory_and_omits_metrics() {
 }
 
 /// The first `rows` samples of sim_drone_eval (no ground truth) with each IMU row rewritten by
-/// `f` (specific force m/s^2, rate rad/s), into `seq`.
-fn drone_copy_with(seq: &Path, rows: usize, f: impl Fn(&mut [f64])) {
+/// `f` (time ns; specific force m/s^2, rate rad/s), into `seq`.
+fn drone_copy_with(seq: &Path, rows: usize, f: impl Fn(&mut i64, &mut [f64])) {
     std::fs::create_dir_all(seq).unwrap();
     let text = std::fs::read_to_string(repo().join("data/eval/sim_drone_eval/imu.csv")).unwrap();
     let mut out = String::new();
@@ -88,9 +88,10 @@ fn drone_copy_with(seq: &Path, rows: usize, f: impl Fn(&mut [f64])) {
             out.push_str(line);
         } else {
             let (t, rest) = line.split_once(',').unwrap();
+            let mut t: i64 = t.parse().unwrap();
             let mut v: Vec<f64> = rest.split(',').map(|c| c.parse().unwrap()).collect();
-            f(&mut v);
-            out.push_str(t);
+            f(&mut t, &mut v);
+            out.push_str(&t.to_string());
             v.iter().for_each(|x| out.push_str(&format!(",{x}")));
         }
         out.push('\n');
@@ -100,18 +101,24 @@ fn drone_copy_with(seq: &Path, rows: usize, f: impl Fn(&mut [f64])) {
 }
 
 /// Wrong units in a recording: an accelerometer in g gives no pose, and replay fails saying why
-/// rather than writing empty metrics; a gyroscope in deg/s replays, with a warning and the
-/// evidence in `metrics.json`.
+/// rather than writing empty metrics; timestamps in microseconds are refused as a rate no IMU
+/// has; a gyroscope in deg/s replays, with a warning and the evidence in `metrics.json`.
 #[test]
 fn replay_says_when_a_recording_is_in_the_wrong_units() {
     let d = tmp("units");
-    drone_copy_with(&d.join("in_g"), 2000, |v| v[..3].iter_mut().for_each(|a| *a /= 9.81));
+    drone_copy_with(&d.join("in_g"), 2000, |_, v| v[..3].iter_mut().for_each(|a| *a /= 9.81));
     let out = mosaic().args(["replay", "--seq"]).arg(d.join("in_g")).arg("--out").arg(d.join("o_g")).output().unwrap();
     assert!(!out.status.success(), "replay of an IMU that never initialised succeeded");
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(stderr.contains("units: no pose, the filter never initialised: mean specific force 0.99"), "{stderr}");
     assert!(stderr.contains("an accelerometer in g reads about 1"), "{stderr}");
-    drone_copy_with(&d.join("in_deg"), 2000, |v| v[3..].iter_mut().for_each(|w| *w = w.to_degrees()));
+    drone_copy_with(&d.join("in_us"), 2000, |t, _| *t /= 1000);
+    let out =
+        mosaic().args(["replay", "--seq"]).arg(d.join("in_us")).arg("--out").arg(d.join("o_us")).output().unwrap();
+    assert!(!out.status.success(), "replay of a stream stamped in microseconds succeeded");
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(stderr.contains("input rate 200000 Hz") && stderr.contains("timestamps in microseconds"), "{stderr}");
+    drone_copy_with(&d.join("in_deg"), 2000, |_, v| v[3..].iter_mut().for_each(|w| *w = w.to_degrees()));
     let out =
         mosaic().args(["replay", "--seq"]).arg(d.join("in_deg")).arg("--out").arg(d.join("o_deg")).output().unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));

@@ -27,6 +27,10 @@
 use crate::geometry::fm;
 use crate::imu::ImuSample;
 
+/// The fastest input taken, Hz. IMUs output at most 32 kHz; a faster "rate" is timestamps in
+/// another unit than ns (a 200 Hz IMU stamped in microseconds reads as 200 kHz).
+pub const MAX_INPUT_HZ: f64 = 40_000.0;
+
 /// Most grid samples one input sample can give (an interval of `max_gap_s` at the grid rate).
 pub const MAX_OUT_PER_INPUT: usize = 16;
 
@@ -40,8 +44,9 @@ const FILTER_ABOVE: f64 = 1.01;
 /// Errors of the resampler's configuration.
 #[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
 pub enum ResampleError {
-    /// A rate that is not positive and finite, or an input slower than a quarter of the grid.
-    #[error("input rate {input_hz} Hz / grid rate {output_hz} Hz: both must be positive, and the input at least a quarter of the grid")]
+    /// A rate that is not positive and finite, an input slower than a quarter of the grid, or
+    /// one faster than [`MAX_INPUT_HZ`].
+    #[error("input rate {input_hz} Hz / grid rate {output_hz} Hz: both must be positive, and the input at least a quarter of the grid and at most {MAX_INPUT_HZ} Hz (faster is no IMU: timestamps in microseconds read as ns give 1000 times the rate)")]
     BadRate { input_hz: f64, output_hz: f64 },
     /// The longest bridged interval would give more grid samples than one push can return.
     #[error("max_gap_s {max_gap_s} s at {output_hz} Hz gives more than {MAX_OUT_PER_INPUT} samples per input")]
@@ -230,7 +235,8 @@ impl Resampler {
         let rates_ok = input_rate_hz.is_finite()
             && output_rate_hz.is_finite()
             && output_rate_hz > 0.0
-            && input_rate_hz >= 0.25 * output_rate_hz;
+            && input_rate_hz >= 0.25 * output_rate_hz
+            && input_rate_hz <= MAX_INPUT_HZ;
         if !rates_ok {
             return Err(ResampleError::BadRate { input_hz: input_rate_hz, output_hz: output_rate_hz });
         }
@@ -485,6 +491,10 @@ mod tests {
         assert!(matches!(Resampler::new(0.0, 200.0, 0.05), Err(ResampleError::BadRate { .. })));
         assert!(matches!(Resampler::new(f64::NAN, 200.0, 0.05), Err(ResampleError::BadRate { .. })));
         assert!(matches!(Resampler::new(40.0, 200.0, 0.05), Err(ResampleError::BadRate { .. })));
+        assert!(Resampler::new(MAX_INPUT_HZ, 200.0, 0.05).is_ok());
+        let e = Resampler::new(200_000.0, 200.0, 0.05).expect_err("a rate no IMU has");
+        assert!(matches!(e, ResampleError::BadRate { .. }));
+        assert!(e.to_string().contains("timestamps in microseconds"), "{e}");
         assert!(matches!(Resampler::new(400.0, 200.0, 0.2), Err(ResampleError::GapTooLong { .. })));
         assert!(matches!(Resampler::new(400.0, 200.0, 0.0), Err(ResampleError::GapTooLong { .. })));
         assert!(Resampler::new(50.0, 200.0, 0.05).is_ok());

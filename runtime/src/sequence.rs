@@ -162,16 +162,19 @@ impl Sequence {
             if rows.len() != imu.len() {
                 return Err(Error::file(&gt_path, format!("{} rows, imu.csv has {}", rows.len(), imu.len())));
             }
-            Some(
-                rows.into_iter()
-                    .map(|(t, r)| GtState {
+            let states: Result<Vec<GtState>, Error> = rows
+                .into_iter()
+                .enumerate()
+                .map(|(i, (t, r))| {
+                    Ok(GtState {
                         t_ns: t,
                         p_w_m: Vector3::new(r[0], r[1], r[2]),
-                        q_wb: UnitQuaternion::from_quaternion(Quaternion::new(r[3], r[4], r[5], r[6])),
+                        q_wb: checked_attitude(&gt_path, i, &r, [r[3], r[4], r[5], r[6]])?,
                         v_w_mps: Vector3::new(r[7], r[8], r[9]),
                     })
-                    .collect(),
-            )
+                })
+                .collect();
+            Some(states?)
         } else {
             None
         };
@@ -276,7 +279,7 @@ pub fn read_tum(path: &Path) -> Result<Vec<Pose>, Error> {
         if v.len() != 8 {
             return Err(Error::file(path, format!("line {}: {} fields, TUM has 8", ln + 1, v.len())));
         }
-        let q = UnitQuaternion::from_quaternion(Quaternion::new(v[7], v[4], v[5], v[6]));
+        let q = checked_attitude(path, out.len(), &v, [v[7], v[4], v[5], v[6]])?;
         out.push(((v[0] * 1e9).round() as i64, Vector3::new(v[1], v[2], v[3]), q));
     }
     Ok(out)
@@ -284,16 +287,28 @@ pub fn read_tum(path: &Path) -> Result<Vec<Pose>, Error> {
 
 fn read_asl_gt(path: &Path) -> Result<Vec<Pose>, Error> {
     // ASL columns: t [ns], p x y z [m], q w x y z, then velocities and biases (unused).
-    Ok(read_timed_rows(path, None, 7)?
+    read_timed_rows(path, None, 7)?
         .into_iter()
-        .map(|(t, v)| {
-            (
-                t,
-                Vector3::new(v[0], v[1], v[2]),
-                UnitQuaternion::from_quaternion(Quaternion::new(v[3], v[4], v[5], v[6])),
-            )
+        .enumerate()
+        .map(|(i, (t, v))| {
+            Ok((t, Vector3::new(v[0], v[1], v[2]), checked_attitude(path, i, &v, [v[3], v[4], v[5], v[6]])?))
         })
-        .collect())
+        .collect()
+}
+
+/// A ground-truth row's attitude from `q` = (w, x, y, z), normalised, if every value of the row
+/// (`values`) is finite and `q` is near unit length: a NaN or zero quaternion in a reference would
+/// otherwise turn every metric after it into NaN, or into nonsense. `row` counts data rows from 0.
+fn checked_attitude(path: &Path, row: usize, values: &[f64], q: [f64; 4]) -> Result<UnitQuaternion<f64>, Error> {
+    if let Some(v) = values.iter().find(|v| !v.is_finite()) {
+        return Err(Error::file(path, format!("data row {}: non-finite value {v}", row + 1)));
+    }
+    let q = Quaternion::new(q[0], q[1], q[2], q[3]);
+    let norm = q.norm();
+    if !(0.9..=1.1).contains(&norm) {
+        return Err(Error::file(path, format!("data row {}: quaternion of norm {norm:.4}, not a rotation", row + 1)));
+    }
+    Ok(UnitQuaternion::from_quaternion(q))
 }
 
 /// Interpolates poses at the IMU timestamps (clamped at the ends); velocity by central differences.
@@ -396,6 +411,23 @@ mod tests {
             .expect("write");
         let e = Sequence::load(&dir, None).expect_err("no rows");
         assert!(e.to_string().contains("imu.csv") && e.to_string().contains("no data rows"), "{e}");
+        // A reference with a zero quaternion or a NaN is refused, naming the row.
+        std::fs::write(
+            dir.join("imu.csv"),
+            "t_ns,acc_x_mps2,acc_y_mps2,acc_z_mps2,gyro_x_rps,gyro_y_rps,gyro_z_rps\n1,0,0,9.81,0,0,0\n2,0,0,9.81,0,0,0\n",
+        )
+        .expect("write");
+        let gt_header = "t_ns,p_x_m,p_y_m,p_z_m,q_w,q_x,q_y,q_z,v_x_mps,v_y_mps,v_z_mps\n";
+        for (row2, want) in
+            [("2,0,0,0,0,0,0,0,0,0,0", "quaternion of norm 0.0000"), ("2,0,0,0,1,0,0,0,NaN,0,0", "non-finite")]
+        {
+            std::fs::write(dir.join("gt.csv"), format!("{gt_header}1,0,0,0,1,0,0,0,0,0,0\n{row2}\n")).expect("write");
+            let e = Sequence::load(&dir, None).expect_err("bad reference");
+            assert!(e.to_string().contains("gt.csv") && e.to_string().contains(&format!("data row 2: {want}")), "{e}");
+        }
+        std::fs::write(dir.join("gt.csv"), format!("{gt_header}1,0,0,0,1,0,0,0,0,0,0\n2,0,0,0,0,0,0,1.0001,0,0,0\n"))
+            .expect("write");
+        assert!(Sequence::load(&dir, None).expect("a reference within rounding of unit length").gt.is_some());
         let _ = std::fs::remove_dir_all(&dir);
     }
 }

@@ -12,7 +12,7 @@ use std::io::Write;
 use std::path::PathBuf;
 use std::time::Instant;
 
-use anyhow::{Context, Result};
+use anyhow::{bail, Context, Result};
 use mosaic_runtime::imu::ImuSample;
 use mosaic_runtime::inference_worker::{InferenceWorker, Submit, WorkerCounters};
 use mosaic_runtime::pipeline::{Pipeline, PipelineConfig, PipelineCounters, PoseEstimate};
@@ -45,6 +45,9 @@ pub struct SoakArgs {
     #[arg(long)]
     pub worker: bool,
 }
+
+/// Simulated seconds before the RSS baseline is read and allocations are counted.
+const WARMUP_S: f64 = 300.0;
 
 /// The pipeline and, with `--worker`, the thread its network runs on.
 struct Estimator {
@@ -207,6 +210,15 @@ pub struct SoakReport {
 
 /// Runs the soak.
 pub fn run(args: &SoakArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<SoakReport> {
+    // The memory figures are taken from the end of the warm-up on: a run shorter than twice the
+    // warm-up has too little after it (and with none, the "growth" was the start-up's).
+    if !(args.hours * 3600.0 >= 2.0 * WARMUP_S) {
+        bail!(
+            "--hours {}: at least {:.3} (the first {WARMUP_S} simulated seconds are the warm-up)",
+            args.hours,
+            2.0 * WARMUP_S / 3600.0
+        );
+    }
     std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
     let carrier =
         mosaic_runtime::bundle::CARRIERS.iter().position(|c| *c == args.carrier).context("unknown carrier")?;
@@ -233,7 +245,7 @@ pub fn run(args: &SoakArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<Soa
     let mut frame_offset: Option<(Vector3<f64>, Vector3<f64>)> = None;
     let mut stall_left = 0u64;
     let mut rss_warm = 0u64;
-    let warmup = (300.0 / DT) as u64;
+    let warmup = (WARMUP_S / DT) as u64;
     let t0 = Instant::now();
     let mut prev_sample: Option<ImuSample> = None;
     for k in 0..total {

@@ -65,3 +65,16 @@ fn fault_soak_one_hour_on_the_inference_worker_makes_the_inline_decisions() {
     assert_eq!(worker["final_position_error_m"], inline["final_position_error_m"]);
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// A run too short to have memory figures after its warm-up is refused, not reported.
+#[test]
+fn soak_refuses_a_run_too_short_for_its_warm_up() {
+    let out = std::env::temp_dir().join(format!("mosaic-soak-short-{}", std::process::id()));
+    for hours in ["0", "0.1", "NaN"] {
+        let o = common::mosaic().args(["soak", "--hours", hours, "--out"]).arg(&out).output().unwrap();
+        assert!(!o.status.success(), "soak --hours {hours} ran");
+        let stderr = String::from_utf8_lossy(&o.stderr);
+        assert!(stderr.contains(&format!("--hours {hours}: at least 0.167")), "{stderr}");
+        assert!(!out.join("soak_report.json").exists(), "a report for --hours {hours}");
+    }
+}

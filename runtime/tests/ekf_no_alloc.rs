@@ -1,59 +1,17 @@
 //! The filter allocates only in `Ekf::new`: a counting global allocator watches a run of
 //! propagation, cloning, marginalisation, accepted / gated / invalid updates, error paths, health
 //! checks, a fault with covariance reset, re-initialisation and static initialisation.
-#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic, unsafe_code)]
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::cell::Cell;
+#[path = "common/thread_alloc.rs"]
+mod thread_alloc;
 
 use mosaic_runtime::ekf::{Ekf, EkfConfig, EkfError, StaticInit, UpdateOutcome};
 use nalgebra::{UnitQuaternion, Vector3};
-
-/// Counts allocations made by the current thread while counting is switched on.
-struct Counting;
-
-thread_local! {
-    static ON: Cell<bool> = const { Cell::new(false) };
-    static COUNT: Cell<u64> = const { Cell::new(0) };
-}
-
-fn note() {
-    // `try_with`: never touch a thread-local that is being torn down.
-    let _ = ON.try_with(|on| {
-        if on.get() {
-            let _ = COUNT.try_with(|c| c.set(c.get() + 1));
-        }
-    });
-}
-
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        note();
-        unsafe { System.alloc(layout) }
-    }
-    unsafe fn alloc_zeroed(&self, layout: Layout) -> *mut u8 {
-        note();
-        unsafe { System.alloc_zeroed(layout) }
-    }
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        note();
-        unsafe { System.realloc(ptr, layout, new_size) }
-    }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        unsafe { System.dealloc(ptr, layout) }
-    }
-}
+use thread_alloc::{counted, ThreadCounting};
 
 #[global_allocator]
-static GLOBAL: Counting = Counting;
-
-fn counted<R>(f: impl FnOnce() -> R) -> (R, u64) {
-    COUNT.with(|c| c.set(0));
-    ON.with(|on| on.set(true));
-    let r = f();
-    ON.with(|on| on.set(false));
-    (r, COUNT.with(|c| c.get()))
-}
+static GLOBAL: ThreadCounting = ThreadCounting;
 
 /// Deterministic pseudo-noise without an allocating RNG.
 fn wobble(k: i64, a: f64) -> f64 {

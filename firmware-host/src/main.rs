@@ -84,17 +84,8 @@ enum Command {
         /// floor; `yz` on a car: lateral and vertical velocity known, the speed not).
         #[arg(long)]
         oracle: Option<replay::OracleAxes>,
-        /// Turn the zero-velocity updates off (on by default for pedestrians and quadrupeds).
-        #[arg(long)]
-        no_zupt: bool,
-        /// Keep the network's segment updates over segments in which a zero-velocity update was
-        /// applied (by default those segments are left to the zero-velocity updates).
-        #[arg(long)]
-        keep_stance_segments: bool,
-        /// Run every window as given, without the yaw averaging that the bundle's manifest asks
-        /// for (`yaw_average`).
-        #[arg(long)]
-        no_yaw_average: bool,
+        #[command(flatten)]
+        filter: replay::FilterFlags,
         #[command(flatten)]
         ort: OrtArgs,
     },
@@ -118,17 +109,8 @@ enum Command {
         /// Skip plots (faster).
         #[arg(long)]
         no_plots: bool,
-        /// Turn the zero-velocity updates off (on by default for pedestrians and quadrupeds).
-        #[arg(long)]
-        no_zupt: bool,
-        /// Keep the network's segment updates over segments in which a zero-velocity update was
-        /// applied (by default those segments are left to the zero-velocity updates).
-        #[arg(long)]
-        keep_stance_segments: bool,
-        /// Run every window as given, without the yaw averaging that the bundle's manifest asks
-        /// for (`yaw_average`).
-        #[arg(long)]
-        no_yaw_average: bool,
+        #[command(flatten)]
+        filter: replay::FilterFlags,
         #[command(flatten)]
         ort: OrtArgs,
     },
@@ -224,50 +206,24 @@ fn main() -> Result<()> {
             println!("sessions opened on {} (adapter {})", rt.library().display(), model.adapter_enabled());
             Ok(())
         }
-        Command::Replay {
-            model,
-            seq,
-            out,
-            adapter,
-            carrier,
-            oracle,
-            no_zupt,
-            keep_stance_segments,
-            no_yaw_average,
-            ort,
-        } => {
+        Command::Replay { model, seq, out, adapter, carrier, oracle, filter, ort } => {
             let rt = ort.runtime()?;
             let s = mosaic_runtime::sequence::Sequence::load(&seq, None)?;
             let opts = replay::ReplayOptions {
-                model_dir: model,
-                adapter,
                 carrier,
                 progress: interactive,
                 plot: true,
                 oracle,
                 floor: oracle.is_none(),
-                zero_velocity: !no_zupt,
-                keep_stance_segments,
-                yaw_average: !no_yaw_average,
-            };
+                ..replay::ReplayOptions::quiet(&model, adapter.as_deref())
+            }
+            .with_flags(filter);
             let r = replay::replay(&rt, &opts, &s, &out)?;
             replay::print_summary(&r);
             replay::print_written(&out, &r);
             Ok(())
         }
-        Command::Eval {
-            model,
-            suite,
-            out,
-            ablation,
-            adapter,
-            adapter_carrier,
-            no_plots,
-            no_zupt,
-            keep_stance_segments,
-            no_yaw_average,
-            ort,
-        } => {
+        Command::Eval { model, suite, out, ablation, adapter, adapter_carrier, no_plots, filter, ort } => {
             if let Some(c) = &adapter_carrier {
                 replay::carrier_by_name(c).map_err(|e| anyhow::anyhow!("--adapter-carrier: {e}"))?;
             }
@@ -284,17 +240,12 @@ fn main() -> Result<()> {
                     .collect::<Result<_>>()?
             };
             let opts = replay::ReplayOptions {
-                model_dir: model,
-                adapter,
-                carrier: None,
                 progress: interactive,
                 plot: !no_plots,
-                oracle: None,
                 floor: true,
-                zero_velocity: !no_zupt,
-                keep_stance_segments,
-                yaw_average: !no_yaw_average,
-            };
+                ..replay::ReplayOptions::quiet(&model, adapter.as_deref())
+            }
+            .with_flags(filter);
             let rep = eval::eval(&rt, &opts, &suite, &out, &abl, adapter_carrier.as_deref())?;
             println!("{}", eval::markdown(&rep));
             println!("wrote {}/eval.md and eval.json", out.display());

@@ -17,6 +17,24 @@ use mosaic_runtime::sequence::{GtState, InitMode, Origin, Sequence};
 use mosaic_runtime::units::GyroUnitsEvidence;
 use serde::Serialize;
 
+/// The filter and window flags of `replay`, `eval` and `serve`, so that the three run the same
+/// filter on the same windows.
+#[derive(Debug, Clone, Copy, Default, clap::Args)]
+pub struct FilterFlags {
+    /// Turn the zero-velocity updates off (on by default for pedestrians and quadrupeds; a walker
+    /// riding a train reads still at speed).
+    #[arg(long)]
+    pub no_zupt: bool,
+    /// Keep the network's segment updates over segments in which a zero-velocity update was
+    /// applied (by default those segments are left to the zero-velocity updates).
+    #[arg(long)]
+    pub keep_stance_segments: bool,
+    /// Run every window as given, without the yaw averaging that the bundle's manifest asks for
+    /// (`yaw_average`).
+    #[arg(long)]
+    pub no_yaw_average: bool,
+}
+
 /// Options shared by replay and eval.
 #[derive(Debug, Clone)]
 pub struct ReplayOptions {
@@ -58,6 +76,16 @@ impl ReplayOptions {
             zero_velocity: true,
             keep_stance_segments: false,
             yaw_average: true,
+        }
+    }
+
+    /// These options with the command line's filter and window flags.
+    pub fn with_flags(self, f: FilterFlags) -> Self {
+        Self {
+            zero_velocity: !f.no_zupt,
+            keep_stance_segments: f.keep_stance_segments,
+            yaw_average: !f.no_yaw_average,
+            ..self
         }
     }
 }

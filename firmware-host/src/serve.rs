@@ -26,7 +26,7 @@ use mosaic_runtime::pipeline::{Pipeline, PipelineConfig, PipelineCounters, PoseE
 use mosaic_runtime::resample::{RateProbe, Resampler, MAX_INPUT_HZ, PROBE_INTERVALS};
 
 use crate::emulate::WireProtocol;
-use crate::replay::{apply_zero_velocity_flags, open_model, write_tum_line, ReplayOptions, TUM_HEADER};
+use crate::replay::{apply_zero_velocity_flags, open_model, write_tum_line, FilterFlags, ReplayOptions, TUM_HEADER};
 use crate::serial::{SerialImuSource, SourceError};
 
 /// Arguments of `mosaic serve`.
@@ -50,18 +50,8 @@ pub struct ServeArgs {
     /// Expected carrier: vehicle, pedestrian, quadruped, drone.
     #[arg(long, default_value = "drone")]
     pub carrier: String,
-    /// Turn the zero-velocity updates off (on by default for pedestrians and quadrupeds; a walker
-    /// riding a train reads still at speed).
-    #[arg(long)]
-    pub no_zupt: bool,
-    /// Keep the network's segment updates over segments in which a zero-velocity update was
-    /// applied (by default those segments are left to the zero-velocity updates, as in replay).
-    #[arg(long)]
-    pub keep_stance_segments: bool,
-    /// Run every window as given, without the yaw averaging that the bundle's manifest asks for
-    /// (`yaw_average`), as in replay.
-    #[arg(long)]
-    pub no_yaw_average: bool,
+    #[command(flatten)]
+    pub filter: FilterFlags,
     /// Run the network on the reading thread at each window's due sample, as `mosaic replay`
     /// does (a recorded sequence then gives the replay's trajectory bit for bit), instead of on
     /// an inference worker thread. The sample that makes a window due then waits for the whole
@@ -473,13 +463,10 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
         .iter()
         .position(|c| *c == args.carrier)
         .with_context(|| format!("unknown carrier `{}`", args.carrier))?;
-    let opts = ReplayOptions {
-        yaw_average: !args.no_yaw_average,
-        ..ReplayOptions::quiet(&args.model, args.adapter.as_deref())
-    };
+    let opts = ReplayOptions::quiet(&args.model, args.adapter.as_deref()).with_flags(args.filter);
     let (bundle, model) = open_model(rt, &opts)?;
     let mut cfg = PipelineConfig { carrier, ..PipelineConfig::default() }.with_bundle_calibration(&bundle);
-    apply_zero_velocity_flags(&mut cfg, args.no_zupt, args.keep_stance_segments);
+    apply_zero_velocity_flags(&mut cfg, args.filter.no_zupt, args.filter.keep_stance_segments);
     let model_rate_hz = cfg.model_rate_hz;
     let max_gap_s = cfg.max_gap_s;
     let (mut resampler, mut auto_rate) = match args.imu_rate_hz {

@@ -212,7 +212,7 @@ pub struct SoakReport {
 pub fn run(args: &SoakArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<SoakReport> {
     // The memory figures are taken from the end of the warm-up on: a run shorter than twice the
     // warm-up has too little after it (and with none, the "growth" was the start-up's).
-    if !(args.hours * 3600.0 >= 2.0 * WARMUP_S) {
+    if args.hours.is_nan() || args.hours * 3600.0 < 2.0 * WARMUP_S {
         bail!(
             "--hours {}: at least {:.3} (the first {WARMUP_S} simulated seconds are the warm-up)",
             args.hours,

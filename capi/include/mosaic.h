@@ -1,0 +1,75 @@
+/* MosaicIMU Edge: C interface of the pose pipeline (network through ONNX Runtime + clone-window
+ * EKF), for C and C++ deployment binaries. Link with -lmosaic_edge (libmosaic_edge.so or .a from
+ * `cargo build --release -p mosaic-capi`, in target/release/). ONNX Runtime is loaded at run time
+ * from `ort_library`, else MOSAIC_ORT_LIB, else .ort/libonnxruntime.so.1.32.0 in an ancestor of
+ * the working directory or of the executable.
+ *
+ * Units and frames: time in ns (the IMU's monotonic clock); specific force in m/s^2 and angular
+ * rate in rad/s, both in the IMU's body frame (a still IMU reads about +9.81 on its up axis);
+ * poses in the filter's world frame (z up, gravity along -z, yaw 0 at the start).
+ *
+ * One pipeline per thread: the calls on one handle must not run concurrently. Pushing a sample
+ * allocates nothing. No call unwinds into C: an internal failure is reported as an error. */
+#ifndef MOSAIC_H
+#define MOSAIC_H
+
+#include <stddef.h>
+#include <stdint.h>
+
+#ifdef __cplusplus
+extern "C" {
+#endif
+
+/* An opaque pipeline handle. */
+typedef struct MosaicPipeline MosaicPipeline;
+
+/* One pose estimate. */
+typedef struct MosaicPose {
+    /* Time of the sample the pose is at, ns. */
+    int64_t t_ns;
+    /* Position, world frame (z up), m. */
+    double p_w_m[3];
+    /* Attitude R_B^W (body to world) as a unit quaternion, w x y z. */
+    double q_wb_wxyz[4];
+    /* Velocity, world frame, m/s. */
+    double v_w_mps[3];
+    /* 1-sigma of the position error per world axis, m (the filter's covariance). */
+    double p_sigma_m[3];
+    /* 1 when a network window update was applied at this sample, else 0. */
+    uint8_t updated;
+} MosaicPose;
+
+/* Return values of mosaic_pipeline_push. */
+#define MOSAIC_POSE 1     /* a pose was written to *out */
+#define MOSAIC_NO_POSE 0  /* initialising, or the sample was dropped (counted; see the status) */
+#define MOSAIC_ERROR (-1) /* a null argument or an internal failure: mosaic_last_error() says which */
+
+/* Opens the model bundle folder `bundle_dir` (e.g. "models/mosaic-v1"; its manifest and graphs
+ * are verified) for the expected carrier `carrier` ("vehicle", "pedestrian", "quadruped" or
+ * "drone"). `ort_library` may be NULL (see above). The IMU must run at the bundle's rate
+ * (200 Hz). Returns NULL on error, with the reason in mosaic_last_error(). */
+MosaicPipeline *mosaic_pipeline_new(const char *bundle_dir, const char *carrier, const char *ort_library);
+
+/* Feeds one IMU sample. Returns MOSAIC_POSE, MOSAIC_NO_POSE or MOSAIC_ERROR. Bad samples (NaN,
+ * a timestamp that does not advance) are dropped and counted, not errors. */
+int mosaic_pipeline_push(MosaicPipeline *pipeline, int64_t t_ns, const double acc_mps2[3],
+                         const double gyro_rps[3], MosaicPose *out);
+
+/* Writes the pipeline's status as a JSON object (NUL-terminated) into buf[0..len): the phase,
+ * why it is still initialising, whether the gyroscope looks like it is not in rad/s, and every
+ * counter. Returns the length the document needs, without the NUL; the document is complete
+ * when that is less than `len` (call with len 0 to size the buffer). Returns 0 on error. */
+size_t mosaic_pipeline_status_json(const MosaicPipeline *pipeline, char *buf, size_t len);
+
+/* Frees a pipeline (NULL is allowed). */
+void mosaic_pipeline_free(MosaicPipeline *pipeline);
+
+/* The last error on this thread, NUL-terminated, or "" when there was none. Valid until the next
+ * call into this library on the same thread. */
+const char *mosaic_last_error(void);
+
+#ifdef __cplusplus
+}
+#endif
+
+#endif /* MOSAIC_H */

@@ -1,0 +1,237 @@
+//! # C interface of MosaicIMU Edge
+//!
+//! `include/mosaic.h` declares it; this crate builds it as `libmosaic_edge.so` and `.a`. A C
+//! or C++ deployment binary (a ROS 2 node, a vendor's flight stack) opens a pipeline on a model
+//! bundle, pushes IMU samples and gets poses, with the same pipeline `mosaic serve --inline` and
+//! `mosaic replay` run: the network inline at each window's due sample, the bundle's calibration,
+//! yaw averaging and zero-velocity settings, and every bad-input policy of
+//! `mosaic_runtime::pipeline`.
+//!
+//! Every exported function catches panics (none is expected: the runtime returns errors) so that
+//! nothing unwinds into C, checks its pointers for null, and reports failures through a
+//! thread-local message ([`mosaic_last_error`]). Pushing a sample allocates nothing.
+
+use std::cell::RefCell;
+use std::ffi::{c_char, c_int, CStr, CString};
+use std::panic::{catch_unwind, AssertUnwindSafe};
+use std::path::PathBuf;
+
+use mosaic_runtime::bundle::{Bundle, CARRIERS};
+use mosaic_runtime::imu::ImuSample;
+use mosaic_runtime::model::{ModelOptions, MosaicModel, YawAverage};
+use mosaic_runtime::onnx::{OrtConfig, OrtRuntime};
+use mosaic_runtime::pipeline::{Phase, Pipeline, PipelineConfig, PoseEstimate};
+
+/// `mosaic_pipeline_push` wrote a pose.
+pub const MOSAIC_POSE: c_int = 1;
+/// `mosaic_pipeline_push` took the sample but has no pose (initialising, or the sample dropped).
+pub const MOSAIC_NO_POSE: c_int = 0;
+/// A null argument or an internal failure; [`mosaic_last_error`] says which.
+pub const MOSAIC_ERROR: c_int = -1;
+
+/// The pipeline behind a C handle, with the ONNX Runtime environment its sessions use.
+#[derive(Debug)]
+pub struct MosaicPipeline {
+    pipeline: Pipeline,
+    _runtime: OrtRuntime,
+}
+
+/// One pose estimate, as `MosaicPose` in `mosaic.h`.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct MosaicPose {
+    /// Time of the sample the pose is at, ns.
+    pub t_ns: i64,
+    /// Position, world frame (z up), m.
+    pub p_w_m: [f64; 3],
+    /// Attitude R_B^W as a unit quaternion, w x y z.
+    pub q_wb_wxyz: [f64; 4],
+    /// Velocity, world frame, m/s.
+    pub v_w_mps: [f64; 3],
+    /// 1-sigma of the position error per world axis, m.
+    pub p_sigma_m: [f64; 3],
+    /// 1 when a network window update was applied at this sample.
+    pub updated: u8,
+}
+
+impl From<&PoseEstimate> for MosaicPose {
+    fn from(p: &PoseEstimate) -> Self {
+        let q = p.q_wb.quaternion();
+        Self {
+            t_ns: p.t_ns,
+            p_w_m: p.p_w_m.into(),
+            q_wb_wxyz: [q.w, q.i, q.j, q.k],
+            v_w_mps: p.v_w_mps.into(),
+            p_sigma_m: p.p_sigma_m.into(),
+            updated: u8::from(p.updated),
+        }
+    }
+}
+
+thread_local! {
+    static LAST_ERROR: RefCell<CString> = RefCell::new(CString::default());
+}
+
+fn set_error(message: &str) {
+    // A message cannot carry a NUL into C.
+    let c = CString::new(message.replace('\0', " ")).unwrap_or_default();
+    let _ = LAST_ERROR.try_with(|e| *e.borrow_mut() = c);
+}
+
+fn clear_error() {
+    let _ = LAST_ERROR.try_with(|e| *e.borrow_mut() = CString::default());
+}
+
+/// Runs `f`, turning a panic into an error message: nothing unwinds across the C boundary.
+fn guarded<R>(on_error: R, f: impl FnOnce() -> Result<R, String>) -> R {
+    match catch_unwind(AssertUnwindSafe(f)) {
+        Ok(Ok(r)) => r,
+        Ok(Err(message)) => {
+            set_error(&message);
+            on_error
+        }
+        Err(_) => {
+            set_error("internal error: a panic was caught at the C boundary");
+            on_error
+        }
+    }
+}
+
+/// # Safety
+/// `p` is null or points to a NUL-terminated string that outlives the call.
+unsafe fn text<'a>(p: *const c_char, what: &str) -> Result<Option<&'a str>, String> {
+    if p.is_null() {
+        return Ok(None);
+    }
+    // SAFETY: non-null, and NUL-terminated by the caller's contract.
+    let s = unsafe { CStr::from_ptr(p) };
+    s.to_str().map(Some).map_err(|_| format!("{what} is not UTF-8"))
+}
+
+/// Opens the bundle and builds the pipeline as `mosaic serve --inline` does.
+pub fn open(bundle_dir: &str, carrier: &str, ort_library: Option<&str>) -> Result<MosaicPipeline, String> {
+    let carrier = CARRIERS
+        .iter()
+        .position(|c| *c == carrier)
+        .ok_or_else(|| format!("unknown carrier `{carrier}` (one of {CARRIERS:?})"))?;
+    let runtime = OrtRuntime::new(OrtConfig { library_path: ort_library.map(PathBuf::from), ..OrtConfig::default() })
+        .map_err(|e| e.to_string())?;
+    let bundle = Bundle::load(bundle_dir).map_err(|e| e.to_string())?;
+    let mut model =
+        MosaicModel::new(&runtime, &bundle, ModelOptions { adapter: false, theta: None }).map_err(|e| e.to_string())?;
+    model.set_yaw_average(YawAverage::of_bundle(&bundle).map_err(|e| e.to_string())?).map_err(|e| e.to_string())?;
+    let cfg = PipelineConfig { carrier, ..PipelineConfig::default() }.with_bundle_calibration(&bundle);
+    let pipeline = Pipeline::new(Some(model), cfg).map_err(|e| e.to_string())?;
+    Ok(MosaicPipeline { pipeline, _runtime: runtime })
+}
+
+/// Opens a pipeline (`mosaic.h`). Returns null on error, with the reason in
+/// [`mosaic_last_error`].
+///
+/// # Safety
+/// `bundle_dir` and `carrier` are NUL-terminated strings; `ort_library` is one or null.
+#[no_mangle]
+pub unsafe extern "C" fn mosaic_pipeline_new(
+    bundle_dir: *const c_char,
+    carrier: *const c_char,
+    ort_library: *const c_char,
+) -> *mut MosaicPipeline {
+    clear_error();
+    guarded(std::ptr::null_mut(), || {
+        // SAFETY: the caller's contract for each string.
+        let (dir, carrier, ort) =
+            unsafe { (text(bundle_dir, "bundle_dir")?, text(carrier, "carrier")?, text(ort_library, "ort_library")?) };
+        let dir = dir.ok_or("bundle_dir is null")?;
+        let carrier = carrier.ok_or("carrier is null")?;
+        Ok(Box::into_raw(Box::new(open(dir, carrier, ort)?)))
+    })
+}
+
+/// Feeds one sample (`mosaic.h`): [`MOSAIC_POSE`], [`MOSAIC_NO_POSE`] or [`MOSAIC_ERROR`].
+///
+/// # Safety
+/// `pipeline` comes from [`mosaic_pipeline_new`] and is not used by another thread during the
+/// call; `acc_mps2` and `gyro_rps` point to 3 doubles each; `out` points to a `MosaicPose`.
+#[no_mangle]
+pub unsafe extern "C" fn mosaic_pipeline_push(
+    pipeline: *mut MosaicPipeline,
+    t_ns: i64,
+    acc_mps2: *const f64,
+    gyro_rps: *const f64,
+    out: *mut MosaicPose,
+) -> c_int {
+    guarded(MOSAIC_ERROR, || {
+        if pipeline.is_null() || acc_mps2.is_null() || gyro_rps.is_null() || out.is_null() {
+            return Err("mosaic_pipeline_push: a null argument".to_string());
+        }
+        // SAFETY: non-null, and valid for the call by the caller's contract.
+        let (p, acc, gyro) = unsafe { (&mut *pipeline, &*acc_mps2.cast::<[f64; 3]>(), &*gyro_rps.cast::<[f64; 3]>()) };
+        match p.pipeline.push(&ImuSample::new(t_ns, *acc, *gyro)) {
+            Some(pose) => {
+                // SAFETY: non-null, points to a MosaicPose by the caller's contract.
+                unsafe { out.write(MosaicPose::from(&pose)) };
+                Ok(MOSAIC_POSE)
+            }
+            None => Ok(MOSAIC_NO_POSE),
+        }
+    })
+}
+
+/// The status document of `mosaic_pipeline_status_json`.
+pub fn status_json(p: &MosaicPipeline) -> String {
+    let pipe = &p.pipeline;
+    serde_json::json!({
+        "phase": match pipe.phase() { Phase::Initialising => "initialising", Phase::Running => "running" },
+        "init_problem": pipe.init_problem().map(|e| e.to_string()),
+        "gyro_units_suspect": pipe.gyro_units_problem().map(|e| e.to_string()),
+        "counters": pipe.counters(),
+    })
+    .to_string()
+}
+
+/// Writes the status as JSON into `buf[..len]` (`mosaic.h`); returns the length it needs.
+///
+/// # Safety
+/// `pipeline` comes from [`mosaic_pipeline_new`]; `buf` points to `len` writable bytes (or is
+/// null with `len` 0).
+#[no_mangle]
+pub unsafe extern "C" fn mosaic_pipeline_status_json(
+    pipeline: *const MosaicPipeline,
+    buf: *mut c_char,
+    len: usize,
+) -> usize {
+    guarded(0, || {
+        if pipeline.is_null() || (buf.is_null() && len > 0) {
+            return Err("mosaic_pipeline_status_json: a null argument".to_string());
+        }
+        // SAFETY: non-null, from mosaic_pipeline_new.
+        let doc = status_json(unsafe { &*pipeline });
+        if len > 0 {
+            let n = doc.len().min(len - 1);
+            // SAFETY: `buf` has `len` bytes and n + 1 <= len.
+            unsafe {
+                std::ptr::copy_nonoverlapping(doc.as_ptr(), buf.cast::<u8>(), n);
+                buf.add(n).write(0);
+            }
+        }
+        Ok(doc.len())
+    })
+}
+
+/// Frees a pipeline (`mosaic.h`).
+///
+/// # Safety
+/// `pipeline` comes from [`mosaic_pipeline_new`] and is not used again, or is null.
+#[no_mangle]
+pub unsafe extern "C" fn mosaic_pipeline_free(pipeline: *mut MosaicPipeline) {
+    if !pipeline.is_null() {
+        // SAFETY: from Box::into_raw in mosaic_pipeline_new, freed once by the caller's contract.
+        let _ = catch_unwind(AssertUnwindSafe(|| drop(unsafe { Box::from_raw(pipeline) })));
+    }
+}
+
+/// The last error on this thread (`mosaic.h`).
+#[no_mangle]
+pub extern "C" fn mosaic_last_error() -> *const c_char {
+    LAST_ERROR.try_with(|e| e.borrow().as_ptr()).unwrap_or(c"".as_ptr())
+}

@@ -46,9 +46,13 @@ typedef struct MosaicPose {
 
 /* Opens the model bundle folder `bundle_dir` (e.g. "models/mosaic-v1"; its manifest and graphs
  * are verified) for the expected carrier `carrier` ("vehicle", "pedestrian", "quadruped" or
- * "drone"). `ort_library` may be NULL (see above). The IMU must run at the bundle's rate
- * (200 Hz). Returns NULL on error, with the reason in mosaic_last_error(). */
-MosaicPipeline *mosaic_pipeline_new(const char *bundle_dir, const char *carrier, const char *ort_library);
+ * "drone"). `imu_rate_hz` is the IMU's output data rate: 0 (or the bundle's rate, 200 Hz) feeds
+ * the samples as they come; another rate resamples them onto the model's 200 Hz grid as
+ * `mosaic serve --imu-rate-hz` does, and a push then gives the pose of the last grid sample it
+ * completes (MOSAIC_NO_POSE when it completes none). `ort_library` may be NULL (see above).
+ * Returns NULL on error, with the reason in mosaic_last_error(). */
+MosaicPipeline *mosaic_pipeline_new(const char *bundle_dir, const char *carrier, double imu_rate_hz,
+                                    const char *ort_library);
 
 /* Feeds one IMU sample. Returns MOSAIC_POSE, MOSAIC_NO_POSE or MOSAIC_ERROR. Bad samples (NaN,
  * a timestamp that does not advance) are dropped and counted, not errors. */
@@ -56,8 +60,8 @@ int mosaic_pipeline_push(MosaicPipeline *pipeline, int64_t t_ns, const double ac
                          const double gyro_rps[3], MosaicPose *out);
 
 /* Writes the pipeline's status as a JSON object (NUL-terminated) into buf[0..len): the phase,
- * why it is still initialising, whether the gyroscope looks like it is not in rad/s, and every
- * counter. Returns the length the document needs, without the NUL; the document is complete
+ * why it is still initialising, whether the gyroscope looks like it is not in rad/s, every
+ * counter, and the resampler's counters (null without one). Returns the length the document needs, without the NUL; the document is complete
  * when that is less than `len` (call with len 0 to size the buffer). Returns 0 on error. */
 size_t mosaic_pipeline_status_json(const MosaicPipeline *pipeline, char *buf, size_t len);
 

@@ -21,6 +21,7 @@ use mosaic_runtime::imu::ImuSample;
 use mosaic_runtime::model::{ModelOptions, MosaicModel, YawAverage};
 use mosaic_runtime::onnx::{OrtConfig, OrtRuntime};
 use mosaic_runtime::pipeline::{Phase, Pipeline, PipelineConfig, PoseEstimate};
+use mosaic_runtime::resample::Resampler;
 
 /// `mosaic_pipeline_push` wrote a pose.
 pub const MOSAIC_POSE: c_int = 1;
@@ -33,6 +34,8 @@ pub const MOSAIC_ERROR: c_int = -1;
 #[derive(Debug)]
 pub struct MosaicPipeline {
     pipeline: Pipeline,
+    /// An IMU at another rate than the model's onto the model's grid (`imu_rate_hz`).
+    resampler: Option<Resampler>,
     _runtime: OrtRuntime,
 }
 
@@ -108,8 +111,17 @@ unsafe fn text<'a>(p: *const c_char, what: &str) -> Result<Option<&'a str>, Stri
     s.to_str().map(Some).map_err(|_| format!("{what} is not UTF-8"))
 }
 
-/// Opens the bundle and builds the pipeline as `mosaic serve --inline` does.
-pub fn open(bundle_dir: &str, carrier: &str, ort_library: Option<&str>) -> Result<MosaicPipeline, String> {
+/// Opens the bundle and builds the pipeline as `mosaic serve --inline` does, with the resampler
+/// of `serve --imu-rate-hz` when `imu_rate_hz` is positive and more than 1 % off the bundle's.
+pub fn open(
+    bundle_dir: &str,
+    carrier: &str,
+    imu_rate_hz: f64,
+    ort_library: Option<&str>,
+) -> Result<MosaicPipeline, String> {
+    if imu_rate_hz.is_nan() || imu_rate_hz < 0.0 {
+        return Err(format!("imu_rate_hz {imu_rate_hz}: a rate in Hz, or 0 for the model's"));
+    }
     let carrier = CARRIERS
         .iter()
         .position(|c| *c == carrier)
@@ -121,8 +133,14 @@ pub fn open(bundle_dir: &str, carrier: &str, ort_library: Option<&str>) -> Resul
         MosaicModel::new(&runtime, &bundle, ModelOptions { adapter: false, theta: None }).map_err(|e| e.to_string())?;
     model.set_yaw_average(YawAverage::of_bundle(&bundle).map_err(|e| e.to_string())?).map_err(|e| e.to_string())?;
     let cfg = PipelineConfig { carrier, ..PipelineConfig::default() }.with_bundle_calibration(&bundle);
+    let resampler = if imu_rate_hz > 0.0 && (imu_rate_hz / cfg.model_rate_hz - 1.0).abs() > 0.01 {
+        let r = Resampler::new(imu_rate_hz, cfg.model_rate_hz, cfg.max_gap_s).map_err(|e| e.to_string())?;
+        Some(r)
+    } else {
+        None
+    };
     let pipeline = Pipeline::new(Some(model), cfg).map_err(|e| e.to_string())?;
-    Ok(MosaicPipeline { pipeline, _runtime: runtime })
+    Ok(MosaicPipeline { pipeline, resampler, _runtime: runtime })
 }
 
 /// Opens a pipeline (`mosaic.h`). Returns null on error, with the reason in
@@ -134,6 +152,7 @@ pub fn open(bundle_dir: &str, carrier: &str, ort_library: Option<&str>) -> Resul
 pub unsafe extern "C" fn mosaic_pipeline_new(
     bundle_dir: *const c_char,
     carrier: *const c_char,
+    imu_rate_hz: f64,
     ort_library: *const c_char,
 ) -> *mut MosaicPipeline {
     clear_error();
@@ -143,7 +162,7 @@ pub unsafe extern "C" fn mosaic_pipeline_new(
             unsafe { (text(bundle_dir, "bundle_dir")?, text(carrier, "carrier")?, text(ort_library, "ort_library")?) };
         let dir = dir.ok_or("bundle_dir is null")?;
         let carrier = carrier.ok_or("carrier is null")?;
-        Ok(Box::into_raw(Box::new(open(dir, carrier, ort)?)))
+        Ok(Box::into_raw(Box::new(open(dir, carrier, imu_rate_hz, ort)?)))
     })
 }
 
@@ -166,7 +185,20 @@ pub unsafe extern "C" fn mosaic_pipeline_push(
         }
         // SAFETY: non-null, and valid for the call by the caller's contract.
         let (p, acc, gyro) = unsafe { (&mut *pipeline, &*acc_mps2.cast::<[f64; 3]>(), &*gyro_rps.cast::<[f64; 3]>()) };
-        match p.pipeline.push(&ImuSample::new(t_ns, *acc, *gyro)) {
+        let sample = ImuSample::new(t_ns, *acc, *gyro);
+        let pose = match p.resampler.as_mut() {
+            None => p.pipeline.push(&sample),
+            // The grid samples this one completes (none, one, or more after a long interval):
+            // the last one's pose, marked updated when any of them was.
+            Some(r) => r.push(&sample).iter().fold(None, |last: Option<PoseEstimate>, s| match p.pipeline.push(s) {
+                Some(mut pose) => {
+                    pose.updated |= last.is_some_and(|l| l.updated);
+                    Some(pose)
+                }
+                None => last,
+            }),
+        };
+        match pose {
             Some(pose) => {
                 // SAFETY: non-null, points to a MosaicPose by the caller's contract.
                 unsafe { out.write(MosaicPose::from(&pose)) };
@@ -185,6 +217,7 @@ pub fn status_json(p: &MosaicPipeline) -> String {
         "init_problem": pipe.init_problem().map(|e| e.to_string()),
         "gyro_units_suspect": pipe.gyro_units_problem().map(|e| e.to_string()),
         "counters": pipe.counters(),
+        "resampler": p.resampler.as_ref().map(Resampler::counters),
     })
     .to_string()
 }

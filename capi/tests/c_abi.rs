@@ -1,8 +1,11 @@
 //! The C interface end to end: `tests/c/replay_csv.c` is compiled against `include/mosaic.h` and
-//! linked with `libmosaic_edge.so` (built by cargo for the test's profile), streams EuRoC V1_01's first 20 s
-//! through it and writes TUM lines; they must equal, character for character, those of the same
-//! pipeline driven from Rust and those of `mosaic replay`, and its status must count every sample. The C program also checks
-//! the error paths (a null argument, a missing bundle, an unknown carrier, a short status buffer).
+//! linked with `libmosaic_edge.so` (built by cargo for the test's profile), streams EuRoC V1_01's
+//! first 20 s through it and writes TUM lines; they must equal, character for character, those of
+//! the same pipeline driven from Rust and those of `mosaic replay`, and its status must count
+//! every sample. The same 4,000 samples stamped 2.5 ms apart (a 400 Hz IMU) must give, told the
+//! rate, the replay's resampled trajectory, and untold, no window update. The C program also
+//! checks the error paths (a null argument, a missing bundle, an unknown carrier, a negative rate,
+//! a short status buffer).
 #![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
 use std::path::{Path, PathBuf};
@@ -35,19 +38,45 @@ fn built(package: &str, target: &[&str], name: &str, suffix: &str) -> PathBuf {
         .unwrap_or_else(|| panic!("cargo named no {name} file ending in {suffix}"))
 }
 
-/// The first `n` rows of EuRoC V1_01's canonical imu.csv, into `dir`.
-fn euroc_head(dir: &Path, n: usize) -> PathBuf {
+/// A sequence folder `dir` with EuRoC V1_01's first `n` samples, their times from the first
+/// divided by `time_div` (2: the same motion from a 400 Hz IMU), and a meta.json for replay.
+fn euroc_head(dir: &Path, n: usize, time_div: i64) -> PathBuf {
+    std::fs::create_dir_all(dir).unwrap();
     let text = std::fs::read_to_string(repo().join("data/eval/euroc_V1_01_easy/imu.csv")).unwrap();
-    let head: Vec<&str> = text.lines().take(n + 1).collect();
-    let path = dir.join("imu.csv");
-    std::fs::write(&path, head.join("\n") + "\n").unwrap();
-    path
+    let mut lines = text.lines();
+    let mut out = vec![lines.next().unwrap().to_string()];
+    let mut t0 = None;
+    for row in lines.take(n) {
+        let (t, rest) = row.split_once(',').unwrap();
+        let t: i64 = t.parse().unwrap();
+        let first = *t0.get_or_insert(t);
+        out.push(format!("{},{rest}", first + (t - first) / time_div));
+    }
+    std::fs::write(dir.join("imu.csv"), out.join("\n") + "\n").unwrap();
+    std::fs::write(dir.join("meta.json"), r#"{"name":"c_abi","carrier":"drone","init":"static"}"#).unwrap();
+    dir.join("imu.csv")
 }
 
-/// TUM lines of the pipeline driven from Rust, in `mosaic replay`'s format.
+/// One pose as a line of `mosaic replay`'s trajectory.tum.
+fn tum_line(pose: &mosaic_edge::MosaicPose) -> String {
+    let (p, q) = (pose.p_w_m, pose.q_wb_wxyz);
+    format!(
+        "{:.9} {:.9} {:.9} {:.9} {:.9} {:.9} {:.9} {:.9}",
+        pose.t_ns as f64 * 1e-9,
+        p[0],
+        p[1],
+        p[2],
+        q[1],
+        q[2],
+        q[3],
+        q[0]
+    )
+}
+
+/// TUM lines of the pipeline driven from Rust.
 fn rust_tum(csv: &Path) -> Vec<String> {
     let bundle = repo().join("models/mosaic-v1");
-    let mut p = mosaic_edge::open(bundle.to_str().unwrap(), "drone", None).expect("pipeline");
+    let mut p = mosaic_edge::open(bundle.to_str().unwrap(), "drone", 0.0, None).expect("pipeline");
     let mut lines = Vec::new();
     for row in std::fs::read_to_string(csv).unwrap().lines().skip(1) {
         let v: Vec<f64> = row.split(',').skip(1).map(|c| c.parse().unwrap()).collect();
@@ -58,28 +87,16 @@ fn rust_tum(csv: &Path) -> Vec<String> {
             unsafe { mosaic_edge::mosaic_pipeline_push(&mut p, t_ns, v[0..3].as_ptr(), v[3..6].as_ptr(), &mut pose) };
         assert_ne!(r, mosaic_edge::MOSAIC_ERROR);
         if r == mosaic_edge::MOSAIC_POSE {
-            let (p, q) = (pose.p_w_m, pose.q_wb_wxyz);
-            lines.push(format!(
-                "{:.9} {:.9} {:.9} {:.9} {:.9} {:.9} {:.9} {:.9}",
-                pose.t_ns as f64 * 1e-9,
-                p[0],
-                p[1],
-                p[2],
-                q[1],
-                q[2],
-                q[3],
-                q[0]
-            ));
+            lines.push(tum_line(&pose));
         }
     }
     lines
 }
 
-#[test]
-fn c_program_streams_through_the_header_and_gets_the_rust_pipelines_poses() {
-    let dir = std::env::temp_dir().join(format!("mosaic-capi-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
+/// The C program, compiled with warnings as errors and linked with the shared library.
+fn c_program(dir: &Path) -> PathBuf {
     let lib_dir = built("mosaic-capi", &["--lib"], "mosaic_edge", ".so").parent().unwrap().to_path_buf();
+    std::fs::create_dir_all(dir).unwrap();
     let exe = dir.join("replay_csv");
     let cc = Command::new("cc")
         .args(["-std=c11", "-Wall", "-Wextra", "-Werror", "-pedantic"])
@@ -101,47 +118,69 @@ fn c_program_streams_through_the_header_and_gets_the_rust_pipelines_poses() {
         .output()
         .expect("c++");
     assert!(cxx.status.success(), "c++ failed on mosaic.h:\n{}", String::from_utf8_lossy(&cxx.stderr));
-    let csv = euroc_head(&dir, SAMPLES);
-    let tum = dir.join("c.tum");
-    let run = Command::new(&exe)
-        .current_dir(repo())
-        .arg(repo().join("models/mosaic-v1"))
-        .arg("drone")
-        .arg(&csv)
-        .arg(&tum)
-        .output()
-        .unwrap();
+    exe
+}
+
+/// Runs the C program on `csv` (at `rate`, if any): its status document and TUM lines.
+fn run_c(exe: &Path, csv: &Path, rate: Option<&str>) -> (serde_json::Value, Vec<String>) {
+    let tum = csv.with_file_name(format!("c_{}.tum", rate.unwrap_or("0")));
+    let mut cmd = Command::new(exe);
+    cmd.current_dir(repo()).arg(repo().join("models/mosaic-v1")).arg("drone").arg(csv).arg(&tum);
+    if let Some(r) = rate {
+        cmd.arg(r);
+    }
+    let run = cmd.output().unwrap();
     let stderr = String::from_utf8_lossy(&run.stderr);
     assert!(run.status.success(), "the C program failed ({}):\n{stderr}", run.status);
     let status: serde_json::Value = serde_json::from_str(String::from_utf8_lossy(&run.stdout).trim()).unwrap();
+    let lines: Vec<String> = std::fs::read_to_string(&tum).unwrap().lines().map(str::to_string).collect();
+    assert!(stderr.contains(&format!("{SAMPLES} samples, {} poses", lines.len())), "{stderr}");
+    (status, lines)
+}
+
+/// `mosaic replay`'s trajectory of the sequence folder `seq`, without its header.
+fn replay_tum(seq: &Path) -> Vec<String> {
+    let mosaic = built("mosaic-firmware-host", &["--bin", "mosaic"], "mosaic", "/mosaic");
+    let out = seq.join("replay");
+    let replay =
+        Command::new(mosaic).current_dir(repo()).args(["replay", "--seq"]).arg(seq).arg("--out").arg(&out).output();
+    let replay = replay.unwrap();
+    assert!(replay.status.success(), "replay: {}", String::from_utf8_lossy(&replay.stderr));
+    let text = std::fs::read_to_string(out.join("trajectory.tum")).unwrap();
+    text.lines().filter(|l| !l.starts_with('#')).map(str::to_string).collect()
+}
+
+#[test]
+fn c_program_streams_through_the_header_and_gets_the_replays_poses() {
+    let dir = std::env::temp_dir().join(format!("mosaic-capi-{}", std::process::id()));
+    let exe = c_program(&dir);
+    let csv = euroc_head(&dir.join("at_200"), SAMPLES, 1);
+    let (status, from_c) = run_c(&exe, &csv, None);
     assert_eq!(status["phase"], "running", "{status}");
     assert_eq!(status["counters"]["samples_in"], SAMPLES as u64, "{status}");
     assert!(status["counters"]["windows"].as_u64().unwrap() >= 10, "{status}");
     assert!(status["counters"]["updates_accepted"].as_u64().unwrap() >= 20, "{status}");
     assert!(status["init_problem"].is_null() && status["gyro_units_suspect"].is_null(), "{status}");
-    let from_c: Vec<String> = std::fs::read_to_string(&tum).unwrap().lines().map(str::to_string).collect();
-    let from_rust = rust_tum(&csv);
+    assert!(status["resampler"].is_null(), "{status}");
     assert!(from_c.len() > SAMPLES * 3 / 4, "{} poses", from_c.len());
+    let from_rust = rust_tum(&csv);
     assert_eq!(from_c.len(), from_rust.len(), "pose count");
     for (i, (c, r)) in from_c.iter().zip(&from_rust).enumerate() {
         assert_eq!(c, r, "pose {i}");
     }
-    assert!(stderr.contains(&format!("{SAMPLES} samples, {} poses", from_c.len())), "{stderr}");
-    // And they are `mosaic replay`'s trajectory of the same samples, byte for byte: the C
-    // interface runs the replay's pipeline (and so `serve --inline`'s).
-    let mosaic = built("mosaic-firmware-host", &["--bin", "mosaic"], "mosaic", "/mosaic");
-    std::fs::write(dir.join("meta.json"), r#"{"name":"c_abi","carrier":"drone","init":"static"}"#).unwrap();
-    let replay = Command::new(mosaic)
-        .current_dir(repo())
-        .args(["replay", "--seq"])
-        .arg(&dir)
-        .arg("--out")
-        .arg(dir.join("replay"))
-        .output()
-        .unwrap();
-    assert!(replay.status.success(), "replay: {}", String::from_utf8_lossy(&replay.stderr));
-    let replayed = std::fs::read_to_string(dir.join("replay/trajectory.tum")).unwrap();
-    let replayed: Vec<&str> = replayed.lines().filter(|l| !l.starts_with('#')).collect();
-    assert_eq!(replayed, from_c, "the C interface's poses against mosaic replay's");
+    // The replay's pipeline (and so `serve --inline`'s), byte for byte.
+    assert_eq!(replay_tum(csv.parent().unwrap()), from_c, "the C interface's poses against mosaic replay's");
+
+    // A 400 Hz IMU: told its rate, the C interface resamples it as replay does.
+    let csv = euroc_head(&dir.join("at_400"), SAMPLES, 2);
+    let (status, resampled) = run_c(&exe, &csv, Some("400"));
+    assert_eq!(status["resampler"]["samples_in"], SAMPLES as u64, "{status}");
+    assert_eq!(status["counters"]["windows_skipped_rate"], 0, "{status}");
+    assert!(status["counters"]["updates_accepted"].as_u64().unwrap() >= 10, "{status}");
+    assert_eq!(replay_tum(csv.parent().unwrap()), resampled, "at 400 Hz, against mosaic replay's resampling");
+    // Untold, its windows span half the model's time and give no update.
+    let (status, _) = run_c(&exe, &csv, None);
+    assert!(status["counters"]["windows_skipped_rate"].as_u64().unwrap() >= 5, "{status}");
+    assert_eq!(status["counters"]["updates_accepted"], 0, "{status}");
     let _ = std::fs::remove_dir_all(&dir);
 }

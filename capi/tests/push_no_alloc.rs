@@ -31,7 +31,7 @@ fn c_push_allocates_nothing_after_the_first_window() {
             (v[0].parse().unwrap(), x)
         })
         .collect();
-    let mut p = mosaic_edge::open(bundle.to_str().unwrap(), "drone", None).expect("pipeline");
+    let mut p = mosaic_edge::open(bundle.to_str().unwrap(), "drone", 0.0, None).expect("pipeline");
     let mut pose = mosaic_edge::MosaicPose::default();
     let mut push = |p: &mut mosaic_edge::MosaicPipeline, (t, x): &(i64, [f64; 6])| {
         // SAFETY: a pipeline from `open`, three doubles each, one pose.

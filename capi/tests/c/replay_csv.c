@@ -1,6 +1,7 @@
-/* Streams a canonical imu.csv through the C interface and writes the poses as TUM lines, in the
- * format of `mosaic replay`'s trajectory.tum; prints the status JSON on stdout. Also checks the
- * error paths: a null argument, a bundle that is not there. Used by capi/tests/c_abi.rs. */
+/* Streams a canonical imu.csv through the C interface (at IMU_RATE_HZ when given) and writes the
+ * poses as TUM lines, in the format of `mosaic replay`'s trajectory.tum; prints the status JSON
+ * on stdout. Also checks the error paths: a null argument, a bundle that is not there, an unknown
+ * carrier, a negative rate, a short status buffer. Used by capi/tests/c_abi.rs. */
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
@@ -8,11 +9,12 @@
 #include "mosaic.h"
 
 int main(int argc, char **argv) {
-    if (argc != 5) {
-        fprintf(stderr, "usage: %s BUNDLE_DIR CARRIER IMU_CSV OUT_TUM\n", argv[0]);
+    if (argc != 5 && argc != 6) {
+        fprintf(stderr, "usage: %s BUNDLE_DIR CARRIER IMU_CSV OUT_TUM [IMU_RATE_HZ]\n", argv[0]);
         return 2;
     }
-    MosaicPipeline *p = mosaic_pipeline_new(argv[1], argv[2], NULL);
+    double imu_rate_hz = argc == 6 ? atof(argv[5]) : 0.0;
+    MosaicPipeline *p = mosaic_pipeline_new(argv[1], argv[2], imu_rate_hz, NULL);
     if (p == NULL) {
         fprintf(stderr, "mosaic_pipeline_new: %s\n", mosaic_last_error());
         return 1;
@@ -74,14 +76,19 @@ int main(int argc, char **argv) {
     }
     mosaic_pipeline_free(p);
     mosaic_pipeline_free(NULL);
-    MosaicPipeline *missing = mosaic_pipeline_new("/nonexistent-bundle", "drone", NULL);
+    MosaicPipeline *missing = mosaic_pipeline_new("/nonexistent-bundle", "drone", 0.0, NULL);
     if (missing != NULL || strstr(mosaic_last_error(), "nonexistent-bundle") == NULL) {
         fprintf(stderr, "a missing bundle was not an error: %s\n", mosaic_last_error());
         return 3;
     }
-    MosaicPipeline *wrong = mosaic_pipeline_new(argv[1], "submarine", NULL);
+    MosaicPipeline *wrong = mosaic_pipeline_new(argv[1], "submarine", 0.0, NULL);
     if (wrong != NULL || strstr(mosaic_last_error(), "unknown carrier") == NULL) {
         fprintf(stderr, "an unknown carrier was not an error: %s\n", mosaic_last_error());
+        return 3;
+    }
+    MosaicPipeline *negative = mosaic_pipeline_new(argv[1], "drone", -400.0, NULL);
+    if (negative != NULL || strstr(mosaic_last_error(), "imu_rate_hz") == NULL) {
+        fprintf(stderr, "a negative rate was not an error: %s\n", mosaic_last_error());
         return 3;
     }
     fprintf(stderr, "%ld samples, %ld poses\n", samples, poses);

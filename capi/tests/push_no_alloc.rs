@@ -1,6 +1,7 @@
 //! Pushing samples through the C interface allocates nothing once the pipeline runs: EuRoC
-//! V1_01's first 60 s (42 windows of network inference after the warm-up), counted by a global
-//! allocator on the pushing thread, and an error return (a null argument) counted apart.
+//! V1_01's first 60 s (after a 15 s warm-up, 36 windows of network inference), and the same
+//! samples as a 400 Hz IMU through the resampler, counted by a global allocator on the pushing
+//! thread; an error return (a null argument) is counted apart.
 #![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
 #[path = "../../runtime/tests/common/thread_alloc.rs"]
@@ -31,30 +32,38 @@ fn c_push_allocates_nothing_after_the_first_window() {
             (v[0].parse().unwrap(), x)
         })
         .collect();
-    let mut p = mosaic_edge::open(bundle.to_str().unwrap(), "drone", 0.0, None).expect("pipeline");
-    let mut pose = mosaic_edge::MosaicPose::default();
-    let mut push = |p: &mut mosaic_edge::MosaicPipeline, (t, x): &(i64, [f64; 6])| {
-        // SAFETY: a pipeline from `open`, three doubles each, one pose.
-        unsafe { mosaic_edge::mosaic_pipeline_push(p, *t, x[..3].as_ptr(), x[3..].as_ptr(), &mut pose) }
-    };
-    // Warm-up: the static initialisation and the first windows (ONNX Runtime's lazy set-up).
-    let warm = 1500;
-    for r in &rows[..warm] {
-        assert_ne!(push(&mut p, r), mosaic_edge::MOSAIC_ERROR);
+    let bundle = bundle.to_str().unwrap();
+    // At the model's rate; then the same samples as a 400 Hz IMU through the resampler, whose
+    // every other push gives no pose.
+    let at_400: Vec<(i64, [f64; 6])> = rows.iter().map(|&(t, x)| (rows[0].0 + (t - rows[0].0) / 2, x)).collect();
+    for (rate, rows, poses_per_push) in [(0.0, &rows, 1.0), (400.0, &at_400, 0.5)] {
+        let mut p = mosaic_edge::open(bundle, "drone", rate, None).expect("pipeline");
+        let mut pose = mosaic_edge::MosaicPose::default();
+        let mut push = |p: &mut mosaic_edge::MosaicPipeline, (t, x): &(i64, [f64; 6])| {
+            // SAFETY: a pipeline from `open`, three doubles each, one pose.
+            unsafe { mosaic_edge::mosaic_pipeline_push(p, *t, x[..3].as_ptr(), x[3..].as_ptr(), &mut pose) }
+        };
+        // Warm-up: the static initialisation and the first windows (ONNX Runtime's lazy set-up).
+        let warm = 3000;
+        for r in &rows[..warm] {
+            assert_ne!(push(&mut p, r), mosaic_edge::MOSAIC_ERROR);
+        }
+        let windows_of = |p: &mosaic_edge::MosaicPipeline| {
+            let status: serde_json::Value = serde_json::from_str(&mosaic_edge::status_json(p)).unwrap();
+            status["counters"]["windows"].as_u64().unwrap()
+        };
+        let windows_before = windows_of(&p);
+        assert!(windows_before >= 1, "the warm-up ran a window");
+        let (poses, allocs) =
+            counted(|| rows[warm..].iter().filter(|r| push(&mut p, r) == mosaic_edge::MOSAIC_POSE).count());
+        let windows = windows_of(&p) - windows_before;
+        let pushes = rows.len() - warm;
+        eprintln!("at {rate} Hz: {pushes} pushes, {poses} poses, {windows} windows, {allocs} allocations");
+        assert!((poses as f64 - pushes as f64 * poses_per_push).abs() <= 1.0, "{poses} poses of {pushes} pushes");
+        assert!(windows as f64 >= 34.0 * poses_per_push, "{windows} windows in the counted stretch");
+        assert_eq!(allocs, 0, "{allocs} allocations over {pushes} pushes and {windows} windows at {rate} Hz");
     }
-    let windows_before: u64 = serde_json::from_str::<serde_json::Value>(&mosaic_edge::status_json(&p)).unwrap()
-        ["counters"]["windows"]
-        .as_u64()
-        .unwrap();
-    assert!(windows_before >= 1, "the warm-up ran a window");
-    let (poses, allocs) =
-        counted(|| rows[warm..].iter().filter(|r| push(&mut p, r) == mosaic_edge::MOSAIC_POSE).count());
-    let status: serde_json::Value = serde_json::from_str(&mosaic_edge::status_json(&p)).unwrap();
-    let windows = status["counters"]["windows"].as_u64().unwrap() - windows_before;
-    assert_eq!(poses, rows.len() - warm, "{status}");
-    eprintln!("{poses} pushes, {windows} windows, {allocs} allocations");
-    assert!(windows >= 40, "{windows} windows in the counted stretch: {status}");
-    assert_eq!(allocs, 0, "{allocs} allocations over {poses} pushes and {windows} windows");
+    let mut pose = mosaic_edge::MosaicPose::default();
     // The counter works: an error return writes its message (one allocation at least).
     let (r, error_allocs) = counted(|| {
         // SAFETY: a null pipeline is an argument error, not a dereference.

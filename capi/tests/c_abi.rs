@@ -17,18 +17,24 @@ fn repo() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
 }
 
-/// The file cargo builds for `target` (`--lib` or `--bin NAME`) of `package` in this test's
-/// profile whose name ends with `suffix`. A test build makes the crate's rlib only, so the shared
-/// library is asked for as a C project's build would; the `mosaic` binary is the replay to match.
-fn built(package: &str, target: &[&str], name: &str, suffix: &str) -> PathBuf {
-    let mut cargo = Command::new(env!("CARGO"));
-    cargo.args(["build", "--offline", "--locked", "-p", package, "--message-format=json"]).args(target);
-    if !cfg!(debug_assertions) {
-        cargo.arg("--release");
-    }
-    let out = cargo.current_dir(repo()).output().unwrap();
-    assert!(out.status.success(), "cargo build -p {package}:\n{}", String::from_utf8_lossy(&out.stderr));
-    String::from_utf8_lossy(&out.stdout)
+/// The files cargo builds for the workspace's libraries and binaries in this test's profile:
+/// `libmosaic_edge.so` (a test build of this crate alone makes its rlib only, so the shared library
+/// is asked for as a C project's build would) and the `mosaic` binary, the replay to match. The
+/// whole workspace is asked for so that the dependencies resolve with the features of a workspace
+/// test run, whose builds are then reused rather than rebuilt with this crate's features alone.
+fn built(name: &str, suffix: &str) -> PathBuf {
+    static OUTPUT: std::sync::OnceLock<String> = std::sync::OnceLock::new();
+    let stdout = OUTPUT.get_or_init(|| {
+        let mut cargo = Command::new(env!("CARGO"));
+        cargo.args(["build", "--offline", "--locked", "--workspace", "--lib", "--bins", "--message-format=json"]);
+        if !cfg!(debug_assertions) {
+            cargo.arg("--release");
+        }
+        let out = cargo.current_dir(repo()).output().unwrap();
+        assert!(out.status.success(), "cargo build --workspace:\n{}", String::from_utf8_lossy(&out.stderr));
+        String::from_utf8_lossy(&out.stdout).into_owned()
+    });
+    stdout
         .lines()
         .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
         .filter(|m| m["reason"] == "compiler-artifact" && m["target"]["name"] == name)
@@ -95,7 +101,7 @@ fn rust_tum(csv: &Path) -> Vec<String> {
 
 /// The C program, compiled with warnings as errors and linked with the shared library.
 fn c_program(dir: &Path) -> PathBuf {
-    let lib_dir = built("mosaic-capi", &["--lib"], "mosaic_edge", ".so").parent().unwrap().to_path_buf();
+    let lib_dir = built("mosaic_edge", ".so").parent().unwrap().to_path_buf();
     std::fs::create_dir_all(dir).unwrap();
     let exe = dir.join("replay_csv");
     let cc = Command::new("cc")
@@ -140,7 +146,7 @@ fn run_c(exe: &Path, csv: &Path, rate: Option<&str>) -> (serde_json::Value, Vec<
 
 /// `mosaic replay`'s trajectory of the sequence folder `seq`, without its header.
 fn replay_tum(seq: &Path) -> Vec<String> {
-    let mosaic = built("mosaic-firmware-host", &["--bin", "mosaic"], "mosaic", "/mosaic");
+    let mosaic = built("mosaic", "/mosaic");
     let out = seq.join("replay");
     let replay =
         Command::new(mosaic).current_dir(repo()).args(["replay", "--seq"]).arg(seq).arg("--out").arg(&out).output();

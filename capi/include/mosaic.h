@@ -9,7 +9,8 @@
  * poses in the filter's world frame (z up, gravity along -z, yaw 0 at the start).
  *
  * One pipeline per thread: the calls on one handle must not run concurrently. Pushing a sample
- * allocates nothing. No call unwinds into C: an internal failure is reported as an error. */
+ * allocates nothing. No call unwinds into C: an internal failure is reported as an error.
+ * mosaic_pipeline_free waits for a window in flight on the inference thread and stops it. */
 #ifndef MOSAIC_H
 #define MOSAIC_H
 
@@ -39,6 +40,14 @@ typedef struct MosaicPose {
     uint8_t updated;
 } MosaicPose;
 
+/* Flags of mosaic_pipeline_new. */
+/* Run the network on an inference thread of its own (at nice 10, below the pushing thread), as
+ * `mosaic serve` does: a push then costs the filter only, a window is handed over at its due
+ * sample and its result applied at a later push (a few samples later at 200 Hz). Without it the
+ * network runs inside the push at each window's due sample, as `mosaic serve --inline` and
+ * `mosaic replay` do. */
+#define MOSAIC_INFERENCE_THREAD 1u
+
 /* Return values of mosaic_pipeline_push. */
 #define MOSAIC_POSE 1     /* a pose was written to *out */
 #define MOSAIC_NO_POSE 0  /* initialising, or the sample was dropped (counted; see the status) */
@@ -50,9 +59,10 @@ typedef struct MosaicPose {
  * the samples as they come; another rate resamples them onto the model's 200 Hz grid as
  * `mosaic serve --imu-rate-hz` does, and a push then gives the pose of the last grid sample it
  * completes (MOSAIC_NO_POSE when it completes none). `ort_library` may be NULL (see above).
- * Returns NULL on error, with the reason in mosaic_last_error(). */
+ * `flags`: 0, or MOSAIC_INFERENCE_THREAD. Returns NULL on error, with the reason in
+ * mosaic_last_error(). */
 MosaicPipeline *mosaic_pipeline_new(const char *bundle_dir, const char *carrier, double imu_rate_hz,
-                                    const char *ort_library);
+                                    const char *ort_library, uint32_t flags);
 
 /* Feeds one IMU sample. Returns MOSAIC_POSE, MOSAIC_NO_POSE or MOSAIC_ERROR. Bad samples (NaN,
  * a timestamp that does not advance) are dropped and counted, not errors. */
@@ -61,7 +71,7 @@ int mosaic_pipeline_push(MosaicPipeline *pipeline, int64_t t_ns, const double ac
 
 /* Writes the pipeline's status as a JSON object (NUL-terminated) into buf[0..len): the phase,
  * why it is still initialising, whether the gyroscope looks like it is not in rad/s, every
- * counter, and the resampler's counters (null without one). Returns the length the document needs, without the NUL; the document is complete
+ * counter, and the resampler's and the inference thread's counters (null without them). Returns the length the document needs, without the NUL; the document is complete
  * when that is less than `len` (call with len 0 to size the buffer). Returns 0 on error. */
 size_t mosaic_pipeline_status_json(const MosaicPipeline *pipeline, char *buf, size_t len);
 

@@ -18,6 +18,7 @@ use std::path::PathBuf;
 
 use mosaic_runtime::bundle::{Bundle, CARRIERS};
 use mosaic_runtime::imu::ImuSample;
+use mosaic_runtime::inference_worker::InferenceWorker;
 use mosaic_runtime::model::{ModelOptions, MosaicModel, YawAverage};
 use mosaic_runtime::onnx::{OrtConfig, OrtRuntime};
 use mosaic_runtime::pipeline::{Phase, Pipeline, PipelineConfig, PoseEstimate};
@@ -36,7 +37,28 @@ pub struct MosaicPipeline {
     pipeline: Pipeline,
     /// An IMU at another rate than the model's onto the model's grid (`imu_rate_hz`).
     resampler: Option<Resampler>,
+    /// The network on a thread of its own (`MOSAIC_INFERENCE_THREAD`); `None`: inline.
+    worker: Option<InferenceWorker>,
     _runtime: OrtRuntime,
+}
+
+impl MosaicPipeline {
+    /// One sample on the model's grid through the pipeline: with the worker, a finished result
+    /// is applied first and a window that falls due is handed over after, as `mosaic serve` does.
+    fn push_grid(&mut self, s: &ImuSample) -> Result<Option<PoseEstimate>, String> {
+        let applied = match self.worker.as_mut() {
+            Some(w) => w.poll_apply(&mut self.pipeline).map_err(|e| e.to_string())?.unwrap_or(false),
+            None => false,
+        };
+        let pose = self.pipeline.push(s);
+        if let Some(w) = self.worker.as_mut() {
+            w.submit(&self.pipeline);
+        }
+        Ok(pose.map(|mut p| {
+            p.updated |= applied;
+            p
+        }))
+    }
 }
 
 /// One pose estimate, as `MosaicPose` in `mosaic.h`.
@@ -111,13 +133,19 @@ unsafe fn text<'a>(p: *const c_char, what: &str) -> Result<Option<&'a str>, Stri
     s.to_str().map(Some).map_err(|_| format!("{what} is not UTF-8"))
 }
 
-/// Opens the bundle and builds the pipeline as `mosaic serve --inline` does, with the resampler
-/// of `serve --imu-rate-hz` when `imu_rate_hz` is positive and more than 1 % off the bundle's.
+/// `mosaic_pipeline_new`'s flag: the network on an inference thread of its own.
+pub const MOSAIC_INFERENCE_THREAD: u32 = 1;
+
+/// Opens the bundle and builds the pipeline as `mosaic serve` does: the network inline (as
+/// `serve --inline`), or on an inference thread at nice 10 with `inference_thread` (as `serve`),
+/// and the resampler of `serve --imu-rate-hz` when `imu_rate_hz` is positive and more than 1 %
+/// off the bundle's.
 pub fn open(
     bundle_dir: &str,
     carrier: &str,
     imu_rate_hz: f64,
     ort_library: Option<&str>,
+    inference_thread: bool,
 ) -> Result<MosaicPipeline, String> {
     if imu_rate_hz.is_nan() || imu_rate_hz < 0.0 {
         return Err(format!("imu_rate_hz {imu_rate_hz}: a rate in Hz, or 0 for the model's"));
@@ -139,8 +167,19 @@ pub fn open(
     } else {
         None
     };
-    let pipeline = Pipeline::new(Some(model), cfg).map_err(|e| e.to_string())?;
-    Ok(MosaicPipeline { pipeline, resampler, _runtime: runtime })
+    let (pipeline, worker) = if inference_thread {
+        let pipeline = Pipeline::new(None, cfg.for_model_elsewhere(&model)).map_err(|e| e.to_string())?;
+        let worker = InferenceWorker::with_setup(model, || {
+            // Below the pushing thread; a failure leaves it at its inherited priority.
+            let _ = mosaic_sched::set_low_priority(mosaic_sched::LowPriority::Nice(10));
+            Ok(())
+        })
+        .map_err(|e| e.to_string())?;
+        (pipeline, Some(worker))
+    } else {
+        (Pipeline::new(Some(model), cfg).map_err(|e| e.to_string())?, None)
+    };
+    Ok(MosaicPipeline { pipeline, resampler, worker, _runtime: runtime })
 }
 
 /// Opens a pipeline (`mosaic.h`). Returns null on error, with the reason in
@@ -154,6 +193,7 @@ pub unsafe extern "C" fn mosaic_pipeline_new(
     carrier: *const c_char,
     imu_rate_hz: f64,
     ort_library: *const c_char,
+    flags: u32,
 ) -> *mut MosaicPipeline {
     clear_error();
     guarded(std::ptr::null_mut(), || {
@@ -162,7 +202,13 @@ pub unsafe extern "C" fn mosaic_pipeline_new(
             unsafe { (text(bundle_dir, "bundle_dir")?, text(carrier, "carrier")?, text(ort_library, "ort_library")?) };
         let dir = dir.ok_or("bundle_dir is null")?;
         let carrier = carrier.ok_or("carrier is null")?;
-        Ok(Box::into_raw(Box::new(open(dir, carrier, imu_rate_hz, ort)?)))
+        if flags & !MOSAIC_INFERENCE_THREAD != 0 {
+            return Err(format!(
+                "flags {flags:#x}: unknown bits (MOSAIC_INFERENCE_THREAD is {MOSAIC_INFERENCE_THREAD})"
+            ));
+        }
+        let pipeline = open(dir, carrier, imu_rate_hz, ort, flags & MOSAIC_INFERENCE_THREAD != 0)?;
+        Ok(Box::into_raw(Box::new(pipeline)))
     })
 }
 
@@ -187,16 +233,19 @@ pub unsafe extern "C" fn mosaic_pipeline_push(
         let (p, acc, gyro) = unsafe { (&mut *pipeline, &*acc_mps2.cast::<[f64; 3]>(), &*gyro_rps.cast::<[f64; 3]>()) };
         let sample = ImuSample::new(t_ns, *acc, *gyro);
         let pose = match p.resampler.as_mut() {
-            None => p.pipeline.push(&sample),
+            None => p.push_grid(&sample)?,
             // The grid samples this one completes (none, one, or more after a long interval):
             // the last one's pose, marked updated when any of them was.
-            Some(r) => r.push(&sample).iter().fold(None, |last: Option<PoseEstimate>, s| match p.pipeline.push(s) {
-                Some(mut pose) => {
-                    pose.updated |= last.is_some_and(|l| l.updated);
-                    Some(pose)
+            Some(r) => {
+                let mut last: Option<PoseEstimate> = None;
+                for s in &r.push(&sample) {
+                    if let Some(mut pose) = p.push_grid(s)? {
+                        pose.updated |= last.is_some_and(|l| l.updated);
+                        last = Some(pose);
+                    }
                 }
-                None => last,
-            }),
+                last
+            }
         };
         match pose {
             Some(pose) => {
@@ -218,6 +267,7 @@ pub fn status_json(p: &MosaicPipeline) -> String {
         "gyro_units_suspect": pipe.gyro_units_problem().map(|e| e.to_string()),
         "counters": pipe.counters(),
         "resampler": p.resampler.as_ref().map(Resampler::counters),
+        "inference_worker": p.worker.as_ref().map(InferenceWorker::counters),
     })
     .to_string()
 }

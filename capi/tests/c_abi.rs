@@ -3,9 +3,10 @@
 //! first 20 s through it and writes TUM lines; they must equal, character for character, those of
 //! the same pipeline driven from Rust and those of `mosaic replay`, and its status must count
 //! every sample. The same 4,000 samples stamped 2.5 ms apart (a 400 Hz IMU) must give, told the
-//! rate, the replay's resampled trajectory, and untold, no window update. The C program also
-//! checks the error paths (a null argument, a missing bundle, an unknown carrier, a negative rate,
-//! a short status buffer).
+//! rate, the replay's resampled trajectory, and untold, no window update. With the network on
+//! its own thread it must apply every window and track the inline run. The C program also checks
+//! the error paths (a null argument, a missing bundle, an unknown carrier, a negative rate, an
+//! unknown flag, a short status buffer).
 #![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
 use std::path::{Path, PathBuf};
@@ -82,7 +83,7 @@ fn tum_line(pose: &mosaic_edge::MosaicPose) -> String {
 /// TUM lines of the pipeline driven from Rust.
 fn rust_tum(csv: &Path) -> Vec<String> {
     let bundle = repo().join("models/mosaic-v1");
-    let mut p = mosaic_edge::open(bundle.to_str().unwrap(), "drone", 0.0, None).expect("pipeline");
+    let mut p = mosaic_edge::open(bundle.to_str().unwrap(), "drone", 0.0, None, false).expect("pipeline");
     let mut lines = Vec::new();
     for row in std::fs::read_to_string(csv).unwrap().lines().skip(1) {
         let v: Vec<f64> = row.split(',').skip(1).map(|c| c.parse().unwrap()).collect();
@@ -127,14 +128,12 @@ fn c_program(dir: &Path) -> PathBuf {
     exe
 }
 
-/// Runs the C program on `csv` (at `rate`, if any): its status document and TUM lines.
-fn run_c(exe: &Path, csv: &Path, rate: Option<&str>) -> (serde_json::Value, Vec<String>) {
-    let tum = csv.with_file_name(format!("c_{}.tum", rate.unwrap_or("0")));
+/// Runs the C program on `csv` with `extra` arguments (rate, flags, pacing): its status document
+/// and TUM lines.
+fn run_c(exe: &Path, csv: &Path, extra: &[&str]) -> (serde_json::Value, Vec<String>) {
+    let tum = csv.with_file_name(format!("c_{}.tum", extra.join("_")));
     let mut cmd = Command::new(exe);
-    cmd.current_dir(repo()).arg(repo().join("models/mosaic-v1")).arg("drone").arg(csv).arg(&tum);
-    if let Some(r) = rate {
-        cmd.arg(r);
-    }
+    cmd.current_dir(repo()).arg(repo().join("models/mosaic-v1")).arg("drone").arg(csv).arg(&tum).args(extra);
     let run = cmd.output().unwrap();
     let stderr = String::from_utf8_lossy(&run.stderr);
     assert!(run.status.success(), "the C program failed ({}):\n{stderr}", run.status);
@@ -161,7 +160,7 @@ fn c_program_streams_through_the_header_and_gets_the_replays_poses() {
     let dir = std::env::temp_dir().join(format!("mosaic-capi-{}", std::process::id()));
     let exe = c_program(&dir);
     let csv = euroc_head(&dir.join("at_200"), SAMPLES, 1);
-    let (status, from_c) = run_c(&exe, &csv, None);
+    let (status, from_c) = run_c(&exe, &csv, &[]);
     assert_eq!(status["phase"], "running", "{status}");
     assert_eq!(status["counters"]["samples_in"], SAMPLES as u64, "{status}");
     assert!(status["counters"]["windows"].as_u64().unwrap() >= 10, "{status}");
@@ -179,14 +178,57 @@ fn c_program_streams_through_the_header_and_gets_the_replays_poses() {
 
     // A 400 Hz IMU: told its rate, the C interface resamples it as replay does.
     let csv = euroc_head(&dir.join("at_400"), SAMPLES, 2);
-    let (status, resampled) = run_c(&exe, &csv, Some("400"));
+    let (status, resampled) = run_c(&exe, &csv, &["400"]);
     assert_eq!(status["resampler"]["samples_in"], SAMPLES as u64, "{status}");
     assert_eq!(status["counters"]["windows_skipped_rate"], 0, "{status}");
     assert!(status["counters"]["updates_accepted"].as_u64().unwrap() >= 10, "{status}");
     assert_eq!(replay_tum(csv.parent().unwrap()), resampled, "at 400 Hz, against mosaic replay's resampling");
     // Untold, its windows span half the model's time and give no update.
-    let (status, _) = run_c(&exe, &csv, None);
+    let (status, _) = run_c(&exe, &csv, &[]);
     assert!(status["counters"]["windows_skipped_rate"].as_u64().unwrap() >= 5, "{status}");
     assert_eq!(status["counters"]["updates_accepted"], 0, "{status}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// With `MOSAIC_INFERENCE_THREAD` and the 200 Hz stream pushed at 4x real time (1.25 ms per
+/// sample), every window goes to the inference thread and is applied (none dropped or stale),
+/// with the inline run's windows, and the trajectory stays within centimetres of the inline one
+/// (an update lands a few samples after its due sample), as `serve`'s worker does.
+#[test]
+fn c_program_on_the_inference_thread_applies_every_window_and_tracks_the_inline_run() {
+    let dir = std::env::temp_dir().join(format!("mosaic-capi-worker-{}", std::process::id()));
+    let exe = c_program(&dir);
+    let csv = euroc_head(&dir.join("seq"), SAMPLES, 1);
+    let (inline_status, inline) = run_c(&exe, &csv, &[]);
+    let (status, threaded) = run_c(&exe, &csv, &["0", "1", "1250"]);
+    let w = &status["inference_worker"];
+    let windows = inline_status["counters"]["windows"].as_u64().unwrap();
+    assert!(windows >= 10, "{inline_status}");
+    assert_eq!(status["counters"]["windows"], windows, "{status}");
+    assert_eq!(w["submitted"], windows, "{w}");
+    assert_eq!(w["applied"], windows, "{w}");
+    for k in ["dropped_busy", "dropped_missed", "results_stale", "failed"] {
+        assert_eq!(w[k], 0, "{k}: {w}");
+    }
+    assert!(inline_status["inference_worker"].is_null(), "{inline_status}");
+    assert_eq!(threaded.len(), inline.len(), "pose count");
+    let xyz = |l: &str| -> (String, [f64; 3]) {
+        let f: Vec<&str> = l.split(' ').collect();
+        (f[0].to_string(), [f[1].parse().unwrap(), f[2].parse().unwrap(), f[3].parse().unwrap()])
+    };
+    let mut d: Vec<f64> = threaded
+        .iter()
+        .zip(&inline)
+        .map(|(a, b)| {
+            let ((ta, pa), (tb, pb)) = (xyz(a), xyz(b));
+            assert_eq!(ta, tb, "pose times");
+            (0..3).map(|i| (pa[i] - pb[i]).powi(2)).sum::<f64>().sqrt()
+        })
+        .collect();
+    let last = *d.last().unwrap();
+    d.sort_by(f64::total_cmp);
+    let median = d[d.len() / 2];
+    eprintln!("inference thread against inline: median {median:.4} m, last {last:.4} m");
+    assert!(median < 0.15 && last < 0.3, "median {median} m, last {last} m");
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -1,7 +1,7 @@
 //! Pushing samples through the C interface allocates nothing once the pipeline runs: EuRoC
 //! V1_01's first 60 s (after a 15 s warm-up, 36 windows of network inference), and the same
-//! samples as a 400 Hz IMU through the resampler, counted by a global allocator on the pushing
-//! thread; an error return (a null argument) is counted apart.
+//! samples as a 400 Hz IMU through the resampler, and with the network on its own thread, counted
+//! by a global allocator on the pushing thread; an error return (a null argument) is counted apart.
 #![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
 #[path = "../../runtime/tests/common/thread_alloc.rs"]
@@ -36,10 +36,19 @@ fn c_push_allocates_nothing_after_the_first_window() {
     // At the model's rate; then the same samples as a 400 Hz IMU through the resampler, whose
     // every other push gives no pose.
     let at_400: Vec<(i64, [f64; 6])> = rows.iter().map(|&(t, x)| (rows[0].0 + (t - rows[0].0) / 2, x)).collect();
-    for (rate, rows, poses_per_push) in [(0.0, &rows, 1.0), (400.0, &at_400, 0.5)] {
-        let mut p = mosaic_edge::open(bundle, "drone", rate, None).expect("pipeline");
+    // And with the network on its own thread (its allocations are that thread's; the pushing
+    // thread hands windows over and applies results).
+    for (rate, rows, poses_per_push, thread) in
+        [(0.0, &rows, 1.0, false), (400.0, &at_400, 0.5, false), (0.0, &rows, 1.0, true)]
+    {
+        let mut p = mosaic_edge::open(bundle, "drone", rate, None, thread).expect("pipeline");
         let mut pose = mosaic_edge::MosaicPose::default();
         let mut push = |p: &mut mosaic_edge::MosaicPipeline, (t, x): &(i64, [f64; 6])| {
+            if thread {
+                // 10x real time, so that the inference thread keeps up (a result is applied a
+                // few pushes after its window).
+                std::thread::sleep(std::time::Duration::from_micros(500));
+            }
             // SAFETY: a pipeline from `open`, three doubles each, one pose.
             unsafe { mosaic_edge::mosaic_pipeline_push(p, *t, x[..3].as_ptr(), x[3..].as_ptr(), &mut pose) }
         };
@@ -48,9 +57,13 @@ fn c_push_allocates_nothing_after_the_first_window() {
         for r in &rows[..warm] {
             assert_ne!(push(&mut p, r), mosaic_edge::MOSAIC_ERROR);
         }
+        // Windows run: by the network inline, or applied from the inference thread.
         let windows_of = |p: &mosaic_edge::MosaicPipeline| {
             let status: serde_json::Value = serde_json::from_str(&mosaic_edge::status_json(p)).unwrap();
-            status["counters"]["windows"].as_u64().unwrap()
+            match status["inference_worker"]["applied"].as_u64() {
+                Some(applied) => applied,
+                None => status["counters"]["windows"].as_u64().unwrap(),
+            }
         };
         let windows_before = windows_of(&p);
         assert!(windows_before >= 1, "the warm-up ran a window");
@@ -58,7 +71,9 @@ fn c_push_allocates_nothing_after_the_first_window() {
             counted(|| rows[warm..].iter().filter(|r| push(&mut p, r) == mosaic_edge::MOSAIC_POSE).count());
         let windows = windows_of(&p) - windows_before;
         let pushes = rows.len() - warm;
-        eprintln!("at {rate} Hz: {pushes} pushes, {poses} poses, {windows} windows, {allocs} allocations");
+        eprintln!(
+            "at {rate} Hz (inference thread: {thread}): {pushes} pushes, {poses} poses, {windows} windows, {allocs} allocations"
+        );
         assert!((poses as f64 - pushes as f64 * poses_per_push).abs() <= 1.0, "{poses} poses of {pushes} pushes");
         assert!(windows as f64 >= 34.0 * poses_per_push, "{windows} windows in the counted stretch");
         assert_eq!(allocs, 0, "{allocs} allocations over {pushes} pushes and {windows} windows at {rate} Hz");

@@ -1,20 +1,28 @@
-/* Streams a canonical imu.csv through the C interface (at IMU_RATE_HZ when given) and writes the
- * poses as TUM lines, in the format of `mosaic replay`'s trajectory.tum; prints the status JSON
- * on stdout. Also checks the error paths: a null argument, a bundle that is not there, an unknown
- * carrier, a negative rate, a short status buffer. Used by capi/tests/c_abi.rs. */
+/* Streams a canonical imu.csv through the C interface (at IMU_RATE_HZ, with FLAGS, a push every
+ * US_PER_SAMPLE microseconds, when given) and writes the poses as TUM lines, in the format of
+ * `mosaic replay`'s trajectory.tum; prints the status JSON on stdout. Also checks the error paths:
+ * a null argument, a bundle that is not there, an unknown carrier, a negative rate, an unknown
+ * flag, a short status buffer. Used by capi/tests/c_abi.rs. */
+#define _POSIX_C_SOURCE 199309L /* nanosleep */
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
+#include <time.h>
 
 #include "mosaic.h"
 
 int main(int argc, char **argv) {
-    if (argc != 5 && argc != 6) {
-        fprintf(stderr, "usage: %s BUNDLE_DIR CARRIER IMU_CSV OUT_TUM [IMU_RATE_HZ]\n", argv[0]);
+    if (argc < 5 || argc > 8) {
+        fprintf(stderr, "usage: %s BUNDLE_DIR CARRIER IMU_CSV OUT_TUM [IMU_RATE_HZ [FLAGS [US_PER_SAMPLE]]]\n",
+                argv[0]);
         return 2;
     }
-    double imu_rate_hz = argc == 6 ? atof(argv[5]) : 0.0;
-    MosaicPipeline *p = mosaic_pipeline_new(argv[1], argv[2], imu_rate_hz, NULL);
+    double imu_rate_hz = argc > 5 ? atof(argv[5]) : 0.0;
+    uint32_t flags = argc > 6 ? (uint32_t)strtoul(argv[6], NULL, 0) : 0u;
+    /* Pacing: microseconds between pushes (0: as fast as it goes). */
+    long us_per_sample = argc > 7 ? atol(argv[7]) : 0;
+    struct timespec pace = {us_per_sample / 1000000, (us_per_sample % 1000000) * 1000};
+    MosaicPipeline *p = mosaic_pipeline_new(argv[1], argv[2], imu_rate_hz, NULL, flags);
     if (p == NULL) {
         fprintf(stderr, "mosaic_pipeline_new: %s\n", mosaic_last_error());
         return 1;
@@ -52,6 +60,9 @@ int main(int argc, char **argv) {
             poses++;
         }
         samples++;
+        if (us_per_sample > 0) {
+            nanosleep(&pace, NULL);
+        }
     }
     fclose(in);
     fclose(out);
@@ -76,19 +87,24 @@ int main(int argc, char **argv) {
     }
     mosaic_pipeline_free(p);
     mosaic_pipeline_free(NULL);
-    MosaicPipeline *missing = mosaic_pipeline_new("/nonexistent-bundle", "drone", 0.0, NULL);
+    MosaicPipeline *missing = mosaic_pipeline_new("/nonexistent-bundle", "drone", 0.0, NULL, 0u);
     if (missing != NULL || strstr(mosaic_last_error(), "nonexistent-bundle") == NULL) {
         fprintf(stderr, "a missing bundle was not an error: %s\n", mosaic_last_error());
         return 3;
     }
-    MosaicPipeline *wrong = mosaic_pipeline_new(argv[1], "submarine", 0.0, NULL);
+    MosaicPipeline *wrong = mosaic_pipeline_new(argv[1], "submarine", 0.0, NULL, 0u);
     if (wrong != NULL || strstr(mosaic_last_error(), "unknown carrier") == NULL) {
         fprintf(stderr, "an unknown carrier was not an error: %s\n", mosaic_last_error());
         return 3;
     }
-    MosaicPipeline *negative = mosaic_pipeline_new(argv[1], "drone", -400.0, NULL);
+    MosaicPipeline *negative = mosaic_pipeline_new(argv[1], "drone", -400.0, NULL, 0u);
     if (negative != NULL || strstr(mosaic_last_error(), "imu_rate_hz") == NULL) {
         fprintf(stderr, "a negative rate was not an error: %s\n", mosaic_last_error());
+        return 3;
+    }
+    MosaicPipeline *unknown = mosaic_pipeline_new(argv[1], "drone", 0.0, NULL, 0x10u);
+    if (unknown != NULL || strstr(mosaic_last_error(), "unknown bits") == NULL) {
+        fprintf(stderr, "an unknown flag was not an error: %s\n", mosaic_last_error());
         return 3;
     }
     fprintf(stderr, "%ld samples, %ld poses\n", samples, poses);

@@ -161,9 +161,8 @@ pub fn open(
         MosaicModel::new(&runtime, &bundle, ModelOptions { adapter: false, theta: None }).map_err(|e| e.to_string())?;
     model.set_yaw_average(YawAverage::of_bundle(&bundle).map_err(|e| e.to_string())?).map_err(|e| e.to_string())?;
     let cfg = PipelineConfig { carrier, ..PipelineConfig::default() }.with_bundle_calibration(&bundle);
-    let resampler = if imu_rate_hz > 0.0 && (imu_rate_hz / cfg.model_rate_hz - 1.0).abs() > 0.01 {
-        let r = Resampler::new(imu_rate_hz, cfg.model_rate_hz, cfg.max_gap_s).map_err(|e| e.to_string())?;
-        Some(r)
+    let resampler = if imu_rate_hz > 0.0 {
+        Resampler::unless_at(imu_rate_hz, cfg.model_rate_hz, cfg.max_gap_s).map_err(|e| e.to_string())?
     } else {
         None
     };

@@ -215,9 +215,9 @@ fn main() -> Result<()> {
                 plot: true,
                 oracle,
                 floor: oracle.is_none(),
+                filter,
                 ..replay::ReplayOptions::quiet(&model, adapter.as_deref())
-            }
-            .with_flags(filter);
+            };
             let r = replay::replay(&rt, &opts, &s, &out)?;
             replay::print_summary(&r);
             replay::print_written(&out, &r);
@@ -243,9 +243,9 @@ fn main() -> Result<()> {
                 progress: interactive,
                 plot: !no_plots,
                 floor: true,
+                filter,
                 ..replay::ReplayOptions::quiet(&model, adapter.as_deref())
-            }
-            .with_flags(filter);
+            };
             let rep = eval::eval(&rt, &opts, &suite, &out, &abl, adapter_carrier.as_deref())?;
             println!("{}", eval::markdown(&rep));
             println!("wrote {}/eval.md and eval.json", out.display());
@@ -276,9 +276,7 @@ fn main() -> Result<()> {
                 plot: true,
                 oracle: None,
                 floor: true,
-                zero_velocity: true,
-                keep_stance_segments: false,
-                yaw_average: true,
+                filter: replay::FilterFlags::default(),
             };
             println!("MosaicIMU Edge demo: replaying {} with models/mosaic-v1", seq.display());
             let r = replay::replay(&rt, &opts, &s, &out)?;

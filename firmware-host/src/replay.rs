@@ -35,6 +35,19 @@ pub struct FilterFlags {
     pub no_yaw_average: bool,
 }
 
+impl FilterFlags {
+    /// The zero-velocity settings of these flags: `--no-zupt` turns the updates off,
+    /// `--keep-stance-segments` keeps the network's segment updates over a stance.
+    pub fn apply_zero_velocity(&self, cfg: &mut PipelineConfig) {
+        if self.no_zupt {
+            cfg.zero_velocity = ZuptConfig::off();
+        }
+        if self.keep_stance_segments {
+            cfg.zero_velocity.skip_segments_with_stance = false;
+        }
+    }
+}
+
 /// Options shared by replay and eval.
 #[derive(Debug, Clone)]
 pub struct ReplayOptions {
@@ -50,16 +63,10 @@ pub struct ReplayOptions {
     /// Also run the filter on ground-truth velocities on all axes (the floor under the
     /// network-aided ATE) when the sequence has ground truth.
     pub floor: bool,
-    /// Zero-velocity updates for the carriers that use them (`PipelineConfig::zero_velocity`);
-    /// `false` turns them off in every run of the replay (network, floor, dead reckoning).
-    pub zero_velocity: bool,
-    /// Keep the network segment updates over segments with a zero-velocity update
-    /// (`--keep-stance-segments`; by default they are left out,
-    /// `ZuptConfig::skip_segments_with_stance`).
-    pub keep_stance_segments: bool,
-    /// Yaw averaging as the bundle's manifest asks (`yaw_average`; `false`: off,
-    /// `--no-yaw-average`); see `mosaic_runtime::model::YawAverage`.
-    pub yaw_average: bool,
+    /// The zero-velocity and yaw-averaging flags, for every run of the replay (network, floor,
+    /// dead reckoning); the default keeps the bundle's yaw averaging and the zero-velocity
+    /// updates of the carriers that use them (`PipelineConfig::zero_velocity`).
+    pub filter: FilterFlags,
 }
 
 impl ReplayOptions {
@@ -73,19 +80,7 @@ impl ReplayOptions {
             plot: false,
             oracle: None,
             floor: false,
-            zero_velocity: true,
-            keep_stance_segments: false,
-            yaw_average: true,
-        }
-    }
-
-    /// These options with the command line's filter and window flags.
-    pub fn with_flags(self, f: FilterFlags) -> Self {
-        Self {
-            zero_velocity: !f.no_zupt,
-            keep_stance_segments: f.keep_stance_segments,
-            yaw_average: !f.no_yaw_average,
-            ..self
+            filter: FilterFlags::default(),
         }
     }
 }
@@ -435,7 +430,7 @@ pub fn open_model(rt: &OrtRuntime, opts: &ReplayOptions) -> Result<(Bundle, Mosa
         None => None,
     };
     let mut model = MosaicModel::new(rt, &bundle, ModelOptions { adapter: theta.is_some(), theta })?;
-    if opts.yaw_average {
+    if !opts.filter.no_yaw_average {
         model.set_yaw_average(YawAverage::of_bundle(&bundle)?)?;
     }
     Ok((bundle, model))
@@ -450,18 +445,6 @@ fn carrier_index(opts: &ReplayOptions, seq: &Sequence) -> Result<usize> {
     match &opts.carrier {
         Some(name) => carrier_by_name(name),
         None => Ok(seq.carrier.unwrap_or(3)),
-    }
-}
-
-/// The zero-velocity settings of the command-line flags: `--no-zupt` turns the updates off,
-/// `--keep-stance-segments` keeps the network's segment updates over a stance. Shared by
-/// `replay`, `eval` and `serve`, so that they run the same filter.
-pub fn apply_zero_velocity_flags(cfg: &mut PipelineConfig, no_zupt: bool, keep_stance_segments: bool) {
-    if no_zupt {
-        cfg.zero_velocity = ZuptConfig::off();
-    }
-    if keep_stance_segments {
-        cfg.zero_velocity.skip_segments_with_stance = false;
     }
 }
 
@@ -491,8 +474,8 @@ pub fn replay(rt: &OrtRuntime, opts: &ReplayOptions, seq: &Sequence, out: &Path)
         None => (seq, None),
     };
     cfg.ekf.gravity_mps2 = seq.gravity_mps2;
-    apply_zero_velocity_flags(&mut cfg, !opts.zero_velocity, opts.keep_stance_segments);
-    let zero_velocity = if !opts.zero_velocity {
+    opts.filter.apply_zero_velocity(&mut cfg);
+    let zero_velocity = if opts.filter.no_zupt {
         ZeroVelocityUse::OffByFlag
     } else if cfg.zero_velocity.enabled_for(carrier) {
         ZeroVelocityUse::On

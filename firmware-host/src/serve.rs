@@ -26,7 +26,7 @@ use mosaic_runtime::pipeline::{Pipeline, PipelineConfig, PipelineCounters, PoseE
 use mosaic_runtime::resample::{RateProbe, Resampler, MAX_INPUT_HZ, PROBE_INTERVALS};
 
 use crate::emulate::WireProtocol;
-use crate::replay::{apply_zero_velocity_flags, open_model, write_tum_line, FilterFlags, ReplayOptions, TUM_HEADER};
+use crate::replay::{open_model, write_tum_line, FilterFlags, ReplayOptions, TUM_HEADER};
 use crate::serial::{SerialImuSource, SourceError};
 
 /// Arguments of `mosaic serve`.
@@ -415,13 +415,14 @@ impl AutoRate {
     }
 }
 
-/// The resampler for `--imu-rate-hz`, or none when the stream is at the model's rate (within
-/// 1 %, where the training data were not resampled either).
+/// The resampler for `--imu-rate-hz`, or none when the stream is at the model's rate
+/// ([`Resampler::unless_at`]).
 fn resampler_for(rate: f64, model_rate_hz: f64, max_gap_s: f64) -> Result<Option<Resampler>> {
-    if (rate / model_rate_hz - 1.0).abs() <= 0.01 {
+    let Some(r) =
+        Resampler::unless_at(rate, model_rate_hz, max_gap_s).with_context(|| format!("--imu-rate-hz {rate}"))?
+    else {
         return Ok(None);
-    }
-    let r = Resampler::new(rate, model_rate_hz, max_gap_s).with_context(|| format!("--imu-rate-hz {rate}"))?;
+    };
     let filter = if r.filters() {
         format!(
             "low-passed at {} Hz (twice, as the training data), delay {:.2} ms compensated, then ",
@@ -463,10 +464,10 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
         .iter()
         .position(|c| *c == args.carrier)
         .with_context(|| format!("unknown carrier `{}`", args.carrier))?;
-    let opts = ReplayOptions::quiet(&args.model, args.adapter.as_deref()).with_flags(args.filter);
+    let opts = ReplayOptions { filter: args.filter, ..ReplayOptions::quiet(&args.model, args.adapter.as_deref()) };
     let (bundle, model) = open_model(rt, &opts)?;
     let mut cfg = PipelineConfig { carrier, ..PipelineConfig::default() }.with_bundle_calibration(&bundle);
-    apply_zero_velocity_flags(&mut cfg, args.filter.no_zupt, args.filter.keep_stance_segments);
+    args.filter.apply_zero_velocity(&mut cfg);
     let model_rate_hz = cfg.model_rate_hz;
     let max_gap_s = cfg.max_gap_s;
     let (mut resampler, mut auto_rate) = match args.imu_rate_hz {

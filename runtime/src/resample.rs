@@ -41,6 +41,10 @@ pub const ANTI_ALIAS_HZ: f64 = 90.0;
 /// training conversion does: a 200 Hz recording is not filtered).
 const FILTER_ABOVE: f64 = 1.01;
 
+/// An input within this fraction of the grid's rate is taken to be at it and not resampled
+/// ([`Resampler::unless_at`]): the training data were not resampled either.
+pub const SAME_RATE_TOLERANCE: f64 = 0.01;
+
 /// Errors of the resampler's configuration.
 #[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
 pub enum ResampleError {
@@ -255,6 +259,16 @@ impl Resampler {
             next_grid_ns: 0,
             counters: ResampleCounters::default(),
         })
+    }
+
+    /// [`Resampler::new`], or `None` when `input_rate_hz` is within [`SAME_RATE_TOLERANCE`] of
+    /// `output_rate_hz` (the samples then go on as they come). The rule `serve --imu-rate-hz`,
+    /// replay's resampling of a recording and the C interface share.
+    pub fn unless_at(input_rate_hz: f64, output_rate_hz: f64, max_gap_s: f64) -> Result<Option<Self>, ResampleError> {
+        if (input_rate_hz / output_rate_hz - 1.0).abs() <= SAME_RATE_TOLERANCE {
+            return Ok(None);
+        }
+        Self::new(input_rate_hz, output_rate_hz, max_gap_s).map(Some)
     }
 
     /// The input rate the resampler was made for, Hz.
@@ -492,6 +506,11 @@ mod tests {
         assert!(matches!(Resampler::new(f64::NAN, 200.0, 0.05), Err(ResampleError::BadRate { .. })));
         assert!(matches!(Resampler::new(40.0, 200.0, 0.05), Err(ResampleError::BadRate { .. })));
         assert!(Resampler::new(MAX_INPUT_HZ, 200.0, 0.05).is_ok());
+        // Within 1 % of the grid the samples go on as they come; further off they are resampled.
+        assert!(Resampler::unless_at(201.9, 200.0, 0.05).expect("rate").is_none());
+        assert!(Resampler::unless_at(198.1, 200.0, 0.05).expect("rate").is_none());
+        assert!(Resampler::unless_at(202.1, 200.0, 0.05).expect("rate").is_some());
+        assert!(Resampler::unless_at(200_000.0, 200.0, 0.05).is_err());
         let e = Resampler::new(200_000.0, 200.0, 0.05).expect_err("a rate no IMU has");
         assert!(matches!(e, ResampleError::BadRate { .. }));
         assert!(e.to_string().contains("timestamps in microseconds"), "{e}");

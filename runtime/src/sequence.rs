@@ -120,12 +120,9 @@ impl Sequence {
     /// ground truth is interpolated at the new sample times (position and velocity linearly,
     /// attitude by slerp; held at the ends): a model's input rate from any recording.
     pub fn resampled_unless_at(&self, rate_hz: f64, max_gap_s: f64) -> Result<Option<(Self, f64)>, Error> {
-        let from = match self.imu_rate_hz() {
-            Some(r) if (r / rate_hz - 1.0).abs() > 0.01 => r,
-            _ => return Ok(None),
-        };
-        let mut r =
-            Resampler::new(from, rate_hz, max_gap_s).map_err(|e| Error::Config(format!("{}: {e}", self.name)))?;
+        let Some(from) = self.imu_rate_hz() else { return Ok(None) };
+        let resampler = Resampler::unless_at(from, rate_hz, max_gap_s);
+        let Some(mut r) = resampler.map_err(|e| Error::Config(format!("{}: {e}", self.name)))? else { return Ok(None) };
         let imu: Vec<ImuSample> = self.imu.iter().flat_map(|s| r.push(s)).collect();
         let gt = self.gt.as_ref().map(|gt| gt_at(gt, &imu));
         let seq = Self {

@@ -40,13 +40,47 @@ typedef struct MosaicPose {
     uint8_t updated;
 } MosaicPose;
 
-/* Flags of mosaic_pipeline_new. */
+/* Flags of mosaic_pipeline_new and MosaicOptions.flags. */
 /* Run the network on an inference thread of its own (at nice 10, below the pushing thread), as
  * `mosaic serve` does: a push then costs the filter only, a window is handed over at its due
  * sample and its result applied at a later push (a few samples later at 200 Hz). Without it the
  * network runs inside the push at each window's due sample, as `mosaic serve --inline` and
  * `mosaic replay` do. */
 #define MOSAIC_INFERENCE_THREAD 1u
+/* No zero-velocity updates (`--no-zupt`; by default pedestrians and quadrupeds get them while
+ * the IMU reads still; a walker riding a train reads still at speed). */
+#define MOSAIC_NO_ZUPT 2u
+/* Keep the network's segment updates over a segment in which a zero-velocity update was applied
+ * (`--keep-stance-segments`; by default such segments are left to the zero-velocity updates). */
+#define MOSAIC_KEEP_STANCE_SEGMENTS 4u
+/* Run every window as given, without the yaw averaging the bundle's manifest asks for
+ * (`--no-yaw-average`). */
+#define MOSAIC_NO_YAW_AVERAGE 8u
+
+/* Everything mosaic_pipeline_open reads. Fill it with mosaic_options_init first, then set the
+ * fields: a library built from another mosaic.h refuses a struct_size that is not its own. */
+typedef struct MosaicOptions {
+    /* sizeof(MosaicOptions), set by mosaic_options_init. */
+    uint32_t struct_size;
+    /* The model bundle folder, e.g. "models/mosaic-v1" (its manifest and graphs are verified).
+     * Required. */
+    const char *bundle_dir;
+    /* The expected carrier: "vehicle", "pedestrian", "quadruped" or "drone". Required. */
+    const char *carrier;
+    /* The IMU's output data rate, Hz: 0 (or the bundle's rate, 200 Hz) feeds the samples as they
+     * come; another rate resamples them onto the model's grid (see mosaic_pipeline_new). */
+    double imu_rate_hz;
+    /* libonnxruntime.so; NULL: MOSAIC_ORT_LIB, then .ort/ found upwards (see the top). */
+    const char *ort_library;
+    /* 0, or MOSAIC_INFERENCE_THREAD, MOSAIC_NO_ZUPT, MOSAIC_KEEP_STANCE_SEGMENTS and
+     * MOSAIC_NO_YAW_AVERAGE or-ed together. */
+    uint32_t flags;
+    /* ONNX Runtime intra-op threads (1 or 2 on a 2-core board, at most 64); 0: one. */
+    uint32_t ort_threads;
+    /* An adapter for the bundle (a checkpoint of `mosaic adapt`, or a raw theta file of the
+     * bundle's theta_len floats), as `mosaic serve --adapter`; NULL: the base model. */
+    const char *adapter_path;
+} MosaicOptions;
 
 /* Return values of mosaic_pipeline_push. */
 #define MOSAIC_POSE 1     /* a pose was written to *out */
@@ -64,19 +98,32 @@ typedef struct MosaicPose {
 MosaicPipeline *mosaic_pipeline_new(const char *bundle_dir, const char *carrier, double imu_rate_hz,
                                     const char *ort_library, uint32_t flags);
 
+/* Sets *options to the defaults: struct_size, and every other field 0 or NULL. */
+void mosaic_options_init(MosaicOptions *options);
+
+/* Opens a pipeline as mosaic_pipeline_new does, with everything MosaicOptions holds (an adapter,
+ * the filter flags, the ONNX Runtime threads). Returns NULL on error, with the reason in
+ * mosaic_last_error() (a missing or wrong adapter file names the file). */
+MosaicPipeline *mosaic_pipeline_open(const MosaicOptions *options);
+
 /* Feeds one IMU sample. Returns MOSAIC_POSE, MOSAIC_NO_POSE or MOSAIC_ERROR. Bad samples (NaN,
  * a timestamp that does not advance) are dropped and counted, not errors. */
 int mosaic_pipeline_push(MosaicPipeline *pipeline, int64_t t_ns, const double acc_mps2[3],
                          const double gyro_rps[3], MosaicPose *out);
 
-/* Writes the pipeline's status as a JSON object (NUL-terminated) into buf[0..len): the phase,
- * why it is still initialising, whether the gyroscope looks like it is not in rad/s, every
- * counter, and the resampler's and the inference thread's counters (null without them). Returns the length the document needs, without the NUL; the document is complete
+/* Writes the pipeline's status as a JSON object (NUL-terminated) into buf[0..len): the library's
+ * version, what it was opened with ("options": the bundle, carrier, rate, flags, threads, adapter
+ * and its provenance), the phase, why it is still initialising, whether the gyroscope looks like
+ * it is not in rad/s, every counter, and the resampler's and the inference thread's counters (null
+ * without them). Returns the length the document needs, without the NUL; the document is complete
  * when that is less than `len` (call with len 0 to size the buffer). Returns 0 on error. */
 size_t mosaic_pipeline_status_json(const MosaicPipeline *pipeline, char *buf, size_t len);
 
 /* Frees a pipeline (NULL is allowed). */
 void mosaic_pipeline_free(MosaicPipeline *pipeline);
+
+/* This library's version, e.g. "0.1.0" (a static string). */
+const char *mosaic_version(void);
 
 /* The last error on this thread, NUL-terminated, or "" when there was none. Valid until the next
  * call into this library on the same thread. */

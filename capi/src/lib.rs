@@ -2,10 +2,10 @@
 //!
 //! `include/mosaic.h` declares it; this crate builds it as `libmosaic_edge.so` and `.a`. A C
 //! or C++ deployment binary (a ROS 2 node, a vendor's flight stack) opens a pipeline on a model
-//! bundle, pushes IMU samples and gets poses, with the same pipeline `mosaic serve --inline` and
-//! `mosaic replay` run: the network inline at each window's due sample, the bundle's calibration,
-//! yaw averaging and zero-velocity settings, and every bad-input policy of
-//! `mosaic_runtime::pipeline`.
+//! bundle, pushes IMU samples and gets poses, with the same pipeline `mosaic serve` and
+//! `mosaic replay` run: the network inline at each window's due sample or on a thread of its own,
+//! the bundle's calibration, yaw averaging and zero-velocity settings (and the CLI's switches for
+//! them), an adapter checkpoint, and every bad-input policy of `mosaic_runtime::pipeline`.
 //!
 //! Every exported function catches panics (none is expected: the runtime returns errors) so that
 //! nothing unwinds into C, checks its pointers for null, and reports failures through a
@@ -14,9 +14,10 @@
 use std::cell::RefCell;
 use std::ffi::{c_char, c_int, CStr, CString};
 use std::panic::{catch_unwind, AssertUnwindSafe};
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use mosaic_runtime::bundle::{Bundle, CARRIERS};
+use mosaic_runtime::checkpoint::Checkpoint;
 use mosaic_runtime::imu::ImuSample;
 use mosaic_runtime::inference_worker::InferenceWorker;
 use mosaic_runtime::model::{ModelOptions, MosaicModel, YawAverage};
@@ -39,6 +40,10 @@ pub struct MosaicPipeline {
     resampler: Option<Resampler>,
     /// The network on a thread of its own (`MOSAIC_INFERENCE_THREAD`); `None`: inline.
     worker: Option<InferenceWorker>,
+    /// What it was opened with, for the status document.
+    options: Options,
+    /// The adapter checkpoint's provenance (JSON text), when one is applied.
+    adapter_provenance: Option<String>,
     _runtime: OrtRuntime,
 }
 
@@ -47,7 +52,7 @@ impl MosaicPipeline {
     /// is applied first and a window that falls due is handed over after, as `mosaic serve` does.
     fn push_grid(&mut self, s: &ImuSample) -> Result<Option<PoseEstimate>, String> {
         let applied = match self.worker.as_mut() {
-            Some(w) => w.poll_apply(&mut self.pipeline).map_err(|e| e.to_string())?.unwrap_or(false),
+            Some(w) => w.poll_apply(&mut self.pipeline).map_err(msg)?.unwrap_or(false),
             None => false,
         };
         let pose = self.pipeline.push(s);
@@ -133,52 +138,212 @@ unsafe fn text<'a>(p: *const c_char, what: &str) -> Result<Option<&'a str>, Stri
     s.to_str().map(Some).map_err(|_| format!("{what} is not UTF-8"))
 }
 
-/// `mosaic_pipeline_new`'s flag: the network on an inference thread of its own.
+/// Flag: the network on an inference thread of its own, at nice 10 (`serve`; without it inline,
+/// as `serve --inline` and `replay`).
 pub const MOSAIC_INFERENCE_THREAD: u32 = 1;
+/// Flag: no zero-velocity updates (`--no-zupt`).
+pub const MOSAIC_NO_ZUPT: u32 = 2;
+/// Flag: keep the network's segment updates over a stance (`--keep-stance-segments`).
+pub const MOSAIC_KEEP_STANCE_SEGMENTS: u32 = 4;
+/// Flag: every window as given, without the bundle's yaw averaging (`--no-yaw-average`).
+pub const MOSAIC_NO_YAW_AVERAGE: u32 = 8;
+/// Every flag this library knows.
+pub const MOSAIC_FLAGS: u32 =
+    MOSAIC_INFERENCE_THREAD | MOSAIC_NO_ZUPT | MOSAIC_KEEP_STANCE_SEGMENTS | MOSAIC_NO_YAW_AVERAGE;
+
+/// What a pipeline is opened with: `MosaicOptions` of `mosaic.h` in Rust types.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Options {
+    /// The model bundle folder (its manifest and graphs are verified).
+    pub bundle_dir: PathBuf,
+    /// The expected carrier: "vehicle", "pedestrian", "quadruped" or "drone".
+    pub carrier: String,
+    /// The IMU's output data rate, Hz; 0: the model's (no resampling).
+    pub imu_rate_hz: f64,
+    /// `libonnxruntime.so`; `None`: `MOSAIC_ORT_LIB`, then `.ort/` found upwards.
+    pub ort_library: Option<PathBuf>,
+    /// `MOSAIC_INFERENCE_THREAD`, `MOSAIC_NO_ZUPT`, `MOSAIC_KEEP_STANCE_SEGMENTS`,
+    /// `MOSAIC_NO_YAW_AVERAGE`.
+    pub flags: u32,
+    /// An adapter checkpoint (`mosaic adapt`'s, or a raw theta file); `None`: the base model.
+    pub adapter: Option<PathBuf>,
+    /// ONNX Runtime intra-op threads; 0: one.
+    pub ort_threads: u32,
+}
+
+impl Options {
+    /// The defaults of `mosaic_options_init` for a bundle and a carrier.
+    pub fn new(bundle_dir: impl Into<PathBuf>, carrier: &str) -> Self {
+        Self { bundle_dir: bundle_dir.into(), carrier: carrier.to_string(), ..Self::default() }
+    }
+
+    fn has(&self, flag: u32) -> bool {
+        self.flags & flag != 0
+    }
+}
+
+/// The most intra-op threads a pipeline may ask for (an edge board has a handful of cores).
+pub const MAX_ORT_THREADS: u32 = 64;
+
+/// An error's message, for [`mosaic_last_error`].
+fn msg(e: impl std::fmt::Display) -> String {
+    e.to_string()
+}
 
 /// Opens the bundle and builds the pipeline as `mosaic serve` does: the network inline (as
-/// `serve --inline`), or on an inference thread at nice 10 with `inference_thread` (as `serve`),
-/// and the resampler of `serve --imu-rate-hz` when `imu_rate_hz` is positive and more than 1 %
-/// off the bundle's.
-pub fn open(
-    bundle_dir: &str,
-    carrier: &str,
-    imu_rate_hz: f64,
-    ort_library: Option<&str>,
-    inference_thread: bool,
-) -> Result<MosaicPipeline, String> {
-    if imu_rate_hz.is_nan() || imu_rate_hz < 0.0 {
-        return Err(format!("imu_rate_hz {imu_rate_hz}: a rate in Hz, or 0 for the model's"));
+/// `serve --inline`), or on an inference thread at nice 10 with `MOSAIC_INFERENCE_THREAD` (as
+/// `serve`); the resampler of `serve --imu-rate-hz` when `imu_rate_hz` is positive and more than
+/// 1 % off the bundle's; the adapter and the filter flags as `serve --adapter`, `--no-zupt`,
+/// `--keep-stance-segments` and `--no-yaw-average` apply them.
+pub fn open(o: &Options) -> Result<MosaicPipeline, String> {
+    if o.imu_rate_hz.is_nan() || o.imu_rate_hz < 0.0 {
+        return Err(format!("imu_rate_hz {}: a rate in Hz, or 0 for the model's", o.imu_rate_hz));
+    }
+    if o.flags & !MOSAIC_FLAGS != 0 {
+        return Err(format!("flags {:#x}: unknown bits (known: {MOSAIC_FLAGS:#x})", o.flags));
+    }
+    if o.ort_threads > MAX_ORT_THREADS {
+        return Err(format!("ort_threads {}: at most {MAX_ORT_THREADS}, or 0 for one", o.ort_threads));
     }
     let carrier = CARRIERS
         .iter()
-        .position(|c| *c == carrier)
-        .ok_or_else(|| format!("unknown carrier `{carrier}` (one of {CARRIERS:?})"))?;
-    let runtime = OrtRuntime::new(OrtConfig { library_path: ort_library.map(PathBuf::from), ..OrtConfig::default() })
-        .map_err(|e| e.to_string())?;
-    let bundle = Bundle::load(bundle_dir).map_err(|e| e.to_string())?;
+        .position(|c| *c == o.carrier)
+        .ok_or_else(|| format!("unknown carrier `{}` (one of {CARRIERS:?})", o.carrier))?;
+    let runtime = OrtRuntime::new(OrtConfig {
+        library_path: o.ort_library.clone(),
+        intra_threads: o.ort_threads.max(1) as usize,
+        ..OrtConfig::default()
+    })
+    .map_err(msg)?;
+    let bundle = Bundle::load(&o.bundle_dir).map_err(msg)?;
+    let adapter = match &o.adapter {
+        Some(path) => Some(Checkpoint::load(path, Some(bundle.manifest.theta_len)).map_err(msg)?),
+        None => None,
+    };
+    let adapter_provenance = adapter.as_ref().map(|c| c.provenance.clone());
+    let theta = adapter.map(|c| c.theta);
     let mut model =
-        MosaicModel::new(&runtime, &bundle, ModelOptions { adapter: false, theta: None }).map_err(|e| e.to_string())?;
-    model.set_yaw_average(YawAverage::of_bundle(&bundle).map_err(|e| e.to_string())?).map_err(|e| e.to_string())?;
-    let cfg = PipelineConfig { carrier, ..PipelineConfig::default() }.with_bundle_calibration(&bundle);
-    let resampler = if imu_rate_hz > 0.0 {
-        Resampler::unless_at(imu_rate_hz, cfg.model_rate_hz, cfg.max_gap_s).map_err(|e| e.to_string())?
+        MosaicModel::new(&runtime, &bundle, ModelOptions { adapter: theta.is_some(), theta }).map_err(msg)?;
+    if !o.has(MOSAIC_NO_YAW_AVERAGE) {
+        model.set_yaw_average(YawAverage::of_bundle(&bundle).map_err(msg)?).map_err(msg)?;
+    }
+    let cfg = PipelineConfig { carrier, ..PipelineConfig::default() }
+        .with_bundle_calibration(&bundle)
+        .with_zero_velocity_switches(o.has(MOSAIC_NO_ZUPT), o.has(MOSAIC_KEEP_STANCE_SEGMENTS));
+    let resampler = if o.imu_rate_hz > 0.0 {
+        Resampler::unless_at(o.imu_rate_hz, cfg.model_rate_hz, cfg.max_gap_s).map_err(msg)?
     } else {
         None
     };
-    let (pipeline, worker) = if inference_thread {
-        let pipeline = Pipeline::new(None, cfg.for_model_elsewhere(&model)).map_err(|e| e.to_string())?;
+    let (pipeline, worker) = if o.has(MOSAIC_INFERENCE_THREAD) {
+        let pipeline = Pipeline::new(None, cfg.for_model_elsewhere(&model)).map_err(msg)?;
         let worker = InferenceWorker::with_setup(model, || {
             // Below the pushing thread; a failure leaves it at its inherited priority.
             let _ = mosaic_sched::set_low_priority(mosaic_sched::LowPriority::Nice(10));
             Ok(())
         })
-        .map_err(|e| e.to_string())?;
+        .map_err(msg)?;
         (pipeline, Some(worker))
     } else {
-        (Pipeline::new(Some(model), cfg).map_err(|e| e.to_string())?, None)
+        (Pipeline::new(Some(model), cfg).map_err(msg)?, None)
     };
-    Ok(MosaicPipeline { pipeline, resampler, worker, _runtime: runtime })
+    Ok(MosaicPipeline { pipeline, resampler, worker, options: o.clone(), adapter_provenance, _runtime: runtime })
+}
+
+/// `MosaicOptions` of `mosaic.h`: what `mosaic_pipeline_open` reads.
+#[repr(C)]
+#[derive(Debug, Clone, Copy)]
+pub struct MosaicOptions {
+    /// `sizeof(MosaicOptions)` of the header the caller was built with (set by
+    /// `mosaic_options_init`): a library built from another header refuses it.
+    pub struct_size: u32,
+    /// Model bundle folder; required.
+    pub bundle_dir: *const c_char,
+    /// Expected carrier; required.
+    pub carrier: *const c_char,
+    /// IMU output data rate, Hz; 0: the model's.
+    pub imu_rate_hz: f64,
+    /// `libonnxruntime.so`, or null to search.
+    pub ort_library: *const c_char,
+    /// `MOSAIC_*` flags.
+    pub flags: u32,
+    /// ONNX Runtime intra-op threads; 0: one.
+    pub ort_threads: u32,
+    /// Adapter checkpoint or raw theta file, or null for the base model.
+    pub adapter_path: *const c_char,
+}
+
+/// `sizeof(MosaicOptions)`, as `struct_size` must give it.
+const OPTIONS_SIZE: u32 = std::mem::size_of::<MosaicOptions>() as u32;
+
+/// Sets `options` to the defaults (`mosaic.h`): everything 0 or null but `struct_size`.
+///
+/// # Safety
+/// `options` is null or points to a writable `MosaicOptions`.
+#[no_mangle]
+pub unsafe extern "C" fn mosaic_options_init(options: *mut MosaicOptions) {
+    if !options.is_null() {
+        let o = MosaicOptions {
+            struct_size: OPTIONS_SIZE,
+            bundle_dir: std::ptr::null(),
+            carrier: std::ptr::null(),
+            imu_rate_hz: 0.0,
+            ort_library: std::ptr::null(),
+            flags: 0,
+            ort_threads: 0,
+            adapter_path: std::ptr::null(),
+        };
+        // SAFETY: non-null and writable by the caller's contract.
+        unsafe { options.write(o) };
+    }
+}
+
+/// # Safety
+/// The strings of `o` are null or NUL-terminated and outlive the call.
+unsafe fn options_of(o: &MosaicOptions) -> Result<Options, String> {
+    if o.struct_size != OPTIONS_SIZE {
+        return Err(format!(
+            "MosaicOptions.struct_size is {} where this library's is {OPTIONS_SIZE}: call mosaic_options_init \
+             first, and build against the mosaic.h of this library",
+            o.struct_size
+        ));
+    }
+    // SAFETY: the caller's contract for each string.
+    let (dir, carrier, ort, adapter) = unsafe {
+        (
+            text(o.bundle_dir, "bundle_dir")?,
+            text(o.carrier, "carrier")?,
+            text(o.ort_library, "ort_library")?,
+            text(o.adapter_path, "adapter_path")?,
+        )
+    };
+    Ok(Options {
+        bundle_dir: PathBuf::from(dir.ok_or("bundle_dir is null")?),
+        carrier: carrier.ok_or("carrier is null")?.to_string(),
+        imu_rate_hz: o.imu_rate_hz,
+        ort_library: ort.map(PathBuf::from),
+        flags: o.flags,
+        adapter: adapter.map(PathBuf::from),
+        ort_threads: o.ort_threads,
+    })
+}
+
+/// Opens a pipeline with options (`mosaic.h`). Returns null on error, with the reason in
+/// [`mosaic_last_error`].
+///
+/// # Safety
+/// `options` is null or points to a `MosaicOptions` whose strings are null or NUL-terminated.
+#[no_mangle]
+pub unsafe extern "C" fn mosaic_pipeline_open(options: *const MosaicOptions) -> *mut MosaicPipeline {
+    clear_error();
+    guarded(std::ptr::null_mut(), || {
+        if options.is_null() {
+            return Err("mosaic_pipeline_open: options is null".to_string());
+        }
+        // SAFETY: non-null; its strings by the caller's contract.
+        let o = unsafe { options_of(&*options)? };
+        Ok(Box::into_raw(Box::new(open(&o)?)))
+    })
 }
 
 /// Opens a pipeline (`mosaic.h`). Returns null on error, with the reason in
@@ -199,15 +364,13 @@ pub unsafe extern "C" fn mosaic_pipeline_new(
         // SAFETY: the caller's contract for each string.
         let (dir, carrier, ort) =
             unsafe { (text(bundle_dir, "bundle_dir")?, text(carrier, "carrier")?, text(ort_library, "ort_library")?) };
-        let dir = dir.ok_or("bundle_dir is null")?;
-        let carrier = carrier.ok_or("carrier is null")?;
-        if flags & !MOSAIC_INFERENCE_THREAD != 0 {
-            return Err(format!(
-                "flags {flags:#x}: unknown bits (MOSAIC_INFERENCE_THREAD is {MOSAIC_INFERENCE_THREAD})"
-            ));
-        }
-        let pipeline = open(dir, carrier, imu_rate_hz, ort, flags & MOSAIC_INFERENCE_THREAD != 0)?;
-        Ok(Box::into_raw(Box::new(pipeline)))
+        let o = Options {
+            imu_rate_hz,
+            ort_library: ort.map(PathBuf::from),
+            flags,
+            ..Options::new(dir.ok_or("bundle_dir is null")?, carrier.ok_or("carrier is null")?)
+        };
+        Ok(Box::into_raw(Box::new(open(&o)?)))
     })
 }
 
@@ -260,7 +423,22 @@ pub unsafe extern "C" fn mosaic_pipeline_push(
 /// The status document of `mosaic_pipeline_status_json`.
 pub fn status_json(p: &MosaicPipeline) -> String {
     let pipe = &p.pipeline;
+    let o = &p.options;
+    let path = |p: &Path| p.display().to_string();
     serde_json::json!({
+        "version": env!("CARGO_PKG_VERSION"),
+        "options": {
+            "bundle_dir": path(&o.bundle_dir),
+            "carrier": o.carrier,
+            "imu_rate_hz": o.imu_rate_hz,
+            "inference_thread": o.has(MOSAIC_INFERENCE_THREAD),
+            "zero_velocity": pipe.config().zero_velocity.enabled_for(pipe.config().carrier),
+            "keep_stance_segments": !pipe.config().zero_velocity.skip_segments_with_stance,
+            "yaw_average": !o.has(MOSAIC_NO_YAW_AVERAGE),
+            "ort_threads": o.ort_threads.max(1),
+            "adapter": o.adapter.as_deref().map(path),
+            "adapter_provenance": p.adapter_provenance.as_deref().and_then(|t| serde_json::from_str::<serde_json::Value>(t).ok()),
+        },
         "phase": match pipe.phase() { Phase::Initialising => "initialising", Phase::Running => "running" },
         "init_problem": pipe.init_problem().map(|e| e.to_string()),
         "gyro_units_suspect": pipe.gyro_units_problem().map(|e| e.to_string()),
@@ -310,6 +488,16 @@ pub unsafe extern "C" fn mosaic_pipeline_free(pipeline: *mut MosaicPipeline) {
         // SAFETY: from Box::into_raw in mosaic_pipeline_new, freed once by the caller's contract.
         let _ = catch_unwind(AssertUnwindSafe(|| drop(unsafe { Box::from_raw(pipeline) })));
     }
+}
+
+/// This library's version (`mosaic.h`), e.g. "0.1.0".
+#[no_mangle]
+pub extern "C" fn mosaic_version() -> *const c_char {
+    static VERSION: &CStr = match CStr::from_bytes_with_nul(concat!(env!("CARGO_PKG_VERSION"), "\0").as_bytes()) {
+        Ok(v) => v,
+        Err(_) => c"",
+    };
+    VERSION.as_ptr()
 }
 
 /// The last error on this thread (`mosaic.h`).

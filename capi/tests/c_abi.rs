@@ -4,9 +4,13 @@
 //! the same pipeline driven from Rust and those of `mosaic replay`, and its status must count
 //! every sample. The same 4,000 samples stamped 2.5 ms apart (a 400 Hz IMU) must give, told the
 //! rate, the replay's resampled trajectory, and untold, no window update. With the network on
-//! its own thread it must apply every window and track the inline run. The C program also checks
-//! the error paths (a null argument, a missing bundle, an unknown carrier, a negative rate, an
-//! unknown flag, a short status buffer).
+//! its own thread it must apply every window and track the inline run. Opened with
+//! `MosaicOptions`, an adapter and each filter flag must give `mosaic replay`'s trajectory with
+//! `--adapter` and that flag, and change it. The C program also checks the error paths (a null
+//! argument, a missing bundle, an unknown carrier, a negative rate, an unknown flag, a short status
+//! buffer, and options that are null, of another header, without a carrier, with too many threads,
+//! with a missing adapter or a file that is not one), and the Rust side checks `MosaicOptions`'
+//! layout against the C compiler's.
 #![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
 use std::path::{Path, PathBuf};
@@ -48,8 +52,13 @@ fn built(name: &str, suffix: &str) -> PathBuf {
 /// A sequence folder `dir` with EuRoC V1_01's first `n` samples, their times from the first
 /// divided by `time_div` (2: the same motion from a 400 Hz IMU), and a meta.json for replay.
 fn euroc_head(dir: &Path, n: usize, time_div: i64) -> PathBuf {
+    head_of("euroc_V1_01_easy", "drone", dir, n, time_div)
+}
+
+/// [`euroc_head`] of the evaluation sequence `name`, for `carrier`.
+fn head_of(name: &str, carrier: &str, dir: &Path, n: usize, time_div: i64) -> PathBuf {
     std::fs::create_dir_all(dir).unwrap();
-    let text = std::fs::read_to_string(repo().join("data/eval/euroc_V1_01_easy/imu.csv")).unwrap();
+    let text = std::fs::read_to_string(repo().join("data/eval").join(name).join("imu.csv")).unwrap();
     let mut lines = text.lines();
     let mut out = vec![lines.next().unwrap().to_string()];
     let mut t0 = None;
@@ -60,7 +69,8 @@ fn euroc_head(dir: &Path, n: usize, time_div: i64) -> PathBuf {
         out.push(format!("{},{rest}", first + (t - first) / time_div));
     }
     std::fs::write(dir.join("imu.csv"), out.join("\n") + "\n").unwrap();
-    std::fs::write(dir.join("meta.json"), r#"{"name":"c_abi","carrier":"drone","init":"static"}"#).unwrap();
+    let meta = serde_json::json!({"name": "c_abi", "carrier": carrier, "init": "static"});
+    std::fs::write(dir.join("meta.json"), meta.to_string()).unwrap();
     dir.join("imu.csv")
 }
 
@@ -82,8 +92,8 @@ fn tum_line(pose: &mosaic_edge::MosaicPose) -> String {
 
 /// TUM lines of the pipeline driven from Rust.
 fn rust_tum(csv: &Path) -> Vec<String> {
-    let bundle = repo().join("models/mosaic-v1");
-    let mut p = mosaic_edge::open(bundle.to_str().unwrap(), "drone", 0.0, None, false).expect("pipeline");
+    let mut p =
+        mosaic_edge::open(&mosaic_edge::Options::new(repo().join("models/mosaic-v1"), "drone")).expect("pipeline");
     let mut lines = Vec::new();
     for row in std::fs::read_to_string(csv).unwrap().lines().skip(1) {
         let v: Vec<f64> = row.split(',').skip(1).map(|c| c.parse().unwrap()).collect();
@@ -131,24 +141,63 @@ fn c_program(dir: &Path) -> PathBuf {
 /// Runs the C program on `csv` with `extra` arguments (rate, flags, pacing): its status document
 /// and TUM lines.
 fn run_c(exe: &Path, csv: &Path, extra: &[&str]) -> (serde_json::Value, Vec<String>) {
-    let tum = csv.with_file_name(format!("c_{}.tum", extra.join("_")));
+    run_c_with(exe, &repo().join("models/mosaic-v1"), "drone", csv, extra)
+}
+
+/// [`run_c`] with the bundle `bundle` and the carrier `carrier`.
+fn run_c_with(
+    exe: &Path,
+    bundle: &Path,
+    carrier: &str,
+    csv: &Path,
+    extra: &[&str],
+) -> (serde_json::Value, Vec<String>) {
+    let tag: String = extra.join("_").chars().map(|c| if c.is_ascii_alphanumeric() { c } else { '_' }).collect();
+    let tum = csv.with_file_name(format!("c_{tag}.tum"));
     let mut cmd = Command::new(exe);
-    cmd.current_dir(repo()).arg(repo().join("models/mosaic-v1")).arg("drone").arg(csv).arg(&tum).args(extra);
+    cmd.current_dir(repo()).arg(bundle).arg(carrier).arg(csv).arg(&tum).args(extra);
     let run = cmd.output().unwrap();
     let stderr = String::from_utf8_lossy(&run.stderr);
     assert!(run.status.success(), "the C program failed ({}):\n{stderr}", run.status);
+    // The C compiler's layout of MosaicOptions is the library's.
+    let layout = format!(
+        "MosaicOptions: size {}, adapter_path at {}",
+        std::mem::size_of::<mosaic_edge::MosaicOptions>(),
+        std::mem::offset_of!(mosaic_edge::MosaicOptions, adapter_path)
+    );
+    assert!(stderr.contains(&layout), "{layout} not in:\n{stderr}");
     let status: serde_json::Value = serde_json::from_str(String::from_utf8_lossy(&run.stdout).trim()).unwrap();
     let lines: Vec<String> = std::fs::read_to_string(&tum).unwrap().lines().map(str::to_string).collect();
     assert!(stderr.contains(&format!("{SAMPLES} samples, {} poses", lines.len())), "{stderr}");
     (status, lines)
 }
 
+/// Asserts that two trajectories' TUM lines are equal, naming the first that differs.
+fn same_lines(a: &[String], b: &[String], what: &str) {
+    if let Some(i) = (0..a.len().min(b.len())).find(|&i| a[i] != b[i]) {
+        panic!("{what}: pose {i} differs:\n  {}\n  {}", a[i], b[i]);
+    }
+    assert_eq!(a.len(), b.len(), "{what}: pose count");
+}
+
 /// `mosaic replay`'s trajectory of the sequence folder `seq`, without its header.
 fn replay_tum(seq: &Path) -> Vec<String> {
+    replay_tum_with(seq, &[])
+}
+
+/// [`replay_tum`] with `extra` arguments (a model, an adapter, filter flags).
+fn replay_tum_with(seq: &Path, extra: &[&str]) -> Vec<String> {
     let mosaic = built("mosaic", "/mosaic");
-    let out = seq.join("replay");
-    let replay =
-        Command::new(mosaic).current_dir(repo()).args(["replay", "--seq"]).arg(seq).arg("--out").arg(&out).output();
+    let tag: String = extra.concat().chars().filter(char::is_ascii_alphanumeric).collect();
+    let out = seq.join(format!("replay_{tag}"));
+    let replay = Command::new(mosaic)
+        .current_dir(repo())
+        .args(["replay", "--seq"])
+        .arg(seq)
+        .arg("--out")
+        .arg(&out)
+        .args(extra)
+        .output();
     let replay = replay.unwrap();
     assert!(replay.status.success(), "replay: {}", String::from_utf8_lossy(&replay.stderr));
     let text = std::fs::read_to_string(out.join("trajectory.tum")).unwrap();
@@ -168,13 +217,9 @@ fn c_program_streams_through_the_header_and_gets_the_replays_poses() {
     assert!(status["init_problem"].is_null() && status["gyro_units_suspect"].is_null(), "{status}");
     assert!(status["resampler"].is_null(), "{status}");
     assert!(from_c.len() > SAMPLES * 3 / 4, "{} poses", from_c.len());
-    let from_rust = rust_tum(&csv);
-    assert_eq!(from_c.len(), from_rust.len(), "pose count");
-    for (i, (c, r)) in from_c.iter().zip(&from_rust).enumerate() {
-        assert_eq!(c, r, "pose {i}");
-    }
+    same_lines(&from_c, &rust_tum(&csv), "the C interface's poses against the Rust side's");
     // The replay's pipeline (and so `serve --inline`'s), byte for byte.
-    assert_eq!(replay_tum(csv.parent().unwrap()), from_c, "the C interface's poses against mosaic replay's");
+    same_lines(&from_c, &replay_tum(csv.parent().unwrap()), "the C interface's poses against mosaic replay's");
 
     // A 400 Hz IMU: told its rate, the C interface resamples it as replay does.
     let csv = euroc_head(&dir.join("at_400"), SAMPLES, 2);
@@ -182,7 +227,7 @@ fn c_program_streams_through_the_header_and_gets_the_replays_poses() {
     assert_eq!(status["resampler"]["samples_in"], SAMPLES as u64, "{status}");
     assert_eq!(status["counters"]["windows_skipped_rate"], 0, "{status}");
     assert!(status["counters"]["updates_accepted"].as_u64().unwrap() >= 10, "{status}");
-    assert_eq!(replay_tum(csv.parent().unwrap()), resampled, "at 400 Hz, against mosaic replay's resampling");
+    same_lines(&resampled, &replay_tum(csv.parent().unwrap()), "at 400 Hz, against mosaic replay's resampling");
     // Untold, its windows span half the model's time and give no update.
     let (status, _) = run_c(&exe, &csv, &[]);
     assert!(status["counters"]["windows_skipped_rate"].as_u64().unwrap() >= 5, "{status}");
@@ -230,5 +275,79 @@ fn c_program_on_the_inference_thread_applies_every_window_and_tracks_the_inline_
     let median = d[d.len() / 2];
     eprintln!("inference thread against inline: median {median:.4} m, last {last:.4} m");
     assert!(median < 0.15 && last < 0.3, "median {median} m, last {last} m");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// A copy of the shipped bundle in `dir` whose manifest asks for yaw averaging of pedestrian
+/// windows (8 copies), so that `MOSAIC_NO_YAW_AVERAGE` has something to turn off.
+fn bundle_with_yaw_average(dir: &Path) -> PathBuf {
+    fn copy(from: &Path, to: &Path) {
+        std::fs::create_dir_all(to).unwrap();
+        for e in std::fs::read_dir(from).unwrap() {
+            let e = e.unwrap();
+            if e.file_type().unwrap().is_dir() {
+                copy(&e.path(), &to.join(e.file_name()));
+            } else {
+                std::fs::copy(e.path(), to.join(e.file_name())).unwrap();
+            }
+        }
+    }
+    let bundle = dir.join("bundle");
+    copy(&repo().join("models/mosaic-v1"), &bundle);
+    let path = bundle.join("manifest.json");
+    let mut m: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    m["yaw_average"] = serde_json::json!({"carriers": ["pedestrian"], "copies": 8});
+    std::fs::write(&path, m.to_string()).unwrap();
+    bundle
+}
+
+/// `MosaicOptions` on the foot-mounted walk's first 20 s (stance phases, so the zero-velocity
+/// updates run): an adapter, `MOSAIC_NO_ZUPT`, `MOSAIC_KEEP_STANCE_SEGMENTS` and
+/// `MOSAIC_NO_YAW_AVERAGE` each give `mosaic replay`'s trajectory with `--adapter` or that flag,
+/// byte for byte, each changes the trajectory, and the status says what the pipeline runs with.
+#[test]
+fn c_options_apply_the_adapter_and_the_filter_flags_as_replay_does() {
+    let dir = std::env::temp_dir().join(format!("mosaic-capi-options-{}", std::process::id()));
+    let exe = c_program(&dir);
+    let bundle = bundle_with_yaw_average(&dir);
+    let model = bundle.to_str().unwrap();
+    let csv = head_of("gaitmap_walk_left", "pedestrian", &dir.join("walk"), SAMPLES, 1);
+    let seq = csv.parent().unwrap();
+    let theta = repo().join("models/mosaic-v1/fixture/theta_alt.f32");
+    let theta = theta.to_str().unwrap();
+    let run = |extra: &[&str]| run_c_with(&exe, &bundle, "pedestrian", &csv, extra);
+
+    let (base_status, base) = run(&[]);
+    same_lines(&base, &replay_tum_with(seq, &["--model", model]), "the base run against mosaic replay's");
+    let o = &base_status["options"];
+    assert_eq!(o["carrier"], "pedestrian", "{o}");
+    assert!(o["zero_velocity"] == true && o["keep_stance_segments"] == false && o["yaw_average"] == true, "{o}");
+    assert!(o["adapter"].is_null() && o["adapter_provenance"].is_null(), "{o}");
+    let counters = &base_status["counters"];
+    assert!(counters["zero_velocity_accepted"].as_u64().unwrap() > 0, "{counters}");
+    assert!(counters["segments_skipped_still"].as_u64().unwrap() > 0, "{counters}");
+
+    /// The C program's extra arguments, replay's, the status field it turns, the counter it zeroes.
+    struct Case<'a>(&'a [&'a str], &'a [&'a str], &'a str, Option<&'a str>);
+    let cases = [
+        Case(&["0", "0", "0", theta], &["--adapter", theta], "adapter", None),
+        Case(&["0", "2"], &["--no-zupt"], "zero_velocity", Some("zero_velocity_accepted")),
+        Case(&["0", "4"], &["--keep-stance-segments"], "keep_stance_segments", Some("segments_skipped_still")),
+        Case(&["0", "8"], &["--no-yaw-average"], "yaw_average", None),
+    ];
+    for Case(c_args, replay_args, field, zeroed) in cases {
+        let (status, lines) = run(c_args);
+        let mut args = vec!["--model", model];
+        args.extend_from_slice(replay_args);
+        same_lines(&lines, &replay_tum_with(seq, &args), &format!("{c_args:?} against mosaic replay {replay_args:?}"));
+        assert!(lines != base, "{c_args:?} changed nothing");
+        assert_ne!(status["options"][field], o[field], "{field}: {}", status["options"]);
+        if let Some(k) = zeroed {
+            assert_eq!(status["counters"][k], 0, "{k}: {}", status["counters"]);
+        }
+        if field == "adapter" {
+            assert_eq!(status["options"]["adapter_provenance"]["source"], "raw theta file", "{}", status["options"]);
+        }
+    }
     let _ = std::fs::remove_dir_all(&dir);
 }

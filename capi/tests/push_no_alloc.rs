@@ -41,7 +41,9 @@ fn c_push_allocates_nothing_after_the_first_window() {
     for (rate, rows, poses_per_push, thread) in
         [(0.0, &rows, 1.0, false), (400.0, &at_400, 0.5, false), (0.0, &rows, 1.0, true)]
     {
-        let mut p = mosaic_edge::open(bundle, "drone", rate, None, thread).expect("pipeline");
+        let flags = if thread { mosaic_edge::MOSAIC_INFERENCE_THREAD } else { 0 };
+        let options = mosaic_edge::Options { imu_rate_hz: rate, flags, ..mosaic_edge::Options::new(bundle, "drone") };
+        let mut p = mosaic_edge::open(&options).expect("pipeline");
         let mut pose = mosaic_edge::MosaicPose::default();
         let mut push = |p: &mut mosaic_edge::MosaicPipeline, (t, x): &(i64, [f64; 6])| {
             if thread {

@@ -7,7 +7,7 @@ use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
 use mosaic_runtime::bundle::{Bundle, CARRIERS};
-use mosaic_runtime::ekf::{StaticInitProblem, ZuptConfig};
+use mosaic_runtime::ekf::StaticInitProblem;
 use mosaic_runtime::geometry::rz;
 use mosaic_runtime::metrics::{self, Metrics, TrajPoint};
 use mosaic_runtime::model::{ModelOptions, MosaicModel, YawAverage};
@@ -39,12 +39,7 @@ impl FilterFlags {
     /// The zero-velocity settings of these flags: `--no-zupt` turns the updates off,
     /// `--keep-stance-segments` keeps the network's segment updates over a stance.
     pub fn apply_zero_velocity(&self, cfg: &mut PipelineConfig) {
-        if self.no_zupt {
-            cfg.zero_velocity = ZuptConfig::off();
-        }
-        if self.keep_stance_segments {
-            cfg.zero_velocity.skip_segments_with_stance = false;
-        }
+        *cfg = cfg.clone().with_zero_velocity_switches(self.no_zupt, self.keep_stance_segments);
     }
 }
 

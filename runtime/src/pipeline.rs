@@ -125,6 +125,20 @@ impl PipelineConfig {
         self
     }
 
+    /// The zero-velocity switches of the CLI (`--no-zupt`, `--keep-stance-segments`) and the C
+    /// interface (`MOSAIC_NO_ZUPT`, `MOSAIC_KEEP_STANCE_SEGMENTS`): `off` turns the updates off
+    /// for every carrier, `keep_stance_segments` keeps the network's segment updates over a
+    /// segment in which a zero-velocity update was applied.
+    pub fn with_zero_velocity_switches(mut self, off: bool, keep_stance_segments: bool) -> Self {
+        if off {
+            self.zero_velocity = ZuptConfig::off();
+        }
+        if keep_stance_segments {
+            self.zero_velocity.skip_segments_with_stance = false;
+        }
+        self
+    }
+
     /// Applies a bundle's filter calibration (per-carrier Lambda_c) when its manifest has one,
     /// and its IMU rate (`model_rate_hz`).
     pub fn with_bundle_calibration(mut self, bundle: &crate::bundle::Bundle) -> Self {
@@ -438,6 +452,11 @@ impl<const N: usize> Pipeline<N> {
         self.ring.clear();
         self.still.reset();
         self.epoch_start = self.next_index;
+    }
+
+    /// The configuration it runs with.
+    pub fn config(&self) -> &PipelineConfig {
+        &self.cfg
     }
 
     /// The current phase.

@@ -1,9 +1,14 @@
 /* Streams a canonical imu.csv through the C interface (at IMU_RATE_HZ, with FLAGS, a push every
- * US_PER_SAMPLE microseconds, when given) and writes the poses as TUM lines, in the format of
- * `mosaic replay`'s trajectory.tum; prints the status JSON on stdout. Also checks the error paths:
- * a null argument, a bundle that is not there, an unknown carrier, a negative rate, an unknown
- * flag, a short status buffer. Used by capi/tests/c_abi.rs. */
+ * US_PER_SAMPLE microseconds, with the adapter ADAPTER, when given) and writes the poses as TUM
+ * lines, in the format of `mosaic replay`'s trajectory.tum; prints the status JSON on stdout and
+ * the layout of MosaicOptions on stderr. A run with no adapter and no flag but
+ * MOSAIC_INFERENCE_THREAD opens with mosaic_pipeline_new, any other with mosaic_pipeline_open.
+ * Also checks the error paths: a null argument, a bundle that is not there, an unknown carrier, a
+ * negative rate, an unknown flag, a short status buffer, null options, a struct_size of another
+ * header, a missing carrier, too many threads, a missing adapter and a file that is not one. Used
+ * by capi/tests/c_abi.rs. */
 #define _POSIX_C_SOURCE 199309L /* nanosleep */
+#include <stddef.h>
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
@@ -12,8 +17,9 @@
 #include "mosaic.h"
 
 int main(int argc, char **argv) {
-    if (argc < 5 || argc > 8) {
-        fprintf(stderr, "usage: %s BUNDLE_DIR CARRIER IMU_CSV OUT_TUM [IMU_RATE_HZ [FLAGS [US_PER_SAMPLE]]]\n",
+    if (argc < 5 || argc > 9) {
+        fprintf(stderr,
+                "usage: %s BUNDLE_DIR CARRIER IMU_CSV OUT_TUM [IMU_RATE_HZ [FLAGS [US_PER_SAMPLE [ADAPTER]]]]\n",
                 argv[0]);
         return 2;
     }
@@ -22,9 +28,24 @@ int main(int argc, char **argv) {
     /* Pacing: microseconds between pushes (0: as fast as it goes). */
     long us_per_sample = argc > 7 ? atol(argv[7]) : 0;
     struct timespec pace = {us_per_sample / 1000000, (us_per_sample % 1000000) * 1000};
-    MosaicPipeline *p = mosaic_pipeline_new(argv[1], argv[2], imu_rate_hz, NULL, flags);
+    const char *adapter = argc > 8 ? argv[8] : NULL;
+    fprintf(stderr, "MosaicOptions: size %zu, adapter_path at %zu\n", sizeof(MosaicOptions),
+            offsetof(MosaicOptions, adapter_path));
+    MosaicPipeline *p;
+    if (adapter == NULL && (flags & ~MOSAIC_INFERENCE_THREAD) == 0) {
+        p = mosaic_pipeline_new(argv[1], argv[2], imu_rate_hz, NULL, flags);
+    } else {
+        MosaicOptions options;
+        mosaic_options_init(&options);
+        options.bundle_dir = argv[1];
+        options.carrier = argv[2];
+        options.imu_rate_hz = imu_rate_hz;
+        options.flags = flags;
+        options.adapter_path = adapter;
+        p = mosaic_pipeline_open(&options);
+    }
     if (p == NULL) {
-        fprintf(stderr, "mosaic_pipeline_new: %s\n", mosaic_last_error());
+        fprintf(stderr, "opening the pipeline: %s\n", mosaic_last_error());
         return 1;
     }
     FILE *in = fopen(argv[3], "r");
@@ -73,7 +94,6 @@ int main(int argc, char **argv) {
         return 1;
     }
     printf("%s\n", status);
-    free(status);
     /* A buffer too short gets a NUL-terminated prefix and the length it needed. */
     char small[8];
     if (mosaic_pipeline_status_json(p, small, sizeof small) != need || strlen(small) != sizeof small - 1) {
@@ -107,6 +127,46 @@ int main(int argc, char **argv) {
         fprintf(stderr, "an unknown flag was not an error: %s\n", mosaic_last_error());
         return 3;
     }
+    if (mosaic_pipeline_open(NULL) != NULL || strstr(mosaic_last_error(), "null") == NULL) {
+        fprintf(stderr, "null options were not an error: %s\n", mosaic_last_error());
+        return 3;
+    }
+    /* Each case: the defaults with the bundle and carrier, one field wrong, and what the error
+     * must say. */
+    struct {
+        size_t struct_size_less;
+        const char *carrier;
+        uint32_t ort_threads;
+        const char *adapter_path;
+        const char *says;
+    } bad[] = {
+        {8, "drone", 0, NULL, "struct_size"},
+        {0, NULL, 0, NULL, "carrier is null"},
+        {0, "drone", 1000, NULL, "ort_threads"},
+        {0, "drone", 0, "/nonexistent-adapter.ckpt", "nonexistent-adapter.ckpt"},
+        {0, "drone", 0, argv[3], "not an adapter checkpoint"},
+    };
+    for (size_t i = 0; i < sizeof bad / sizeof bad[0]; i++) {
+        MosaicOptions options;
+        mosaic_options_init(&options);
+        options.struct_size -= (uint32_t)bad[i].struct_size_less;
+        options.bundle_dir = argv[1];
+        options.carrier = bad[i].carrier;
+        options.ort_threads = bad[i].ort_threads;
+        options.adapter_path = bad[i].adapter_path;
+        if (mosaic_pipeline_open(&options) != NULL || strstr(mosaic_last_error(), bad[i].says) == NULL) {
+            fprintf(stderr, "bad options %zu were not refused with \"%s\": %s\n", i, bad[i].says,
+                    mosaic_last_error());
+            return 3;
+        }
+    }
+    char version[64];
+    snprintf(version, sizeof version, "\"version\":\"%s\"", mosaic_version());
+    if (strlen(mosaic_version()) == 0 || strstr(status, version) == NULL) {
+        fprintf(stderr, "mosaic_version() \"%s\" is not the status's\n", mosaic_version());
+        return 3;
+    }
+    free(status);
     fprintf(stderr, "%ld samples, %ld poses\n", samples, poses);
     return 0;
 }

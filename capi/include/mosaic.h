@@ -40,6 +40,22 @@ typedef struct MosaicPose {
     uint8_t updated;
 } MosaicPose;
 
+/* The last window the network ran on: the router's view of the carrier, for monitoring a domain
+ * shift on device (a mismatch that stays high says the carrier is not the one expected, or moves
+ * unlike anything the model was trained on). */
+typedef struct MosaicWindow {
+    /* Time of the window's last sample, ns. */
+    int64_t t_end_ns;
+    /* Routing weights: vehicle, pedestrian, quadruped, drone (they sum to 1). */
+    float weights[4];
+    /* 1 - the expected carrier's weight: the mismatch score on-device adaptation ranks windows by. */
+    float mismatch;
+    /* Yaw of the window's L0 frame in the world frame, rad. */
+    double psi0_rad;
+    /* Windows the network has run on so far (the status's counters.windows). */
+    uint64_t windows;
+} MosaicWindow;
+
 /* Flags of mosaic_pipeline_new and MosaicOptions.flags. */
 /* Run the network on an inference thread of its own (at nice 10, below the pushing thread), as
  * `mosaic serve` does: a push then costs the filter only, a window is handed over at its due
@@ -111,11 +127,20 @@ MosaicPipeline *mosaic_pipeline_open(const MosaicOptions *options);
 int mosaic_pipeline_push(MosaicPipeline *pipeline, int64_t t_ns, const double acc_mps2[3],
                          const double gyro_rps[3], MosaicPose *out);
 
+/* Return values of mosaic_pipeline_last_window. */
+#define MOSAIC_WINDOW 1    /* a window was written to *out */
+#define MOSAIC_NO_WINDOW 0 /* no window has been run yet */
+
+/* Writes the last window the network ran on (inline, or applied from the inference thread) into
+ * *out. Returns MOSAIC_WINDOW, MOSAIC_NO_WINDOW or MOSAIC_ERROR. Allocates nothing: it may be
+ * called after every push. */
+int mosaic_pipeline_last_window(const MosaicPipeline *pipeline, MosaicWindow *out);
+
 /* Writes the pipeline's status as a JSON object (NUL-terminated) into buf[0..len): the library's
  * version, what it was opened with ("options": the bundle, carrier, rate, flags, threads, adapter
  * and its provenance), the phase, why it is still initialising, whether the gyroscope looks like
- * it is not in rad/s, every counter, and the resampler's and the inference thread's counters (null
- * without them). Returns the length the document needs, without the NUL; the document is complete
+ * it is not in rad/s, every counter, the last window ("last_window", as MosaicWindow, null before
+ * the first), and the resampler's and the inference thread's counters (null without them). Returns the length the document needs, without the NUL; the document is complete
  * when that is less than `len` (call with len 0 to size the buffer). Returns 0 on error. */
 size_t mosaic_pipeline_status_json(const MosaicPipeline *pipeline, char *buf, size_t len);
 

@@ -420,6 +420,56 @@ pub unsafe extern "C" fn mosaic_pipeline_push(
     })
 }
 
+/// The last window the network ran on, as `MosaicWindow` in `mosaic.h`: the router's view of
+/// the carrier, for monitoring a domain shift on device.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct MosaicWindow {
+    /// Time of the window's last sample, ns.
+    pub t_end_ns: i64,
+    /// Routing weights: vehicle, pedestrian, quadruped, drone (they sum to 1).
+    pub weights: [f32; 4],
+    /// 1 - the expected carrier's weight: the mismatch score the on-device selection ranks by.
+    pub mismatch: f32,
+    /// Yaw of the window's L0 frame in the world frame, rad.
+    pub psi0_rad: f64,
+    /// Windows the network has run on so far (the status's `counters.windows`).
+    pub windows: u64,
+}
+
+/// `mosaic_pipeline_last_window`: a window was written.
+pub const MOSAIC_WINDOW: c_int = 1;
+/// `mosaic_pipeline_last_window`: no window has been run yet.
+pub const MOSAIC_NO_WINDOW: c_int = 0;
+
+/// Writes the last window the network ran on into `*out` (`mosaic.h`): [`MOSAIC_WINDOW`],
+/// [`MOSAIC_NO_WINDOW`] before the first, or [`MOSAIC_ERROR`]. Allocates nothing.
+///
+/// # Safety
+/// `pipeline` comes from [`mosaic_pipeline_new`] or [`mosaic_pipeline_open`]; `out` points to
+/// a `MosaicWindow`.
+#[no_mangle]
+pub unsafe extern "C" fn mosaic_pipeline_last_window(pipeline: *const MosaicPipeline, out: *mut MosaicWindow) -> c_int {
+    guarded(MOSAIC_ERROR, || {
+        if pipeline.is_null() || out.is_null() {
+            return Err("mosaic_pipeline_last_window: a null argument".to_string());
+        }
+        // SAFETY: non-null, from mosaic_pipeline_new / _open.
+        let p = unsafe { &(*pipeline).pipeline };
+        let Some(w) = p.last_window() else { return Ok(MOSAIC_NO_WINDOW) };
+        let window = MosaicWindow {
+            t_end_ns: w.t_end_ns,
+            weights: w.weights,
+            mismatch: w.mismatch,
+            psi0_rad: w.psi0_rad,
+            windows: p.counters().windows,
+        };
+        // SAFETY: non-null, points to a MosaicWindow by the caller's contract.
+        unsafe { out.write(window) };
+        Ok(MOSAIC_WINDOW)
+    })
+}
+
 /// The status document of `mosaic_pipeline_status_json`.
 pub fn status_json(p: &MosaicPipeline) -> String {
     let pipe = &p.pipeline;
@@ -443,6 +493,7 @@ pub fn status_json(p: &MosaicPipeline) -> String {
         "init_problem": pipe.init_problem().map(|e| e.to_string()),
         "gyro_units_suspect": pipe.gyro_units_problem().map(|e| e.to_string()),
         "counters": pipe.counters(),
+        "last_window": pipe.last_window(),
         "resampler": p.resampler.as_ref().map(Resampler::counters),
         "inference_worker": p.worker.as_ref().map(InferenceWorker::counters),
     })

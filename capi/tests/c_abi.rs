@@ -167,9 +167,45 @@ fn run_c_with(
     );
     assert!(stderr.contains(&layout), "{layout} not in:\n{stderr}");
     let status: serde_json::Value = serde_json::from_str(String::from_utf8_lossy(&run.stdout).trim()).unwrap();
+    same_window(&status, &stderr);
     let lines: Vec<String> = std::fs::read_to_string(&tum).unwrap().lines().map(str::to_string).collect();
     assert!(stderr.contains(&format!("{SAMPLES} samples, {} poses", lines.len())), "{stderr}");
     (status, lines)
+}
+
+/// `mosaic_pipeline_last_window`'s struct, as the C program prints it, is the status document's
+/// `last_window` (the f32 values compared as f32, printed with 9 digits; the yaw to 1e-12 rad),
+/// with its window count;
+/// before the first window there is neither.
+fn same_window(status: &serde_json::Value, stderr: &str) {
+    let line = stderr.lines().find_map(|l| l.strip_prefix("last window: "));
+    let w = &status["last_window"];
+    let Some(line) = line else {
+        assert!(w.is_null(), "the status has a window the C call did not give: {w}");
+        return;
+    };
+    let f: Vec<&str> = line.split(' ').collect();
+    let f32_of = |j: &serde_json::Value| j.as_f64().unwrap() as f32;
+    assert_eq!(f[0].parse::<i64>().unwrap(), w["t_end_ns"].as_i64().unwrap(), "{line} / {w}");
+    for k in 0..4 {
+        assert_eq!(f[1 + k].parse::<f32>().unwrap(), f32_of(&w["weights"][k]), "weight {k}: {line} / {w}");
+    }
+    assert_eq!(f[5].parse::<f32>().unwrap(), f32_of(&w["mismatch"]), "{line} / {w}");
+    // serde_json's default float parsing may miss the last bit.
+    assert!((f[6].parse::<f64>().unwrap() - w["psi0_rad"].as_f64().unwrap()).abs() < 1e-12, "{line} / {w}");
+    assert_eq!(f[7].parse::<u64>().unwrap(), status["counters"]["windows"].as_u64().unwrap(), "{line}");
+}
+
+/// The routing weights of the status's last window, and its mismatch: the weights sum to 1 and
+/// the mismatch is 1 - the weight of carrier `c`.
+fn routing(status: &serde_json::Value, c: usize) -> [f32; 4] {
+    let w = &status["last_window"];
+    let weights: Vec<f32> = (0..4).map(|k| w["weights"][k].as_f64().unwrap() as f32).collect();
+    let sum: f32 = weights.iter().sum();
+    assert!((sum - 1.0).abs() < 1e-4, "weights sum to {sum}: {w}");
+    let mismatch = w["mismatch"].as_f64().unwrap() as f32;
+    assert!((mismatch - (1.0 - weights[c])).abs() < 1e-6, "mismatch {mismatch} for carrier {c}: {w}");
+    [weights[0], weights[1], weights[2], weights[3]]
 }
 
 /// Asserts that two trajectories' TUM lines are equal, naming the first that differs.
@@ -217,6 +253,11 @@ fn c_program_streams_through_the_header_and_gets_the_replays_poses() {
     assert!(status["init_problem"].is_null() && status["gyro_units_suspect"].is_null(), "{status}");
     assert!(status["resampler"].is_null(), "{status}");
     assert!(from_c.len() > SAMPLES * 3 / 4, "{} poses", from_c.len());
+    // The last window ends within the stream, at most a stride (250 samples) before its end.
+    routing(&status, 3);
+    let t_end = status["last_window"]["t_end_ns"].as_f64().unwrap() * 1e-9;
+    let t_last: f64 = from_c.last().unwrap().split(' ').next().unwrap().parse().unwrap();
+    assert!(t_end <= t_last + 1e-9 && t_end > t_last - 1.26, "window end {t_end} s, stream end {t_last} s");
     same_lines(&from_c, &rust_tum(&csv), "the C interface's poses against the Rust side's");
     // The replay's pipeline (and so `serve --inline`'s), byte for byte.
     same_lines(&from_c, &replay_tum(csv.parent().unwrap()), "the C interface's poses against mosaic replay's");
@@ -256,6 +297,11 @@ fn c_program_on_the_inference_thread_applies_every_window_and_tracks_the_inline_
         assert_eq!(w[k], 0, "{k}: {w}");
     }
     assert!(inline_status["inference_worker"].is_null(), "{inline_status}");
+    // The last window applied from the thread is the inline run's last window, routed alike (its
+    // L0 frame comes from a filter a few samples behind, so not bit for bit).
+    assert_eq!(status["last_window"]["t_end_ns"], inline_status["last_window"]["t_end_ns"], "{status}");
+    let (a, b) = (routing(&status, 3), routing(&inline_status, 3));
+    assert!((0..4).all(|k| (a[k] - b[k]).abs() < 0.02), "routing {a:?} against inline {b:?}");
     assert_eq!(threaded.len(), inline.len(), "pose count");
     let xyz = |l: &str| -> (String, [f64; 3]) {
         let f: Vec<&str> = l.split(' ').collect();
@@ -323,6 +369,7 @@ fn c_options_apply_the_adapter_and_the_filter_flags_as_replay_does() {
     assert_eq!(o["carrier"], "pedestrian", "{o}");
     assert!(o["zero_velocity"] == true && o["keep_stance_segments"] == false && o["yaw_average"] == true, "{o}");
     assert!(o["adapter"].is_null() && o["adapter_provenance"].is_null(), "{o}");
+    routing(&base_status, 1);
     let counters = &base_status["counters"];
     assert!(counters["zero_velocity_accepted"].as_u64().unwrap() > 0, "{counters}");
     assert!(counters["segments_skipped_still"].as_u64().unwrap() > 0, "{counters}");

@@ -1,7 +1,8 @@
 //! Pushing samples through the C interface allocates nothing once the pipeline runs: EuRoC
 //! V1_01's first 60 s (after a 15 s warm-up, 36 windows of network inference), and the same
 //! samples as a 400 Hz IMU through the resampler, and with the network on its own thread, counted
-//! by a global allocator on the pushing thread; an error return (a null argument) is counted apart.
+//! by a global allocator on the pushing thread, each push followed by a read of the last window;
+//! an error return (a null argument) is counted apart.
 #![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
 #[path = "../../runtime/tests/common/thread_alloc.rs"]
@@ -69,8 +70,20 @@ fn c_push_allocates_nothing_after_the_first_window() {
         };
         let windows_before = windows_of(&p);
         assert!(windows_before >= 1, "the warm-up ran a window");
-        let (poses, allocs) =
-            counted(|| rows[warm..].iter().filter(|r| push(&mut p, r) == mosaic_edge::MOSAIC_POSE).count());
+        // Every push, and the last window read after each (a monitor of the router's mismatch).
+        let mut window = mosaic_edge::MosaicWindow::default();
+        let (poses, allocs) = counted(|| {
+            rows[warm..]
+                .iter()
+                .filter(|r| {
+                    let r = push(&mut p, r);
+                    // SAFETY: a pipeline from `open`, one window.
+                    let w = unsafe { mosaic_edge::mosaic_pipeline_last_window(&p, &mut window) };
+                    assert_eq!(w, mosaic_edge::MOSAIC_WINDOW);
+                    r == mosaic_edge::MOSAIC_POSE
+                })
+                .count()
+        });
         let windows = windows_of(&p) - windows_before;
         let pushes = rows.len() - warm;
         eprintln!(

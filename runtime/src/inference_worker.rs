@@ -311,7 +311,7 @@ impl InferenceWorker {
             return Ok(None);
         }
         self.last_weights = Some(g.weights);
-        let accepted = p.apply_window(&g.vel, &g.var)?;
+        let accepted = p.apply_routed_window(&g.vel, &g.var, g.weights)?;
         self.applied += 1;
         Ok(Some(accepted))
     }

@@ -27,7 +27,7 @@ use crate::ekf::{
     Ekf, EkfConfig, EkfError, StaticInit, StaticInitProblem, StillnessDetector, UpdateOutcome, ZuptConfig,
 };
 use crate::imu::ImuSample;
-use crate::model::MosaicModel;
+use crate::model::{MosaicModel, K};
 use crate::ring::SampleRing;
 use crate::units::{GyroUnitsCheck, GyroUnitsEvidence};
 use crate::Error;
@@ -330,7 +330,9 @@ pub struct Pipeline<const N: usize = 4> {
     counters: PipelineCounters,
     last_window: Option<WindowInfo>,
     /// A due window waiting for external velocities: (ring index of its last sample, psi0).
-    pending: Option<(u64, f64)>,
+    /// The window waiting for external velocities: its last sample's ring index, its L0 yaw
+    /// (rad) and its last sample's time (ns).
+    pending: Option<(u64, f64, i64)>,
     /// Ring index of the last saturated sample, if any.
     last_saturated: Option<u64>,
     /// The last window's span was off the model's (`RateMismatch` already logged).
@@ -755,7 +757,7 @@ impl<const N: usize> Pipeline<N> {
                 // on a window read back with `fill_pending_window_l0` are applied in exactly the
                 // frame the synchronous path uses.
                 if let Some(psi0) = self.ring.window_psi0() {
-                    self.pending = Some((end_index, psi0));
+                    self.pending = Some((end_index, psi0, self.last_t_ns.unwrap_or(0)));
                 }
             }
             return false;
@@ -804,7 +806,7 @@ impl<const N: usize> Pipeline<N> {
 
     /// The window waiting for external velocities, if any.
     pub fn pending_window(&self) -> Option<PendingWindow> {
-        self.pending.map(|(end, psi0)| PendingWindow {
+        self.pending.map(|(end, psi0, _)| PendingWindow {
             start_index: end + 1 - self.window as u64,
             len: self.window,
             psi0_rad: psi0,
@@ -818,7 +820,7 @@ impl<const N: usize> Pipeline<N> {
     /// ring no longer ends at that window and this is an error, as is a call without a pending
     /// window or with `out` of the wrong length. Allocates nothing on success.
     pub fn fill_pending_window_l0(&self, out: &mut [f32]) -> Result<f64, Error> {
-        let Some((end, _)) = self.pending else {
+        let Some((end, _, _)) = self.pending else {
             return Err(Error::Config("no window is pending".into()));
         };
         if self.next_index != end + 1 {
@@ -833,7 +835,7 @@ impl<const N: usize> Pipeline<N> {
     /// Applies externally computed dense velocities (`[T, 3]`, m/s, frame L0 of the pending
     /// window) and variances to the pending window. Returns whether an update was accepted.
     pub fn apply_window(&mut self, vel_l0: &[f32], var_l0: &[f32]) -> Result<bool, Error> {
-        let Some((end, psi0)) = self.pending.take() else {
+        let Some((end, psi0, _)) = self.pending.take() else {
             return Err(Error::Config("no window is pending".into()));
         };
         if vel_l0.len() != self.window * 3 || var_l0.len() != self.window * 3 {
@@ -841,6 +843,25 @@ impl<const N: usize> Pipeline<N> {
         }
         self.counters.windows += 1;
         Ok(self.apply_segments(end + 1 - self.window as u64, psi0, vel_l0, var_l0))
+    }
+
+    /// [`Pipeline::apply_window`] for the output of a MosaicIMU network run elsewhere (the
+    /// inference worker), with its routing weights (vehicle, pedestrian, quadruped, drone): they
+    /// become [`Pipeline::last_window`], with the mismatch for the expected carrier, as on the
+    /// inline path, so a monitor of the router reads the same either way.
+    pub fn apply_routed_window(&mut self, vel_l0: &[f32], var_l0: &[f32], weights: [f32; K]) -> Result<bool, Error> {
+        let Some((end, psi0, t_end_ns)) = self.pending else {
+            return Err(Error::Config("no window is pending".into()));
+        };
+        let accepted = self.apply_window(vel_l0, var_l0)?;
+        self.last_window = Some(WindowInfo {
+            t_end_ns,
+            weights,
+            mismatch: 1.0 - weights.get(self.cfg.carrier).copied().unwrap_or(0.0),
+            psi0_rad: psi0,
+            start_index: end + 1 - self.window as u64,
+        });
+        Ok(accepted)
     }
 
     fn apply_segments(&mut self, start: u64, psi0: f64, vel_l0: &[f32], var_l0: &[f32]) -> bool {

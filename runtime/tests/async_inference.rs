@@ -156,6 +156,9 @@ fn worker_against_synchronous(rt: &OrtRuntime, bundle: &Bundle, seq: &Sequence) 
     assert_eq!(pc.segments_skipped_still, sc.segments_skipped_still);
     assert_eq!(pc.zero_velocity_accepted, sc.zero_velocity_accepted);
     assert_eq!(state_of_pipeline(&p), state_of_pipeline(&sync_p), "final state bit for bit");
+    // The worker's routing weights reach the pipeline as the inline network's do.
+    assert!(p.last_window().is_some());
+    assert_eq!(p.last_window(), sync_p.last_window(), "the last window's routing, mismatch, frame and time");
     assert_eq!(worst, 0.0, "every state after the first update bit for bit");
     pc
 }

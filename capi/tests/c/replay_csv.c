@@ -48,6 +48,11 @@ int main(int argc, char **argv) {
         fprintf(stderr, "opening the pipeline: %s\n", mosaic_last_error());
         return 1;
     }
+    MosaicWindow window;
+    if (mosaic_pipeline_last_window(p, &window) != MOSAIC_NO_WINDOW) {
+        fprintf(stderr, "a window before any sample\n");
+        return 3;
+    }
     FILE *in = fopen(argv[3], "r");
     FILE *out = fopen(argv[4], "w");
     if (in == NULL || out == NULL) {
@@ -87,6 +92,15 @@ int main(int argc, char **argv) {
     }
     fclose(in);
     fclose(out);
+    if (mosaic_pipeline_last_window(p, &window) == MOSAIC_WINDOW) {
+        fprintf(stderr, "last window: %lld %.9g %.9g %.9g %.9g %.9g %.17g %llu\n", (long long)window.t_end_ns,
+                window.weights[0], window.weights[1], window.weights[2], window.weights[3], window.mismatch,
+                window.psi0_rad, (unsigned long long)window.windows);
+    }
+    if (mosaic_pipeline_last_window(NULL, &window) != MOSAIC_ERROR) {
+        fprintf(stderr, "a null pipeline's window was not an error\n");
+        return 3;
+    }
     size_t need = mosaic_pipeline_status_json(p, NULL, 0);
     char *status = malloc(need + 1);
     if (status == NULL || mosaic_pipeline_status_json(p, status, need + 1) != need || strlen(status) != need) {

@@ -138,6 +138,28 @@ fn c_program(dir: &Path) -> PathBuf {
     exe
 }
 
+/// The C++ program `tests/cpp/replay_csv.cpp` (the C program through `mosaic.hpp`), compiled
+/// as C++17 with warnings as errors and linked with the shared library.
+fn cpp_program(dir: &Path) -> PathBuf {
+    let lib_dir = built("mosaic_edge", ".so").parent().unwrap().to_path_buf();
+    std::fs::create_dir_all(dir).unwrap();
+    let exe = dir.join("replay_csv_cpp");
+    let cxx = Command::new("c++")
+        .args(["-std=c++17", "-Wall", "-Wextra", "-Werror", "-pedantic"])
+        .arg("-I")
+        .arg(repo().join("capi/include"))
+        .arg(repo().join("capi/tests/cpp/replay_csv.cpp"))
+        .arg(format!("-L{}", lib_dir.display()))
+        .arg("-lmosaic_edge")
+        .arg(format!("-Wl,-rpath,{}", lib_dir.display()))
+        .arg("-o")
+        .arg(&exe)
+        .output()
+        .expect("c++");
+    assert!(cxx.status.success(), "c++ failed:\n{}", String::from_utf8_lossy(&cxx.stderr));
+    exe
+}
+
 /// Runs the C program on `csv` with `extra` arguments (rate, flags, pacing): its status document
 /// and TUM lines.
 fn run_c(exe: &Path, csv: &Path, extra: &[&str]) -> (serde_json::Value, Vec<String>) {
@@ -395,6 +417,126 @@ fn c_options_apply_the_adapter_and_the_filter_flags_as_replay_does() {
         if field == "adapter" {
             assert_eq!(status["options"]["adapter_provenance"]["source"], "raw theta file", "{}", status["options"]);
         }
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// The C++ wrapper (`mosaic.hpp`) gives the C program's poses, status and last window, with the
+/// base model and with an adapter, and throws with the reason on a missing bundle, an unknown
+/// carrier and a missing adapter (checked by the C++ program).
+#[test]
+fn cpp_wrapper_gives_the_c_programs_poses() {
+    let dir = std::env::temp_dir().join(format!("mosaic-capi-cpp-{}", std::process::id()));
+    let (c, cpp) = (c_program(&dir), cpp_program(&dir));
+    // One folder each: a run writes its TUM file beside the CSV.
+    let (csv_c, csv_cpp) = (euroc_head(&dir.join("c"), SAMPLES, 1), euroc_head(&dir.join("cpp"), SAMPLES, 1));
+    let theta = repo().join("models/mosaic-v1/fixture/theta_alt.f32");
+    for extra in [vec![], vec!["0", "0", "0", theta.to_str().unwrap()]] {
+        let (c_status, from_c) = run_c(&c, &csv_c, &extra);
+        let (cpp_status, from_cpp) = run_c(&cpp, &csv_cpp, &extra);
+        same_lines(&from_cpp, &from_c, &format!("C++ against C, {extra:?}"));
+        assert_eq!(cpp_status["counters"], c_status["counters"], "{extra:?}");
+        assert_eq!(cpp_status["last_window"], c_status["last_window"], "{extra:?}");
+        assert_eq!(cpp_status["options"]["adapter"], c_status["options"]["adapter"], "{extra:?}");
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// `pkg-config QUERY NAME` against the `.pc` files installed under `prefix`: pkg-config itself
+/// when the machine has it, else the file read here (its variables expanded; `--cflags --libs`
+/// gives `Cflags` and `Libs`, `--variable=V` the variable V).
+fn pkg_config(prefix: &Path, name: &str, query: &[&str]) -> String {
+    let pc_dir = prefix.join("lib/pkgconfig");
+    if let Ok(out) = Command::new("pkg-config").env("PKG_CONFIG_PATH", &pc_dir).args(query).arg(name).output() {
+        assert!(out.status.success(), "pkg-config {query:?} {name}: {}", String::from_utf8_lossy(&out.stderr));
+        return String::from_utf8_lossy(&out.stdout).trim().to_string();
+    }
+    eprintln!("no pkg-config on this machine: reading {name}.pc");
+    let text = std::fs::read_to_string(pc_dir.join(format!("{name}.pc"))).unwrap();
+    let mut vars: Vec<(String, String)> = Vec::new();
+    let expand = |v: &str, vars: &[(String, String)]| {
+        vars.iter().fold(v.to_string(), |acc, (k, val)| acc.replace(&format!("${{{k}}}"), val))
+    };
+    let mut fields = std::collections::HashMap::new();
+    for line in text.lines() {
+        if let Some((k, v)) = line.split_once('=').filter(|(k, _)| !k.contains(':')) {
+            let v = expand(v, &vars);
+            vars.push((k.trim().to_string(), v));
+        } else if let Some((k, v)) = line.split_once(": ") {
+            fields.insert(k.to_string(), expand(v, &vars));
+        }
+    }
+    match query {
+        ["--cflags", "--libs"] => format!("{} {}", fields["Cflags"], fields["Libs"]),
+        [q] => {
+            let var = q.strip_prefix("--variable=").unwrap();
+            vars.iter().find(|(k, _)| k == var).unwrap().1.clone()
+        }
+        _ => panic!("query {query:?}"),
+    }
+}
+
+/// `scripts/install-capi.sh` installs a tree a C project builds against with pkg-config alone:
+/// the C program, compiled with `mosaic_edge`'s flags (the shared library) and then, with the
+/// shared library removed, with `mosaic_edge_static`'s, run from the install prefix (outside the
+/// repository, so the repository's ONNX Runtime is not found) with the installed bundle and the
+/// installed ONNX Runtime (the .pc files' `bundle_dir` and `ort_library`), gives the poses of the
+/// repository build. Without the ONNX Runtime path it fails, naming the library it looked for.
+#[test]
+fn installed_tree_builds_with_pkg_config_and_runs_outside_the_repository() {
+    let dir = std::env::temp_dir().join(format!("mosaic-capi-install-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let prefix = dir.join("prefix");
+    let lib_dir = built("mosaic_edge", ".so").parent().unwrap().to_path_buf();
+    assert_eq!(built("mosaic_edge", ".a").parent().unwrap(), lib_dir);
+    let install = Command::new("bash")
+        .arg(repo().join("scripts/install-capi.sh"))
+        .arg(&prefix)
+        .env("MOSAIC_CAPI_LIB_DIR", &lib_dir)
+        .output()
+        .unwrap();
+    assert!(install.status.success(), "install-capi.sh: {}", String::from_utf8_lossy(&install.stderr));
+    let csv = euroc_head(&dir.join("seq"), SAMPLES, 1);
+    let (_, want) = run_c(&c_program(&dir.join("repo_build")), &csv, &[]);
+    let bundle = pkg_config(&prefix, "mosaic_edge", &["--variable=bundle_dir"]);
+    let ort = pkg_config(&prefix, "mosaic_edge", &["--variable=ort_library"]);
+    assert!(Path::new(&bundle).starts_with(&prefix) && Path::new(&ort).starts_with(&prefix), "{bundle} {ort}");
+    for name in ["mosaic_edge", "mosaic_edge_static"] {
+        if name == "mosaic_edge_static" {
+            // The static build must not need the shared library.
+            std::fs::remove_file(prefix.join("lib/libmosaic_edge.so")).unwrap();
+        }
+        let exe = dir.join(name);
+        let flags = pkg_config(&prefix, name, &["--cflags", "--libs"]);
+        let cc = Command::new("cc")
+            .args(["-std=c11", "-Wall", "-Wextra", "-Werror", "-pedantic"])
+            .arg(repo().join("capi/tests/c/replay_csv.c"))
+            .args(flags.split_whitespace())
+            .arg(format!("-Wl,-rpath,{}", prefix.join("lib").display()))
+            .arg("-o")
+            .arg(&exe)
+            .output()
+            .unwrap();
+        assert!(cc.status.success(), "cc with {name}'s flags `{flags}`:\n{}", String::from_utf8_lossy(&cc.stderr));
+        let tum = dir.join(format!("{name}.tum"));
+        let run = |ort: Option<&str>| {
+            let mut cmd = Command::new(&exe);
+            cmd.current_dir(&prefix).env_remove("MOSAIC_ORT_LIB").args([bundle.as_str(), "drone"]).arg(&csv).arg(&tum);
+            if let Some(ort) = ort {
+                cmd.env("MOSAIC_ORT_LIB", ort);
+            }
+            cmd.output().unwrap()
+        };
+        let out = run(Some(&ort));
+        assert!(out.status.success(), "{name}: {}", String::from_utf8_lossy(&out.stderr));
+        let got: Vec<String> = std::fs::read_to_string(&tum).unwrap().lines().map(str::to_string).collect();
+        same_lines(&got, &want, &format!("{name} from the install prefix against the repository build"));
+        let out = run(None);
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(
+            !out.status.success() && stderr.contains("libonnxruntime.so") && stderr.contains("MOSAIC_ORT_LIB"),
+            "{stderr}"
+        );
     }
     let _ = std::fs::remove_dir_all(&dir);
 }

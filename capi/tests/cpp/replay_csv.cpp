@@ -1,0 +1,109 @@
+// The C program tests/c/replay_csv.c again, through the C++ wrapper mosaic.hpp: streams a
+// canonical imu.csv (at IMU_RATE_HZ, with FLAGS, with the adapter ADAPTER, when given), writes the
+// poses as TUM lines in the format of `mosaic replay`'s trajectory.tum, prints the status JSON on
+// stdout and, on stderr, the layout of MosaicOptions, the last window and the counts, as the C
+// program does. Also checks that a missing bundle and an unknown carrier throw mosaic::Error with
+// the reason, and that a moved pipeline still works. Used by capi/tests/c_abi.rs.
+#include <cinttypes>
+#include <cstddef>
+#include <cstdio>
+#include <cstdlib>
+#include <fstream>
+#include <iostream>
+#include <string>
+#include <utility>
+
+#include "mosaic.hpp"
+
+namespace {
+
+// An error path: `open` must throw mosaic::Error whose message contains `says`.
+bool refused(const mosaic::Options &o, const std::string &says) {
+    try {
+        mosaic::Pipeline p(o);
+    } catch (const mosaic::Error &e) {
+        return std::string(e.what()).find(says) != std::string::npos;
+    }
+    return false;
+}
+
+} // namespace
+
+int main(int argc, char **argv) {
+    if (argc < 5 || argc > 9) {
+        std::cerr << "usage: " << argv[0]
+                  << " BUNDLE_DIR CARRIER IMU_CSV OUT_TUM [IMU_RATE_HZ [FLAGS [US_PER_SAMPLE [ADAPTER]]]]\n";
+        return 2;
+    }
+    mosaic::Options o;
+    o.bundle_dir = argv[1];
+    o.carrier = argv[2];
+    o.imu_rate_hz = argc > 5 ? std::atof(argv[5]) : 0.0;
+    o.flags = argc > 6 ? static_cast<uint32_t>(std::strtoul(argv[6], nullptr, 0)) : 0u;
+    if (argc > 8) {
+        o.adapter_path = argv[8];
+    }
+    std::fprintf(stderr, "MosaicOptions: size %zu, adapter_path at %zu\n", sizeof(MosaicOptions),
+                 offsetof(MosaicOptions, adapter_path));
+    try {
+        mosaic::Pipeline opened(o);
+        // The handle moves with the object.
+        mosaic::Pipeline p(std::move(opened));
+        if (p.last_window()) {
+            std::cerr << "a window before any sample\n";
+            return 3;
+        }
+        std::ifstream in(argv[3]);
+        std::FILE *out = std::fopen(argv[4], "w");
+        std::string line;
+        if (!in || out == nullptr || !std::getline(in, line)) {
+            std::cerr << "cannot read " << argv[3] << " or write " << argv[4] << "\n";
+            return 1;
+        }
+        long samples = 0, poses = 0;
+        while (std::getline(in, line)) {
+            long long t_ns = 0;
+            std::array<double, 3> acc_mps2{}, gyro_rps{};
+            if (std::sscanf(line.c_str(), "%lld,%lf,%lf,%lf,%lf,%lf,%lf", &t_ns, &acc_mps2[0], &acc_mps2[1],
+                            &acc_mps2[2], &gyro_rps[0], &gyro_rps[1], &gyro_rps[2]) != 7) {
+                std::cerr << argv[3] << ": bad row " << samples + 1 << "\n";
+                return 1;
+            }
+            if (auto pose = p.push(static_cast<int64_t>(t_ns), acc_mps2, gyro_rps)) {
+                std::fprintf(out, "%.9f %.9f %.9f %.9f %.9f %.9f %.9f %.9f\n", static_cast<double>(pose->t_ns) * 1e-9,
+                             pose->p_w_m[0], pose->p_w_m[1], pose->p_w_m[2], pose->q_wb_wxyz[1], pose->q_wb_wxyz[2],
+                             pose->q_wb_wxyz[3], pose->q_wb_wxyz[0]);
+                poses++;
+            }
+            samples++;
+        }
+        std::fclose(out);
+        if (auto w = p.last_window()) {
+            std::fprintf(stderr, "last window: %" PRId64 " %.9g %.9g %.9g %.9g %.9g %.17g %" PRIu64 "\n", w->t_end_ns,
+                         w->weights[0], w->weights[1], w->weights[2], w->weights[3], w->mismatch, w->psi0_rad,
+                         w->windows);
+        }
+        std::string status = p.status_json();
+        if (status.find("\"version\":\"" + mosaic::version() + "\"") == std::string::npos) {
+            std::cerr << "the status has not version " << mosaic::version() << "\n";
+            return 3;
+        }
+        std::cout << status << "\n";
+        mosaic::Options missing = o;
+        missing.bundle_dir = "/nonexistent-bundle";
+        mosaic::Options carrier = o;
+        carrier.carrier = "submarine";
+        mosaic::Options adapter = o;
+        adapter.adapter_path = "/nonexistent-adapter.ckpt";
+        if (!refused(missing, "nonexistent-bundle") || !refused(carrier, "unknown carrier") ||
+            !refused(adapter, "nonexistent-adapter.ckpt")) {
+            std::cerr << "a bad option was not refused with its reason\n";
+            return 3;
+        }
+        std::fprintf(stderr, "%ld samples, %ld poses\n", samples, poses);
+    } catch (const mosaic::Error &e) {
+        std::cerr << e.what() << "\n";
+        return 1;
+    }
+    return 0;
+}

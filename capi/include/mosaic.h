@@ -96,6 +96,18 @@ typedef struct MosaicOptions {
     /* An adapter for the bundle (a checkpoint of `mosaic adapt`, or a raw theta file of the
      * bundle's theta_len floats), as `mosaic serve --adapter`; NULL: the base model. */
     const char *adapter_path;
+    /* Online adaptation (README, "On-device adaptation"): a checkpoint file that an adaptation
+     * thread (at nice 10) writes atomically after each round it keeps, and resumes from when it
+     * exists; NULL: no online adaptation. The windows the network runs are labelled from the
+     * reference velocities given to mosaic_pipeline_push_reference; each round trains the
+     * adapter on the 64 buffered windows the router finds least like the expected carrier, keeps
+     * the result only if held-back and source-domain windows did not get worse, and the push
+     * swaps a kept adapter in between windows. The network runs inline (MOSAIC_INFERENCE_THREAD
+     * is refused) and adapter_path must be NULL. */
+    const char *adapt_checkpoint;
+    /* Least time between the starts of two adaptation rounds, s; 0: back to back (a core busy
+     * with training). mosaic_options_init: 1.25, a round per new window. */
+    double adapt_round_interval_s;
 } MosaicOptions;
 
 /* Return values of mosaic_pipeline_push. */
@@ -114,7 +126,8 @@ typedef struct MosaicOptions {
 MosaicPipeline *mosaic_pipeline_new(const char *bundle_dir, const char *carrier, double imu_rate_hz,
                                     const char *ort_library, uint32_t flags);
 
-/* Sets *options to the defaults: struct_size, and every other field 0 or NULL. */
+/* Sets *options to the defaults: struct_size, adapt_round_interval_s 1.25, and every other
+ * field 0 or NULL. */
 void mosaic_options_init(MosaicOptions *options);
 
 /* Opens a pipeline as mosaic_pipeline_new does, with everything MosaicOptions holds (an adapter,
@@ -126,6 +139,19 @@ MosaicPipeline *mosaic_pipeline_open(const MosaicOptions *options);
  * a timestamp that does not advance) are dropped and counted, not errors. */
 int mosaic_pipeline_push(MosaicPipeline *pipeline, int64_t t_ns, const double acc_mps2[3],
                          const double gyro_rps[3], MosaicPose *out);
+
+/* Return values of mosaic_pipeline_push_reference. */
+#define MOSAIC_REFERENCE_KEPT 1    /* kept for labelling */
+#define MOSAIC_REFERENCE_REFUSED 0 /* non-finite, or not after the previous one (counted) */
+
+/* Feeds online adaptation one reference sample: the IMU body's velocity v_w_mps (m/s) and yaw
+ * yaw_rad (rad, ZYX) in the reference's world frame (any frame with z up: LiDAR-inertial
+ * odometry, RTK GNSS, motion capture), at t_ns on the IMU's clock, in time order. At 4 Hz or
+ * faster (a window with a reference gap over 0.25 s is not trained on); it may arrive up to 3 s
+ * after the IMU samples it belongs to. Returns MOSAIC_REFERENCE_KEPT, MOSAIC_REFERENCE_REFUSED
+ * or MOSAIC_ERROR (a null argument, or a pipeline without adapt_checkpoint). Allocates nothing. */
+int mosaic_pipeline_push_reference(MosaicPipeline *pipeline, int64_t t_ns, const double v_w_mps[3],
+                                   double yaw_rad);
 
 /* Return values of mosaic_pipeline_last_window. */
 #define MOSAIC_WINDOW 1    /* a window was written to *out */
@@ -140,7 +166,9 @@ int mosaic_pipeline_last_window(const MosaicPipeline *pipeline, MosaicWindow *ou
  * version, what it was opened with ("options": the bundle, carrier, rate, flags, threads, adapter
  * and its provenance), the phase, why it is still initialising, whether the gyroscope looks like
  * it is not in rad/s, every counter, the last window ("last_window", as MosaicWindow, null before
- * the first), and the resampler's and the inference thread's counters (null without them). Returns the length the document needs, without the NUL; the document is complete
+ * the first), the resampler's and the inference thread's counters, and online adaptation's
+ * ("adaptation": rounds run and kept, windows ingested, the adapter version in use, the feed's
+ * counters, the last round's report) (each null without it). Returns the length the document needs, without the NUL; the document is complete
  * when that is less than `len` (call with len 0 to size the buffer). Returns 0 on error. */
 size_t mosaic_pipeline_status_json(const MosaicPipeline *pipeline, char *buf, size_t len);
 

@@ -42,6 +42,10 @@ struct Options {
     uint32_t ort_threads = 0;
     /* An adapter checkpoint of `mosaic adapt` (or a raw theta file). */
     std::string adapter_path;
+    /* Online adaptation's checkpoint (see MosaicOptions.adapt_checkpoint); empty: none. */
+    std::string adapt_checkpoint;
+    /* Least time between the starts of two adaptation rounds, s. */
+    double adapt_round_interval_s = 1.25;
 };
 
 /* The library's version, e.g. "0.1.0". */
@@ -62,6 +66,8 @@ class Pipeline {
         c.flags = o.flags;
         c.ort_threads = o.ort_threads;
         c.adapter_path = o.adapter_path.empty() ? nullptr : o.adapter_path.c_str();
+        c.adapt_checkpoint = o.adapt_checkpoint.empty() ? nullptr : o.adapt_checkpoint.c_str();
+        c.adapt_round_interval_s = o.adapt_round_interval_s;
         p_.reset(mosaic_pipeline_open(&c));
         if (!p_) {
             throw Error(std::string("opening the pipeline: ") + mosaic_last_error());
@@ -81,6 +87,18 @@ class Pipeline {
             return pose;
         }
         return std::nullopt;
+    }
+
+    /* Feeds online adaptation one reference sample (velocity in m/s and ZYX yaw in rad of the IMU
+     * body, reference world frame with z up, at t_ns on the IMU's clock): true when kept, false
+     * when refused (non-finite or out of order; counted). Throws mosaic::Error without online
+     * adaptation. */
+    bool push_reference(int64_t t_ns, const std::array<double, 3> &v_w_mps, double yaw_rad) {
+        int r = mosaic_pipeline_push_reference(p_.get(), t_ns, v_w_mps.data(), yaw_rad);
+        if (r == MOSAIC_ERROR) {
+            throw Error(std::string("push_reference: ") + mosaic_last_error());
+        }
+        return r == MOSAIC_REFERENCE_KEPT;
     }
 
     /* The last window the network ran on (routing weights, mismatch), nothing before the first. */

@@ -16,6 +16,7 @@ use std::ffi::{c_char, c_int, CStr, CString};
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::path::{Path, PathBuf};
 
+use mosaic_runtime::adapt::{AdaptFeed, LearnerConfig, OnlineAdaptation, OnlineConfig, RefSample};
 use mosaic_runtime::bundle::{Bundle, CARRIERS};
 use mosaic_runtime::checkpoint::Checkpoint;
 use mosaic_runtime::imu::ImuSample;
@@ -44,6 +45,9 @@ pub struct MosaicPipeline {
     options: Options,
     /// The adapter checkpoint's provenance (JSON text), when one is applied.
     adapter_provenance: Option<String>,
+    /// Online adaptation (`adapt_checkpoint`): the adaptation thread and the feed that hands it
+    /// the labelled windows and swaps its kept thetas in. Its drop stops and joins the thread.
+    online: Option<(OnlineAdaptation, AdaptFeed)>,
     _runtime: OrtRuntime,
 }
 
@@ -58,6 +62,9 @@ impl MosaicPipeline {
         let pose = self.pipeline.push(s);
         if let Some(w) = self.worker.as_mut() {
             w.submit(&self.pipeline);
+        }
+        if let Some((_, feed)) = self.online.as_mut() {
+            feed.after_push(&mut self.pipeline).map_err(msg)?;
         }
         Ok(pose.map(|mut p| {
             p.updated |= applied;
@@ -169,12 +176,22 @@ pub struct Options {
     pub adapter: Option<PathBuf>,
     /// ONNX Runtime intra-op threads; 0: one.
     pub ort_threads: u32,
+    /// Online adaptation: the checkpoint the adaptation thread writes after kept rounds and
+    /// resumes from; `None`: none.
+    pub adapt_checkpoint: Option<PathBuf>,
+    /// Least time between the starts of two adaptation rounds, s (0: back to back).
+    pub adapt_round_interval_s: f64,
 }
 
 impl Options {
     /// The defaults of `mosaic_options_init` for a bundle and a carrier.
     pub fn new(bundle_dir: impl Into<PathBuf>, carrier: &str) -> Self {
-        Self { bundle_dir: bundle_dir.into(), carrier: carrier.to_string(), ..Self::default() }
+        Self {
+            bundle_dir: bundle_dir.into(),
+            carrier: carrier.to_string(),
+            adapt_round_interval_s: ADAPT_ROUND_INTERVAL_S,
+            ..Self::default()
+        }
     }
 
     fn has(&self, flag: u32) -> bool {
@@ -182,8 +199,18 @@ impl Options {
     }
 }
 
+/// `mosaic_options_init`'s least time between two adaptation rounds, s: one round per new
+/// window (a window every 1.25 s at 200 Hz), as `mosaic adapt-demo`.
+pub const ADAPT_ROUND_INTERVAL_S: f64 = 1.25;
+
 /// The most intra-op threads a pipeline may ask for (an edge board has a handful of cores).
 pub const MAX_ORT_THREADS: u32 = 64;
+
+/// The inference and adaptation threads' set-up: nice 10, below the pushing thread (a failure
+/// leaves the thread at the priority it inherited).
+fn below_the_caller() {
+    let _ = mosaic_sched::set_low_priority(mosaic_sched::LowPriority::Nice(10));
+}
 
 /// An error's message, for [`mosaic_last_error`].
 fn msg(e: impl std::fmt::Display) -> String {
@@ -215,6 +242,15 @@ pub fn open(o: &Options) -> Result<MosaicPipeline, String> {
         ..OrtConfig::default()
     })
     .map_err(msg)?;
+    if o.adapt_checkpoint.is_some() && o.has(MOSAIC_INFERENCE_THREAD) {
+        return Err("online adaptation (adapt_checkpoint) runs the network inline: leave MOSAIC_INFERENCE_THREAD out"
+            .to_string());
+    }
+    if o.adapt_checkpoint.is_some() && o.adapter.is_some() {
+        return Err(
+            "online adaptation starts from adapt_checkpoint when that file exists: leave adapter_path out".to_string()
+        );
+    }
     let bundle = Bundle::load(&o.bundle_dir).map_err(msg)?;
     let adapter = match &o.adapter {
         Some(path) => Some(Checkpoint::load(path, Some(bundle.manifest.theta_len)).map_err(msg)?),
@@ -222,8 +258,10 @@ pub fn open(o: &Options) -> Result<MosaicPipeline, String> {
     };
     let adapter_provenance = adapter.as_ref().map(|c| c.provenance.clone());
     let theta = adapter.map(|c| c.theta);
+    // Online adaptation swaps thetas into the adapter graphs, so they are open from the start.
+    let adapter_graphs = theta.is_some() || o.adapt_checkpoint.is_some();
     let mut model =
-        MosaicModel::new(&runtime, &bundle, ModelOptions { adapter: theta.is_some(), theta }).map_err(msg)?;
+        MosaicModel::new(&runtime, &bundle, ModelOptions { adapter: adapter_graphs, theta }).map_err(msg)?;
     if !o.has(MOSAIC_NO_YAW_AVERAGE) {
         model.set_yaw_average(YawAverage::of_bundle(&bundle).map_err(msg)?).map_err(msg)?;
     }
@@ -238,8 +276,7 @@ pub fn open(o: &Options) -> Result<MosaicPipeline, String> {
     let (pipeline, worker) = if o.has(MOSAIC_INFERENCE_THREAD) {
         let pipeline = Pipeline::new(None, cfg.for_model_elsewhere(&model)).map_err(msg)?;
         let worker = InferenceWorker::with_setup(model, || {
-            // Below the pushing thread; a failure leaves it at its inherited priority.
-            let _ = mosaic_sched::set_low_priority(mosaic_sched::LowPriority::Nice(10));
+            below_the_caller();
             Ok(())
         })
         .map_err(msg)?;
@@ -247,7 +284,31 @@ pub fn open(o: &Options) -> Result<MosaicPipeline, String> {
     } else {
         (Pipeline::new(Some(model), cfg).map_err(msg)?, None)
     };
-    Ok(MosaicPipeline { pipeline, resampler, worker, options: o.clone(), adapter_provenance, _runtime: runtime })
+    let online = match &o.adapt_checkpoint {
+        Some(path) => {
+            if !(o.adapt_round_interval_s.is_finite() && o.adapt_round_interval_s >= 0.0) {
+                return Err(format!("adapt_round_interval_s {}: seconds, 0 or more", o.adapt_round_interval_s));
+            }
+            let cfg = OnlineConfig {
+                learner: LearnerConfig { carrier, ..LearnerConfig::default() },
+                checkpoint: Some(path.clone()),
+                min_round_interval: std::time::Duration::from_secs_f64(o.adapt_round_interval_s),
+                thread_setup: Some(below_the_caller),
+                ..OnlineConfig::default()
+            };
+            Some(OnlineAdaptation::start(&runtime, &bundle, cfg).map_err(msg)?)
+        }
+        None => None,
+    };
+    Ok(MosaicPipeline {
+        pipeline,
+        resampler,
+        worker,
+        options: o.clone(),
+        adapter_provenance,
+        online,
+        _runtime: runtime,
+    })
 }
 
 /// `MosaicOptions` of `mosaic.h`: what `mosaic_pipeline_open` reads.
@@ -271,12 +332,17 @@ pub struct MosaicOptions {
     pub ort_threads: u32,
     /// Adapter checkpoint or raw theta file, or null for the base model.
     pub adapter_path: *const c_char,
+    /// Online adaptation's checkpoint, or null for none.
+    pub adapt_checkpoint: *const c_char,
+    /// Least time between the starts of two adaptation rounds, s.
+    pub adapt_round_interval_s: f64,
 }
 
 /// `sizeof(MosaicOptions)`, as `struct_size` must give it.
 const OPTIONS_SIZE: u32 = std::mem::size_of::<MosaicOptions>() as u32;
 
-/// Sets `options` to the defaults (`mosaic.h`): everything 0 or null but `struct_size`.
+/// Sets `options` to the defaults (`mosaic.h`): everything 0 or null but `struct_size` and
+/// `adapt_round_interval_s`.
 ///
 /// # Safety
 /// `options` is null or points to a writable `MosaicOptions`.
@@ -292,6 +358,8 @@ pub unsafe extern "C" fn mosaic_options_init(options: *mut MosaicOptions) {
             flags: 0,
             ort_threads: 0,
             adapter_path: std::ptr::null(),
+            adapt_checkpoint: std::ptr::null(),
+            adapt_round_interval_s: ADAPT_ROUND_INTERVAL_S,
         };
         // SAFETY: non-null and writable by the caller's contract.
         unsafe { options.write(o) };
@@ -309,12 +377,13 @@ unsafe fn options_of(o: &MosaicOptions) -> Result<Options, String> {
         ));
     }
     // SAFETY: the caller's contract for each string.
-    let (dir, carrier, ort, adapter) = unsafe {
+    let (dir, carrier, ort, adapter, adapt_checkpoint) = unsafe {
         (
             text(o.bundle_dir, "bundle_dir")?,
             text(o.carrier, "carrier")?,
             text(o.ort_library, "ort_library")?,
             text(o.adapter_path, "adapter_path")?,
+            text(o.adapt_checkpoint, "adapt_checkpoint")?,
         )
     };
     Ok(Options {
@@ -325,6 +394,8 @@ unsafe fn options_of(o: &MosaicOptions) -> Result<Options, String> {
         flags: o.flags,
         adapter: adapter.map(PathBuf::from),
         ort_threads: o.ort_threads,
+        adapt_checkpoint: adapt_checkpoint.map(PathBuf::from),
+        adapt_round_interval_s: o.adapt_round_interval_s,
     })
 }
 
@@ -420,6 +491,56 @@ pub unsafe extern "C" fn mosaic_pipeline_push(
     })
 }
 
+/// `mosaic_pipeline_push_reference`: the reference sample was kept.
+pub const MOSAIC_REFERENCE_KEPT: c_int = 1;
+/// `mosaic_pipeline_push_reference`: refused (non-finite, or not after the previous one) and
+/// counted.
+pub const MOSAIC_REFERENCE_REFUSED: c_int = 0;
+
+/// Feeds one reference sample to online adaptation (`mosaic.h`): the IMU body's velocity and
+/// yaw in the reference's world frame (z up), at `t_ns` on the IMU's clock. Allocates nothing.
+///
+/// # Safety
+/// `pipeline` comes from [`mosaic_pipeline_open`]; `v_w_mps` points to 3 doubles.
+#[no_mangle]
+pub unsafe extern "C" fn mosaic_pipeline_push_reference(
+    pipeline: *mut MosaicPipeline,
+    t_ns: i64,
+    v_w_mps: *const f64,
+    yaw_rad: f64,
+) -> c_int {
+    guarded(MOSAIC_ERROR, || {
+        if pipeline.is_null() || v_w_mps.is_null() {
+            return Err("mosaic_pipeline_push_reference: a null argument".to_string());
+        }
+        // SAFETY: non-null, and valid for the call by the caller's contract.
+        let (p, v) = unsafe { (&mut *pipeline, *v_w_mps.cast::<[f64; 3]>()) };
+        let Some((_, feed)) = p.online.as_mut() else {
+            return Err("mosaic_pipeline_push_reference: no online adaptation (open with adapt_checkpoint)".to_string());
+        };
+        Ok(if feed.push_reference(RefSample { t_ns, v_w_mps: v, yaw_rad }) {
+            MOSAIC_REFERENCE_KEPT
+        } else {
+            MOSAIC_REFERENCE_REFUSED
+        })
+    })
+}
+
+/// The online adaptation part of the status document.
+fn adaptation_json(adapt: &OnlineAdaptation, feed: &AdaptFeed) -> serde_json::Value {
+    let reports = adapt.reports();
+    serde_json::json!({
+        "running": adapt.is_running(),
+        "rounds": adapt.rounds_done(),
+        "rounds_kept": reports.iter().filter(|r| r.guard.kept()).count(),
+        "windows_ingested": adapt.ingested(),
+        "theta_version": feed.applied_version(),
+        "resumed_from": adapt.resumed_from().map(|p| p.display().to_string()),
+        "feed": feed.counters(),
+        "last_round": reports.last(),
+    })
+}
+
 /// The last window the network ran on, as `MosaicWindow` in `mosaic.h`: the router's view of
 /// the carrier, for monitoring a domain shift on device.
 #[repr(C)]
@@ -487,6 +608,7 @@ pub fn status_json(p: &MosaicPipeline) -> String {
             "yaw_average": !o.has(MOSAIC_NO_YAW_AVERAGE),
             "ort_threads": o.ort_threads.max(1),
             "adapter": o.adapter.as_deref().map(path),
+            "adapt_checkpoint": o.adapt_checkpoint.as_deref().map(path),
             "adapter_provenance": p.adapter_provenance.as_deref().and_then(|t| serde_json::from_str::<serde_json::Value>(t).ok()),
         },
         "phase": match pipe.phase() { Phase::Initialising => "initialising", Phase::Running => "running" },
@@ -496,6 +618,7 @@ pub fn status_json(p: &MosaicPipeline) -> String {
         "last_window": pipe.last_window(),
         "resampler": p.resampler.as_ref().map(Resampler::counters),
         "inference_worker": p.worker.as_ref().map(InferenceWorker::counters),
+        "adaptation": p.online.as_ref().map(|(a, f)| adaptation_json(a, f)),
     })
     .to_string()
 }

@@ -174,10 +174,25 @@ fn run_c_with(
     csv: &Path,
     extra: &[&str],
 ) -> (serde_json::Value, Vec<String>) {
+    run_c_env(exe, bundle, carrier, csv, extra, &[]).0
+}
+
+/// [`run_c_with`] with environment variables; also gives the program's stderr.
+fn run_c_env(
+    exe: &Path,
+    bundle: &Path,
+    carrier: &str,
+    csv: &Path,
+    extra: &[&str],
+    env: &[(&str, &Path)],
+) -> ((serde_json::Value, Vec<String>), String) {
     let tag: String = extra.join("_").chars().map(|c| if c.is_ascii_alphanumeric() { c } else { '_' }).collect();
     let tum = csv.with_file_name(format!("c_{tag}.tum"));
     let mut cmd = Command::new(exe);
     cmd.current_dir(repo()).arg(bundle).arg(carrier).arg(csv).arg(&tum).args(extra);
+    for (k, v) in env {
+        cmd.env(k, v);
+    }
     let run = cmd.output().unwrap();
     let stderr = String::from_utf8_lossy(&run.stderr);
     assert!(run.status.success(), "the C program failed ({}):\n{stderr}", run.status);
@@ -191,8 +206,9 @@ fn run_c_with(
     let status: serde_json::Value = serde_json::from_str(String::from_utf8_lossy(&run.stdout).trim()).unwrap();
     same_window(&status, &stderr);
     let lines: Vec<String> = std::fs::read_to_string(&tum).unwrap().lines().map(str::to_string).collect();
-    assert!(stderr.contains(&format!("{SAMPLES} samples, {} poses", lines.len())), "{stderr}");
-    (status, lines)
+    let rows = std::fs::read_to_string(csv).unwrap().lines().count() - 1;
+    assert!(stderr.contains(&format!("{rows} samples, {} poses", lines.len())), "{stderr}");
+    ((status, lines), stderr.into_owned())
 }
 
 /// `mosaic_pipeline_last_window`'s struct, as the C program prints it, is the status document's
@@ -538,5 +554,87 @@ fn installed_tree_builds_with_pkg_config_and_runs_outside_the_repository() {
             "{stderr}"
         );
     }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// A drone flight the base model has not seen: sim_drone_eval as a remounted, vibrating, noisier
+/// IMU measures it (the adaptation demonstration's shift, `DomainShift::demo`), written as a
+/// canonical imu.csv and a 20 Hz reference CSV (velocity and yaw from the ground truth) for the
+/// C program.
+fn shifted_flight(dir: &Path) -> (PathBuf, PathBuf) {
+    use mosaic_runtime::adapt::DomainShift;
+    use mosaic_runtime::geometry::yaw_of_quat;
+    use mosaic_runtime::sequence::Sequence;
+    std::fs::create_dir_all(dir).unwrap();
+    let seq = DomainShift::demo().apply(&Sequence::load(repo().join("data/eval/sim_drone_eval"), None).unwrap());
+    let mut imu = String::from("t_ns,acc_x_mps2,acc_y_mps2,acc_z_mps2,gyro_x_rps,gyro_y_rps,gyro_z_rps\n");
+    for s in &seq.imu {
+        let (a, w) = (s.acc(), s.gyro());
+        imu += &format!("{},{},{},{},{},{},{}\n", s.t_ns, a[0], a[1], a[2], w[0], w[1], w[2]);
+    }
+    let mut reference = String::from("t_ns,v_x_mps,v_y_mps,v_z_mps,yaw_rad\n");
+    for g in seq.gt.as_ref().unwrap().iter().step_by(10) {
+        let v = g.v_w_mps;
+        reference += &format!("{},{},{},{},{}\n", g.t_ns, v[0], v[1], v[2], yaw_of_quat(&g.q_wb));
+    }
+    let (imu_path, ref_path) = (dir.join("imu.csv"), dir.join("reference.csv"));
+    std::fs::write(&imu_path, imu).unwrap();
+    std::fs::write(&ref_path, reference).unwrap();
+    (imu_path, ref_path)
+}
+
+/// Online adaptation through the C interface: on a shifted flight streamed at 2.5x real time
+/// with 20 Hz reference velocities, every window is labelled and ingested by the adaptation
+/// thread, every reference is kept (the NaN and the out-of-order one the program adds are
+/// refused and counted), rounds run (the program waits for 6) and a kept one is written to the
+/// checkpoint. The first 10 s (before a round can be kept) are those of the bundle's initial
+/// adapter (`theta_init.f32` as `adapter_path`), byte for byte. A second pipeline on the
+/// checkpoint resumes from it: its adapter is in use from the first window, so its first 10 s
+/// differ from those.
+#[test]
+fn c_online_adaptation_trains_from_reference_velocities_and_resumes_from_its_checkpoint() {
+    let dir = std::env::temp_dir().join(format!("mosaic-capi-online-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let exe = c_program(&dir);
+    let (csv, reference) = shifted_flight(&dir.join("flight"));
+    let ckpt = dir.join("online.ckpt");
+    let bundle = repo().join("models/mosaic-v1");
+    let env = [
+        ("MOSAIC_TEST_ADAPT_CHECKPOINT", ckpt.as_path()),
+        ("MOSAIC_TEST_REFERENCE", reference.as_path()),
+        ("MOSAIC_TEST_MIN_ROUNDS", Path::new("6")),
+    ];
+    let theta_init = repo().join("models/mosaic-v1/theta_init.f32");
+    let (_, initial) = run_c(&exe, &csv, &["0", "0", "0", theta_init.to_str().unwrap()]);
+    let ((status, lines), stderr) = run_c_env(&exe, &bundle, "drone", &csv, &["0", "0", "2000"], &env);
+    let a = &status["adaptation"];
+    eprintln!("{a}");
+    let refs = std::fs::read_to_string(&reference).unwrap().lines().count() - 1;
+    assert!(stderr.contains(&format!("references: {refs} kept, 0 refused")), "{stderr}");
+    assert_eq!(a["feed"]["reference_accepted"], refs as u64, "{a}");
+    assert_eq!(a["feed"]["reference_rejected"], 2, "{a}");
+    let windows = status["counters"]["windows"].as_u64().unwrap();
+    assert!(windows >= 25 && a["feed"]["windows_seen"] == windows, "{windows} windows: {a}");
+    assert!(a["feed"]["windows_queued"].as_u64().unwrap() >= windows - 4, "{a}");
+    assert!(a["windows_ingested"].as_u64().unwrap() >= 16, "{a}");
+    assert!(a["rounds"].as_u64().unwrap() >= 6, "{a}");
+    assert!(a["resumed_from"].is_null(), "{a}");
+    let kept = a["rounds_kept"].as_u64().unwrap();
+    assert!(kept >= 1, "no round kept: {a}");
+    assert!(ckpt.is_file(), "no checkpoint after {kept} kept rounds");
+    assert!(lines.len() > 7000, "{} poses", lines.len());
+    assert_eq!(status["options"]["adapt_checkpoint"], ckpt.display().to_string());
+    // Poses of the first 10 s (8 windows: before any round can have been kept).
+    let head = |l: &[String]| -> Vec<String> {
+        l.iter().take_while(|x| x.split(' ').next().unwrap().parse::<f64>().unwrap() < 10.0).cloned().collect()
+    };
+    same_lines(&head(&lines), &head(&initial), "the first 10 s online against the initial adapter");
+
+    // A new pipeline on the same checkpoint starts from it.
+    let ((status, resumed), _) = run_c_env(&exe, &bundle, "drone", &csv, &[], &env);
+    let a = &status["adaptation"];
+    assert_eq!(a["resumed_from"], ckpt.display().to_string(), "{a}");
+    assert!(a["feed"]["theta_swaps"].as_u64().unwrap() >= 1, "{a}");
+    assert!(head(&resumed) != head(&initial), "the resumed adapter changed nothing in the first 10 s");
     let _ = std::fs::remove_dir_all(&dir);
 }

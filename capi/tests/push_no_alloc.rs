@@ -1,8 +1,9 @@
 //! Pushing samples through the C interface allocates nothing once the pipeline runs: EuRoC
 //! V1_01's first 60 s (after a 15 s warm-up, 36 windows of network inference), and the same
 //! samples as a 400 Hz IMU through the resampler, and with the network on its own thread, counted
-//! by a global allocator on the pushing thread, each push followed by a read of the last window;
-//! an error return (a null argument) is counted apart.
+//! by a global allocator on the pushing thread, each push followed by a read of the last window,
+//! and with online adaptation (references pushed at 20 Hz, rounds and theta swaps during the
+//! counted stretch); an error return (a null argument) is counted apart.
 #![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
 #[path = "../../runtime/tests/common/thread_alloc.rs"]
@@ -37,17 +38,52 @@ fn c_push_allocates_nothing_after_the_first_window() {
     // At the model's rate; then the same samples as a 400 Hz IMU through the resampler, whose
     // every other push gives no pose.
     let at_400: Vec<(i64, [f64; 6])> = rows.iter().map(|&(t, x)| (rows[0].0 + (t - rows[0].0) / 2, x)).collect();
+    // Reference velocity and yaw (world frame) at every tenth sample, from the ground truth, for
+    // online adaptation.
+    let references: Vec<(i64, [f64; 3], f64)> = std::fs::read_to_string(repo.join("data/eval/euroc_V1_01_easy/gt.csv"))
+        .unwrap()
+        .lines()
+        .skip(1)
+        .map(|l| {
+            let v: Vec<f64> = l.split(',').skip(1).map(|c| c.parse().unwrap()).collect();
+            let (w, x, y, z) = (v[3], v[4], v[5], v[6]);
+            let yaw = (2.0 * (w * z + x * y)).atan2(1.0 - 2.0 * (y * y + z * z));
+            (l.split(',').next().unwrap().parse().unwrap(), [v[7], v[8], v[9]], yaw)
+        })
+        .collect();
+    let checkpoint = std::env::temp_dir().join(format!("mosaic-capi-alloc-{}.ckpt", std::process::id()));
+    let _ = std::fs::remove_file(&checkpoint);
     // And with the network on its own thread (its allocations are that thread's; the pushing
-    // thread hands windows over and applies results).
-    for (rate, rows, poses_per_push, thread) in
-        [(0.0, &rows, 1.0, false), (400.0, &at_400, 0.5, false), (0.0, &rows, 1.0, true)]
-    {
+    // thread hands windows over and applies results), and with online adaptation (the pushing
+    // thread captures and labels windows, pushes references and swaps kept adapters in; the
+    // adaptation thread's training allocations are its own).
+    for (rate, rows, poses_per_push, thread, online) in [
+        (0.0, &rows, 1.0, false, false),
+        (400.0, &at_400, 0.5, false, false),
+        (0.0, &rows, 1.0, true, false),
+        (0.0, &rows, 1.0, false, true),
+    ] {
         let flags = if thread { mosaic_edge::MOSAIC_INFERENCE_THREAD } else { 0 };
-        let options = mosaic_edge::Options { imu_rate_hz: rate, flags, ..mosaic_edge::Options::new(bundle, "drone") };
+        let options = mosaic_edge::Options {
+            imu_rate_hz: rate,
+            flags,
+            adapt_checkpoint: online.then(|| checkpoint.clone()),
+            // Back to back, so that rounds (and theta swaps) fall in the counted stretch.
+            adapt_round_interval_s: 0.0,
+            ..mosaic_edge::Options::new(bundle, "drone")
+        };
         let mut p = mosaic_edge::open(&options).expect("pipeline");
         let mut pose = mosaic_edge::MosaicPose::default();
+        let mut next_ref = 0usize;
         let mut push = |p: &mut mosaic_edge::MosaicPipeline, (t, x): &(i64, [f64; 6])| {
-            if thread {
+            while online && next_ref < references.len() && references[next_ref].0 <= *t {
+                let (t_ref, v, yaw) = references[next_ref];
+                next_ref += 10;
+                // SAFETY: a pipeline from `open`, three doubles.
+                let k = unsafe { mosaic_edge::mosaic_pipeline_push_reference(p, t_ref, v.as_ptr(), yaw) };
+                assert_eq!(k, mosaic_edge::MOSAIC_REFERENCE_KEPT);
+            }
+            if thread || online {
                 // 10x real time, so that the inference thread keeps up (a result is applied a
                 // few pushes after its window).
                 std::thread::sleep(std::time::Duration::from_micros(500));
@@ -86,13 +122,24 @@ fn c_push_allocates_nothing_after_the_first_window() {
         });
         let windows = windows_of(&p) - windows_before;
         let pushes = rows.len() - warm;
+        let status: serde_json::Value = serde_json::from_str(&mosaic_edge::status_json(&p)).unwrap();
+        let adaptation = &status["adaptation"];
         eprintln!(
-            "at {rate} Hz (inference thread: {thread}): {pushes} pushes, {poses} poses, {windows} windows, {allocs} allocations"
+            "at {rate} Hz (inference thread: {thread}, online adaptation: {online}): {pushes} pushes, {poses} poses, \
+             {windows} windows, {allocs} allocations; adaptation {adaptation}"
         );
+        if online {
+            let feed = &adaptation["feed"];
+            assert!(
+                feed["windows_queued"].as_u64().unwrap() >= 30 && adaptation["rounds"].as_u64().unwrap() >= 3,
+                "{adaptation}"
+            );
+        }
         assert!((poses as f64 - pushes as f64 * poses_per_push).abs() <= 1.0, "{poses} poses of {pushes} pushes");
         assert!(windows as f64 >= 34.0 * poses_per_push, "{windows} windows in the counted stretch");
         assert_eq!(allocs, 0, "{allocs} allocations over {pushes} pushes and {windows} windows at {rate} Hz");
     }
+    let _ = std::fs::remove_file(&checkpoint);
     let mut pose = mosaic_edge::MosaicPose::default();
     // The counter works: an error return writes its message (one allocation at least).
     let (r, error_allocs) = counted(|| {

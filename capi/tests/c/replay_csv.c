@@ -3,6 +3,10 @@
  * lines, in the format of `mosaic replay`'s trajectory.tum; prints the status JSON on stdout and
  * the layout of MosaicOptions on stderr. A run with no adapter and no flag but
  * MOSAIC_INFERENCE_THREAD opens with mosaic_pipeline_new, any other with mosaic_pipeline_open.
+ * With MOSAIC_TEST_ADAPT_CHECKPOINT set it adapts online, from the reference velocities of the
+ * CSV MOSAIC_TEST_REFERENCE (t_ns,v_x_mps,v_y_mps,v_z_mps,yaw_rad; each row pushed before the
+ * first IMU sample at or after its time), and pushes a NaN and an out-of-order reference that
+ * must be refused.
  * Also checks the error paths: a null argument, a bundle that is not there, an unknown carrier, a
  * negative rate, an unknown flag, a short status buffer, null options, a struct_size of another
  * header, a missing carrier, too many threads, a missing adapter and a file that is not one. Used
@@ -31,8 +35,18 @@ int main(int argc, char **argv) {
     const char *adapter = argc > 8 ? argv[8] : NULL;
     fprintf(stderr, "MosaicOptions: size %zu, adapter_path at %zu\n", sizeof(MosaicOptions),
             offsetof(MosaicOptions, adapter_path));
+    const char *adapt_checkpoint = getenv("MOSAIC_TEST_ADAPT_CHECKPOINT");
+    FILE *ref = NULL;
+    if (adapt_checkpoint != NULL) {
+        const char *ref_path = getenv("MOSAIC_TEST_REFERENCE");
+        ref = ref_path != NULL ? fopen(ref_path, "r") : NULL;
+        if (ref == NULL) {
+            fprintf(stderr, "MOSAIC_TEST_ADAPT_CHECKPOINT needs the reference CSV MOSAIC_TEST_REFERENCE\n");
+            return 2;
+        }
+    }
     MosaicPipeline *p;
-    if (adapter == NULL && (flags & ~MOSAIC_INFERENCE_THREAD) == 0) {
+    if (adapter == NULL && adapt_checkpoint == NULL && (flags & ~MOSAIC_INFERENCE_THREAD) == 0) {
         p = mosaic_pipeline_new(argv[1], argv[2], imu_rate_hz, NULL, flags);
     } else {
         MosaicOptions options;
@@ -42,6 +56,7 @@ int main(int argc, char **argv) {
         options.imu_rate_hz = imu_rate_hz;
         options.flags = flags;
         options.adapter_path = adapter;
+        options.adapt_checkpoint = adapt_checkpoint;
         p = mosaic_pipeline_open(&options);
     }
     if (p == NULL) {
@@ -66,13 +81,31 @@ int main(int argc, char **argv) {
     }
     long long t_ns;
     double acc_mps2[3], gyro_rps[3];
-    long samples = 0, poses = 0;
+    long samples = 0, poses = 0, refs_kept = 0, refs_refused = 0;
     MosaicPose pose;
+    /* The next reference row, read ahead (have_ref 0: none left). */
+    long long r_t_ns = 0;
+    double r_v[3], r_yaw = 0.0;
+    char ref_line[256];
+    int have_ref = ref != NULL && fgets(ref_line, sizeof ref_line, ref) != NULL && /* the header */
+                   fgets(ref_line, sizeof ref_line, ref) != NULL &&
+                   sscanf(ref_line, "%lld,%lf,%lf,%lf,%lf", &r_t_ns, &r_v[0], &r_v[1], &r_v[2], &r_yaw) == 5;
     while (fgets(line, sizeof line, in) != NULL) {
         if (sscanf(line, "%lld,%lf,%lf,%lf,%lf,%lf,%lf", &t_ns, &acc_mps2[0], &acc_mps2[1], &acc_mps2[2],
                    &gyro_rps[0], &gyro_rps[1], &gyro_rps[2]) != 7) {
             fprintf(stderr, "%s: bad row %ld\n", argv[3], samples + 1);
             return 1;
+        }
+        while (have_ref && r_t_ns <= t_ns) {
+            int k = mosaic_pipeline_push_reference(p, (int64_t)r_t_ns, r_v, r_yaw);
+            if (k == MOSAIC_ERROR) {
+                fprintf(stderr, "mosaic_pipeline_push_reference: %s\n", mosaic_last_error());
+                return 1;
+            }
+            refs_kept += k == MOSAIC_REFERENCE_KEPT;
+            refs_refused += k == MOSAIC_REFERENCE_REFUSED;
+            have_ref = fgets(ref_line, sizeof ref_line, ref) != NULL &&
+                       sscanf(ref_line, "%lld,%lf,%lf,%lf,%lf", &r_t_ns, &r_v[0], &r_v[1], &r_v[2], &r_yaw) == 5;
         }
         int r = mosaic_pipeline_push(p, (int64_t)t_ns, acc_mps2, gyro_rps, &pose);
         if (r == MOSAIC_ERROR) {
@@ -92,6 +125,35 @@ int main(int argc, char **argv) {
     }
     fclose(in);
     fclose(out);
+    double v_nan[3] = {0.0, 0.0, 0.0};
+    v_nan[2] = strtod("nan", NULL);
+    if (ref != NULL) {
+        fclose(ref);
+        /* A NaN, and a reference before the last one: refused and counted, not errors. */
+        if (mosaic_pipeline_push_reference(p, (int64_t)t_ns, v_nan, 0.0) != MOSAIC_REFERENCE_REFUSED ||
+            mosaic_pipeline_push_reference(p, 0, acc_mps2, 0.0) != MOSAIC_REFERENCE_REFUSED) {
+            fprintf(stderr, "a bad reference was not refused\n");
+            return 3;
+        }
+        fprintf(stderr, "references: %ld kept, %ld refused\n", refs_kept, refs_refused);
+        /* MOSAIC_TEST_MIN_ROUNDS: wait (60 s at most) until the adaptation thread has run that
+         * many rounds; after the stream they train on the buffer alone. */
+        long min_rounds = getenv("MOSAIC_TEST_MIN_ROUNDS") != NULL ? atol(getenv("MOSAIC_TEST_MIN_ROUNDS")) : 0;
+        struct timespec poll = {0, 50000000};
+        for (int i = 0; i < 1200; i++) {
+            char doc[16384];
+            mosaic_pipeline_status_json(p, doc, sizeof doc);
+            const char *at = strstr(doc, "\"rounds\":");
+            if (at == NULL || atol(at + strlen("\"rounds\":")) >= min_rounds) {
+                break;
+            }
+            nanosleep(&poll, NULL);
+        }
+    } else if (mosaic_pipeline_push_reference(p, (int64_t)t_ns, acc_mps2, 0.0) != MOSAIC_ERROR ||
+               strstr(mosaic_last_error(), "no online adaptation") == NULL) {
+        fprintf(stderr, "a reference without online adaptation was not an error: %s\n", mosaic_last_error());
+        return 3;
+    }
     if (mosaic_pipeline_last_window(p, &window) == MOSAIC_WINDOW) {
         fprintf(stderr, "last window: %lld %.9g %.9g %.9g %.9g %.9g %.17g %llu\n", (long long)window.t_end_ns,
                 window.weights[0], window.weights[1], window.weights[2], window.weights[3], window.mismatch,
@@ -152,13 +214,19 @@ int main(int argc, char **argv) {
         const char *carrier;
         uint32_t ort_threads;
         const char *adapter_path;
+        uint32_t flags;
+        const char *adapt_checkpoint;
+        double adapt_round_interval_s;
         const char *says;
     } bad[] = {
-        {8, "drone", 0, NULL, "struct_size"},
-        {0, NULL, 0, NULL, "carrier is null"},
-        {0, "drone", 1000, NULL, "ort_threads"},
-        {0, "drone", 0, "/nonexistent-adapter.ckpt", "nonexistent-adapter.ckpt"},
-        {0, "drone", 0, argv[3], "not an adapter checkpoint"},
+        {8, "drone", 0, NULL, 0, NULL, 1.25, "struct_size"},
+        {0, NULL, 0, NULL, 0, NULL, 1.25, "carrier is null"},
+        {0, "drone", 1000, NULL, 0, NULL, 1.25, "ort_threads"},
+        {0, "drone", 0, "/nonexistent-adapter.ckpt", 0, NULL, 1.25, "nonexistent-adapter.ckpt"},
+        {0, "drone", 0, argv[3], 0, NULL, 1.25, "not an adapter checkpoint"},
+        {0, "drone", 0, NULL, MOSAIC_INFERENCE_THREAD, "/tmp/mosaic-c-unused.ckpt", 1.25, "inline"},
+        {0, "drone", 0, argv[3], 0, "/tmp/mosaic-c-unused.ckpt", 1.25, "leave adapter_path out"},
+        {0, "drone", 0, NULL, 0, "/tmp/mosaic-c-unused.ckpt", -1.0, "adapt_round_interval_s"},
     };
     for (size_t i = 0; i < sizeof bad / sizeof bad[0]; i++) {
         MosaicOptions options;
@@ -168,6 +236,9 @@ int main(int argc, char **argv) {
         options.carrier = bad[i].carrier;
         options.ort_threads = bad[i].ort_threads;
         options.adapter_path = bad[i].adapter_path;
+        options.flags = bad[i].flags;
+        options.adapt_checkpoint = bad[i].adapt_checkpoint;
+        options.adapt_round_interval_s = bad[i].adapt_round_interval_s;
         if (mosaic_pipeline_open(&options) != NULL || strstr(mosaic_last_error(), bad[i].says) == NULL) {
             fprintf(stderr, "bad options %zu were not refused with \"%s\": %s\n", i, bad[i].says,
                     mosaic_last_error());

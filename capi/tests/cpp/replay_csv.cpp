@@ -3,7 +3,8 @@
 // poses as TUM lines in the format of `mosaic replay`'s trajectory.tum, prints the status JSON on
 // stdout and, on stderr, the layout of MosaicOptions, the last window and the counts, as the C
 // program does. Also checks that a missing bundle and an unknown carrier throw mosaic::Error with
-// the reason, and that a moved pipeline still works. Used by capi/tests/c_abi.rs.
+// the reason (and online adaptation with the inference thread), that a reference without online
+// adaptation throws, and that a moved pipeline still works. Used by capi/tests/c_abi.rs.
 #include <cinttypes>
 #include <cstddef>
 #include <cstdio>
@@ -83,6 +84,17 @@ int main(int argc, char **argv) {
                          w->weights[0], w->weights[1], w->weights[2], w->weights[3], w->mismatch, w->psi0_rad,
                          w->windows);
         }
+        // Without online adaptation a reference is an error.
+        try {
+            p.push_reference(0, {0.0, 0.0, 0.0}, 0.0);
+            std::cerr << "a reference without online adaptation did not throw\n";
+            return 3;
+        } catch (const mosaic::Error &e) {
+            if (std::string(e.what()).find("no online adaptation") == std::string::npos) {
+                std::cerr << "push_reference threw: " << e.what() << "\n";
+                return 3;
+            }
+        }
         std::string status = p.status_json();
         if (status.find("\"version\":\"" + mosaic::version() + "\"") == std::string::npos) {
             std::cerr << "the status has not version " << mosaic::version() << "\n";
@@ -95,8 +107,12 @@ int main(int argc, char **argv) {
         carrier.carrier = "submarine";
         mosaic::Options adapter = o;
         adapter.adapter_path = "/nonexistent-adapter.ckpt";
+        // Online adaptation needs the network inline.
+        mosaic::Options threaded = o;
+        threaded.adapt_checkpoint = "/tmp/mosaic-cpp-unused.ckpt";
+        threaded.flags = MOSAIC_INFERENCE_THREAD;
         if (!refused(missing, "nonexistent-bundle") || !refused(carrier, "unknown carrier") ||
-            !refused(adapter, "nonexistent-adapter.ckpt")) {
+            !refused(adapter, "nonexistent-adapter.ckpt") || !refused(threaded, "inline")) {
             std::cerr << "a bad option was not refused with its reason\n";
             return 3;
         }

@@ -82,6 +82,9 @@ pub struct OnlineConfig {
     pub report_capacity: usize,
     /// Use the bundle's source-domain anchors when it has them (`super::anchors`).
     pub anchors: bool,
+    /// Run first on the adaptation thread (e.g. to lower its scheduling priority below the
+    /// inference thread's, as the C interface does); `None`: nothing.
+    pub thread_setup: Option<fn()>,
 }
 
 impl Default for OnlineConfig {
@@ -100,6 +103,7 @@ impl Default for OnlineConfig {
             idle_sleep: Duration::from_millis(10),
             report_capacity: 4096,
             anchors: true,
+            thread_setup: None,
         }
     }
 }
@@ -497,9 +501,15 @@ impl OnlineAdaptation {
             min_round_interval: cfg.min_round_interval,
             idle_sleep: cfg.idle_sleep,
         };
+        let setup = cfg.thread_setup;
         let thread = std::thread::Builder::new()
             .name("mosaic-adapt".into())
-            .spawn(move || worker(learner, sink, worker_shared, wcfg))
+            .spawn(move || {
+                if let Some(f) = setup {
+                    f();
+                }
+                worker(learner, sink, worker_shared, wcfg)
+            })
             .map_err(|e| Error::Config(format!("cannot start the adaptation thread: {e}")))?;
         Ok((Self { shared, thread: Some(thread), resumed_from }, feed))
     }

@@ -121,8 +121,9 @@ typedef struct MosaicOptions {
  * the samples as they come; another rate resamples them onto the model's 200 Hz grid as
  * `mosaic serve --imu-rate-hz` does, and a push then gives the pose of the last grid sample it
  * completes (MOSAIC_NO_POSE when it completes none). `ort_library` may be NULL (see above).
- * `flags`: 0, or MOSAIC_INFERENCE_THREAD. Returns NULL on error, with the reason in
- * mosaic_last_error(). */
+ * `flags`: 0, or MOSAIC_* flags or-ed together (above). Returns NULL on error, with the reason in
+ * mosaic_last_error(). The other options (an adapter, online adaptation, threads) are
+ * mosaic_pipeline_open's. */
 MosaicPipeline *mosaic_pipeline_new(const char *bundle_dir, const char *carrier, double imu_rate_hz,
                                     const char *ort_library, uint32_t flags);
 

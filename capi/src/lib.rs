@@ -232,6 +232,18 @@ pub fn open(o: &Options) -> Result<MosaicPipeline, String> {
     if o.ort_threads > MAX_ORT_THREADS {
         return Err(format!("ort_threads {}: at most {MAX_ORT_THREADS}, or 0 for one", o.ort_threads));
     }
+    if o.adapt_checkpoint.is_some() && o.has(MOSAIC_INFERENCE_THREAD) {
+        return Err("online adaptation (adapt_checkpoint) runs the network inline: leave MOSAIC_INFERENCE_THREAD out"
+            .to_string());
+    }
+    if o.adapt_checkpoint.is_some() && o.adapter.is_some() {
+        return Err(
+            "online adaptation starts from adapt_checkpoint when that file exists: leave adapter_path out".to_string()
+        );
+    }
+    if o.adapt_checkpoint.is_some() && !(o.adapt_round_interval_s.is_finite() && o.adapt_round_interval_s >= 0.0) {
+        return Err(format!("adapt_round_interval_s {}: seconds, 0 or more", o.adapt_round_interval_s));
+    }
     let carrier = CARRIERS
         .iter()
         .position(|c| *c == o.carrier)
@@ -242,15 +254,6 @@ pub fn open(o: &Options) -> Result<MosaicPipeline, String> {
         ..OrtConfig::default()
     })
     .map_err(msg)?;
-    if o.adapt_checkpoint.is_some() && o.has(MOSAIC_INFERENCE_THREAD) {
-        return Err("online adaptation (adapt_checkpoint) runs the network inline: leave MOSAIC_INFERENCE_THREAD out"
-            .to_string());
-    }
-    if o.adapt_checkpoint.is_some() && o.adapter.is_some() {
-        return Err(
-            "online adaptation starts from adapt_checkpoint when that file exists: leave adapter_path out".to_string()
-        );
-    }
     let bundle = Bundle::load(&o.bundle_dir).map_err(msg)?;
     let adapter = match &o.adapter {
         Some(path) => Some(Checkpoint::load(path, Some(bundle.manifest.theta_len)).map_err(msg)?),
@@ -286,9 +289,6 @@ pub fn open(o: &Options) -> Result<MosaicPipeline, String> {
     };
     let online = match &o.adapt_checkpoint {
         Some(path) => {
-            if !(o.adapt_round_interval_s.is_finite() && o.adapt_round_interval_s >= 0.0) {
-                return Err(format!("adapt_round_interval_s {}: seconds, 0 or more", o.adapt_round_interval_s));
-            }
             let cfg = OnlineConfig {
                 learner: LearnerConfig { carrier, ..LearnerConfig::default() },
                 checkpoint: Some(path.clone()),

@@ -23,7 +23,7 @@ use mosaic_runtime::checkpoint::Checkpoint;
 use mosaic_runtime::metrics::{Metrics, TrajPoint};
 use mosaic_runtime::model::{ModelOptions, MosaicModel};
 use mosaic_runtime::onnx::OrtRuntime;
-use mosaic_runtime::pipeline::{Pipeline, PipelineConfig};
+use mosaic_runtime::pipeline::{Pipeline, PipelineConfig, RoutingTally};
 use mosaic_runtime::sequence::{InitMode, Sequence};
 use serde::Serialize;
 
@@ -577,8 +577,7 @@ fn stream_online(
     let mut p_cov_m2 = Vec::with_capacity(n);
     let mut misses = 0u64;
     let (mut samples_in_round, mut windows_in_round, mut misses_in_round) = (0u64, 0u64, 0u64);
-    let mut wsum = [0f64; 4];
-    let mut wn = 0u64;
+    let mut routing = RoutingTally::default();
     let t_first = seq.imu.first().map_or(0, |s| s.t_ns);
     let start = Instant::now();
     let mut next_progress = 5.0;
@@ -616,13 +615,8 @@ fn stream_online(
         if p.counters().windows != w_before {
             window_us.push(push_us);
             windows_in_round += u64::from(in_round);
-            if let Some(w) = p.last_window() {
-                for (acc, v) in wsum.iter_mut().zip(w.weights) {
-                    *acc += f64::from(v);
-                }
-                wn += 1;
-            }
         }
+        routing.observe(&p);
         if let Some(pose) = pose {
             points.push((i, TrajPoint { t_ns: pose.t_ns, p_w_m: pose.p_w_m, q_wb: pose.q_wb }));
             p_cov_m2.push(pose.p_cov_m2);
@@ -670,7 +664,7 @@ fn stream_online(
         updates_rejected: p.counters().updates_rejected_gate + p.counters().updates_rejected_invalid,
         feed: feed.counters(),
     };
-    let mean_weights = if wn > 0 { wsum.map(|v| v / wn as f64) } else { [0.0; 4] };
+    let mean_weights = routing.mean_weights();
     Ok((
         Run { points, p_cov_m2, counters: p.counters(), wall_s, mean_weights, gyro_units: p.gyro_units_problem() },
         stats,

@@ -12,7 +12,7 @@ use mosaic_runtime::geometry::rz;
 use mosaic_runtime::metrics::{self, Metrics, TrajPoint};
 use mosaic_runtime::model::{ModelOptions, MosaicModel, YawAverage};
 use mosaic_runtime::onnx::OrtRuntime;
-use mosaic_runtime::pipeline::{default_filter_config, Pipeline, PipelineConfig, PipelineCounters};
+use mosaic_runtime::pipeline::{default_filter_config, Pipeline, PipelineConfig, PipelineCounters, RoutingTally};
 use mosaic_runtime::sequence::{GtState, InitMode, Origin, Sequence};
 use mosaic_runtime::units::GyroUnitsEvidence;
 use serde::Serialize;
@@ -306,9 +306,7 @@ fn run_with(
     };
     let mut points = Vec::with_capacity(seq.imu.len());
     let mut p_cov_m2 = Vec::with_capacity(seq.imu.len());
-    let mut wsum = [0f64; 4];
-    let mut wn = 0u64;
-    let mut last_windows = 0;
+    let mut routing = RoutingTally::default();
     let gt = seq.gt.as_deref().unwrap_or(&[]);
     let (mut vel, mut var) = (vec![0f32; p.window_len() * 3], vec![0f32; p.window_len() * 3]);
     // The filter's world frame differs from the reference's by a yaw (a static start begins at
@@ -328,16 +326,7 @@ fn run_with(
             fill_oracle(&w, &points, gt, &r, axes, &mut vel, &mut var);
             p.apply_window(&vel, &var)?;
         }
-        let c = p.counters().windows;
-        if c != last_windows {
-            last_windows = c;
-            if let Some(w) = p.last_window() {
-                for (a, b) in wsum.iter_mut().zip(w.weights) {
-                    *a += f64::from(b);
-                }
-                wn += 1;
-            }
-        }
+        routing.observe(&p);
         if let Some(b) = &bar {
             if i % 2000 == 0 {
                 b.set_position(i as u64);
@@ -359,7 +348,7 @@ fn run_with(
         };
         bail!("{}: no pose, the filter never initialised: {why}", seq.name);
     }
-    let mean_weights = if wn > 0 { wsum.map(|v| v / wn as f64) } else { [0.0; 4] };
+    let mean_weights = routing.mean_weights();
     Ok(Run { points, p_cov_m2, counters: p.counters(), wall_s, mean_weights, gyro_units: p.gyro_units_problem() })
 }
 

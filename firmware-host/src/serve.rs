@@ -22,7 +22,7 @@ use mosaic_runtime::bundle::CARRIERS;
 use mosaic_runtime::ekf::StaticInitProblem;
 use mosaic_runtime::imu::ImuSample;
 use mosaic_runtime::inference_worker::{InferenceWorker, Submit, WorkerCounters};
-use mosaic_runtime::pipeline::{Pipeline, PipelineConfig, PipelineCounters, PoseEstimate};
+use mosaic_runtime::pipeline::{Pipeline, PipelineConfig, PipelineCounters, PoseEstimate, RoutingTally};
 use mosaic_runtime::resample::{RateProbe, Resampler, MAX_INPUT_HZ, PROBE_INTERVALS};
 
 use crate::emulate::WireProtocol;
@@ -226,6 +226,18 @@ impl Network {
         if let Network::Worker { worker, .. } = self {
             worker.finish();
         }
+    }
+}
+
+/// The status line's router field: the carrier the last window was routed to, with its weight,
+/// and the mismatch for the expected carrier (the score on-device adaptation ranks windows by).
+struct RouterStatus(Option<mosaic_runtime::pipeline::WindowInfo>);
+
+impl std::fmt::Display for RouterStatus {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let Some(w) = self.0 else { return f.write_str("router -") };
+        let top = (0..CARRIERS.len()).fold(0, |b, k| if w.weights[k] > w.weights[b] { k } else { b });
+        write!(f, "router {} {:.2} (mismatch {:.2})", CARRIERS[top], w.weights[top], w.mismatch)
     }
 }
 
@@ -451,6 +463,11 @@ struct StatsDoc<'a> {
     resampler: Option<mosaic_runtime::resample::ResampleCounters>,
     /// Why the gyroscope does not look like rad/s, when the pipeline said so.
     gyro_units_suspect: Option<mosaic_runtime::units::GyroUnitsEvidence>,
+    /// Windows the router weighed, their mean weights (vehicle, pedestrian, quadruped, drone;
+    /// as replay's `metrics.json`) and the last one (weights, mismatch for `--carrier`).
+    routing_windows: u64,
+    mean_routing_weights: [f64; 4],
+    last_window: Option<mosaic_runtime::pipeline::WindowInfo>,
 }
 
 fn write_stats(path: &std::path::Path, doc: &StatsDoc<'_>) -> Result<()> {
@@ -512,6 +529,7 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
     let mut n = 0u64;
     let mut samples = 0u64;
     let mut last_status = Instant::now();
+    let mut routing = RoutingTally::default();
     let mut warnings = SetupWarnings::default();
     loop {
         let sample = match backlog.pop_front() {
@@ -578,6 +596,7 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
             let pose = pipe.push(sample);
             samples += 1;
             net.after_push(&pipe, samples, t0);
+            routing.observe(&pipe);
             if let Some(mut p) = pose {
                 p.updated |= applied;
                 if !args.no_stdout && n % args.every.max(1) == 0 {
@@ -603,10 +622,10 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
                 continue;
             }
             eprint!(
-                "\r[serve] {:.0} Hz  samples {}  dropped {}  corrupt {}  gaps {}  windows {}  {}  updates {}/{}  zero-velocity {} (segments left to them {})   ",
+                "\r[serve] {:.0} Hz  samples {}  dropped {}  corrupt {}  gaps {}  windows {}  {}  updates {}/{}  zero-velocity {} (segments left to them {})  {}   ",
                 s.rate_hz, s.samples, s.dropped_frames, s.corrupt_frames, s.seq_gaps, c.windows, net.status(),
                 c.updates_accepted, c.updates_accepted + c.updates_rejected_gate + c.updates_rejected_invalid,
-                c.zero_velocity_accepted, c.segments_skipped_still
+                c.zero_velocity_accepted, c.segments_skipped_still, RouterStatus(routing.last_window)
             );
             out.flush()?;
         }
@@ -637,6 +656,9 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
             source: src.stats(),
             resampler: resampler.as_ref().map(Resampler::counters),
             gyro_units_suspect: pipe.gyro_units_problem(),
+            routing_windows: routing.windows,
+            mean_routing_weights: routing.mean_weights(),
+            last_window: routing.last_window,
         };
         write_stats(path, &doc)?;
     }

@@ -231,6 +231,17 @@ fn pty_serve_on_the_inference_worker_applies_every_window_and_tracks_the_replay(
     let updates = |v: &serde_json::Value| n(v, "updates_accepted") + n(v, "updates_rejected_gate");
     assert_eq!(updates(c), updates(want), "segment updates: serve {c} against replay {want}");
     assert_eq!(n(&s, "poses"), got.len() as u64);
+    // The router's view, from the worker's results, is the replay's (its windows are the same;
+    // their L0 frames come from a filter a few samples behind).
+    assert_eq!(n(&s, "routing_windows"), n(want, "windows"), "{s}");
+    let (mean, want_mean) = (&s["mean_routing_weights"], &m["mean_routing_weights"]);
+    for k in 0..4 {
+        let (a, b) = (mean[k].as_f64().unwrap(), want_mean[k].as_f64().unwrap());
+        assert!((a - b).abs() < 0.01, "mean routing weights: serve {mean} against replay {want_mean}");
+    }
+    let lw = &s["last_window"];
+    let w3 = lw["weights"][3].as_f64().unwrap();
+    assert!((lw["mismatch"].as_f64().unwrap() - (1.0 - w3)).abs() < 1e-6, "the drone's mismatch: {lw}");
 
     assert_eq!(got.len(), replay.len(), "pose count");
     let pos = |row: &String| -> ([f64; 3], String) {

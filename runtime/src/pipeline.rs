@@ -301,6 +301,46 @@ pub struct WindowInfo {
     pub start_index: u64,
 }
 
+/// The router's weights over a run: call [`RoutingTally::observe`] after every push (or applied
+/// inference result); it counts each window the pipeline ran once, inline or from a worker.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct RoutingTally {
+    /// Windows counted.
+    pub windows: u64,
+    /// Sum of their routing weights (vehicle, pedestrian, quadruped, drone).
+    sum: [f64; 4],
+    /// The pipeline's window counter at the last observation.
+    seen: u64,
+    /// The last window counted.
+    pub last_window: Option<WindowInfo>,
+}
+
+impl RoutingTally {
+    /// Counts the pipeline's last window if it ran a new one since the previous call.
+    pub fn observe<const N: usize>(&mut self, p: &Pipeline<N>) {
+        let c = p.counters().windows;
+        if c == self.seen {
+            return;
+        }
+        self.seen = c;
+        if let Some(w) = p.last_window() {
+            for (a, b) in self.sum.iter_mut().zip(w.weights) {
+                *a += f64::from(b);
+            }
+            self.windows += 1;
+            self.last_window = Some(w);
+        }
+    }
+
+    /// Mean routing weights over the windows counted (zeros before the first).
+    pub fn mean_weights(&self) -> [f64; 4] {
+        if self.windows == 0 {
+            return [0.0; 4];
+        }
+        self.sum.map(|v| v / self.windows as f64)
+    }
+}
+
 /// The pipeline. `N` is the EKF clone window.
 #[derive(Debug)]
 pub struct Pipeline<const N: usize = 4> {

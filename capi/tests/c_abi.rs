@@ -110,24 +110,33 @@ fn rust_tum(csv: &Path) -> Vec<String> {
     lines
 }
 
-/// The C program, compiled with warnings as errors and linked with the shared library.
-fn c_program(dir: &Path) -> PathBuf {
-    let lib_dir = built("mosaic_edge", ".so").parent().unwrap().to_path_buf();
-    std::fs::create_dir_all(dir).unwrap();
-    let exe = dir.join("replay_csv");
-    let cc = Command::new("cc")
-        .args(["-std=c11", "-Wall", "-Wextra", "-Werror", "-pedantic"])
+/// `source` (under `capi/tests/`) compiled by `compiler` to the standard `std` with warnings as
+/// errors, against `capi/include`, with the linker arguments `link`, into `dir/exe`.
+fn compile(compiler: &str, std: &str, source: &str, link: &[String], exe: &Path) {
+    let out = Command::new(compiler)
+        .args([std, "-Wall", "-Wextra", "-Werror", "-pedantic"])
         .arg("-I")
         .arg(repo().join("capi/include"))
-        .arg(repo().join("capi/tests/c/replay_csv.c"))
-        .arg(format!("-L{}", lib_dir.display()))
-        .arg("-lmosaic_edge")
-        .arg(format!("-Wl,-rpath,{}", lib_dir.display()))
+        .arg(repo().join("capi/tests").join(source))
+        .args(link)
         .arg("-o")
-        .arg(&exe)
+        .arg(exe)
         .output()
-        .expect("cc (the C compiler Rust links with)");
-    assert!(cc.status.success(), "cc failed:\n{}", String::from_utf8_lossy(&cc.stderr));
+        .unwrap_or_else(|e| panic!("{compiler}: {e}"));
+    assert!(out.status.success(), "{compiler} {source} {link:?}:\n{}", String::from_utf8_lossy(&out.stderr));
+}
+
+/// The linker arguments for the shared library cargo built.
+fn link_built() -> Vec<String> {
+    let lib_dir = built("mosaic_edge", ".so").parent().unwrap().to_path_buf();
+    vec![format!("-L{}", lib_dir.display()), "-lmosaic_edge".into(), format!("-Wl,-rpath,{}", lib_dir.display())]
+}
+
+/// The C program, compiled with warnings as errors and linked with the shared library.
+fn c_program(dir: &Path) -> PathBuf {
+    std::fs::create_dir_all(dir).unwrap();
+    let exe = dir.join("replay_csv");
+    compile("cc", "-std=c11", "c/replay_csv.c", &link_built(), &exe);
     // The header is C++ as well (its extern "C" block).
     let cxx = Command::new("c++")
         .args(["-std=c++17", "-fsyntax-only", "-Wall", "-Wextra", "-Werror", "-pedantic", "-x", "c++"])
@@ -141,22 +150,9 @@ fn c_program(dir: &Path) -> PathBuf {
 /// The C++ program `tests/cpp/replay_csv.cpp` (the C program through `mosaic.hpp`), compiled
 /// as C++17 with warnings as errors and linked with the shared library.
 fn cpp_program(dir: &Path) -> PathBuf {
-    let lib_dir = built("mosaic_edge", ".so").parent().unwrap().to_path_buf();
     std::fs::create_dir_all(dir).unwrap();
     let exe = dir.join("replay_csv_cpp");
-    let cxx = Command::new("c++")
-        .args(["-std=c++17", "-Wall", "-Wextra", "-Werror", "-pedantic"])
-        .arg("-I")
-        .arg(repo().join("capi/include"))
-        .arg(repo().join("capi/tests/cpp/replay_csv.cpp"))
-        .arg(format!("-L{}", lib_dir.display()))
-        .arg("-lmosaic_edge")
-        .arg(format!("-Wl,-rpath,{}", lib_dir.display()))
-        .arg("-o")
-        .arg(&exe)
-        .output()
-        .expect("c++");
-    assert!(cxx.status.success(), "c++ failed:\n{}", String::from_utf8_lossy(&cxx.stderr));
+    compile("c++", "-std=c++17", "cpp/replay_csv.cpp", &link_built(), &exe);
     exe
 }
 
@@ -524,16 +520,9 @@ fn installed_tree_builds_with_pkg_config_and_runs_outside_the_repository() {
         }
         let exe = dir.join(name);
         let flags = pkg_config(&prefix, name, &["--cflags", "--libs"]);
-        let cc = Command::new("cc")
-            .args(["-std=c11", "-Wall", "-Wextra", "-Werror", "-pedantic"])
-            .arg(repo().join("capi/tests/c/replay_csv.c"))
-            .args(flags.split_whitespace())
-            .arg(format!("-Wl,-rpath,{}", prefix.join("lib").display()))
-            .arg("-o")
-            .arg(&exe)
-            .output()
-            .unwrap();
-        assert!(cc.status.success(), "cc with {name}'s flags `{flags}`:\n{}", String::from_utf8_lossy(&cc.stderr));
+        let mut link: Vec<String> = flags.split_whitespace().map(str::to_string).collect();
+        link.push(format!("-Wl,-rpath,{}", prefix.join("lib").display()));
+        compile("cc", "-std=c11", "c/replay_csv.c", &link, &exe);
         let tum = dir.join(format!("{name}.tum"));
         let run = |ort: Option<&str>| {
             let mut cmd = Command::new(&exe);

@@ -9,7 +9,9 @@
  * poses in the filter's world frame (z up, gravity along -z, yaw 0 at the start).
  *
  * One pipeline per thread: the calls on one handle must not run concurrently. Pushing a sample
- * allocates nothing. No call unwinds into C: an internal failure is reported as an error.
+ * allocates nothing. The threads the library starts (the inference thread, the adaptation
+ * thread) run at nice 10 and take the CPU affinity of the thread that opens the pipeline: pin
+ * that thread before mosaic_pipeline_open (sched_setaffinity) to pin them with it. No call unwinds into C: an internal failure is reported as an error.
  * mosaic_pipeline_free waits for a window in flight on the inference thread and stops it. */
 #ifndef MOSAIC_H
 #define MOSAIC_H
@@ -91,7 +93,7 @@ typedef struct MosaicOptions {
     /* 0, or MOSAIC_INFERENCE_THREAD, MOSAIC_NO_ZUPT, MOSAIC_KEEP_STANCE_SEGMENTS and
      * MOSAIC_NO_YAW_AVERAGE or-ed together. */
     uint32_t flags;
-    /* ONNX Runtime intra-op threads (1 or 2 on a 2-core board, at most 64); 0: one. */
+    /* ONNX Runtime intra-op threads (1 or 2 on a 2-core board, at most 16); 0: one. */
     uint32_t ort_threads;
     /* An adapter for the bundle (a checkpoint of `mosaic adapt`, or a raw theta file of the
      * bundle's theta_len floats), as `mosaic serve --adapter`; NULL: the base model. */

@@ -203,8 +203,9 @@ impl Options {
 /// window (a window every 1.25 s at 200 Hz), as `mosaic adapt-demo`.
 pub const ADAPT_ROUND_INTERVAL_S: f64 = 1.25;
 
-/// The most intra-op threads a pipeline may ask for (an edge board has a handful of cores).
-pub const MAX_ORT_THREADS: u32 = 64;
+/// The most intra-op threads a pipeline may ask for (`OrtRuntime`'s limit; an edge board has a
+/// handful of cores).
+pub const MAX_ORT_THREADS: u32 = 16;
 
 /// The inference and adaptation threads' set-up: nice 10, below the pushing thread (a failure
 /// leaves the thread at the priority it inherited).

@@ -88,3 +88,19 @@ fn bench_quick_smoke() {
     assert!(md.contains("## Deadlines at 200 Hz"));
     let _ = std::fs::remove_dir_all(&out);
 }
+
+/// `capi_bench --runs 1` runs the replay through both paths (it fails if their pose counts
+/// differ) and prints a positive, finite ratio. No timing is asserted.
+#[test]
+fn capi_bench_smoke() {
+    let out = Command::new(env!("CARGO_BIN_EXE_capi_bench")).args(["--runs", "1"]).output().expect("start capi_bench");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "capi_bench failed:\n{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
+    let ratio: f64 = stdout
+        .lines()
+        .find_map(|l| l.strip_prefix("ratio C interface / Rust: "))
+        .unwrap_or_else(|| panic!("no ratio in:\n{stdout}"))
+        .parse()
+        .unwrap();
+    assert!(ratio.is_finite() && ratio > 0.0, "ratio {ratio}");
+}

@@ -17,8 +17,15 @@ use mosaic_runtime::onnx::{OrtConfig, OrtRuntime};
 use mosaic_runtime::pipeline::{Pipeline, PipelineConfig};
 use mosaic_runtime::sequence::Sequence;
 
+/// The bundle and the sequence, under the repository root.
 const BUNDLE: &str = "models/mosaic-v1";
 const SEQUENCE: &str = "data/eval/euroc_V1_01_easy";
+
+/// `path` under the repository root (found from this crate's folder, so that the binary runs
+/// from any working directory).
+fn in_repo(path: &str) -> std::path::PathBuf {
+    std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..").join(path)
+}
 /// The drone carrier (index into `CARRIERS`).
 const DRONE: usize = 3;
 
@@ -35,7 +42,7 @@ fn rust_run(rt: &OrtRuntime, bundle: &Bundle, imu: &[ImuSample]) -> Result<(f64,
 
 /// The same through the C interface.
 fn c_run(imu: &[ImuSample]) -> Result<(f64, usize)> {
-    let mut p = mosaic_edge::open(&mosaic_edge::Options::new(BUNDLE, "drone")).map_err(anyhow::Error::msg)?;
+    let mut p = mosaic_edge::open(&mosaic_edge::Options::new(in_repo(BUNDLE), "drone")).map_err(anyhow::Error::msg)?;
     let mut pose = mosaic_edge::MosaicPose::default();
     let t0 = Instant::now();
     let mut poses = 0;
@@ -70,9 +77,9 @@ fn main() -> Result<()> {
     }
     let cpu = *mosaic_sched::allowed_cpus().first().context("no CPU")?;
     mosaic_sched::pin_current_thread(&[cpu]).map_err(anyhow::Error::msg)?;
-    let seq = Sequence::load(SEQUENCE, None)?;
+    let seq = Sequence::load(in_repo(SEQUENCE), None)?;
     let rt = OrtRuntime::new(OrtConfig::default())?;
-    let bundle = Bundle::load(BUNDLE)?;
+    let bundle = Bundle::load(in_repo(BUNDLE))?;
     println!(
         "C interface against Pipeline::push: {} ({} samples), {runs} alternating runs of each, CPU {cpu}",
         seq.name,

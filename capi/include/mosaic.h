@@ -1,8 +1,10 @@
 /* MosaicIMU Edge: C interface of the pose pipeline (network through ONNX Runtime + clone-window
- * EKF), for C and C++ deployment binaries. Link with -lmosaic_edge (libmosaic_edge.so or .a from
- * `cargo build --release -p mosaic-capi`, in target/release/). ONNX Runtime is loaded at run time
- * from `ort_library`, else MOSAIC_ORT_LIB, else .ort/libonnxruntime.so.1.32.0 in an ancestor of
- * the working directory or of the executable.
+ * EKF), for C and C++ deployment binaries (C++: mosaic.hpp wraps it). Link with -lmosaic_edge
+ * (libmosaic_edge.so or .a from `cargo build --release -p mosaic-capi`, in target/release/; or
+ * `make install-capi PREFIX=...` and pkg-config's mosaic_edge / mosaic_edge_static). ONNX
+ * Runtime is loaded at run time from `ort_library`, else MOSAIC_ORT_LIB, else
+ * .ort/libonnxruntime.so.1.32.0 in an ancestor of the working directory or of the executable
+ * (an installed tree: pkg-config --variable=ort_library mosaic_edge).
  *
  * Units and frames: time in ns (the IMU's monotonic clock); specific force in m/s^2 and angular
  * rate in rad/s, both in the IMU's body frame (a still IMU reads about +9.81 on its up axis);
@@ -11,8 +13,10 @@
  * One pipeline per thread: the calls on one handle must not run concurrently. Pushing a sample
  * allocates nothing. The threads the library starts (the inference thread, the adaptation
  * thread) run at nice 10 and take the CPU affinity of the thread that opens the pipeline: pin
- * that thread before mosaic_pipeline_open (sched_setaffinity) to pin them with it. No call unwinds into C: an internal failure is reported as an error.
- * mosaic_pipeline_free waits for a window in flight on the inference thread and stops it. */
+ * that thread before mosaic_pipeline_open (sched_setaffinity) to pin them with it. No call
+ * unwinds into C: an internal failure is reported as an error. mosaic_pipeline_free waits for a
+ * window in flight on the inference thread, or the adaptation round in progress, and stops the
+ * thread. */
 #ifndef MOSAIC_H
 #define MOSAIC_H
 
@@ -50,7 +54,8 @@ typedef struct MosaicWindow {
     int64_t t_end_ns;
     /* Routing weights: vehicle, pedestrian, quadruped, drone (they sum to 1). */
     float weights[4];
-    /* 1 - the expected carrier's weight: the mismatch score on-device adaptation ranks windows by. */
+    /* 1 - the expected carrier's weight: the mismatch score on-device adaptation ranks windows
+     * by. */
     float mismatch;
     /* Yaw of the window's L0 frame in the world frame, rad. */
     double psi0_rad;
@@ -171,8 +176,9 @@ int mosaic_pipeline_last_window(const MosaicPipeline *pipeline, MosaicWindow *ou
  * it is not in rad/s, every counter, the last window ("last_window", as MosaicWindow, null before
  * the first), the resampler's and the inference thread's counters, and online adaptation's
  * ("adaptation": rounds run and kept, windows ingested, the adapter version in use, the feed's
- * counters, the last round's report) (each null without it). Returns the length the document needs, without the NUL; the document is complete
- * when that is less than `len` (call with len 0 to size the buffer). Returns 0 on error. */
+ * counters, the last round's report) (each null without it). Returns the length the document
+ * needs, without the NUL; the document is complete when that is less than `len` (call with len 0
+ * to size the buffer). Returns 0 on error. */
 size_t mosaic_pipeline_status_json(const MosaicPipeline *pipeline, char *buf, size_t len);
 
 /* Frees a pipeline (NULL is allowed). */

@@ -36,7 +36,8 @@ struct Options {
     /* The IMU's output data rate, Hz; 0: the model's (200 Hz, no resampling). */
     double imu_rate_hz = 0.0;
     std::string ort_library;
-    /* MOSAIC_INFERENCE_THREAD, MOSAIC_NO_ZUPT, MOSAIC_KEEP_STANCE_SEGMENTS, MOSAIC_NO_YAW_AVERAGE. */
+    /* MOSAIC_INFERENCE_THREAD, MOSAIC_NO_ZUPT, MOSAIC_KEEP_STANCE_SEGMENTS,
+     * MOSAIC_NO_YAW_AVERAGE. */
     uint32_t flags = 0;
     /* ONNX Runtime intra-op threads; 0: one. */
     uint32_t ort_threads = 0;

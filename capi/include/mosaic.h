@@ -148,6 +148,17 @@ MosaicPipeline *mosaic_pipeline_open(const MosaicOptions *options);
 int mosaic_pipeline_push(MosaicPipeline *pipeline, int64_t t_ns, const double acc_mps2[3],
                          const double gyro_rps[3], MosaicPose *out);
 
+/* Starts the filter from a known state instead of waiting for a still half-second (a car that is
+ * already driving, a drone launched in flight, a walker who never stands still): the IMU body's
+ * attitude R_B^W (q_wb_wxyz, w x y z, normalised; a norm off 1 by more than 0.1 is an error),
+ * velocity v_w_mps (m/s) and position p_w_m (m) in the world frame the poses will be in (z up,
+ * gravity along -z), at t_ns on the IMU's clock; the biases start at zero. Push the samples after
+ * t_ns (a sample at or before it is dropped as not advancing). May be called again to restart.
+ * `mosaic replay` starts sequences whose meta.json says `"init": "reference"` this way, from the
+ * first ground-truth row. Returns 0, or MOSAIC_ERROR (a null argument, a non-finite value). */
+int mosaic_pipeline_init_state(MosaicPipeline *pipeline, int64_t t_ns, const double q_wb_wxyz[4],
+                               const double v_w_mps[3], const double p_w_m[3]);
+
 /* Return values of mosaic_pipeline_push_reference. */
 #define MOSAIC_REFERENCE_KEPT 1    /* kept for labelling */
 #define MOSAIC_REFERENCE_REFUSED 0 /* non-finite, or not after the previous one (counted) */

@@ -90,6 +90,15 @@ class Pipeline {
         return std::nullopt;
     }
 
+    /* Starts the filter from a known state (see mosaic_pipeline_init_state); throws mosaic::Error
+     * on a non-finite value or a quaternion that is not one. */
+    void init_state(int64_t t_ns, const std::array<double, 4> &q_wb_wxyz, const std::array<double, 3> &v_w_mps,
+                    const std::array<double, 3> &p_w_m) {
+        if (mosaic_pipeline_init_state(p_.get(), t_ns, q_wb_wxyz.data(), v_w_mps.data(), p_w_m.data()) != 0) {
+            throw Error(std::string("init_state: ") + mosaic_last_error());
+        }
+    }
+
     /* Feeds online adaptation one reference sample (velocity in m/s and ZYX yaw in rad of the IMU
      * body, reference world frame with z up, at t_ns on the IMU's clock): true when kept, false
      * when refused (non-finite or out of order; counted). Throws mosaic::Error without online

@@ -25,6 +25,7 @@ use mosaic_runtime::model::{ModelOptions, MosaicModel, YawAverage};
 use mosaic_runtime::onnx::{OrtConfig, OrtRuntime};
 use mosaic_runtime::pipeline::{Phase, Pipeline, PipelineConfig, PoseEstimate};
 use mosaic_runtime::resample::Resampler;
+use nalgebra::{Quaternion, UnitQuaternion, Vector3};
 
 /// `mosaic_pipeline_push` wrote a pose.
 pub const MOSAIC_POSE: c_int = 1;
@@ -489,6 +490,47 @@ pub unsafe extern "C" fn mosaic_pipeline_push(
             }
             None => Ok(MOSAIC_NO_POSE),
         }
+    })
+}
+
+/// A quaternion whose norm is this far from 1 is refused rather than normalised (a zero or
+/// garbage quaternion, not rounding).
+pub const QUATERNION_NORM_TOLERANCE: f64 = 0.1;
+
+/// Starts the filter from a known state (`mosaic.h`): attitude R_B^W (w x y z), velocity and
+/// position in the world frame at `t_ns`, biases zero, as `mosaic replay` starts a sequence with
+/// `init: reference`. Returns 0 or [`MOSAIC_ERROR`].
+///
+/// # Safety
+/// `pipeline` comes from [`mosaic_pipeline_new`] or [`mosaic_pipeline_open`]; `q_wb_wxyz`
+/// points to 4 doubles, `v_w_mps` and `p_w_m` to 3 each.
+#[no_mangle]
+pub unsafe extern "C" fn mosaic_pipeline_init_state(
+    pipeline: *mut MosaicPipeline,
+    t_ns: i64,
+    q_wb_wxyz: *const f64,
+    v_w_mps: *const f64,
+    p_w_m: *const f64,
+) -> c_int {
+    guarded(MOSAIC_ERROR, || {
+        if pipeline.is_null() || q_wb_wxyz.is_null() || v_w_mps.is_null() || p_w_m.is_null() {
+            return Err("mosaic_pipeline_init_state: a null argument".to_string());
+        }
+        // SAFETY: non-null, and valid for the call by the caller's contract.
+        let (p, q, v, pos) = unsafe {
+            (&mut *pipeline, *q_wb_wxyz.cast::<[f64; 4]>(), *v_w_mps.cast::<[f64; 3]>(), *p_w_m.cast::<[f64; 3]>())
+        };
+        if !q.iter().chain(&v).chain(&pos).all(|x| x.is_finite()) {
+            return Err(format!("mosaic_pipeline_init_state: a non-finite value (q {q:?}, v {v:?}, p {pos:?})"));
+        }
+        let q = Quaternion::new(q[0], q[1], q[2], q[3]);
+        if (q.norm() - 1.0).abs() > QUATERNION_NORM_TOLERANCE {
+            return Err(format!("mosaic_pipeline_init_state: the quaternion's norm is {:.4}, not 1", q.norm()));
+        }
+        p.pipeline
+            .init_from_state(t_ns, UnitQuaternion::from_quaternion(q), Vector3::from(v), Vector3::from(pos))
+            .map_err(msg)?;
+        Ok(0)
     })
 }
 

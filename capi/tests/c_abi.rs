@@ -627,3 +627,44 @@ fn c_online_adaptation_trains_from_reference_velocities_and_resumes_from_its_che
     assert!(head(&resumed) != head(&initial), "the resumed adapter changed nothing in the first 10 s");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// A car that is already driving (comma2k19, `"init": "reference"`): started with
+/// `mosaic_pipeline_init_state` from the first ground-truth row, as `mosaic replay` starts it,
+/// the C program gives the replay's trajectory byte for byte; without it the pipeline has no
+/// pose until it has initialised itself.
+#[test]
+fn c_init_state_starts_a_moving_car_as_replay_does() {
+    let dir = std::env::temp_dir().join(format!("mosaic-capi-init-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let exe = c_program(&dir);
+    let seq = repo().join("data/eval/comma2k19_example1");
+    let csv = dir.join("car").join("imu.csv");
+    std::fs::create_dir_all(csv.parent().unwrap()).unwrap();
+    std::fs::copy(seq.join("imu.csv"), &csv).unwrap();
+    // gt.csv: t_ns, p (3), q w x y z (4), v (3); the C program takes t, q, v, p.
+    let gt = std::fs::read_to_string(seq.join("gt.csv")).unwrap();
+    let f: Vec<&str> = gt.lines().nth(1).unwrap().split(',').collect();
+    let state = [f[0], f[4], f[5], f[6], f[7], f[8], f[9], f[10], f[1], f[2], f[3]].join(",");
+    let bundle = repo().join("models/mosaic-v1");
+    let ((status, started), _) =
+        run_c_env(&exe, &bundle, "vehicle", &csv, &[], &[("MOSAIC_TEST_INIT_STATE", Path::new(&state))]);
+    assert_eq!(status["phase"], "running", "{status}");
+    let out = dir.join("replay");
+    let replay = Command::new(built("mosaic", "/mosaic"))
+        .current_dir(repo())
+        .args(["replay", "--seq"])
+        .arg(&seq)
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(replay.status.success(), "replay: {}", String::from_utf8_lossy(&replay.stderr));
+    let text = std::fs::read_to_string(out.join("trajectory.tum")).unwrap();
+    let want: Vec<String> = text.lines().filter(|l| !l.starts_with('#')).map(str::to_string).collect();
+    same_lines(&started, &want, "started from the reference state, against mosaic replay");
+    let (_, waited) = run_c_with(&exe, &bundle, "vehicle", &csv, &[]);
+    // It has no pose until its static initialisation has seen half a second it takes for still
+    // (on this smooth highway drive, the first: 11,884 poses against 11,983).
+    assert!(waited.len() < want.len(), "{} poses without the initial state, {} with", waited.len(), want.len());
+    let _ = std::fs::remove_dir_all(&dir);
+}

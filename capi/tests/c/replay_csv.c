@@ -6,7 +6,8 @@
  * With MOSAIC_TEST_ADAPT_CHECKPOINT set it adapts online, from the reference velocities of the
  * CSV MOSAIC_TEST_REFERENCE (t_ns,v_x_mps,v_y_mps,v_z_mps,yaw_rad; each row pushed before the
  * first IMU sample at or after its time), and pushes a NaN and an out-of-order reference that
- * must be refused.
+ * must be refused. With MOSAIC_TEST_INIT_STATE ("t_ns,q_w,q_x,q_y,q_z,v_x,v_y,v_z,p_x,p_y,p_z") the
+ * filter starts from that state (mosaic_pipeline_init_state) instead of waiting to be still.
  * Also checks the error paths: a null argument, a bundle that is not there, an unknown carrier, a
  * negative rate, an unknown flag, a short status buffer, null options, a struct_size of another
  * header, a missing carrier, too many threads, a missing adapter and a file that is not one. Used
@@ -62,6 +63,20 @@ int main(int argc, char **argv) {
     if (p == NULL) {
         fprintf(stderr, "opening the pipeline: %s\n", mosaic_last_error());
         return 1;
+    }
+    const char *init = getenv("MOSAIC_TEST_INIT_STATE");
+    if (init != NULL) {
+        long long t0_ns;
+        double q0[4], v0[3], p0[3];
+        if (sscanf(init, "%lld,%lf,%lf,%lf,%lf,%lf,%lf,%lf,%lf,%lf,%lf", &t0_ns, &q0[0], &q0[1], &q0[2], &q0[3],
+                   &v0[0], &v0[1], &v0[2], &p0[0], &p0[1], &p0[2]) != 11) {
+            fprintf(stderr, "MOSAIC_TEST_INIT_STATE: 11 comma-separated numbers\n");
+            return 2;
+        }
+        if (mosaic_pipeline_init_state(p, (int64_t)t0_ns, q0, v0, p0) != 0) {
+            fprintf(stderr, "mosaic_pipeline_init_state: %s\n", mosaic_last_error());
+            return 1;
+        }
     }
     MosaicWindow window;
     if (mosaic_pipeline_last_window(p, &window) != MOSAIC_NO_WINDOW) {
@@ -174,6 +189,16 @@ int main(int argc, char **argv) {
     char small[8];
     if (mosaic_pipeline_status_json(p, small, sizeof small) != need || strlen(small) != sizeof small - 1) {
         fprintf(stderr, "a short status buffer was not truncated\n");
+        return 3;
+    }
+    /* A bad initial state is refused and leaves the pipeline as it was. */
+    double q_zero[4] = {0.0, 0.0, 0.0, 0.0}, q_nan[4] = {1.0, 0.0, 0.0, 0.0};
+    q_nan[3] = strtod("nan", NULL);
+    if (mosaic_pipeline_init_state(p, (int64_t)t_ns, q_zero, acc_mps2, acc_mps2) != MOSAIC_ERROR ||
+        strstr(mosaic_last_error(), "norm") == NULL ||
+        mosaic_pipeline_init_state(p, (int64_t)t_ns, q_nan, acc_mps2, acc_mps2) != MOSAIC_ERROR ||
+        strstr(mosaic_last_error(), "non-finite") == NULL) {
+        fprintf(stderr, "a bad initial state was not refused: %s\n", mosaic_last_error());
         return 3;
     }
     if (mosaic_pipeline_push(NULL, 0, acc_mps2, gyro_rps, &pose) != MOSAIC_ERROR ||

@@ -3,8 +3,9 @@
 // poses as TUM lines in the format of `mosaic replay`'s trajectory.tum, prints the status JSON on
 // stdout and, on stderr, the layout of MosaicOptions, the last window and the counts, as the C
 // program does. Also checks that a missing bundle and an unknown carrier throw mosaic::Error with
-// the reason (and online adaptation with the inference thread), that a reference without online
-// adaptation throws, and that a moved pipeline still works. Used by capi/tests/c_abi.rs.
+// the reason (and online adaptation with the inference thread), that a zero quaternion as the
+// initial state and a reference without online adaptation throw, and that a moved pipeline still
+// works. Used by capi/tests/c_abi.rs.
 #include <cinttypes>
 #include <cstddef>
 #include <cstdio>
@@ -83,6 +84,17 @@ int main(int argc, char **argv) {
             std::fprintf(stderr, "last window: %" PRId64 " %.9g %.9g %.9g %.9g %.9g %.17g %" PRIu64 "\n", w->t_end_ns,
                          w->weights[0], w->weights[1], w->weights[2], w->weights[3], w->mismatch, w->psi0_rad,
                          w->windows);
+        }
+        // A zero quaternion is not an attitude.
+        try {
+            p.init_state(0, {0.0, 0.0, 0.0, 0.0}, {0.0, 0.0, 0.0}, {0.0, 0.0, 0.0});
+            std::cerr << "a zero quaternion did not throw\n";
+            return 3;
+        } catch (const mosaic::Error &e) {
+            if (std::string(e.what()).find("norm") == std::string::npos) {
+                std::cerr << "init_state threw: " << e.what() << "\n";
+                return 3;
+            }
         }
         // Without online adaptation a reference is an error.
         try {

@@ -21,7 +21,7 @@ use mosaic_runtime::bundle::{Bundle, CARRIERS};
 use mosaic_runtime::checkpoint::Checkpoint;
 use mosaic_runtime::imu::ImuSample;
 use mosaic_runtime::inference_worker::InferenceWorker;
-use mosaic_runtime::model::{ModelOptions, MosaicModel, YawAverage};
+use mosaic_runtime::model::{ModelOptions, MosaicModel};
 use mosaic_runtime::onnx::{OrtConfig, OrtRuntime};
 use mosaic_runtime::pipeline::{Phase, Pipeline, PipelineConfig, PoseEstimate};
 use mosaic_runtime::resample::Resampler;
@@ -265,11 +265,8 @@ pub fn open(o: &Options) -> Result<MosaicPipeline, String> {
     let theta = adapter.map(|c| c.theta);
     // Online adaptation swaps thetas into the adapter graphs, so they are open from the start.
     let adapter_graphs = theta.is_some() || o.adapt_checkpoint.is_some();
-    let mut model =
-        MosaicModel::new(&runtime, &bundle, ModelOptions { adapter: adapter_graphs, theta }).map_err(msg)?;
-    if !o.has(MOSAIC_NO_YAW_AVERAGE) {
-        model.set_yaw_average(YawAverage::of_bundle(&bundle).map_err(msg)?).map_err(msg)?;
-    }
+    let model_opts = ModelOptions { adapter: adapter_graphs, theta };
+    let model = MosaicModel::for_bundle(&runtime, &bundle, model_opts, !o.has(MOSAIC_NO_YAW_AVERAGE)).map_err(msg)?;
     let cfg = PipelineConfig { carrier, ..PipelineConfig::default() }
         .with_bundle_calibration(&bundle)
         .with_zero_velocity_switches(o.has(MOSAIC_NO_ZUPT), o.has(MOSAIC_KEEP_STANCE_SEGMENTS));

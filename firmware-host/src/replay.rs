@@ -10,7 +10,7 @@ use mosaic_runtime::bundle::{Bundle, CARRIERS};
 use mosaic_runtime::ekf::StaticInitProblem;
 use mosaic_runtime::geometry::rz;
 use mosaic_runtime::metrics::{self, Metrics, TrajPoint};
-use mosaic_runtime::model::{ModelOptions, MosaicModel, YawAverage};
+use mosaic_runtime::model::{ModelOptions, MosaicModel};
 use mosaic_runtime::onnx::OrtRuntime;
 use mosaic_runtime::pipeline::{default_filter_config, Pipeline, PipelineConfig, PipelineCounters, RoutingTally};
 use mosaic_runtime::sequence::{GtState, InitMode, Origin, Sequence};
@@ -413,10 +413,8 @@ pub fn open_model(rt: &OrtRuntime, opts: &ReplayOptions) -> Result<(Bundle, Mosa
         Some(p) => Some(crate::adapt_io::load_theta(p, bundle.manifest.theta_len)?),
         None => None,
     };
-    let mut model = MosaicModel::new(rt, &bundle, ModelOptions { adapter: theta.is_some(), theta })?;
-    if !opts.filter.no_yaw_average {
-        model.set_yaw_average(YawAverage::of_bundle(&bundle)?)?;
-    }
+    let opts_model = ModelOptions { adapter: theta.is_some(), theta };
+    let model = MosaicModel::for_bundle(rt, &bundle, opts_model, !opts.filter.no_yaw_average)?;
     Ok((bundle, model))
 }
 

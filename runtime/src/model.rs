@@ -203,6 +203,16 @@ pub struct MosaicModel {
 }
 
 impl MosaicModel {
+    /// [`MosaicModel::new`] with the bundle's yaw averaging (its manifest's `yaw_average`) unless
+    /// `yaw_average` is false: the network as `replay`, `serve` and the C interface run a bundle.
+    pub fn for_bundle(rt: &OrtRuntime, bundle: &Bundle, opts: ModelOptions, yaw_average: bool) -> Result<Self, Error> {
+        let mut model = Self::new(rt, bundle, opts)?;
+        if yaw_average {
+            model.set_yaw_average(YawAverage::of_bundle(bundle)?)?;
+        }
+        Ok(model)
+    }
+
     /// Opens the graphs of `bundle` and allocates every buffer.
     pub fn new(rt: &OrtRuntime, bundle: &Bundle, opts: ModelOptions) -> Result<Self, Error> {
         let m = &bundle.manifest;

@@ -12,7 +12,7 @@ use std::time::Instant;
 use anyhow::{bail, Context, Result};
 use mosaic_runtime::bundle::Bundle;
 use mosaic_runtime::imu::ImuSample;
-use mosaic_runtime::model::{ModelOptions, MosaicModel, YawAverage};
+use mosaic_runtime::model::{ModelOptions, MosaicModel};
 use mosaic_runtime::onnx::{OrtConfig, OrtRuntime};
 use mosaic_runtime::pipeline::{Pipeline, PipelineConfig};
 use mosaic_runtime::sequence::Sequence;
@@ -31,8 +31,7 @@ const DRONE: usize = 3;
 
 /// Seconds per sample of one replay through `Pipeline::push`, and the poses it gave.
 fn rust_run(rt: &OrtRuntime, bundle: &Bundle, imu: &[ImuSample]) -> Result<(f64, usize)> {
-    let mut model = MosaicModel::new(rt, bundle, ModelOptions { adapter: false, theta: None })?;
-    model.set_yaw_average(YawAverage::of_bundle(bundle)?)?;
+    let model = MosaicModel::for_bundle(rt, bundle, ModelOptions { adapter: false, theta: None }, true)?;
     let cfg = PipelineConfig { carrier: DRONE, ..PipelineConfig::default() }.with_bundle_calibration(bundle);
     let mut p: Pipeline = Pipeline::new(Some(model), cfg)?;
     let t0 = Instant::now();

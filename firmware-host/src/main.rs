@@ -10,6 +10,7 @@ mod replay;
 mod seqio;
 mod serial;
 mod serve;
+mod serve_adapt;
 mod soak;
 
 use std::path::PathBuf;

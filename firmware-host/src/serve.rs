@@ -23,6 +23,8 @@ use mosaic_runtime::ekf::StaticInitProblem;
 use mosaic_runtime::imu::ImuSample;
 use mosaic_runtime::inference_worker::{InferenceWorker, Submit, WorkerCounters};
 use mosaic_runtime::pipeline::{Pipeline, PipelineConfig, PipelineCounters, PoseEstimate, RoutingTally};
+
+use crate::serve_adapt::ServeAdaptation;
 use mosaic_runtime::resample::{RateProbe, Resampler, MAX_INPUT_HZ, PROBE_INTERVALS};
 
 use crate::emulate::WireProtocol;
@@ -82,6 +84,20 @@ pub struct ServeArgs {
     /// when the command ends.
     #[arg(long)]
     pub stats_json: Option<PathBuf>,
+    /// Online adaptation: the adapter checkpoint an adaptation thread (nice 10) writes after each
+    /// round it keeps, and resumes from when it exists. Needs `--reference` and `--inline` (the
+    /// windows are captured on the reading thread) and no `--adapter`.
+    #[arg(long, requires = "reference")]
+    pub adapt_checkpoint: Option<PathBuf>,
+    /// The reference velocities that label online adaptation's windows: a file or FIFO of CSV
+    /// lines `t_ns,v_x_mps,v_y_mps,v_z_mps,yaw_rad` (the IMU body's velocity and ZYX yaw in any
+    /// world frame with z up, at times on the IMU's clock, in order, at 4 Hz or faster), read as
+    /// they come; other lines are counted and skipped.
+    #[arg(long, requires = "adapt_checkpoint")]
+    pub reference: Option<PathBuf>,
+    /// Least time between the starts of two adaptation rounds, s (0: back to back).
+    #[arg(long, default_value_t = 1.25)]
+    pub adapt_round_interval_s: f64,
     /// Print every N-th pose on stdout (1 = every sample).
     #[arg(long, default_value_t = 1)]
     pub every: u64,
@@ -468,6 +484,9 @@ struct StatsDoc<'a> {
     routing_windows: u64,
     mean_routing_weights: [f64; 4],
     last_window: Option<mosaic_runtime::pipeline::WindowInfo>,
+    /// With `--adapt-checkpoint`: rounds run and kept, windows labelled and ingested, the
+    /// reference lines read.
+    adaptation: Option<serde_json::Value>,
 }
 
 fn write_stats(path: &std::path::Path, doc: &StatsDoc<'_>) -> Result<()> {
@@ -481,8 +500,27 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
         .iter()
         .position(|c| *c == args.carrier)
         .with_context(|| format!("unknown carrier `{}`", args.carrier))?;
+    if args.adapt_checkpoint.is_some() {
+        anyhow::ensure!(
+            args.inline,
+            "--adapt-checkpoint captures the network's windows on the reading thread: add --inline"
+        );
+        anyhow::ensure!(
+            args.adapter.is_none(),
+            "--adapt-checkpoint starts from its checkpoint when it exists: leave --adapter out"
+        );
+    }
     let opts = ReplayOptions { filter: args.filter, ..ReplayOptions::quiet(&args.model, args.adapter.as_deref()) };
-    let (bundle, model) = open_model(rt, &opts)?;
+    let (bundle, mut model) = open_model(rt, &opts)?;
+    let mut online = match (&args.adapt_checkpoint, &args.reference) {
+        (Some(ckpt), Some(reference)) => {
+            // Kept adapters are swapped into the adapter graphs, which are then open from the start.
+            let m = mosaic_runtime::model::ModelOptions { adapter: true, theta: None };
+            model = mosaic_runtime::model::MosaicModel::for_bundle(rt, &bundle, m, !args.filter.no_yaw_average)?;
+            Some(ServeAdaptation::start(rt, &bundle, carrier, ckpt, reference, args.adapt_round_interval_s)?)
+        }
+        _ => None,
+    };
     let mut cfg = PipelineConfig { carrier, ..PipelineConfig::default() }.with_bundle_calibration(&bundle);
     args.filter.apply_zero_velocity(&mut cfg);
     let model_rate_hz = cfg.model_rate_hz;
@@ -593,9 +631,15 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
         for sample in grid {
             let t0 = Instant::now();
             let applied = net.apply_finished(&mut pipe, samples)?;
+            if let Some(o) = online.as_mut() {
+                o.before_push();
+            }
             let pose = pipe.push(sample);
             samples += 1;
             net.after_push(&pipe, samples, t0);
+            if let Some(o) = online.as_mut() {
+                o.after_push(&mut pipe)?;
+            }
             routing.observe(&pipe);
             if let Some(mut p) = pose {
                 p.updated |= applied;
@@ -627,6 +671,9 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
                 c.updates_accepted, c.updates_accepted + c.updates_rejected_gate + c.updates_rejected_invalid,
                 c.zero_velocity_accepted, c.segments_skipped_still, RouterStatus(routing.last_window)
             );
+            if let Some(o) = &online {
+                eprint!(" {}   ", o.status());
+            }
             out.flush()?;
         }
     }
@@ -659,6 +706,7 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
             routing_windows: routing.windows,
             mean_routing_weights: routing.mean_weights(),
             last_window: routing.last_window,
+            adaptation: online.as_ref().map(ServeAdaptation::stats),
         };
         write_stats(path, &doc)?;
     }

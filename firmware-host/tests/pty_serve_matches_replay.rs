@@ -409,3 +409,63 @@ fn pty_serve_warns_about_set_up_mistakes_and_resamples_when_told_or_asked_to_mea
     assert!(stderr.contains("--imu-rate-hz 250 but the IMU's timestamps give 400 Hz"), "{stderr}");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// Online adaptation on a live stream: `serve --inline --adapt-checkpoint --reference FILE` with
+/// EuRoC's first 20 s at 4x real time and the ground truth's velocity and yaw at 20 Hz as the
+/// reference (a header line first). Every reference line but the header is kept, every window
+/// the network ran is labelled and handed to the adaptation thread, and rounds run (back to back
+/// here). Without `--inline` it is refused, naming the flag.
+#[test]
+fn pty_serve_adapts_online_from_a_reference_stream() {
+    let (dir, seq) = euroc_20s_replayed("mosaic-pty-serve-adapt");
+    let gt = std::fs::read_to_string(repo().join("data/eval/euroc_V1_01_easy/gt.csv")).unwrap();
+    let mut reference = String::from("t_ns,v_x_mps,v_y_mps,v_z_mps,yaw_rad\n");
+    let mut refs = 0u64;
+    for row in gt.lines().skip(1).take(4000).step_by(10) {
+        let f: Vec<f64> = row.split(',').map(|c| c.parse().unwrap()).collect();
+        let (w, x, y, z) = (f[4], f[5], f[6], f[7]);
+        let yaw = (2.0 * (w * z + x * y)).atan2(1.0 - 2.0 * (y * y + z * z));
+        reference += &format!("{},{},{},{},{yaw}\n", row.split(',').next().unwrap(), f[8], f[9], f[10]);
+        refs += 1;
+    }
+    let ref_path = dir.join("reference.csv");
+    std::fs::write(&ref_path, reference).unwrap();
+    let (ckpt, stats) = (dir.join("online.ckpt"), dir.join("stats.json"));
+    let extra = [
+        "--inline",
+        "--adapt-checkpoint",
+        ckpt.to_str().unwrap(),
+        "--reference",
+        ref_path.to_str().unwrap(),
+        "--adapt-round-interval-s",
+        "0",
+        "--stats-json",
+        stats.to_str().unwrap(),
+    ];
+    let (_, poses) = serve_over_pty_at(&seq, "postcard", "4", &dir.join("serve.tum"), &extra);
+    assert!(poses.len() > 3000, "{} poses", poses.len());
+    let s: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&stats).unwrap()).unwrap();
+    let a = &s["adaptation"];
+    eprintln!("{a}");
+    let n = |v: &serde_json::Value| v.as_u64().unwrap_or_else(|| panic!("not a count: {v} in {a}"));
+    assert_eq!(n(&a["reference_lines"]), refs + 1, "{a}");
+    assert_eq!(n(&a["reference_lines_unparsed"]), 1, "the header: {a}");
+    assert_eq!(n(&a["feed"]["reference_accepted"]), refs, "{a}");
+    let windows = n(&s["pipeline"]["windows"]);
+    assert!(windows >= 10 && n(&a["feed"]["windows_seen"]) == windows, "{windows} windows: {a}");
+    assert!(n(&a["feed"]["windows_queued"]) + 1 >= windows, "{a}");
+    assert!(n(&a["rounds"]) >= 1, "{a}");
+
+    // The worker owns the model elsewhere: refused.
+    let (mut emu, pty) = emulate(&seq, "postcard", "0");
+    let out = mosaic()
+        .args(["serve", "--exit-on-disconnect", "--quiet", "--protocol", "postcard", "--port", &pty])
+        .args(&extra[1..5])
+        .output()
+        .unwrap();
+    let _ = emu.kill();
+    let _ = emu.wait();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && stderr.contains("--inline"), "{stderr}");
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -23,13 +23,12 @@ use mosaic_runtime::ekf::StaticInitProblem;
 use mosaic_runtime::imu::ImuSample;
 use mosaic_runtime::inference_worker::{InferenceWorker, Submit, WorkerCounters};
 use mosaic_runtime::pipeline::{Pipeline, PipelineConfig, PipelineCounters, PoseEstimate, RoutingTally};
-
-use crate::serve_adapt::ServeAdaptation;
 use mosaic_runtime::resample::{RateProbe, Resampler, MAX_INPUT_HZ, PROBE_INTERVALS};
 
 use crate::emulate::WireProtocol;
 use crate::replay::{open_model, write_tum_line, FilterFlags, ReplayOptions, TUM_HEADER};
 use crate::serial::{SerialImuSource, SourceError};
+use crate::serve_adapt::ServeAdaptation;
 
 /// Arguments of `mosaic serve`.
 #[derive(Debug, Clone, clap::Args)]

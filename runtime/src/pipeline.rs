@@ -369,7 +369,6 @@ pub struct Pipeline<const N: usize = 4> {
     last_t_ns: Option<i64>,
     counters: PipelineCounters,
     last_window: Option<WindowInfo>,
-    /// A due window waiting for external velocities: (ring index of its last sample, psi0).
     /// The window waiting for external velocities: its last sample's ring index, its L0 yaw
     /// (rad) and its last sample's time (ns).
     pending: Option<(u64, f64, i64)>,

@@ -566,21 +566,6 @@ pub unsafe extern "C" fn mosaic_pipeline_push_reference(
     })
 }
 
-/// The online adaptation part of the status document.
-fn adaptation_json(adapt: &OnlineAdaptation, feed: &AdaptFeed) -> serde_json::Value {
-    let reports = adapt.reports();
-    serde_json::json!({
-        "running": adapt.is_running(),
-        "rounds": adapt.rounds_done(),
-        "rounds_kept": reports.iter().filter(|r| r.guard.kept()).count(),
-        "windows_ingested": adapt.ingested(),
-        "theta_version": feed.applied_version(),
-        "resumed_from": adapt.resumed_from().map(|p| p.display().to_string()),
-        "feed": feed.counters(),
-        "last_round": reports.last(),
-    })
-}
-
 /// The last window the network ran on, as `MosaicWindow` in `mosaic.h`: the router's view of
 /// the carrier, for monitoring a domain shift on device.
 #[repr(C)]
@@ -658,7 +643,7 @@ pub fn status_json(p: &MosaicPipeline) -> String {
         "last_window": pipe.last_window(),
         "resampler": p.resampler.as_ref().map(Resampler::counters),
         "inference_worker": p.worker.as_ref().map(InferenceWorker::counters),
-        "adaptation": p.online.as_ref().map(|(a, f)| adaptation_json(a, f)),
+        "adaptation": p.online.as_ref().map(|(a, f)| a.status(f)),
     })
     .to_string()
 }

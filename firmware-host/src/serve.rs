@@ -485,7 +485,7 @@ struct StatsDoc<'a> {
     last_window: Option<mosaic_runtime::pipeline::WindowInfo>,
     /// With `--adapt-checkpoint`: rounds run and kept, windows labelled and ingested, the
     /// reference lines read.
-    adaptation: Option<serde_json::Value>,
+    adaptation: Option<crate::serve_adapt::ServeAdaptationStats>,
 }
 
 fn write_stats(path: &std::path::Path, doc: &StatsDoc<'_>) -> Result<()> {

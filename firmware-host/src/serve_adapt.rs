@@ -13,7 +13,7 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use anyhow::{Context, Result};
-use mosaic_runtime::adapt::{AdaptFeed, LearnerConfig, OnlineAdaptation, OnlineConfig, RefSample};
+use mosaic_runtime::adapt::{AdaptFeed, AdaptationStatus, LearnerConfig, OnlineAdaptation, OnlineConfig, RefSample};
 use mosaic_runtime::bundle::Bundle;
 use mosaic_runtime::onnx::OrtRuntime;
 use mosaic_runtime::pipeline::Pipeline;
@@ -135,22 +135,27 @@ impl ServeAdaptation {
     }
 
     /// The `--stats-json` section (allocates: at the end only).
-    pub fn stats(&self) -> serde_json::Value {
-        let reports = self.adapt.reports();
-        serde_json::json!({
-            "checkpoint": self.checkpoint.display().to_string(),
-            "resumed_from": self.adapt.resumed_from().map(|p| p.display().to_string()),
-            "rounds": self.adapt.rounds_done(),
-            "rounds_kept": reports.iter().filter(|r| r.guard.kept()).count(),
-            "windows_ingested": self.adapt.ingested(),
-            "theta_version": self.feed.applied_version(),
-            "feed": self.feed.counters(),
-            "reference_lines": self.counts.lines.load(Ordering::Relaxed),
-            "reference_lines_unparsed": self.counts.unparsed.load(Ordering::Relaxed),
-            "reference_dropped_channel_full": self.counts.dropped_full.load(Ordering::Relaxed),
-            "last_round": reports.last(),
-        })
+    pub fn stats(&self) -> ServeAdaptationStats {
+        ServeAdaptationStats {
+            checkpoint: self.checkpoint.display().to_string(),
+            status: self.adapt.status(&self.feed),
+            reference_lines: self.counts.lines.load(Ordering::Relaxed),
+            reference_lines_unparsed: self.counts.unparsed.load(Ordering::Relaxed),
+            reference_dropped_channel_full: self.counts.dropped_full.load(Ordering::Relaxed),
+        }
     }
+}
+
+/// `--stats-json`'s `adaptation`: where the adaptation stands and what the reference reader read.
+#[derive(Debug, serde::Serialize)]
+pub struct ServeAdaptationStats {
+    checkpoint: String,
+    #[serde(flatten)]
+    status: AdaptationStatus,
+    reference_lines: u64,
+    reference_lines_unparsed: u64,
+    /// Parsed but dropped: the channel was full (the reading thread behind).
+    reference_dropped_channel_full: u64,
 }
 
 /// `adapt rounds R, windows W labelled, references N`.

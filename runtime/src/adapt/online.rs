@@ -391,6 +391,27 @@ pub struct WorkerSummary {
     pub last_error: Option<String>,
 }
 
+/// Where online adaptation stands, for status documents (`mosaic serve --stats-json`, the C
+/// interface's status).
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct AdaptationStatus {
+    /// Whether the adaptation thread is still running.
+    pub running: bool,
+    /// Rounds finished, and those whose theta was kept.
+    pub rounds: u32,
+    pub rounds_kept: usize,
+    /// Windows ingested into the learner's buffer.
+    pub windows_ingested: u64,
+    /// Version of the adapter in use (`None` before the first swap).
+    pub theta_version: Option<u64>,
+    /// The checkpoint it resumed from, if any.
+    pub resumed_from: Option<String>,
+    /// The inference side's counters.
+    pub feed: FeedCounters,
+    /// The last round's report.
+    pub last_round: Option<RoundReport>,
+}
+
 /// The adaptation thread and its controls.
 #[derive(Debug)]
 pub struct OnlineAdaptation {
@@ -537,6 +558,21 @@ impl OnlineAdaptation {
     /// Round reports kept so far, oldest first (allocates: for readers, not the real-time path).
     pub fn reports(&self) -> Vec<RoundReport> {
         lock(&self.shared.reports).ordered()
+    }
+    /// Where it stands, with the inference side's `feed` (allocates: for status documents, not
+    /// the real-time path).
+    pub fn status(&self, feed: &AdaptFeed) -> AdaptationStatus {
+        let reports = self.reports();
+        AdaptationStatus {
+            running: self.is_running(),
+            rounds: self.rounds_done(),
+            rounds_kept: reports.iter().filter(|r| r.guard.kept()).count(),
+            windows_ingested: self.ingested(),
+            theta_version: feed.applied_version(),
+            resumed_from: self.resumed_from().map(|p| p.display().to_string()),
+            feed: feed.counters(),
+            last_round: reports.last().copied(),
+        }
     }
     /// Lets the thread run `more` rounds beyond those finished, then end (e.g. buffer replay
     /// after the stream, as the paper's 10 extra epochs).

@@ -97,6 +97,10 @@ pub struct ServeArgs {
     /// Least time between the starts of two adaptation rounds, s (0: back to back).
     #[arg(long, default_value_t = 1.25)]
     pub adapt_round_interval_s: f64,
+    /// When the stream ends (`--exit-on-disconnect`): this many more adaptation rounds on the
+    /// buffered windows before the command ends (their kept adapters are checkpointed).
+    #[arg(long, default_value_t = 0)]
+    pub adapt_final_rounds: u32,
     /// Print every N-th pose on stdout (1 = every sample).
     #[arg(long, default_value_t = 1)]
     pub every: u64,
@@ -687,6 +691,9 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
     warnings.check(&pipe, &src.stats(), model_rate_hz, resampler.as_ref());
     // A result still in flight when the stream ended is not applied: no sample follows it.
     net.finish();
+    if let Some(o) = &online {
+        o.final_rounds(args.adapt_final_rounds);
+    }
     out.flush()?;
     if let Some(mut f) = tum {
         f.flush()?;

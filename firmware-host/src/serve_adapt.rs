@@ -69,8 +69,9 @@ impl ServeAdaptation {
             round_interval_s.is_finite() && round_interval_s >= 0.0,
             "--adapt-round-interval-s {round_interval_s}: seconds, 0 or more"
         );
-        let file = std::fs::File::open(reference)
-            .with_context(|| format!("opening the reference stream {}", reference.display()))?;
+        // A FIFO's open blocks until a writer opens it: it is opened on the reader thread, so that
+        // serve starts at once; a path that is not there is an error now.
+        anyhow::ensure!(reference.exists(), "the reference stream {} does not exist", reference.display());
         let cfg = OnlineConfig {
             learner: LearnerConfig { carrier, ..LearnerConfig::default() },
             checkpoint: Some(checkpoint.to_path_buf()),
@@ -84,10 +85,17 @@ impl ServeAdaptation {
         let (tx, rx) = sync_channel(CHANNEL);
         let counts = Arc::new(ReaderCounts::default());
         let c = Arc::clone(&counts);
-        let name = reference.display().to_string();
+        let (name, path) = (reference.display().to_string(), reference.to_path_buf());
         std::thread::Builder::new()
             .name("mosaic-reference".into())
             .spawn(move || {
+                let file = match std::fs::File::open(&path) {
+                    Ok(f) => f,
+                    Err(e) => {
+                        eprintln!("\n[serve] cannot open the reference stream {name}: {e}");
+                        return;
+                    }
+                };
                 for line in std::io::BufReader::new(file).lines() {
                     let Ok(line) = line else {
                         eprintln!("\n[serve] the reference stream {name} could not be read further");
@@ -127,6 +135,41 @@ impl ServeAdaptation {
     pub fn after_push(&mut self, pipe: &mut Pipeline) -> Result<()> {
         self.feed.after_push(pipe)?;
         Ok(())
+    }
+
+    /// After the stream: `rounds` more rounds on the buffer (the paper's extra epochs after the
+    /// stream), then the thread ends; waits for them, at most 60 s + 30 s a round. Returns the
+    /// rounds run in all.
+    pub fn final_rounds(&self, rounds: u32) -> u32 {
+        if rounds == 0 {
+            return self.adapt.rounds_done();
+        }
+        // A round needs `min_train_rows` training windows (every `held_back_every`-th is held
+        // back for the guard): with fewer, none would run.
+        let l = LearnerConfig::default();
+        let train = self.adapt.ingested() - self.adapt.ingested() / l.held_back_every.max(1) as u64;
+        if train < l.min_train_rows as u64 {
+            eprintln!(
+                "\n[serve] no final adaptation rounds: {train} training windows, a round needs {}",
+                l.min_train_rows
+            );
+            return self.adapt.rounds_done();
+        }
+        let before = self.adapt.rounds_done();
+        self.adapt.stop_after(rounds);
+        let t0 = std::time::Instant::now();
+        let limit = Duration::from_secs(60 + 30 * u64::from(rounds));
+        while self.adapt.is_running() {
+            if t0.elapsed() > limit {
+                eprintln!("\n[serve] the final adaptation rounds did not finish in {} s; stopping", limit.as_secs());
+                self.adapt.request_stop();
+                break;
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        let done = self.adapt.rounds_done();
+        eprintln!("\n[serve] {} final adaptation rounds after the stream ({} in all)", done - before, done);
+        done
     }
 
     /// The status line's part (formatted in place).

@@ -18,7 +18,7 @@ mod common;
 
 use std::io::{BufRead, BufReader};
 use std::path::Path;
-use std::process::Stdio;
+use std::process::{Command, Stdio};
 
 use common::{mosaic, replay_with as replay_into, repo};
 
@@ -410,11 +410,13 @@ fn pty_serve_warns_about_set_up_mistakes_and_resamples_when_told_or_asked_to_mea
     let _ = std::fs::remove_dir_all(&dir);
 }
 
-/// Online adaptation on a live stream: `serve --inline --adapt-checkpoint --reference FILE` with
-/// EuRoC's first 20 s at 4x real time and the ground truth's velocity and yaw at 20 Hz as the
-/// reference (a header line first). Every reference line but the header is kept, every window
-/// the network ran is labelled and handed to the adaptation thread, and rounds run (back to back
-/// here). Without `--inline` it is refused, naming the flag.
+/// Online adaptation on a live stream: `serve --inline --adapt-checkpoint --reference FIFO` with
+/// EuRoC's first 20 s at 2x real time and the ground truth's velocity and yaw at 20 Hz as the
+/// reference (a header line first), written into a FIFO by another thread once serve runs.
+/// Every reference line but the header is kept, every window the network ran is labelled and
+/// handed to the adaptation thread, rounds run (back to back here, and 3 more after the stream,
+/// `--adapt-final-rounds`). Without `--inline` it is refused, naming the flag, as is a reference
+/// path that does not exist.
 #[test]
 fn pty_serve_adapts_online_from_a_reference_stream() {
     let (dir, seq) = euroc_20s_replayed("mosaic-pty-serve-adapt");
@@ -428,8 +430,13 @@ fn pty_serve_adapts_online_from_a_reference_stream() {
         reference += &format!("{},{},{},{},{yaw}\n", row.split(',').next().unwrap(), f[8], f[9], f[10]);
         refs += 1;
     }
-    let ref_path = dir.join("reference.csv");
-    std::fs::write(&ref_path, reference).unwrap();
+    let ref_path = dir.join("reference.fifo");
+    let made = Command::new("mkfifo").arg(&ref_path).status().unwrap();
+    assert!(made.success(), "mkfifo");
+    // The writer, as another process would be: it opens the FIFO (blocking until serve's reader
+    // has it open too) and writes every line.
+    let fifo = ref_path.clone();
+    let writer = std::thread::spawn(move || std::fs::write(&fifo, reference).unwrap());
     let (ckpt, stats) = (dir.join("online.ckpt"), dir.join("stats.json"));
     let extra = [
         "--inline",
@@ -439,10 +446,13 @@ fn pty_serve_adapts_online_from_a_reference_stream() {
         ref_path.to_str().unwrap(),
         "--adapt-round-interval-s",
         "0",
+        "--adapt-final-rounds",
+        "3",
         "--stats-json",
         stats.to_str().unwrap(),
     ];
-    let (_, poses) = serve_over_pty_at(&seq, "postcard", "4", &dir.join("serve.tum"), &extra);
+    let (_, poses) = serve_over_pty_at(&seq, "postcard", "2", &dir.join("serve.tum"), &extra);
+    writer.join().unwrap();
     assert!(poses.len() > 3000, "{} poses", poses.len());
     let s: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&stats).unwrap()).unwrap();
     let a = &s["adaptation"];
@@ -454,7 +464,8 @@ fn pty_serve_adapts_online_from_a_reference_stream() {
     let windows = n(&s["pipeline"]["windows"]);
     assert!(windows >= 10 && n(&a["feed"]["windows_seen"]) == windows, "{windows} windows: {a}");
     assert!(n(&a["feed"]["windows_queued"]) + 1 >= windows, "{a}");
-    assert!(n(&a["rounds"]) >= 1, "{a}");
+    // Rounds while the stream ran depend on how fast this machine trains; three follow it.
+    assert!(n(&a["rounds"]) >= 3 && a["running"] == false, "{a}");
 
     // The worker owns the model elsewhere: refused.
     let (mut emu, pty) = emulate(&seq, "postcard", "0");
@@ -467,5 +478,12 @@ fn pty_serve_adapts_online_from_a_reference_stream() {
     let _ = emu.wait();
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success() && stderr.contains("--inline"), "{stderr}");
+    let out = mosaic()
+        .args(["serve", "--inline", "--protocol", "postcard", "--port", "/dev/null"])
+        .args(["--adapt-checkpoint", ckpt.to_str().unwrap(), "--reference", "/nonexistent-reference.csv"])
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && stderr.contains("nonexistent-reference.csv"), "{stderr}");
     let _ = std::fs::remove_dir_all(&dir);
 }

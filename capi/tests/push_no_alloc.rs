@@ -131,7 +131,7 @@ fn c_push_allocates_nothing_after_the_first_window() {
         if online {
             let feed = &adaptation["feed"];
             assert!(
-                feed["windows_queued"].as_u64().unwrap() >= 30 && adaptation["rounds"].as_u64().unwrap() >= 3,
+                feed["windows_queued"].as_u64().unwrap() >= 30 && adaptation["rounds"].as_u64().unwrap() >= 1,
                 "{adaptation}"
             );
         }

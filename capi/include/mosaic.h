@@ -80,10 +80,11 @@ typedef struct MosaicWindow {
  * (`--no-yaw-average`). */
 #define MOSAIC_NO_YAW_AVERAGE 8u
 
-/* Everything mosaic_pipeline_open reads. Fill it with mosaic_options_init first, then set the
- * fields: a library built from another mosaic.h refuses a struct_size that is not its own. */
+/* Everything mosaic_pipeline_open reads. Fill it with mosaic_options_init(&o, sizeof o) first,
+ * then set the fields: a library built from another mosaic.h refuses a struct_size that is not
+ * its own. */
 typedef struct MosaicOptions {
-    /* sizeof(MosaicOptions), set by mosaic_options_init. */
+    /* sizeof(MosaicOptions) of the caller's header, set by mosaic_options_init. */
     uint32_t struct_size;
     /* The model bundle folder, e.g. "models/mosaic-v1" (its manifest and graphs are verified).
      * Required. */
@@ -134,9 +135,11 @@ typedef struct MosaicOptions {
 MosaicPipeline *mosaic_pipeline_new(const char *bundle_dir, const char *carrier, double imu_rate_hz,
                                     const char *ort_library, uint32_t flags);
 
-/* Sets *options to the defaults: struct_size, adapt_round_interval_s 1.25, and every other
- * field 0 or NULL. */
-void mosaic_options_init(MosaicOptions *options);
+/* Sets *options to the defaults: adapt_round_interval_s 1.25, every other field 0 or NULL, and
+ * struct_size to `struct_size`, which is sizeof(MosaicOptions) as the caller's header has it:
+ * call mosaic_options_init(&o, sizeof o). At most struct_size bytes are written, so a struct
+ * from an older, smaller header is not overrun (and mosaic_pipeline_open refuses it). */
+void mosaic_options_init(MosaicOptions *options, size_t struct_size);
 
 /* Opens a pipeline as mosaic_pipeline_new does, with everything MosaicOptions holds (an adapter,
  * the filter flags, the ONNX Runtime threads). Returns NULL on error, with the reason in

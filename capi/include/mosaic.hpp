@@ -59,7 +59,7 @@ class Pipeline {
      * adapter, ...). */
     explicit Pipeline(const Options &o) {
         MosaicOptions c;
-        mosaic_options_init(&c);
+        mosaic_options_init(&c, sizeof c);
         c.bundle_dir = o.bundle_dir.c_str();
         c.carrier = o.carrier.c_str();
         c.imu_rate_hz = o.imu_rate_hz;

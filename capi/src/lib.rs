@@ -340,14 +340,16 @@ pub struct MosaicOptions {
 /// `sizeof(MosaicOptions)`, as `struct_size` must give it.
 const OPTIONS_SIZE: u32 = std::mem::size_of::<MosaicOptions>() as u32;
 
-/// Sets `options` to the defaults (`mosaic.h`): everything 0 or null but `struct_size` and
-/// `adapt_round_interval_s`.
+/// Sets `options` to the defaults (`mosaic.h`): everything 0 or null but `adapt_round_interval_s`,
+/// and `struct_size` to `struct_size`, the caller's `sizeof(MosaicOptions)`. Writes at most
+/// `struct_size` bytes, so a caller built from another header's smaller struct is not overrun;
+/// `mosaic_pipeline_open` then refuses any size but this library's.
 ///
 /// # Safety
-/// `options` is null or points to a writable `MosaicOptions`.
+/// `options` is null or points to `struct_size` writable bytes.
 #[no_mangle]
-pub unsafe extern "C" fn mosaic_options_init(options: *mut MosaicOptions) {
-    if !options.is_null() {
+pub unsafe extern "C" fn mosaic_options_init(options: *mut MosaicOptions, struct_size: usize) {
+    if !options.is_null() && struct_size >= std::mem::size_of::<u32>() {
         let o = MosaicOptions {
             struct_size: OPTIONS_SIZE,
             bundle_dir: std::ptr::null(),
@@ -360,20 +362,30 @@ pub unsafe extern "C" fn mosaic_options_init(options: *mut MosaicOptions) {
             adapt_checkpoint: std::ptr::null(),
             adapt_round_interval_s: ADAPT_ROUND_INTERVAL_S,
         };
-        // SAFETY: non-null and writable by the caller's contract.
-        unsafe { options.write(o) };
+        let n = struct_size.min(std::mem::size_of::<MosaicOptions>());
+        let size = u32::try_from(struct_size).unwrap_or(u32::MAX);
+        // SAFETY: `options` has `struct_size` writable bytes by the caller's contract, and
+        // n <= struct_size; the source is a whole MosaicOptions; a u32 fits (checked above).
+        unsafe {
+            std::ptr::copy_nonoverlapping((&raw const o).cast::<u8>(), options.cast::<u8>(), n);
+            options.cast::<u32>().write_unaligned(size);
+        }
     }
+}
+
+/// The refusal of a `MosaicOptions` of another size.
+fn struct_size_error(size: u32) -> String {
+    format!(
+        "MosaicOptions.struct_size is {size} where this library's is {OPTIONS_SIZE}: call \
+         mosaic_options_init(&o, sizeof o) first, and build against the mosaic.h of this library"
+    )
 }
 
 /// # Safety
 /// The strings of `o` are null or NUL-terminated and outlive the call.
 unsafe fn options_of(o: &MosaicOptions) -> Result<Options, String> {
     if o.struct_size != OPTIONS_SIZE {
-        return Err(format!(
-            "MosaicOptions.struct_size is {} where this library's is {OPTIONS_SIZE}: call mosaic_options_init \
-             first, and build against the mosaic.h of this library",
-            o.struct_size
-        ));
+        return Err(struct_size_error(o.struct_size));
     }
     // SAFETY: the caller's contract for each string.
     let (dir, carrier, ort, adapter, adapt_checkpoint) = unsafe {
@@ -410,7 +422,13 @@ pub unsafe extern "C" fn mosaic_pipeline_open(options: *const MosaicOptions) -> 
         if options.is_null() {
             return Err("mosaic_pipeline_open: options is null".to_string());
         }
-        // SAFETY: non-null; its strings by the caller's contract.
+        // The size first: a struct from another header is refused before the rest is read.
+        // SAFETY: non-null, and every MosaicOptions starts with its u32 size.
+        let size = unsafe { options.cast::<u32>().read_unaligned() };
+        if size != OPTIONS_SIZE {
+            return Err(struct_size_error(size));
+        }
+        // SAFETY: a whole MosaicOptions (its size checked); its strings by the caller's contract.
         let o = unsafe { options_of(&*options)? };
         Ok(Box::into_raw(Box::new(open(&o)?)))
     })

@@ -51,7 +51,7 @@ int main(int argc, char **argv) {
         p = mosaic_pipeline_new(argv[1], argv[2], imu_rate_hz, NULL, flags);
     } else {
         MosaicOptions options;
-        mosaic_options_init(&options);
+        mosaic_options_init(&options, sizeof options);
         options.bundle_dir = argv[1];
         options.carrier = argv[2];
         options.imu_rate_hz = imu_rate_hz;
@@ -255,8 +255,7 @@ int main(int argc, char **argv) {
     };
     for (size_t i = 0; i < sizeof bad / sizeof bad[0]; i++) {
         MosaicOptions options;
-        mosaic_options_init(&options);
-        options.struct_size -= (uint32_t)bad[i].struct_size_less;
+        mosaic_options_init(&options, sizeof options - bad[i].struct_size_less);
         options.bundle_dir = argv[1];
         options.carrier = bad[i].carrier;
         options.ort_threads = bad[i].ort_threads;
@@ -267,6 +266,25 @@ int main(int argc, char **argv) {
         if (mosaic_pipeline_open(&options) != NULL || strstr(mosaic_last_error(), bad[i].says) == NULL) {
             fprintf(stderr, "bad options %zu were not refused with \"%s\": %s\n", i, bad[i].says,
                     mosaic_last_error());
+            return 3;
+        }
+    }
+    /* A struct from an older, smaller header: init writes no byte past its size. */
+    {
+        MosaicOptions options;
+        memset(&options, 0xa5, sizeof options);
+        size_t older = offsetof(MosaicOptions, adapt_checkpoint);
+        mosaic_options_init(&options, older);
+        const unsigned char *tail = (const unsigned char *)&options + older;
+        for (size_t k = 0; k < sizeof options - older; k++) {
+            if (tail[k] != 0xa5) {
+                fprintf(stderr, "mosaic_options_init wrote past the %zu bytes it was given\n", older);
+                return 3;
+            }
+        }
+        if (options.struct_size != older || mosaic_pipeline_open(&options) != NULL ||
+            strstr(mosaic_last_error(), "struct_size") == NULL) {
+            fprintf(stderr, "an older header's options were not refused: %s\n", mosaic_last_error());
             return 3;
         }
     }

@@ -668,3 +668,45 @@ fn c_init_state_starts_a_moving_car_as_replay_does() {
     assert!(waited.len() < want.len(), "{} poses without the initial state, {} with", waited.len(), want.len());
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// The Python binding (`capi/python/mosaic_edge.py`, ctypes) gives the C program's poses,
+/// counters and last window, with the base model and with an adapter, in the project's
+/// `.venv` (`scripts/setup.sh`); the Python program checks its error paths.
+#[test]
+fn python_binding_gives_the_c_programs_poses() {
+    let python = repo().join(".venv/bin/python");
+    assert!(python.is_file(), "{} is missing: run scripts/setup.sh (make setup)", python.display());
+    let dir = std::env::temp_dir().join(format!("mosaic-capi-python-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let c = c_program(&dir);
+    let (csv_c, csv_py) = (euroc_head(&dir.join("c"), SAMPLES, 1), euroc_head(&dir.join("py"), SAMPLES, 1));
+    let lib = built("mosaic_edge", ".so");
+    let theta = repo().join("models/mosaic-v1/fixture/theta_alt.f32");
+    let bundle = repo().join("models/mosaic-v1");
+    for adapter in [None, Some(theta.as_path())] {
+        let extra: Vec<&str> = adapter.map(|a| vec!["0", "0", "0", a.to_str().unwrap()]).unwrap_or_default();
+        let (c_status, from_c) = run_c(&c, &csv_c, &extra);
+        let tum = csv_py.with_file_name(format!("py_{}.tum", adapter.is_some()));
+        let mut cmd = Command::new(&python);
+        cmd.arg(repo().join("capi/tests/python/replay_csv.py"))
+            .arg(&lib)
+            .arg(&bundle)
+            .arg("drone")
+            .arg(&csv_py)
+            .arg(&tum);
+        if let Some(a) = adapter {
+            cmd.arg(a);
+        }
+        let out = cmd.current_dir(repo()).output().unwrap();
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(out.status.success(), "the Python program failed ({}):\n{stderr}", out.status);
+        let status: serde_json::Value = serde_json::from_str(String::from_utf8_lossy(&out.stdout).trim()).unwrap();
+        let from_py: Vec<String> = std::fs::read_to_string(&tum).unwrap().lines().map(str::to_string).collect();
+        assert!(stderr.contains(&format!("{SAMPLES} samples, {} poses", from_py.len())), "{stderr}");
+        same_lines(&from_py, &from_c, &format!("Python against C, adapter {adapter:?}"));
+        assert_eq!(status["counters"], c_status["counters"]);
+        assert_eq!(status["last_window"], c_status["last_window"]);
+        assert_eq!(status["options"]["adapter"], c_status["options"]["adapter"]);
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -1,0 +1,76 @@
+"""The C program tests/c/replay_csv.c again, through the Python binding (capi/python/mosaic_edge.py):
+streams a canonical imu.csv (with the adapter ADAPTER when given), writes the poses as TUM lines in
+the format of `mosaic replay`'s trajectory.tum, prints the status JSON on stdout and the counts on
+stderr. Also checks that a missing bundle and an unknown carrier raise MosaicError with the reason,
+that a sample of the wrong length raises ValueError, and that a closed pipeline raises. Used by
+capi/tests/c_abi.rs.
+
+usage: replay_csv.py LIB BUNDLE_DIR CARRIER IMU_CSV OUT_TUM [ADAPTER]
+"""
+
+import json
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "python"))
+from mosaic_edge import MosaicError, Pipeline, load, version  # noqa: E402
+
+
+def refused(says: str, **kw) -> bool:
+    try:
+        Pipeline(**kw)
+    except MosaicError as e:
+        return says in str(e)
+    return False
+
+
+def main() -> int:
+    lib_path, bundle, carrier, csv, out_tum = sys.argv[1:6]
+    adapter = sys.argv[6] if len(sys.argv) > 6 else None
+    lib = load(lib_path)
+    samples = poses = 0
+    with Pipeline(bundle, carrier, adapter_path=adapter, lib=lib) as p, open(csv) as f, open(out_tum, "w") as out:
+        if p.last_window() is not None:
+            print("a window before any sample", file=sys.stderr)
+            return 3
+        next(f)  # the header
+        for line in f:
+            c = line.rstrip("\n").split(",")
+            pose = p.push(int(c[0]), [float(x) for x in c[1:4]], [float(x) for x in c[4:7]])
+            if pose is not None:
+                q, pos = pose.q_wb_wxyz, pose.p_w_m
+                out.write("%.9f %.9f %.9f %.9f %.9f %.9f %.9f %.9f\n"
+                          % (pose.t_ns * 1e-9, pos[0], pos[1], pos[2], q[1], q[2], q[3], q[0]))
+                poses += 1
+            samples += 1
+        status = p.status()
+        if status["version"] != version(lib):
+            print(f"the status's version {status['version']} is not {version(lib)}", file=sys.stderr)
+            return 3
+        w = p.last_window()
+        if w is None or w.windows != status["counters"]["windows"]:
+            print("last_window does not match the status", file=sys.stderr)
+            return 3
+        try:
+            p.push(0, [0.0, 0.0], [0.0, 0.0, 0.0])
+            print("a 2-value sample was taken", file=sys.stderr)
+            return 3
+        except ValueError:
+            pass
+        print(json.dumps(status))
+    try:
+        p.push(0, [0.0] * 3, [0.0] * 3)
+        print("a closed pipeline took a sample", file=sys.stderr)
+        return 3
+    except MosaicError:
+        pass
+    if not refused("nonexistent-bundle", bundle_dir="/nonexistent-bundle", carrier=carrier, lib=lib) or \
+            not refused("unknown carrier", bundle_dir=bundle, carrier="submarine", lib=lib):
+        print("a bad option was not refused with its reason", file=sys.stderr)
+        return 3
+    print(f"{samples} samples, {poses} poses", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -4,6 +4,7 @@
 #   PREFIX/lib/libmosaic_edge.{so,a}
 #   PREFIX/lib/mosaic/libonnxruntime.so.1.32.0   (loaded at run time; nothing links against it)
 #   PREFIX/share/mosaic/models/mosaic-v1/        (the default model bundle, verified on load)
+#   PREFIX/share/mosaic/python/mosaic_edge.py    (the Python binding; it finds PREFIX/lib)
 #   PREFIX/lib/pkgconfig/mosaic_edge.pc          (the shared library; the variables ort_library
 #                                                 and bundle_dir are the paths to pass as
 #                                                 MosaicOptions.ort_library and .bundle_dir)
@@ -44,6 +45,8 @@ install -m 644 "$ROOT/capi/include/mosaic.h" "$ROOT/capi/include/mosaic.hpp" "$P
 install -m 755 "$LIB_DIR/libmosaic_edge.so" "$PREFIX/lib/"
 install -m 644 "$LIB_DIR/libmosaic_edge.a" "$PREFIX/lib/"
 install -m 755 "$ORT_LIB" "$PREFIX/lib/mosaic/"
+mkdir -p "$PREFIX/share/mosaic/python"
+install -m 644 "$ROOT/capi/python/mosaic_edge.py" "$PREFIX/share/mosaic/python/"
 rm -rf "$BUNDLE.tmp" && cp -r "$ROOT/models/mosaic-v1" "$BUNDLE.tmp" && rm -rf "$BUNDLE" && mv "$BUNDLE.tmp" "$BUNDLE"
 # pc FILE LIBS: a pkg-config file for linking with LIBS. The static library also needs what
 # `rustc --print native-static-libs` lists besides libc.

@@ -3,8 +3,9 @@
 For Python tools and ROS 2 Python nodes that want the deployed pipeline itself (network through
 ONNX Runtime + clone-window EKF, the bundle's calibration and policies) rather than a
 re-implementation. No build step: it loads `libmosaic_edge.so` (`cargo build --release -p
-mosaic-capi`, or `make install-capi`) from the path given, else `MOSAIC_EDGE_LIB`, else
-`target/release` and `target/debug` above this file.
+mosaic-capi`, or `make install-capi`) from the path given, else `MOSAIC_EDGE_LIB`, else the
+first of `lib/`, `target/release/` and `target/debug/` found in a folder above this file (an
+installed tree keeps this module in `share/mosaic/python/` and the library in `lib/`).
 
 Units and frames are mosaic.h's: time in ns on the IMU's clock, specific force in m/s^2 and angular
 rate in rad/s in the IMU's body frame, poses in the filter's world frame (z up, gravity along -z,
@@ -91,8 +92,8 @@ def _find_library() -> Path:
     if env:
         return Path(env)
     for up in Path(__file__).resolve().parents:
-        for profile in ("release", "debug"):
-            p = up / "target" / profile / "libmosaic_edge.so"
+        for sub in ("lib", "target/release", "target/debug"):
+            p = up / sub / "libmosaic_edge.so"
             if p.is_file():
                 return p
     raise MosaicError("libmosaic_edge.so not found: pass its path, set MOSAIC_EDGE_LIB, or run "

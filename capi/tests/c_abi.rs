@@ -513,6 +513,19 @@ fn installed_tree_builds_with_pkg_config_and_runs_outside_the_repository() {
     let bundle = pkg_config(&prefix, "mosaic_edge", &["--variable=bundle_dir"]);
     let ort = pkg_config(&prefix, "mosaic_edge", &["--variable=ort_library"]);
     assert!(Path::new(&bundle).starts_with(&prefix) && Path::new(&ort).starts_with(&prefix), "{bundle} {ort}");
+    // The installed Python binding finds the installed library by itself.
+    let python = repo().join(".venv/bin/python");
+    let probe = "import sys; sys.path.insert(0, sys.argv[1]); import mosaic_edge as m; print(m._find_library()); print(m.version())";
+    let out = Command::new(&python)
+        .current_dir(&prefix)
+        .env_remove("MOSAIC_EDGE_LIB")
+        .args(["-c", probe])
+        .arg(prefix.join("share/mosaic/python"))
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(stdout.starts_with(&prefix.join("lib/libmosaic_edge.so").display().to_string()), "{stdout}");
     for name in ["mosaic_edge", "mosaic_edge_static"] {
         if name == "mosaic_edge_static" {
             // The static build must not need the shared library.

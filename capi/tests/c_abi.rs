@@ -13,6 +13,9 @@
 //! layout against the C compiler's.
 #![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
+#[path = "../../runtime/tests/common/tum_distance.rs"]
+mod tum_distance;
+
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
@@ -336,23 +339,7 @@ fn c_program_on_the_inference_thread_applies_every_window_and_tracks_the_inline_
     assert_eq!(status["last_window"]["t_end_ns"], inline_status["last_window"]["t_end_ns"], "{status}");
     let (a, b) = (routing(&status, 3), routing(&inline_status, 3));
     assert!((0..4).all(|k| (a[k] - b[k]).abs() < 0.02), "routing {a:?} against inline {b:?}");
-    assert_eq!(threaded.len(), inline.len(), "pose count");
-    let xyz = |l: &str| -> (String, [f64; 3]) {
-        let f: Vec<&str> = l.split(' ').collect();
-        (f[0].to_string(), [f[1].parse().unwrap(), f[2].parse().unwrap(), f[3].parse().unwrap()])
-    };
-    let mut d: Vec<f64> = threaded
-        .iter()
-        .zip(&inline)
-        .map(|(a, b)| {
-            let ((ta, pa), (tb, pb)) = (xyz(a), xyz(b));
-            assert_eq!(ta, tb, "pose times");
-            (0..3).map(|i| (pa[i] - pb[i]).powi(2)).sum::<f64>().sqrt()
-        })
-        .collect();
-    let last = *d.last().unwrap();
-    d.sort_by(f64::total_cmp);
-    let median = d[d.len() / 2];
+    let (median, last, _) = tum_distance::position_distances(&threaded, &inline);
     eprintln!("inference thread against inline: median {median:.4} m, last {last:.4} m");
     assert!(median < 0.15 && last < 0.3, "median {median} m, last {last} m");
     let _ = std::fs::remove_dir_all(&dir);

@@ -20,18 +20,12 @@ static GLOBAL: ThreadCounting = ThreadCounting;
 fn c_push_allocates_nothing_after_the_first_window() {
     let repo = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
     let bundle = repo.join("models/mosaic-v1");
-    let rows: Vec<(i64, [f64; 6])> = std::fs::read_to_string(repo.join("data/eval/euroc_V1_01_easy/imu.csv"))
-        .unwrap()
-        .lines()
-        .skip(1)
-        .take(12_000)
-        .map(|l| {
-            let v: Vec<&str> = l.split(',').collect();
-            let mut x = [0.0; 6];
-            for (k, s) in v[1..7].iter().enumerate() {
-                x[k] = s.parse().unwrap();
-            }
-            (v[0].parse().unwrap(), x)
+    let euroc = mosaic_runtime::sequence::Sequence::load(repo.join("data/eval/euroc_V1_01_easy"), None).unwrap();
+    let rows: Vec<(i64, [f64; 6])> = euroc.imu[..12_000]
+        .iter()
+        .map(|s| {
+            let (a, w) = (s.acc(), s.gyro());
+            (s.t_ns, [a[0], a[1], a[2], w[0], w[1], w[2]])
         })
         .collect();
     let bundle = bundle.to_str().unwrap();
@@ -40,16 +34,12 @@ fn c_push_allocates_nothing_after_the_first_window() {
     let at_400: Vec<(i64, [f64; 6])> = rows.iter().map(|&(t, x)| (rows[0].0 + (t - rows[0].0) / 2, x)).collect();
     // Reference velocity and yaw (world frame) at every tenth sample, from the ground truth, for
     // online adaptation.
-    let references: Vec<(i64, [f64; 3], f64)> = std::fs::read_to_string(repo.join("data/eval/euroc_V1_01_easy/gt.csv"))
+    let references: Vec<(i64, [f64; 3], f64)> = euroc
+        .gt
+        .as_ref()
         .unwrap()
-        .lines()
-        .skip(1)
-        .map(|l| {
-            let v: Vec<f64> = l.split(',').skip(1).map(|c| c.parse().unwrap()).collect();
-            let (w, x, y, z) = (v[3], v[4], v[5], v[6]);
-            let yaw = (2.0 * (w * z + x * y)).atan2(1.0 - 2.0 * (y * y + z * z));
-            (l.split(',').next().unwrap().parse().unwrap(), [v[7], v[8], v[9]], yaw)
-        })
+        .iter()
+        .map(|g| (g.t_ns, g.v_w_mps.into(), mosaic_runtime::geometry::yaw_of_quat(&g.q_wb)))
         .collect();
     let checkpoint = std::env::temp_dir().join(format!("mosaic-capi-alloc-{}.ckpt", std::process::id()));
     let _ = std::fs::remove_file(&checkpoint);

@@ -15,8 +15,8 @@ use mosaic_runtime::adapt::offline::collect_windows;
 use mosaic_runtime::adapt::online::graph_hashes;
 use mosaic_runtime::adapt::rng::SplitMix;
 use mosaic_runtime::adapt::{
-    reference_from_gt, CheckpointSink, FeedCounters, Learner, LearnerConfig, OnlineAdaptation, OnlineConfig,
-    ReferenceNoise, RoundReport,
+    reference_from_gt, CheckpointSink, FeedCounters, FinishRounds, Learner, LearnerConfig, OnlineAdaptation,
+    OnlineConfig, ReferenceNoise, RoundReport,
 };
 use mosaic_runtime::bundle::{Bundle, CARRIERS};
 use mosaic_runtime::checkpoint::Checkpoint;
@@ -798,21 +798,16 @@ pub fn run_demo(a: &DemoArgs) -> Result<()> {
         stream.deadline_misses.map_or("n/a".into(), |m| m.to_string()),
         stream.latency_p99_ms.map_or("n/a".into(), |v| format!("{v:.2}"))
     );
-    adapt.stop_after(a.replay_rounds);
-    let t_wait = Instant::now();
-    let mut last_print = 0;
-    while adapt.is_running() {
-        std::thread::sleep(Duration::from_millis(50));
-        let r = adapt.rounds_done();
-        if r != last_print && r % 5 == 0 {
-            last_print = r;
-            eprintln!("  replay: {} rounds", r);
+    match adapt.finish_rounds(a.replay_rounds, |r| {
+        if r % 5 == 0 {
+            eprintln!("  replay: {r} rounds");
         }
-        if t_wait.elapsed() > Duration::from_secs(60 + 30 * u64::from(a.replay_rounds)) {
-            eprintln!("  replay rounds did not finish in time (buffer too small?); stopping");
-            adapt.request_stop();
-            break;
+    }) {
+        FinishRounds::Done => {}
+        FinishRounds::TooFewWindows { train, needed } => {
+            eprintln!("  no replay rounds: {train} training windows buffered, a round needs {needed}")
         }
+        FinishRounds::TimedOut => eprintln!("  replay rounds did not finish in time; stopping"),
     }
     let reports = adapt.reports();
     let summary = adapt.join()?;

@@ -13,7 +13,9 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use anyhow::{Context, Result};
-use mosaic_runtime::adapt::{AdaptFeed, AdaptationStatus, LearnerConfig, OnlineAdaptation, OnlineConfig, RefSample};
+use mosaic_runtime::adapt::{
+    AdaptFeed, AdaptationStatus, FinishRounds, LearnerConfig, OnlineAdaptation, OnlineConfig, RefSample,
+};
 use mosaic_runtime::bundle::Bundle;
 use mosaic_runtime::onnx::OrtRuntime;
 use mosaic_runtime::pipeline::Pipeline;
@@ -138,38 +140,24 @@ impl ServeAdaptation {
     }
 
     /// After the stream: `rounds` more rounds on the buffer (the paper's extra epochs after the
-    /// stream), then the thread ends; waits for them, at most 60 s + 30 s a round. Returns the
-    /// rounds run in all.
-    pub fn final_rounds(&self, rounds: u32) -> u32 {
+    /// stream), then the thread ends ([`OnlineAdaptation::finish_rounds`]).
+    pub fn final_rounds(&self, rounds: u32) {
         if rounds == 0 {
-            return self.adapt.rounds_done();
-        }
-        // A round needs `min_train_rows` training windows (every `held_back_every`-th is held
-        // back for the guard): with fewer, none would run.
-        let l = LearnerConfig::default();
-        let train = self.adapt.ingested() - self.adapt.ingested() / l.held_back_every.max(1) as u64;
-        if train < l.min_train_rows as u64 {
-            eprintln!(
-                "\n[serve] no final adaptation rounds: {train} training windows, a round needs {}",
-                l.min_train_rows
-            );
-            return self.adapt.rounds_done();
+            return;
         }
         let before = self.adapt.rounds_done();
-        self.adapt.stop_after(rounds);
-        let t0 = std::time::Instant::now();
-        let limit = Duration::from_secs(60 + 30 * u64::from(rounds));
-        while self.adapt.is_running() {
-            if t0.elapsed() > limit {
-                eprintln!("\n[serve] the final adaptation rounds did not finish in {} s; stopping", limit.as_secs());
-                self.adapt.request_stop();
-                break;
+        match self.adapt.finish_rounds(rounds, |_| {}) {
+            FinishRounds::Done => {
+                let done = self.adapt.rounds_done();
+                eprintln!("\n[serve] {} final adaptation rounds after the stream ({done} in all)", done - before);
             }
-            std::thread::sleep(Duration::from_millis(20));
+            FinishRounds::TooFewWindows { train, needed } => {
+                eprintln!("\n[serve] no final adaptation rounds: {train} training windows, a round needs {needed}")
+            }
+            FinishRounds::TimedOut => {
+                eprintln!("\n[serve] the final adaptation rounds did not finish in time; stopping")
+            }
         }
-        let done = self.adapt.rounds_done();
-        eprintln!("\n[serve] {} final adaptation rounds after the stream ({} in all)", done - before, done);
-        done
     }
 
     /// The status line's part (formatted in place).

@@ -15,6 +15,8 @@
 #![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
 mod common;
+#[path = "../../runtime/tests/common/tum_distance.rs"]
+mod tum_distance;
 
 use std::io::{BufRead, BufReader};
 use std::path::Path;
@@ -243,24 +245,8 @@ fn pty_serve_on_the_inference_worker_applies_every_window_and_tracks_the_replay(
     let w3 = lw["weights"][3].as_f64().unwrap();
     assert!((lw["mismatch"].as_f64().unwrap() - (1.0 - w3)).abs() < 1e-6, "the drone's mismatch: {lw}");
 
-    assert_eq!(got.len(), replay.len(), "pose count");
-    let pos = |row: &String| -> ([f64; 3], String) {
-        let f: Vec<&str> = row.split(' ').collect();
-        ([f[1].parse().unwrap(), f[2].parse().unwrap(), f[3].parse().unwrap()], f[0].to_string())
-    };
-    let mut d: Vec<f64> = got
-        .iter()
-        .zip(&replay)
-        .map(|(g, r)| {
-            let ((pg, tg), (pr, tr)) = (pos(g), pos(r));
-            assert_eq!(tg, tr, "pose times");
-            (0..3).map(|i| (pg[i] - pr[i]).powi(2)).sum::<f64>().sqrt()
-        })
-        .collect();
-    let last = *d.last().unwrap();
-    d.sort_by(f64::total_cmp);
-    let median = d[d.len() / 2];
-    eprintln!("worker against replay: median {median:.4} m, last {last:.4} m, max {:.4} m", d[d.len() - 1]);
+    let (median, last, max) = tum_distance::position_distances(&got, &replay);
+    eprintln!("worker against replay: median {median:.4} m, last {last:.4} m, max {max:.4} m");
     assert!(median < 0.15 && last < 0.3, "worker trajectory off the replay: median {median} m, last {last} m");
     let _ = std::fs::remove_dir_all(&dir);
 }
@@ -420,14 +406,12 @@ fn pty_serve_warns_about_set_up_mistakes_and_resamples_when_told_or_asked_to_mea
 #[test]
 fn pty_serve_adapts_online_from_a_reference_stream() {
     let (dir, seq) = euroc_20s_replayed("mosaic-pty-serve-adapt");
-    let gt = std::fs::read_to_string(repo().join("data/eval/euroc_V1_01_easy/gt.csv")).unwrap();
+    let euroc = mosaic_runtime::sequence::Sequence::load(repo().join("data/eval/euroc_V1_01_easy"), None).unwrap();
     let mut reference = String::from("t_ns,v_x_mps,v_y_mps,v_z_mps,yaw_rad\n");
     let mut refs = 0u64;
-    for row in gt.lines().skip(1).take(4000).step_by(10) {
-        let f: Vec<f64> = row.split(',').map(|c| c.parse().unwrap()).collect();
-        let (w, x, y, z) = (f[4], f[5], f[6], f[7]);
-        let yaw = (2.0 * (w * z + x * y)).atan2(1.0 - 2.0 * (y * y + z * z));
-        reference += &format!("{},{},{},{},{yaw}\n", row.split(',').next().unwrap(), f[8], f[9], f[10]);
+    for g in euroc.gt.unwrap().iter().take(4000).step_by(10) {
+        let (v, yaw) = (g.v_w_mps, mosaic_runtime::geometry::yaw_of_quat(&g.q_wb));
+        reference += &format!("{},{},{},{},{yaw}\n", g.t_ns, v[0], v[1], v[2]);
         refs += 1;
     }
     let ref_path = dir.join("reference.fifo");

@@ -44,7 +44,9 @@ pub use buffer::{OnlineBuffer, Placement, RowMeta};
 pub use domain::DomainShift;
 pub use labels::{reference_from_gt, LabelError, RefSample, ReferenceNoise, ReferenceTrack};
 pub use learner::{GuardOutcome, Learner, LearnerConfig, RoundReport};
-pub use online::{AdaptFeed, AdaptationStatus, FeedCounters, FeedEvent, OnlineAdaptation, OnlineConfig, WorkerSummary};
+pub use online::{
+    AdaptFeed, AdaptationStatus, FeedCounters, FeedEvent, FinishRounds, OnlineAdaptation, OnlineConfig, WorkerSummary,
+};
 pub use scorer::MismatchScorer;
 pub use sink::CheckpointSink;
 pub use train_step::{carrier_prior, TrainStep};

@@ -418,6 +418,21 @@ pub struct OnlineAdaptation {
     shared: Arc<Shared>,
     thread: Option<JoinHandle<WorkerSummary>>,
     resumed_from: Option<PathBuf>,
+    /// The learner's `min_train_rows` and the share it holds back (every `held_back_every`-th
+    /// window when `held_back` > 0, as `OnlineBuffer::push`): whether a round can still run.
+    min_train_rows: usize,
+    held_back_every: usize,
+}
+
+/// What [`OnlineAdaptation::finish_rounds`] did; the thread has ended or been asked to stop.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum FinishRounds {
+    /// The rounds ran and the thread ended.
+    Done,
+    /// None was asked for: `train` training windows are buffered and a round needs `needed`.
+    TooFewWindows { train: u64, needed: usize },
+    /// They did not finish within 60 s + 30 s a round: the thread was asked to stop.
+    TimedOut,
 }
 
 /// Provenance prefix of online checkpoints: bundle, base graph hashes, carrier.
@@ -532,7 +547,9 @@ impl OnlineAdaptation {
                 worker(learner, sink, worker_shared, wcfg)
             })
             .map_err(|e| Error::Config(format!("cannot start the adaptation thread: {e}")))?;
-        Ok((Self { shared, thread: Some(thread), resumed_from }, feed))
+        let held_back_every = if cfg.learner.held_back > 0 { cfg.learner.held_back_every } else { 0 };
+        let min_train_rows = cfg.learner.min_train_rows;
+        Ok((Self { shared, thread: Some(thread), resumed_from, min_train_rows, held_back_every }, feed))
     }
 
     /// The checkpoint the learner resumed from, if any.
@@ -579,6 +596,34 @@ impl OnlineAdaptation {
     pub fn stop_after(&self, more: u32) {
         let target = self.rounds_done().saturating_add(more);
         self.shared.round_limit.store(target, Ordering::Release);
+    }
+    /// After the stream: `more` rounds on the buffered windows (the paper's extra epochs), then the
+    /// thread ends. Waits for them, at most 60 s + 30 s a round, calling `progress` with the
+    /// rounds done each time one finishes. When the buffer holds fewer training windows than a
+    /// round needs (they would never run), asks the thread to stop at once instead.
+    pub fn finish_rounds(&self, more: u32, mut progress: impl FnMut(u32)) -> FinishRounds {
+        let ingested = self.ingested();
+        let train = ingested - if self.held_back_every > 0 { ingested / self.held_back_every as u64 } else { 0 };
+        if more > 0 && train < self.min_train_rows as u64 {
+            self.request_stop();
+            return FinishRounds::TooFewWindows { train, needed: self.min_train_rows };
+        }
+        self.stop_after(more);
+        let (t0, limit) = (Instant::now(), Duration::from_secs(60 + 30 * u64::from(more)));
+        let mut last = self.rounds_done();
+        while self.is_running() {
+            if t0.elapsed() > limit {
+                self.request_stop();
+                return FinishRounds::TimedOut;
+            }
+            std::thread::sleep(Duration::from_millis(20));
+            let r = self.rounds_done();
+            if r != last {
+                last = r;
+                progress(r);
+            }
+        }
+        FinishRounds::Done
     }
     /// Asks the thread to end after its current round.
     pub fn request_stop(&self) {

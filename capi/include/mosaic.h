@@ -156,7 +156,10 @@ int mosaic_pipeline_push(MosaicPipeline *pipeline, int64_t t_ns, const double ac
  * attitude R_B^W (q_wb_wxyz, w x y z, normalised; a norm off 1 by more than 0.1 is an error),
  * velocity v_w_mps (m/s) and position p_w_m (m) in the world frame the poses will be in (z up,
  * gravity along -z), at t_ns on the IMU's clock; the biases start at zero. Push the samples after
- * t_ns (a sample at or before it is dropped as not advancing). May be called again to restart.
+ * t_ns: samples at or before it, pushed next, are dropped and counted apart from bad input
+ * (counters.dropped_before_initial_state; with imu_rate_hz off the model's rate the resampled grid
+ * lags the input by the low-pass's delay, so a state given at an input sample's time drops one or
+ * two grid samples). May be called again to restart.
  * `mosaic replay` starts sequences whose meta.json says `"init": "reference"` this way, from the
  * first ground-truth row. Returns 0, or MOSAIC_ERROR (a null argument, a non-finite value). */
 int mosaic_pipeline_init_state(MosaicPipeline *pipeline, int64_t t_ns, const double q_wb_wxyz[4],

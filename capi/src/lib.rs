@@ -23,9 +23,8 @@ use mosaic_runtime::imu::ImuSample;
 use mosaic_runtime::inference_worker::InferenceWorker;
 use mosaic_runtime::model::{ModelOptions, MosaicModel};
 use mosaic_runtime::onnx::{OrtConfig, OrtRuntime};
-use mosaic_runtime::pipeline::{Phase, Pipeline, PipelineConfig, PoseEstimate};
+use mosaic_runtime::pipeline::{InitialState, Phase, Pipeline, PipelineConfig, PoseEstimate};
 use mosaic_runtime::resample::Resampler;
-use nalgebra::{Quaternion, UnitQuaternion, Vector3};
 
 /// `mosaic_pipeline_push` wrote a pose.
 pub const MOSAIC_POSE: c_int = 1;
@@ -508,10 +507,6 @@ pub unsafe extern "C" fn mosaic_pipeline_push(
     })
 }
 
-/// A quaternion whose norm is this far from 1 is refused rather than normalised (a zero or
-/// garbage quaternion, not rounding).
-pub const QUATERNION_NORM_TOLERANCE: f64 = 0.1;
-
 /// Starts the filter from a known state (`mosaic.h`): attitude R_B^W (w x y z), velocity and
 /// position in the world frame at `t_ns`, biases zero, as `mosaic replay` starts a sequence with
 /// `init: reference`. Returns 0 or [`MOSAIC_ERROR`].
@@ -535,16 +530,8 @@ pub unsafe extern "C" fn mosaic_pipeline_init_state(
         let (p, q, v, pos) = unsafe {
             (&mut *pipeline, *q_wb_wxyz.cast::<[f64; 4]>(), *v_w_mps.cast::<[f64; 3]>(), *p_w_m.cast::<[f64; 3]>())
         };
-        if !q.iter().chain(&v).chain(&pos).all(|x| x.is_finite()) {
-            return Err(format!("mosaic_pipeline_init_state: a non-finite value (q {q:?}, v {v:?}, p {pos:?})"));
-        }
-        let q = Quaternion::new(q[0], q[1], q[2], q[3]);
-        if (q.norm() - 1.0).abs() > QUATERNION_NORM_TOLERANCE {
-            return Err(format!("mosaic_pipeline_init_state: the quaternion's norm is {:.4}, not 1", q.norm()));
-        }
-        p.pipeline
-            .init_from_state(t_ns, UnitQuaternion::from_quaternion(q), Vector3::from(v), Vector3::from(pos))
-            .map_err(msg)?;
+        let state = InitialState::new(t_ns, q, v, pos).map_err(|e| format!("mosaic_pipeline_init_state: {e}"))?;
+        p.pipeline.init_at(&state).map_err(msg)?;
         Ok(0)
     })
 }

@@ -666,6 +666,21 @@ fn c_init_state_starts_a_moving_car_as_replay_does() {
     // It has no pose until its static initialisation has seen half a second it takes for still
     // (on this smooth highway drive, the first: 11,884 poses against 11,983).
     assert!(waited.len() < want.len(), "{} poses without the initial state, {} with", waited.len(), want.len());
+
+    // The same car as a 400 Hz IMU, resampled: the grid lags the input by the low-pass's delay
+    // (7.6 ms), so a state given at the first input sample's time comes after the first grid
+    // samples. They are dropped, counted apart from bad input, and the filter runs.
+    let csv_400 = head_of("comma2k19_example1", "vehicle", &dir.join("car_400"), 4000, 2);
+    let ((status, poses), _) =
+        run_c_env(&exe, &bundle, "vehicle", &csv_400, &["400"], &[("MOSAIC_TEST_INIT_STATE", Path::new(&state))]);
+    let c = &status["counters"];
+    assert_eq!(status["phase"], "running", "{status}");
+    assert_eq!(
+        (c["dropped_before_initial_state"].as_u64(), c["dropped_time_not_advancing"].as_u64()),
+        (Some(2), Some(0)),
+        "{c}"
+    );
+    assert!(poses.len() > 1900 && c["windows"].as_u64().unwrap() >= 5, "{} poses: {c}", poses.len());
     let _ = std::fs::remove_dir_all(&dir);
 }
 

@@ -22,7 +22,7 @@ use mosaic_runtime::bundle::CARRIERS;
 use mosaic_runtime::ekf::StaticInitProblem;
 use mosaic_runtime::imu::ImuSample;
 use mosaic_runtime::inference_worker::{InferenceWorker, Submit, WorkerCounters};
-use mosaic_runtime::pipeline::{Pipeline, PipelineConfig, PipelineCounters, PoseEstimate, RoutingTally};
+use mosaic_runtime::pipeline::{InitialState, Pipeline, PipelineConfig, PipelineCounters, PoseEstimate, RoutingTally};
 use mosaic_runtime::resample::{RateProbe, Resampler, MAX_INPUT_HZ, PROBE_INTERVALS};
 
 use crate::emulate::WireProtocol;
@@ -76,6 +76,15 @@ pub struct ServeArgs {
     /// windows of another span give no update.
     #[arg(long, value_parser = parse_imu_rate)]
     pub imu_rate_hz: Option<ImuRate>,
+    /// Start the filter from a known state instead of waiting for a still half-second (a car
+    /// already driving, a drone launched in flight): `T_NS,QW,QX,QY,QZ,VX,VY,VZ,PX,PY,PZ`, the IMU
+    /// body's attitude R_B^W (w x y z), velocity (m/s) and position (m) in the world frame the
+    /// poses are in (z up), holding at T_NS on the wire's clock (Xbus counts from its first
+    /// sample). T_NS may be `first`: the state then holds 1 ns before the first sample, which is
+    /// propagated from it. As `mosaic replay` starts a sequence whose meta.json says
+    /// `"init": "reference"`, and as `mosaic_pipeline_init_state` in the C interface.
+    #[arg(long, value_parser = parse_init_state, allow_hyphen_values = true)]
+    pub init_state: Option<InitSpec>,
     /// Also write the trajectory as a TUM file.
     #[arg(long)]
     pub tum: Option<PathBuf>,
@@ -421,6 +430,47 @@ fn parse_imu_rate(s: &str) -> std::result::Result<ImuRate, String> {
     s.parse::<f64>().map(ImuRate::Hz).map_err(|_| format!("`{s}`: a rate in Hz, or `auto`"))
 }
 
+/// `--init-state`: the state, and when it holds.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct InitSpec {
+    /// None: 1 ns before the first sample.
+    t_ns: Option<i64>,
+    state: InitialState,
+}
+
+impl InitSpec {
+    /// The state, at its time or just before the first sample (at `first_t_ns`).
+    fn at(&self, first_t_ns: i64) -> InitialState {
+        InitialState { t_ns: self.t_ns.unwrap_or(first_t_ns - 1), ..self.state }
+    }
+}
+
+fn parse_init_state(s: &str) -> std::result::Result<InitSpec, String> {
+    let fields: Vec<&str> = s.split(',').map(str::trim).collect();
+    let [t, rest @ ..] = fields.as_slice() else { return Err("empty".to_string()) };
+    if rest.len() != 10 {
+        return Err(format!(
+            "{} values: give T_NS,QW,QX,QY,QZ,VX,VY,VZ,PX,PY,PZ (11, comma-separated; T_NS may be `first`)",
+            fields.len()
+        ));
+    }
+    let t_ns = if t.eq_ignore_ascii_case("first") {
+        None
+    } else {
+        Some(
+            t.parse::<i64>()
+                .map_err(|_| format!("T_NS `{t}`: an integer time in ns on the wire's clock, or `first`"))?,
+        )
+    };
+    let mut x = [0.0f64; 10];
+    for (v, f) in x.iter_mut().zip(rest) {
+        *v = f.parse().map_err(|_| format!("`{f}` is not a number"))?;
+    }
+    let state = InitialState::new(t_ns.unwrap_or(0), [x[0], x[1], x[2], x[3]], [x[4], x[5], x[6]], [x[7], x[8], x[9]])
+        .map_err(|e| e.to_string())?;
+    Ok(InitSpec { t_ns, state })
+}
+
 /// `--imu-rate-hz auto` until the rate is known: the probe and the samples it has seen.
 struct AutoRate {
     probe: RateProbe,
@@ -572,6 +622,7 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
     let mut last_status = Instant::now();
     let mut routing = RoutingTally::default();
     let mut warnings = SetupWarnings::default();
+    let mut init_state = args.init_state;
     loop {
         let sample = match backlog.pop_front() {
             Some(s) => s,
@@ -636,6 +687,16 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
             let applied = net.apply_finished(&mut pipe, samples)?;
             if let Some(o) = online.as_mut() {
                 o.before_push();
+            }
+            if let Some(spec) = init_state.take() {
+                let state = spec.at(sample.t_ns);
+                pipe.init_at(&state)?;
+                if !args.quiet {
+                    eprintln!(
+                        "[serve] started from the given state at t {} ns (first sample {} ns): no static initialisation",
+                        state.t_ns, sample.t_ns
+                    );
+                }
             }
             let pose = pipe.push(sample);
             samples += 1;

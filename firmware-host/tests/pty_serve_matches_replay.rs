@@ -471,3 +471,70 @@ fn pty_serve_adapts_online_from_a_reference_stream() {
     assert!(!out.status.success() && stderr.contains("nonexistent-reference.csv"), "{stderr}");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// A car that is already driving (comma2k19's first 20 s, `"init": "reference"`): `serve
+/// --init-state` with the first ground-truth row gives the replay's trajectory bit for bit, the
+/// first sample (at the state's own time) counted apart from bad input. With `first` the state
+/// holds 1 ns before the first sample, which is then propagated. Without a state, serve waits
+/// for its static initialisation. A state that is not
+/// one is refused at start, naming what is wrong.
+#[test]
+fn pty_serve_starts_a_moving_car_from_a_given_state_as_replay_does() {
+    let dir = std::env::temp_dir().join(format!("mosaic-pty-serve-init-{}", std::process::id()));
+    let seq = dir.join("seq");
+    let source = "comma2k19_example1";
+    let meta = r#"{"name":"car_f32_20s","carrier":"vehicle","init":"reference","rate_hz":200,"gravity_mps2":9.81}"#;
+    f32_sequence_of(&seq, source, 4000, meta);
+    let gt = std::fs::read_to_string(repo().join("data/eval").join(source).join("gt.csv")).unwrap();
+    let head: Vec<&str> = gt.lines().take(4001).collect();
+    std::fs::write(seq.join("gt.csv"), head.join("\n") + "\n").unwrap();
+    replay_into(&seq, &dir.join("replay"), &[]);
+    let want = tum(&dir.join("replay/trajectory.tum"), false);
+    assert!(want.len() > 3900, "replay produced {} poses", want.len());
+    // gt.csv: t_ns, p (3), q w x y z (4), v (3); --init-state takes t, q, v, p.
+    let f: Vec<&str> = head[1].split(',').collect();
+    let state = [f[0], f[4], f[5], f[6], f[7], f[8], f[9], f[10], f[1], f[2], f[3]].join(",");
+    let vehicle = ["--carrier", "vehicle"];
+    let stats = dir.join("stats.json");
+    let extra = [&vehicle[..], &["--init-state", &state, "--stats-json", stats.to_str().unwrap()]].concat();
+    let (_, got) = serve_over_pty(&seq, "postcard", &dir.join("serve.tum"), &extra);
+    assert_eq!(got, want, "serve --init-state and replay of the moving car differ");
+    let s: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&stats).unwrap()).unwrap();
+    let c = &s["pipeline"];
+    assert_eq!(
+        (c["dropped_before_initial_state"].as_u64(), c["dropped_time_not_advancing"].as_u64()),
+        (Some(1), Some(0)),
+        "{c}"
+    );
+
+    // `first` is the state 1 ns before the first sample: one pose more (the first sample is
+    // propagated), and the run given that time explicitly, byte for byte. It is not near the
+    // replay's trajectory on this car: the network's short reads make the filter restart after 8
+    // updates over the gate in one of them and not in the other (measured: 15 windows against 13,
+    // 17 m apart at the median).
+    let before = (f[0].parse::<i64>().unwrap() - 1).to_string();
+    let run = |t: &str, name: &str| {
+        let s = state.replacen(f[0], t, 1);
+        serve_over_pty(&seq, "postcard", &dir.join(name), &[&vehicle[..], &["--init-state", &s]].concat()).1
+    };
+    let got_first = run("first", "first.tum");
+    assert_eq!(got_first.len(), want.len() + 1, "`first`: the first sample is propagated");
+    assert_eq!(got_first, run(&before, "before.tum"), "`first` is not the state 1 ns before the first sample");
+    let (_, waited) = serve_over_pty(&seq, "postcard", &dir.join("waited.tum"), &vehicle);
+    assert!(waited.len() < want.len(), "{} poses without the state, {} with", waited.len(), want.len());
+
+    for (bad, says) in [
+        (state.replacen(&format!(",{}", f[4]), ",0", 1).replacen(&format!(",{}", f[5]), ",0", 1), "norm"),
+        ([f[0], f[4], f[5]].join(","), "3 values"),
+        (state.replacen(f[0], "soon", 1), "T_NS `soon`"),
+        (state.replacen(&format!(",{}", f[8]), ",NaN", 1), "non-finite"),
+    ] {
+        let out = mosaic()
+            .args(["serve", "--protocol", "postcard", "--port", "/dev/null", "--init-state", &bad])
+            .output()
+            .unwrap();
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success() && stderr.contains(says), "--init-state {bad}: {stderr}");
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -207,6 +207,55 @@ pub struct PoseEstimate {
     pub updated: bool,
 }
 
+/// A quaternion whose norm is this far from 1 is refused rather than normalised
+/// ([`InitialState::new`]): a zero or garbage quaternion, not rounding.
+pub const QUATERNION_NORM_TOLERANCE: f64 = 0.1;
+
+/// A known state to start the filter from, checked ([`Pipeline::init_at`]): a vehicle already
+/// driving, a drone launched in flight, a sequence with ground truth at its first sample.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct InitialState {
+    /// Time the state holds at, ns (the IMU's clock).
+    pub t_ns: i64,
+    /// Attitude R_B^W (body to world, world z up).
+    pub q_wb: UnitQuaternion<f64>,
+    /// Velocity of the IMU body, world frame, m/s.
+    pub v_w_mps: Vector3<f64>,
+    /// Position of the IMU body, world frame, m.
+    pub p_w_m: Vector3<f64>,
+}
+
+/// Why an initial state is refused.
+#[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
+pub enum InitialStateError {
+    /// NaN or infinity in the quaternion, velocity or position.
+    #[error("a non-finite value (q_wb w x y z {q_wxyz:?}, v_w_mps {v_w_mps:?}, p_w_m {p_w_m:?})")]
+    NonFinite { q_wxyz: [f64; 4], v_w_mps: [f64; 3], p_w_m: [f64; 3] },
+    /// The quaternion's norm is more than [`QUATERNION_NORM_TOLERANCE`] off 1.
+    #[error("the attitude quaternion's norm is {norm:.4}, not 1 (a quaternion w x y z of R_B^W is expected)")]
+    QuaternionNorm { norm: f64 },
+}
+
+impl InitialState {
+    /// Checks and builds a state from plain arrays: attitude R_B^W as w x y z (normalised when
+    /// within [`QUATERNION_NORM_TOLERANCE`] of unit norm), velocity and position in the world frame.
+    pub fn new(t_ns: i64, q_wxyz: [f64; 4], v_w_mps: [f64; 3], p_w_m: [f64; 3]) -> Result<Self, InitialStateError> {
+        if !q_wxyz.iter().chain(&v_w_mps).chain(&p_w_m).all(|x| x.is_finite()) {
+            return Err(InitialStateError::NonFinite { q_wxyz, v_w_mps, p_w_m });
+        }
+        let q = nalgebra::Quaternion::new(q_wxyz[0], q_wxyz[1], q_wxyz[2], q_wxyz[3]);
+        if (q.norm() - 1.0).abs() > QUATERNION_NORM_TOLERANCE {
+            return Err(InitialStateError::QuaternionNorm { norm: q.norm() });
+        }
+        Ok(Self {
+            t_ns,
+            q_wb: UnitQuaternion::from_quaternion(q),
+            v_w_mps: Vector3::from(v_w_mps),
+            p_w_m: Vector3::from(p_w_m),
+        })
+    }
+}
+
 /// Counters of everything that happened (reported in `metrics.json` and the live status).
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize)]
 pub struct PipelineCounters {
@@ -214,6 +263,11 @@ pub struct PipelineCounters {
     pub samples_used: u64,
     pub dropped_non_finite: u64,
     pub dropped_time_not_advancing: u64,
+    /// Samples at or before the time of a state given by [`Pipeline::init_from_state`], pushed
+    /// before the first sample after it (the state already holds them): dropped, but not counted
+    /// as bad input in `dropped_time_not_advancing`. A resampled stream gives one or two when the
+    /// state is given at an input sample's time, since its grid lags by the low-pass's delay.
+    pub dropped_before_initial_state: u64,
     pub gaps: u64,
     pub filter_rejected_samples: u64,
     pub filter_restarts: u64,
@@ -367,6 +421,8 @@ pub struct Pipeline<const N: usize = 4> {
     /// Ring index the next pushed sample gets.
     next_index: u64,
     last_t_ns: Option<i64>,
+    /// Time of the state [`Pipeline::init_from_state`] gave, until a sample after it is pushed.
+    initial_state_t_ns: Option<i64>,
     counters: PipelineCounters,
     last_window: Option<WindowInfo>,
     /// The window waiting for external velocities: its last sample's ring index, its L0 yaw
@@ -458,6 +514,7 @@ impl<const N: usize> Pipeline<N> {
             epoch_start: 0,
             next_index: 0,
             last_t_ns: None,
+            initial_state_t_ns: None,
             counters: PipelineCounters::default(),
             last_window: None,
             pending: None,
@@ -471,7 +528,11 @@ impl<const N: usize> Pipeline<N> {
         })
     }
 
-    /// Starts from a known state (e.g. ground truth at the first sample), zero biases.
+    /// Starts from a known state (e.g. ground truth at the first sample), zero biases: attitude
+    /// R_B^W, velocity and position in the world frame (z up) at `t_ns`. Samples pushed next
+    /// at or before `t_ns` are dropped and counted in
+    /// [`PipelineCounters::dropped_before_initial_state`]; the first one after it is propagated
+    /// from the state.
     pub fn init_from_state(
         &mut self,
         t_ns: i64,
@@ -485,8 +546,14 @@ impl<const N: usize> Pipeline<N> {
         self.restart_epoch();
         self.carried_p_cov_m2 = Matrix3::zeros();
         self.last_t_ns = Some(t_ns);
+        self.initial_state_t_ns = Some(t_ns);
         self.phase = Phase::Running;
         Ok(())
+    }
+
+    /// [`Pipeline::init_from_state`] from a checked [`InitialState`].
+    pub fn init_at(&mut self, s: &InitialState) -> Result<(), Error> {
+        self.init_from_state(s.t_ns, s.q_wb, s.v_w_mps, s.p_w_m)
     }
 
     fn restart_epoch(&mut self) {
@@ -585,8 +652,12 @@ impl<const N: usize> Pipeline<N> {
         }
         if let Some(last) = self.last_t_ns {
             if s.t_ns <= last {
-                self.counters.dropped_time_not_advancing += 1;
-                self.event(s.t_ns, EventKind::DroppedTimeNotAdvancing);
+                if self.initial_state_t_ns == Some(last) {
+                    self.counters.dropped_before_initial_state += 1;
+                } else {
+                    self.counters.dropped_time_not_advancing += 1;
+                    self.event(s.t_ns, EventKind::DroppedTimeNotAdvancing);
+                }
                 return None;
             }
             if (s.t_ns - last) as f64 * 1e-9 > self.cfg.max_gap_s {
@@ -596,6 +667,7 @@ impl<const N: usize> Pipeline<N> {
             }
         }
         self.last_t_ns = Some(s.t_ns);
+        self.initial_state_t_ns = None;
         if self.gyro_units.push(s).is_some() {
             self.event(s.t_ns, EventKind::GyroUnitsSuspect);
         }

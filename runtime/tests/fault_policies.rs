@@ -6,6 +6,7 @@
 //! |---|---|
 //! | NaN / Inf value | sample dropped, counted, event |
 //! | duplicate or out-of-order timestamp | sample dropped, counted, event |
+//! | sample at or before a given initial state | dropped, counted apart (not bad input), no event |
 //! | gap <= 50 ms | bridged by propagation over the longer interval |
 //! | gap > 50 ms | window restarted (ring cleared); > 100 ms also re-initialises the filter from its own state |
 //! | rate jitter | accepted: propagation uses each sample's own interval |
@@ -121,6 +122,31 @@ fn fault_nan_and_inf_samples_are_dropped_and_counted() {
     assert!(has_event(&o.pipeline, EventKind::DroppedNonFinite));
     assert_eq!(o.poses.len(), s.len() - 5);
     assert!(o.final_err_m < 0.5, "final error {} m", o.final_err_m);
+}
+
+/// Samples at or before the time of a given initial state (a resampled stream's lagging grid,
+/// or a state given at a sample's own time) are dropped without counting as bad input, and
+/// without moving the state; after the first later sample, an old one is bad input again.
+#[test]
+fn samples_before_a_given_initial_state_are_not_bad_input() {
+    let s = stream(30.0);
+    let t_init = s[3].t_ns;
+    let cfg = PipelineConfig { carrier: 1, external_velocity: true, ..PipelineConfig::default() };
+    let mut p: Pipeline = Pipeline::new(None, cfg).expect("pipeline");
+    let (p0, q0, v0) = truth(t_init as f64 * 1e-9);
+    p.init_from_state(t_init, q0, v0, p0).expect("init");
+    for k in 0..=3 {
+        assert!(p.push(&s[k]).is_none(), "sample {k} at or before the state gave a pose");
+    }
+    let c = p.counters();
+    assert_eq!((c.dropped_before_initial_state, c.dropped_time_not_advancing), (4, 0), "{c:?}");
+    assert!(!has_event(&p, EventKind::DroppedTimeNotAdvancing));
+    let pose = p.push(&s[4]).expect("the first sample after the state gives a pose");
+    assert!((pose.p_w_m - truth(s[4].t_ns as f64 * 1e-9).0).norm() < 1e-4, "{:?}", pose.p_w_m);
+    assert!(p.push(&s[2]).is_none());
+    let c = p.counters();
+    assert_eq!((c.dropped_before_initial_state, c.dropped_time_not_advancing), (4, 1), "{c:?}");
+    assert!(has_event(&p, EventKind::DroppedTimeNotAdvancing));
 }
 
 #[test]

@@ -7,7 +7,9 @@
 #   PREFIX/share/mosaic/python/mosaic_edge.py    (the Python binding; it finds PREFIX/lib)
 #   PREFIX/lib/pkgconfig/mosaic_edge.pc          (the shared library; the variables ort_library
 #                                                 and bundle_dir are the paths to pass as
-#                                                 MosaicOptions.ort_library and .bundle_dir)
+#                                                 MosaicOptions.ort_library and .bundle_dir;
+#                                                 the prefix is taken from the file's own folder,
+#                                                 so the installed tree may be moved)
 #   PREFIX/lib/pkgconfig/mosaic_edge_static.pc   (the same for the static library)
 # Usage: scripts/install-capi.sh PREFIX
 # Builds `cargo build --release -p mosaic-capi` first, unless MOSAIC_CAPI_LIB_DIR names a folder
@@ -52,7 +54,9 @@ rm -rf "$BUNDLE.tmp" && cp -r "$ROOT/models/mosaic-v1" "$BUNDLE.tmp" && rm -rf "
 # `rustc --print native-static-libs` lists besides libc.
 pc() {
   cat > "$PREFIX/lib/pkgconfig/$1" <<PC
-prefix=$PREFIX
+# Relocatable: the prefix is found from this file's folder (PREFIX/lib/pkgconfig), so the tree
+# may be moved or copied to a target's root file system as a whole. Installed as $PREFIX.
+prefix=\${pcfiledir}/../..
 libdir=\${prefix}/lib
 includedir=\${prefix}/include
 ort_library=\${libdir}/mosaic/$(basename "$ORT_LIB")

@@ -452,12 +452,16 @@ fn pkg_config(prefix: &Path, name: &str, query: &[&str]) -> String {
     }
     eprintln!("no pkg-config on this machine: reading {name}.pc");
     let text = std::fs::read_to_string(pc_dir.join(format!("{name}.pc"))).unwrap();
-    let mut vars: Vec<(String, String)> = Vec::new();
+    // pkg-config's own variable: the folder of the .pc file.
+    let mut vars: Vec<(String, String)> = vec![("pcfiledir".to_string(), pc_dir.display().to_string())];
     let expand = |v: &str, vars: &[(String, String)]| {
         vars.iter().fold(v.to_string(), |acc, (k, val)| acc.replace(&format!("${{{k}}}"), val))
     };
     let mut fields = std::collections::HashMap::new();
     for line in text.lines() {
+        if line.starts_with('#') {
+            continue;
+        }
         if let Some((k, v)) = line.split_once('=').filter(|(k, _)| !k.contains(':')) {
             let v = expand(v, &vars);
             vars.push((k.trim().to_string(), v));
@@ -481,25 +485,31 @@ fn pkg_config(prefix: &Path, name: &str, query: &[&str]) -> String {
 /// repository, so the repository's ONNX Runtime is not found) with the installed bundle and the
 /// installed ONNX Runtime (the .pc files' `bundle_dir` and `ort_library`), gives the poses of the
 /// repository build. Without the ONNX Runtime path it fails, naming the library it looked for.
+/// The tree is moved after it is installed (as onto a target's root file system): the .pc files
+/// find the prefix from their own folder.
 #[test]
 fn installed_tree_builds_with_pkg_config_and_runs_outside_the_repository() {
     let dir = std::env::temp_dir().join(format!("mosaic-capi-install-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
-    let prefix = dir.join("prefix");
+    let installed_at = dir.join("installed_at");
     let lib_dir = built("mosaic_edge", ".so").parent().unwrap().to_path_buf();
     assert_eq!(built("mosaic_edge", ".a").parent().unwrap(), lib_dir);
     let install = Command::new("bash")
         .arg(repo().join("scripts/install-capi.sh"))
-        .arg(&prefix)
+        .arg(&installed_at)
         .env("MOSAIC_CAPI_LIB_DIR", &lib_dir)
         .output()
         .unwrap();
     assert!(install.status.success(), "install-capi.sh: {}", String::from_utf8_lossy(&install.stderr));
+    let prefix = dir.join("moved");
+    std::fs::rename(&installed_at, &prefix).unwrap();
     let csv = euroc_head(&dir.join("seq"), SAMPLES, 1);
     let (_, want) = run_c(&c_program(&dir.join("repo_build")), &csv, &[]);
     let bundle = pkg_config(&prefix, "mosaic_edge", &["--variable=bundle_dir"]);
     let ort = pkg_config(&prefix, "mosaic_edge", &["--variable=ort_library"]);
-    assert!(Path::new(&bundle).starts_with(&prefix) && Path::new(&ort).starts_with(&prefix), "{bundle} {ort}");
+    let real = |p: &str| std::fs::canonicalize(p).unwrap_or_else(|e| panic!("{p}: {e}"));
+    let prefix_real = std::fs::canonicalize(&prefix).unwrap();
+    assert!(real(&bundle).starts_with(&prefix_real) && real(&ort).starts_with(&prefix_real), "{bundle} {ort}");
     // The installed Python binding finds the installed library by itself.
     let python = repo().join(".venv/bin/python");
     let probe = "import sys; sys.path.insert(0, sys.argv[1]); import mosaic_edge as m; print(m._find_library()); print(m.version())";

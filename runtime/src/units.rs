@@ -20,6 +20,13 @@
 //!   [`MAX_TILT_RATIO`]. A deg/s gyroscope predicts 57 times the turn, so the ratio falls to a few
 //!   hundredths. This is the test a car needs: it rarely turns fast enough for the first.
 //!
+//! - **Sustained rate** (the vehicle only): every reading of a whole second above
+//!   [`VEHICLE_SUSTAINED_RPS`] (2.5 rad/s, 143 deg/s). A road vehicle does not turn that fast
+//!   for that long (a U-turn takes several seconds; a car that spins out turns about as fast
+//!   for a moment), while in deg/s any turn at 2.5 deg/s or more for a second reads so. This is
+//!   the test for a turn about the vertical alone: gravity does not move, so the tilt test has
+//!   nothing to judge, and a car turning at 20 deg/s reads 20, under the over-range limit.
+//!
 //! The tilt test is off for the drone carrier ([`GyroUnitsCheck::for_carrier`]): a multirotor's
 //! accelerometer reads its thrust, which tilts with the airframe, so the measured specific force
 //! hardly turns whatever the gyroscope says (median ratio 0.05 on a simulated quadrotor in rad/s,
@@ -54,7 +61,13 @@ pub const OVER_RANGE_SAMPLES: u32 = 10;
 pub const MIN_TILT_BLOCKS: usize = 12;
 /// The median observed / predicted turn below which the gyroscope is suspect.
 pub const MAX_TILT_RATIO: f64 = 0.3;
-/// Index of the drone in the carrier order (vehicle, pedestrian, quadruped, drone).
+/// A vehicle's gyroscope reading above this (norm) for [`SUSTAINED_NS`] is not in rad/s, rad/s.
+pub const VEHICLE_SUSTAINED_RPS: f64 = 2.5;
+/// How long the sustained-rate test's readings must stay above its limit, ns (1 s).
+pub const SUSTAINED_NS: i64 = 1_000_000_000;
+/// Index of the vehicle in the carrier order (vehicle, pedestrian, quadruped, drone).
+const VEHICLE: usize = 0;
+/// Index of the drone in the carrier order.
 const DRONE: usize = 3;
 /// Each end's specific force must be within this of gravity for the block to count, m/s^2.
 const GRAVITY_BAND_MPS2: f64 = 1.5;
@@ -73,6 +86,9 @@ pub enum GyroUnitsEvidence {
     /// The gyroscope turns the measured gravity far more than it turns: the median observed /
     /// predicted turn over the last `blocks` tilt blocks (at most 64), and the carrier's limit.
     TiltMismatch { blocks: usize, median_ratio: f64, limit: f64 },
+    /// Every reading of `seconds` above `limit_rps` (the vehicle's sustained-rate test): the
+    /// smallest of them, rad/s.
+    SustainedRate { seconds: f64, min_rps: f64, limit_rps: f64 },
 }
 
 impl fmt::Display for GyroUnitsEvidence {
@@ -87,6 +103,10 @@ impl fmt::Display for GyroUnitsEvidence {
                 f,
                 "the measured gravity turned {median_ratio:.3} times as much as the gyroscope says (median over \
                  {blocks} half-seconds, limit {limit}; deg/s read as rad/s gives about 0.02)"
+            ),
+            Self::SustainedRate { seconds, min_rps, limit_rps } => write!(
+                f,
+                "the gyroscope read at least {min_rps:.2} rad/s for {seconds:.1} s, which no road vehicle turns                  (limit {limit_rps} rad/s; a turn at {limit_rps} deg/s or more reads so in deg/s)"
             ),
         }
     }
@@ -109,6 +129,11 @@ pub struct GyroUnitsCheck {
     peak_rps: f64,
     ratios: HistoryBuf<f32, HISTORY>,
     tilt_blocks: u64,
+    /// The sustained-rate test's limit, rad/s (0: off).
+    sustained_rps: f64,
+    /// The current run of readings above `sustained_rps`: its first sample's time and its
+    /// smallest reading, rad/s.
+    sustained_run: Option<(i64, f64)>,
     verdict: Option<GyroUnitsEvidence>,
 }
 
@@ -128,14 +153,27 @@ impl GyroUnitsCheck {
             peak_rps: 0.0,
             ratios: HistoryBuf::new(),
             tilt_blocks: 0,
+            sustained_rps: 0.0,
+            sustained_run: None,
             verdict: None,
         }
     }
 
     /// The check for a carrier index (vehicle, pedestrian, quadruped, drone): the tilt test at
-    /// [`MAX_TILT_RATIO`], off for the drone.
+    /// [`MAX_TILT_RATIO`], off for the drone; the sustained-rate test at
+    /// [`VEHICLE_SUSTAINED_RPS`] for the vehicle.
     pub fn for_carrier(carrier: usize, gravity_mps2: f64) -> Self {
-        Self::new(gravity_mps2, if carrier == DRONE { 0.0 } else { MAX_TILT_RATIO })
+        let check = Self::new(gravity_mps2, if carrier == DRONE { 0.0 } else { MAX_TILT_RATIO });
+        if carrier == VEHICLE {
+            check.with_sustained_rate(VEHICLE_SUSTAINED_RPS)
+        } else {
+            check
+        }
+    }
+
+    /// With the sustained-rate test at `limit_rps` (0: off).
+    pub fn with_sustained_rate(self, limit_rps: f64) -> Self {
+        Self { sustained_rps: limit_rps, ..self }
     }
 
     /// Tilt blocks judged so far (both ends near gravity, predicted turn at least 10 degrees).
@@ -191,8 +229,10 @@ impl GyroUnitsCheck {
             let dt = s.t_ns - t_prev;
             if dt <= 0 || dt > MAX_INTERVAL_NS {
                 self.restart_block();
+                self.sustained_run = None;
             }
         }
+        let sustained = self.sustained_run(s.t_ns, gyro.norm());
         let k = self.k;
         if let Some((t_prev, g_prev)) = self.prev {
             // Rectangle rule from the middle of the first chunk to the middle of the last.
@@ -217,6 +257,8 @@ impl GyroUnitsCheck {
         }
         if self.over_range >= OVER_RANGE_SAMPLES {
             self.verdict = Some(GyroUnitsEvidence::OverRange { samples: self.over_range, peak_rps: self.peak_rps });
+        } else if let Some(e) = sustained {
+            self.verdict = Some(e);
         } else if judged && self.ratios.len() >= MIN_TILT_BLOCKS {
             let limit = self.max_tilt_ratio;
             self.verdict = self
@@ -225,6 +267,22 @@ impl GyroUnitsCheck {
                 .map(|median_ratio| GyroUnitsEvidence::TiltMismatch { blocks: self.ratios.len(), median_ratio, limit });
         }
         self.verdict
+    }
+
+    /// Extends or ends the run of readings above the sustained-rate limit with a reading of
+    /// `rate_rps` at `t_ns`; the evidence once the run has lasted [`SUSTAINED_NS`].
+    fn sustained_run(&mut self, t_ns: i64, rate_rps: f64) -> Option<GyroUnitsEvidence> {
+        if self.sustained_rps <= 0.0 || rate_rps <= self.sustained_rps {
+            self.sustained_run = None;
+            return None;
+        }
+        let (since, min) = self.sustained_run.map_or((t_ns, rate_rps), |(t, m)| (t, m.min(rate_rps)));
+        self.sustained_run = Some((since, min));
+        (t_ns - since >= SUSTAINED_NS).then(|| GyroUnitsEvidence::SustainedRate {
+            seconds: (t_ns - since) as f64 * 1e-9,
+            min_rps: min,
+            limit_rps: self.sustained_rps,
+        })
     }
 
     /// Judges the completed block; true when it gave a ratio.
@@ -366,6 +424,46 @@ mod tests {
         assert_eq!(n, 20_000);
         assert_eq!(c.tilt_blocks(), 0);
         assert_eq!(c.verdict(), None);
+    }
+
+    /// A car on level ground turning about the vertical alone: 20 deg/s for 4.5 s (a 90-degree
+    /// turn), between straight stretches. In rad/s (0.35 rad/s) nothing is suspect; in deg/s
+    /// (20 "rad/s", under the over-range limit, and no tilt to judge) the vehicle's check catches
+    /// it a second into the turn, the pedestrian's does not.
+    #[test]
+    fn a_yaw_only_turn_in_degrees_per_second_fails_the_vehicles_sustained_rate_test() {
+        let turn = |scale: f64| {
+            (0..4000).map(move |i: i64| {
+                let t = i as f64 * 0.005;
+                let rate = if (5.0..9.5).contains(&t) { 20.0_f64.to_radians() } else { 0.0 };
+                ImuSample::new(i * DT_NS, [0.0, 0.0, G], [0.0, 0.0, rate * scale])
+            })
+        };
+        let deg = 180.0 / core::f64::consts::PI;
+        let mut car = GyroUnitsCheck::for_carrier(VEHICLE, G);
+        assert_eq!(run(&mut car, turn(1.0)), None);
+        let mut car = GyroUnitsCheck::for_carrier(VEHICLE, G);
+        let (at, e) = run(&mut car, turn(deg)).expect("verdict");
+        // The turn starts at sample 1000; the run has lasted 1 s at sample 1200.
+        assert_eq!(at, 1200);
+        match e {
+            GyroUnitsEvidence::SustainedRate { seconds, min_rps, limit_rps } => {
+                assert_eq!((seconds, limit_rps), (1.0, VEHICLE_SUSTAINED_RPS));
+                assert!((min_rps - 20.0).abs() < 1e-9, "{min_rps}");
+            }
+            other => panic!("expected the sustained-rate test, got {other:?}"),
+        }
+        assert_eq!(car.tilt_blocks(), 0);
+        let mut walker = GyroUnitsCheck::for_carrier(1, G);
+        assert_eq!(run(&mut walker, turn(deg)), None);
+        // A turn under a second, or one broken by a gap, is not enough.
+        let mut car = GyroUnitsCheck::for_carrier(VEHICLE, G);
+        let short = (0..190).map(|i: i64| ImuSample::new(i * DT_NS, [0.0, 0.0, G], [0.0, 0.0, 20.0]));
+        assert_eq!(run(&mut car, short), None);
+        let gapped =
+            (0..400).map(|i: i64| ImuSample::new(i * DT_NS + (i / 150) * 100_000_000, [0.0, 0.0, G], [0.0, 0.0, 20.0]));
+        let mut car = GyroUnitsCheck::for_carrier(VEHICLE, G);
+        assert_eq!(run(&mut car, gapped), None);
     }
 
     #[test]

@@ -5,7 +5,7 @@
 //! 57.3 times too fast and nothing else fails loudly: the accelerometer-in-g mistake stops the
 //! static initialisation ([`crate::ekf::StaticInitProblem::GravityMismatch`]), this one does not.
 //! A still gyroscope cannot tell the two units apart (deg/s reads like a larger bias in rad/s),
-//! so [`GyroUnitsCheck`] looks at motion, with two physical tests:
+//! so [`GyroUnitsCheck`] looks at motion, with three physical tests:
 //!
 //! - **Over range**: a reading above [`OVER_RANGE_RPS`] (36 rad/s, 2,060 deg/s) on any axis. A
 //!   2,000 deg/s part clips at 34.9 rad/s, so such readings mean another unit. In deg/s, any turn

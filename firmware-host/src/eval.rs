@@ -202,6 +202,15 @@ pub fn markdown(rep: &EvalReport) -> String {
             r.counters.segments_skipped_still
         ));
     }
+    let suspect: Vec<_> = rep.sequences.iter().filter_map(|r| r.gyro_units_suspect.map(|e| (&r.sequence, e))).collect();
+    if !suspect.is_empty() {
+        s.push_str(
+            "\nWarnings: the figures of these sequences rest on a gyroscope that does not look like rad/s (replay uses it as it comes; README, \"Bad input policy\"):\n\n",
+        );
+        for (name, e) in suspect {
+            s.push_str(&format!("- `{name}`: {e}\n"));
+        }
+    }
     s
 }
 

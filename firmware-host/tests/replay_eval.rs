@@ -272,6 +272,58 @@ fn eval_applies_an_adapter_to_its_carrier_only() {
     let _ = std::fs::remove_dir_all(&d);
 }
 
+/// A sequence whose gyroscope is in deg/s is named under the table with the evidence, so a
+/// suite's figures do not hide it; a suite in rad/s has no such section.
+#[test]
+fn eval_names_the_sequences_whose_gyroscope_is_not_in_rad_per_second() {
+    let d = tmp("eval-units");
+    let suite = d.join("suite");
+    let src = repo().join("data/eval/sim_pedestrian_eval");
+    std::fs::create_dir_all(&suite).unwrap();
+    std::os::unix::fs::symlink(&src, suite.join("sim_pedestrian_eval")).unwrap();
+    let deg = suite.join("walk_in_deg");
+    std::fs::create_dir_all(&deg).unwrap();
+    let imu = std::fs::read_to_string(src.join("imu.csv")).unwrap();
+    let mut out = String::new();
+    for (i, line) in imu.lines().enumerate() {
+        let cols: Vec<String> = line.split(',').map(str::to_string).collect();
+        let row: Vec<String> = if i == 0 {
+            cols
+        } else {
+            cols.iter()
+                .enumerate()
+                .map(|(k, c)| if k >= 4 { c.parse::<f64>().unwrap().to_degrees().to_string() } else { c.clone() })
+                .collect()
+        };
+        out += &(row.join(",") + "\n");
+    }
+    std::fs::write(deg.join("imu.csv"), out).unwrap();
+    std::fs::copy(src.join("gt.csv"), deg.join("gt.csv")).unwrap();
+    let meta = std::fs::read_to_string(src.join("meta.json")).unwrap().replace("sim_pedestrian_eval", "walk_in_deg");
+    std::fs::write(deg.join("meta.json"), meta).unwrap();
+    let run = |suite: &Path, out: &Path| {
+        let st = mosaic()
+            .args(["eval", "--no-plots", "--suite"])
+            .arg(suite)
+            .arg("--out")
+            .arg(out)
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .status()
+            .unwrap();
+        assert!(st.success(), "eval of {}", suite.display());
+        std::fs::read_to_string(out.join("eval.md")).unwrap()
+    };
+    let md = run(&suite, &d.join("out"));
+    let warnings = md.split("\nWarnings:").nth(1).unwrap_or_else(|| panic!("no warnings section:\n{md}"));
+    assert!(warnings.contains("- `walk_in_deg`: "), "{warnings}");
+    assert!(!warnings.contains("sim_pedestrian_eval"), "{warnings}");
+    std::fs::remove_dir_all(&deg).unwrap();
+    let md = run(&suite, &d.join("out_rad"));
+    assert!(!md.contains("\nWarnings:"), "{md}");
+    let _ = std::fs::remove_dir_all(&d);
+}
+
 /// A wrong ablation folder is reported by name before any sequence runs, and nothing is written.
 #[test]
 fn eval_checks_every_bundle_before_the_first_sequence() {

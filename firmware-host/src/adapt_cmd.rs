@@ -24,7 +24,7 @@ use mosaic_runtime::metrics::{Metrics, TrajPoint};
 use mosaic_runtime::model::{ModelOptions, MosaicModel};
 use mosaic_runtime::onnx::OrtRuntime;
 use mosaic_runtime::pipeline::{Pipeline, PipelineConfig, RoutingTally};
-use mosaic_runtime::sequence::{InitMode, Sequence};
+use mosaic_runtime::sequence::Sequence;
 use serde::Serialize;
 
 use crate::replay::{self, ReplayOptions, Run};
@@ -47,9 +47,8 @@ fn pipeline_config(carrier: usize, seq: &Sequence, bundle: &Bundle) -> PipelineC
 }
 
 fn init_pipeline(p: &mut Pipeline, seq: &Sequence) -> Result<()> {
-    if seq.init == InitMode::Reference {
-        let g = seq.gt.as_ref().and_then(|g| g.first()).context("reference initialisation needs ground truth")?;
-        p.init_from_state(g.t_ns, g.q_wb, g.v_w_mps, g.p_w_m)?;
+    if let Some(state) = seq.initial_state() {
+        p.init_at(&state)?;
     }
     Ok(())
 }
@@ -540,7 +539,8 @@ fn write_canonical(dir: &Path, seq: &Sequence, original: &Path, shift: &DomainSh
         "duration_s": seq.duration_s(),
         "path_length_m": path_length,
         "has_ground_truth": seq.gt.is_some(),
-        "init": if seq.init == InitMode::Reference { "reference" } else { "static" },
+        "init": seq.init.name(),
+        "initial_state": seq.init.initial_state_json(),
         "source": {
             "dataset": orig.pointer("/source/dataset").cloned().unwrap_or(serde_json::Value::Null),
             "files": [original.display().to_string()],

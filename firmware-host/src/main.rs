@@ -11,6 +11,7 @@ mod seqio;
 mod serial;
 mod serve;
 mod serve_adapt;
+mod serve_record;
 mod soak;
 
 use std::path::PathBuf;

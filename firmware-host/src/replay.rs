@@ -13,7 +13,7 @@ use mosaic_runtime::metrics::{self, Metrics, TrajPoint};
 use mosaic_runtime::model::{ModelOptions, MosaicModel};
 use mosaic_runtime::onnx::OrtRuntime;
 use mosaic_runtime::pipeline::{default_filter_config, Pipeline, PipelineConfig, PipelineCounters, RoutingTally};
-use mosaic_runtime::sequence::{GtState, InitMode, Origin, Sequence};
+use mosaic_runtime::sequence::{GtState, Origin, Sequence};
 use mosaic_runtime::units::GyroUnitsEvidence;
 use serde::Serialize;
 
@@ -288,9 +288,8 @@ fn run_with(
     oracle: Option<OracleAxes>,
 ) -> Result<Run> {
     let mut p: Pipeline = Pipeline::new(model, cfg)?;
-    if seq.init == InitMode::Reference {
-        let gt = seq.gt.as_ref().and_then(|g| g.first()).context("reference initialisation needs ground truth")?;
-        p.init_from_state(gt.t_ns, gt.q_wb, gt.v_w_mps, gt.p_w_m)?;
+    if let Some(state) = seq.initial_state() {
+        p.init_at(&state)?;
     }
     let bar = if progress {
         let b = indicatif::ProgressBar::new(seq.imu.len() as u64);
@@ -519,7 +518,7 @@ pub fn replay(rt: &OrtRuntime, opts: &ReplayOptions, seq: &Sequence, out: &Path)
         updates_accepted: c.updates_accepted,
         updates_rejected: c.updates_rejected_gate + c.updates_rejected_invalid,
         windows: c.windows,
-        init: format!("{:?}", seq.init).to_lowercase(),
+        init: seq.init.name().to_string(),
         model: opts.model_dir.display().to_string(),
         adapter: opts.adapter.as_ref().map(|p| p.display().to_string()),
         velocities,

@@ -29,6 +29,7 @@ use crate::emulate::WireProtocol;
 use crate::replay::{open_model, write_tum_line, FilterFlags, ReplayOptions, TUM_HEADER};
 use crate::serial::{SerialImuSource, SourceError};
 use crate::serve_adapt::ServeAdaptation;
+use crate::serve_record::{RecordSource, RecordStats, Recorder};
 
 /// Arguments of `mosaic serve`.
 #[derive(Debug, Clone, clap::Args)]
@@ -85,6 +86,12 @@ pub struct ServeArgs {
     /// `"init": "reference"`, and as `mosaic_pipeline_init_state` in the C interface.
     #[arg(long, value_parser = parse_init_state, allow_hyphen_values = true)]
     pub init_state: Option<InitSpec>,
+    /// Record the stream into this folder as a sequence `mosaic replay` reads (`imu.csv` as the
+    /// samples came, before any resampling, and `meta.json`; the initial state of
+    /// `--init-state` included), written by a background thread. The folder must not hold a
+    /// recording already.
+    #[arg(long)]
+    pub record: Option<PathBuf>,
     /// Also write the trajectory as a TUM file.
     #[arg(long)]
     pub tum: Option<PathBuf>,
@@ -540,6 +547,8 @@ struct StatsDoc<'a> {
     /// With `--adapt-checkpoint`: rounds run and kept, windows labelled and ingested, the
     /// reference lines read.
     adaptation: Option<crate::serve_adapt::ServeAdaptationStats>,
+    /// With `--record`: the samples recorded and any not.
+    record: Option<RecordStats>,
 }
 
 fn write_stats(path: &std::path::Path, doc: &StatsDoc<'_>) -> Result<()> {
@@ -586,6 +595,24 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
     // Samples held while the rate was measured, fed before the next ones from the source.
     let mut backlog =
         std::collections::VecDeque::with_capacity(if auto_rate.is_some() { 2 * PROBE_INTERVALS } else { 0 });
+    let mut recorder = match &args.record {
+        Some(dir) => {
+            let source = RecordSource {
+                carrier: args.carrier.clone(),
+                gravity_mps2: cfg.ekf.gravity_mps2,
+                rate_hz: match args.imu_rate_hz {
+                    None => Some(model_rate_hz),
+                    Some(ImuRate::Hz(hz)) => Some(hz),
+                    Some(ImuRate::Auto) => None,
+                },
+                port: args.port.clone(),
+                protocol: format!("{:?}", args.protocol).to_lowercase(),
+            };
+            let given = args.init_state.and_then(|spec| spec.t_ns.map(|_| spec.at(0)));
+            Some(Recorder::start(dir, source, given)?)
+        }
+        None => None,
+    };
     let reader = place_reading_thread(args)?;
     let mut threads = vec![("reader", reader)];
     let (mut pipe, mut net): (Pipeline, Network) = if args.inline {
@@ -627,7 +654,12 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
         let sample = match backlog.pop_front() {
             Some(s) => s,
             None => match src.next_sample() {
-                Ok(Some(s)) => s,
+                Ok(Some(s)) => {
+                    if let Some(r) = recorder.as_mut() {
+                        r.sample(&s);
+                    }
+                    s
+                }
                 Ok(None) => continue,
                 Err(e) if e.is_disconnect() => {
                     if args.exit_on_disconnect {
@@ -661,6 +693,9 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
                      times the rate); not resampled"
                 );
             } else {
+                if let Some(r) = recorder.as_mut() {
+                    r.measured_rate(rate);
+                }
                 resampler = resampler_for(rate, model_rate_hz, max_gap_s)?;
                 if resampler.is_none() {
                     eprintln!("[serve] the {rate} Hz stream is the model's rate: used as it comes");
@@ -691,6 +726,9 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
             if let Some(spec) = init_state.take() {
                 let state = spec.at(sample.t_ns);
                 pipe.init_at(&state)?;
+                if let Some(r) = recorder.as_mut() {
+                    r.initial_state(&state);
+                }
                 if !args.quiet {
                     eprintln!(
                         "[serve] started from the given state at t {} ns (first sample {} ns): no static initialisation",
@@ -759,6 +797,19 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
     if let Some(mut f) = tum {
         f.flush()?;
     }
+    let record = recorder.as_mut().map(Recorder::finish);
+    if let Some(r) = &record {
+        match &r.error {
+            Some(e) => eprintln!("[serve] warning: the recording in {} stopped: {e}", r.dir.display()),
+            None if !args.quiet => eprintln!(
+                "[serve] recorded {} samples into {} ({} not: the writer was behind)",
+                r.samples,
+                r.dir.display(),
+                r.dropped_full
+            ),
+            None => {}
+        }
+    }
     let c = pipe.counters();
     if let Some(path) = &args.stats_json {
         let doc = StatsDoc {
@@ -774,6 +825,7 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
             mean_routing_weights: routing.mean_weights(),
             last_window: routing.last_window,
             adaptation: online.as_ref().map(ServeAdaptation::stats),
+            record,
         };
         write_stats(path, &doc)?;
     }

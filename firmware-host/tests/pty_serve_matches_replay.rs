@@ -520,6 +520,17 @@ fn pty_serve_starts_a_moving_car_from_a_given_state_as_replay_does() {
     let got_first = run("first", "first.tum");
     assert_eq!(got_first.len(), want.len() + 1, "`first`: the first sample is propagated");
     assert_eq!(got_first, run(&before, "before.tum"), "`first` is not the state 1 ns before the first sample");
+    // Recorded, the state `first` resolved to goes into meta.json, and the replay of the
+    // recording starts from it: serve's trajectory bit for bit.
+    let rec = dir.join("recorded");
+    let first = state.replacen(f[0], "first", 1);
+    let args = [&vehicle[..], &["--init-state", &first, "--record", rec.to_str().unwrap()]].concat();
+    let (_, served) = serve_over_pty(&seq, "postcard", &dir.join("recorded.tum"), &args);
+    assert_eq!(served, got_first);
+    let m: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(rec.join("meta.json")).unwrap()).unwrap();
+    assert_eq!((m["init"].as_str(), m["initial_state"]["t_ns"].as_i64()), (Some("given"), before.parse().ok()), "{m}");
+    replay_into(&rec, &dir.join("replay_recorded"), &[]);
+    assert_eq!(tum(&dir.join("replay_recorded/trajectory.tum"), false), served, "replay of the recording");
     let (_, waited) = serve_over_pty(&seq, "postcard", &dir.join("waited.tum"), &vehicle);
     assert!(waited.len() < want.len(), "{} poses without the state, {} with", waited.len(), want.len());
 
@@ -536,5 +547,55 @@ fn pty_serve_starts_a_moving_car_from_a_given_state_as_replay_does() {
         let stderr = String::from_utf8_lossy(&out.stderr);
         assert!(!out.status.success() && stderr.contains(says), "--init-state {bad}: {stderr}");
     }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// `serve --record`: the stream as it came, written as a sequence. Replayed, it gives serve's
+/// trajectory bit for bit (a 200 Hz stream, the network inline), and its rows are the served
+/// sequence's values (bad samples are kept as they came: `serve_record`'s unit test). A folder
+/// that holds a recording already is refused.
+#[test]
+fn pty_serve_records_a_stream_that_replays_to_its_trajectory() {
+    let (dir, seq) = euroc_20s_replayed("mosaic-pty-serve-record");
+    let rec = dir.join("recorded");
+    let stats = dir.join("stats.json");
+    let extra = ["--record", rec.to_str().unwrap(), "--stats-json", stats.to_str().unwrap()];
+    let (_, served) = serve_over_pty(&seq, "postcard", &dir.join("serve.tum"), &extra);
+    assert!(served.len() > 3000, "{} poses", served.len());
+    let s: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&stats).unwrap()).unwrap();
+    let (c, r) = (&s["pipeline"], &s["record"]);
+    assert_eq!(c["samples_in"], 4000, "{c}");
+    assert_eq!((r["samples"].as_u64(), r["dropped_full"].as_u64()), (Some(4000), Some(0)), "{r}");
+    assert!(r["error"].is_null(), "{r}");
+    // The rows: the served values.
+    let parse = |path: &Path| -> Vec<Vec<f64>> {
+        std::fs::read_to_string(path)
+            .unwrap()
+            .lines()
+            .skip(1)
+            .map(|l| l.split(',').map(|x| x.parse().unwrap()).collect())
+            .collect()
+    };
+    let (sent, recorded) = (parse(&seq.join("imu.csv")), parse(&rec.join("imu.csv")));
+    assert_eq!(sent.len(), recorded.len());
+    for (k, (a, b)) in sent.iter().zip(&recorded).enumerate() {
+        assert_eq!(a, b, "row {k}");
+    }
+    let m: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(rec.join("meta.json")).unwrap()).unwrap();
+    assert_eq!(
+        (m["carrier"].as_str(), m["init"].as_str(), m["rate_hz"].as_f64()),
+        (Some("drone"), Some("static"), Some(200.0)),
+        "{m}"
+    );
+    replay_into(&rec, &dir.join("replay_recorded"), &[]);
+    assert_eq!(tum(&dir.join("replay_recorded/trajectory.tum"), false), served, "replay of the recording");
+    // A second recording into the same folder would overwrite the first: refused at start.
+    let out = mosaic()
+        .args(["serve", "--protocol", "postcard", "--port", "/dev/null", "--record"])
+        .arg(&rec)
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && stderr.contains("holds a recording already"), "{stderr}");
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -12,6 +12,7 @@ use nalgebra::{Quaternion, UnitQuaternion, Vector3};
 
 use crate::bundle::CARRIERS;
 use crate::imu::ImuSample;
+use crate::pipeline::InitialState;
 use crate::resample::Resampler;
 use crate::Error;
 
@@ -28,12 +29,39 @@ pub struct GtState {
 }
 
 /// How a filter should start on a sequence.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub enum InitMode {
     /// Still at the start: static initialisation (gravity from accel, gyro bias from gyro).
     Static,
     /// Moving at the start: initialise from the ground-truth state at the first sample.
     Reference,
+    /// Moving at the start, from the state `meta.json`'s `initial_state` gives (a recording of
+    /// `mosaic serve --init-state`, which has no ground truth).
+    Given(InitialState),
+}
+
+impl InitMode {
+    /// The name `meta.json`'s `init` gives it: `static`, `reference` or `given`.
+    pub fn name(&self) -> &'static str {
+        match self {
+            Self::Static => "static",
+            Self::Reference => "reference",
+            Self::Given(_) => "given",
+        }
+    }
+
+    /// `meta.json`'s `initial_state` for [`InitMode::Given`] (null otherwise): `{"t_ns",
+    /// "q_wb_wxyz", "v_w_mps", "p_w_m"}`, as [`Sequence::load`] reads it.
+    pub fn initial_state_json(&self) -> serde_json::Value {
+        let Self::Given(s) = self else { return serde_json::Value::Null };
+        let q = s.q_wb.quaternion();
+        serde_json::json!({
+            "t_ns": s.t_ns,
+            "q_wb_wxyz": [q.w, q.i, q.j, q.k],
+            "v_w_mps": [s.v_w_mps.x, s.v_w_mps.y, s.v_w_mps.z],
+            "p_w_m": [s.p_w_m.x, s.p_w_m.y, s.p_w_m.z],
+        })
+    }
 }
 
 /// Where a sequence's data came from, read from `meta.json`'s `source.files` (`docs/contracts.md`):
@@ -94,6 +122,22 @@ impl Sequence {
         match (self.imu.first(), self.imu.last()) {
             (Some(a), Some(b)) => (b.t_ns - a.t_ns) as f64 * 1e-9,
             _ => 0.0,
+        }
+    }
+
+    /// The state a filter starts from on this sequence, if it does not initialise itself: the
+    /// ground truth at the first sample ([`InitMode::Reference`]) or the given state
+    /// ([`InitMode::Given`]).
+    pub fn initial_state(&self) -> Option<InitialState> {
+        match self.init {
+            InitMode::Static => None,
+            InitMode::Reference => self.gt.as_ref().and_then(|g| g.first()).map(|g| InitialState {
+                t_ns: g.t_ns,
+                q_wb: g.q_wb,
+                v_w_mps: g.v_w_mps,
+                p_w_m: g.p_w_m,
+            }),
+            InitMode::Given(state) => Some(state),
         }
     }
 
@@ -178,6 +222,7 @@ impl Sequence {
         let carrier = meta.get("carrier").and_then(|c| c.as_str()).and_then(|c| CARRIERS.iter().position(|k| *k == c));
         let init = match meta.get("init").and_then(|v| v.as_str()) {
             Some("reference") if gt.is_some() => InitMode::Reference,
+            Some("given") => InitMode::Given(given_state(&meta_path, &meta)?),
             _ => InitMode::Static,
         };
         let name = meta
@@ -329,6 +374,26 @@ fn resample_gt(poses: &[Pose], imu: &[ImuSample]) -> Vec<GtState> {
 ///
 /// With `header`, the first line must equal it and every row has exactly `cols` values (the
 /// canonical files); without, `#` lines are comments and extra columns are ignored (EuRoC/ASL).
+/// `meta.json`'s `initial_state` for `"init": "given"`: `{"t_ns", "q_wb_wxyz" [w, x, y, z],
+/// "v_w_mps" [3], "p_w_m" [3]}` (world frame, z up), checked as [`InitialState::new`] checks it.
+fn given_state(path: &Path, meta: &serde_json::Value) -> Result<InitialState, Error> {
+    let s = &meta["initial_state"];
+    let bad = |what: &str| Error::file(path, format!("\"init\": \"given\" needs initial_state.{what}"));
+    let t_ns = s["t_ns"].as_i64().ok_or_else(|| bad("t_ns (an integer, ns)"))?;
+    fn floats<const N: usize>(v: &serde_json::Value) -> Option<[f64; N]> {
+        let a = v.as_array().filter(|a| a.len() == N)?;
+        let mut out = [0.0; N];
+        for (o, x) in out.iter_mut().zip(a) {
+            *o = x.as_f64()?;
+        }
+        Some(out)
+    }
+    let q = floats::<4>(&s["q_wb_wxyz"]).ok_or_else(|| bad("q_wb_wxyz (4 numbers, w x y z)"))?;
+    let v = floats::<3>(&s["v_w_mps"]).ok_or_else(|| bad("v_w_mps (3 numbers)"))?;
+    let p = floats::<3>(&s["p_w_m"]).ok_or_else(|| bad("p_w_m (3 numbers)"))?;
+    InitialState::new(t_ns, q, v, p).map_err(|e| Error::file(path, format!("initial_state: {e}")))
+}
+
 fn read_timed_rows(path: &Path, header: Option<&[&str]>, cols: usize) -> Result<Vec<(i64, Vec<f64>)>, Error> {
     let text = std::fs::read_to_string(path).map_err(|e| Error::file(path, format!("cannot read: {e}")))?;
     let mut lines = text.lines().enumerate();

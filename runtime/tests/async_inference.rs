@@ -21,7 +21,7 @@ use mosaic_runtime::metrics::{self, TrajPoint};
 use mosaic_runtime::model::{ModelOptions, MosaicModel};
 use mosaic_runtime::onnx::OrtRuntime;
 use mosaic_runtime::pipeline::{Pipeline, PipelineConfig, PipelineCounters, PoseEstimate};
-use mosaic_runtime::sequence::{InitMode, Sequence};
+use mosaic_runtime::sequence::Sequence;
 
 #[global_allocator]
 static GLOBAL: Counting = Counting;
@@ -56,9 +56,8 @@ fn model(rt: &OrtRuntime, bundle: &Bundle) -> MosaicModel {
 }
 
 fn start(p: &mut Pipeline, seq: &Sequence) {
-    if seq.init == InitMode::Reference {
-        let g = seq.gt.as_ref().and_then(|g| g.first().copied()).expect("ground truth");
-        p.init_from_state(g.t_ns, g.q_wb, g.v_w_mps, g.p_w_m).expect("init");
+    if let Some(state) = seq.initial_state() {
+        p.init_at(&state).expect("init");
     }
 }
 

@@ -23,9 +23,8 @@ fn run(seq: &Sequence, oracle: bool) -> (metrics::Metrics, u64) {
         ..PipelineConfig::default()
     };
     let mut p: Pipeline = Pipeline::new(None, cfg).expect("pipeline");
-    if seq.init == InitMode::Reference {
-        let g = gt[0];
-        p.init_from_state(g.t_ns, g.q_wb, g.v_w_mps, g.p_w_m).expect("init");
+    if let Some(state) = seq.initial_state() {
+        p.init_at(&state).expect("init");
     }
     let mut imu_index_of_ring: Vec<usize> = Vec::new();
     let mut est = Vec::new();

@@ -6,7 +6,7 @@ mod common;
 use mosaic_runtime::ekf::{Ekf, EkfConfig, EkfError, UpdateOutcome, ZuptConfig};
 use mosaic_runtime::metrics::{self, TrajPoint};
 use mosaic_runtime::pipeline::{Pipeline, PipelineConfig, PipelineCounters};
-use mosaic_runtime::sequence::{InitMode, Sequence};
+use mosaic_runtime::sequence::Sequence;
 use nalgebra::{UnitQuaternion, Vector3};
 
 const DT_NS: i64 = 5_000_000;
@@ -182,9 +182,8 @@ fn dead_reckoning(seq: &Sequence, zupt: ZuptConfig, carrier: usize) -> (metrics:
     let mut cfg = PipelineConfig { carrier, updates: false, zero_velocity: zupt, ..PipelineConfig::default() };
     cfg.ekf.gravity_mps2 = seq.gravity_mps2;
     let mut p: Pipeline = Pipeline::new(None, cfg).expect("pipeline");
-    if seq.init == InitMode::Reference {
-        let g = gt[0];
-        p.init_from_state(g.t_ns, g.q_wb, g.v_w_mps, g.p_w_m).expect("init");
+    if let Some(state) = seq.initial_state() {
+        p.init_at(&state).expect("init");
     }
     let (mut est, mut gts) = (Vec::new(), Vec::new());
     for (i, s) in seq.imu.iter().enumerate() {

@@ -27,7 +27,7 @@ use mosaic_runtime::bundle::Bundle;
 use mosaic_runtime::model::{ModelOptions, MosaicModel};
 use mosaic_runtime::onnx::{OrtConfig, OrtRuntime};
 use mosaic_runtime::pipeline::{Pipeline, PipelineConfig};
-use mosaic_runtime::sequence::{InitMode, Sequence};
+use mosaic_runtime::sequence::Sequence;
 use serde::Serialize;
 
 struct Args {
@@ -131,9 +131,8 @@ fn realtime(
     let gt = seq.gt.as_ref().context("ground truth")?;
     let model = MosaicModel::new(rt, bundle, ModelOptions { adapter: true, theta: None })?;
     let mut p: Pipeline = Pipeline::new(Some(model), cfg_for(seq))?;
-    if seq.init == InitMode::Reference {
-        let g = &gt[0];
-        p.init_from_state(g.t_ns, g.q_wb, g.v_w_mps, g.p_w_m)?;
+    if let Some(state) = seq.initial_state() {
+        p.init_at(&state)?;
     }
     let online = if adapt {
         let cfg = OnlineConfig {

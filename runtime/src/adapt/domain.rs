@@ -22,7 +22,8 @@
 use nalgebra::{UnitQuaternion, Vector3};
 
 use crate::imu::ImuSample;
-use crate::sequence::{GtState, Sequence};
+use crate::pipeline::InitialState;
+use crate::sequence::{GtState, InitMode, Sequence};
 
 use super::rng::SplitMix;
 
@@ -148,24 +149,33 @@ impl DomainShift {
             carrier: seq.carrier,
             imu,
             gt,
-            init: seq.init,
+            // A given initial attitude is the old sensor's, as the ground truth's is.
+            init: match seq.init {
+                InitMode::Given(s) => InitMode::Given(InitialState { q_wb: s.q_wb * r_bs, ..s }),
+                other => other,
+            },
             gravity_mps2: seq.gravity_mps2,
             origin: seq.origin,
         }
     }
 }
 
-/// Keeps samples `start..end` of a sequence (clamped), for shortened runs.
+/// Keeps samples `start..end` of a sequence (clamped), for shortened runs. A given initial
+/// state holds at the first sample only: a slice that starts later initialises itself.
 pub fn slice_sequence(seq: &Sequence, start: usize, end: usize) -> Sequence {
     let end = end.min(seq.imu.len());
     let start = start.min(end);
+    let init = match seq.init {
+        InitMode::Given(_) if start > 0 => InitMode::Static,
+        other => other,
+    };
     Sequence {
         name: seq.name.clone(),
         dir: seq.dir.clone(),
         carrier: seq.carrier,
         imu: seq.imu[start..end].to_vec(),
         gt: seq.gt.as_ref().map(|g| g[start.min(g.len())..end.min(g.len())].to_vec()),
-        init: seq.init,
+        init,
         gravity_mps2: seq.gravity_mps2,
         origin: seq.origin,
     }
@@ -217,7 +227,10 @@ pub fn time_stretch(seq: &Sequence, k: f64) -> Result<Sequence, String> {
         carrier: seq.carrier,
         imu,
         gt: Some(out_gt),
-        init: seq.init,
+        init: match seq.init {
+            InitMode::Given(s) => InitMode::Given(InitialState { v_w_mps: s.v_w_mps / k, ..s }),
+            other => other,
+        },
         gravity_mps2: seq.gravity_mps2,
         origin: seq.origin,
     })

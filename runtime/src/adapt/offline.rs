@@ -6,7 +6,7 @@
 
 use crate::model::MosaicModel;
 use crate::pipeline::{Pipeline, PipelineConfig};
-use crate::sequence::{InitMode, Sequence};
+use crate::sequence::Sequence;
 use crate::Error;
 
 use super::labels::{reference_from_gt, ReferenceNoise, ReferenceTrack};
@@ -42,10 +42,8 @@ pub fn collect_windows(
     let mut row = vec![0f32; model.cache_len()];
     let mut label = vec![0f32; window * 3];
     let mut p: Pipeline = Pipeline::new(Some(model), cfg)?;
-    if seq.init == InitMode::Reference {
-        if let Some(g) = gt.first() {
-            p.init_from_state(g.t_ns, g.q_wb, g.v_w_mps, g.p_w_m)?;
-        }
+    if let Some(state) = seq.initial_state() {
+        p.init_at(&state)?;
     }
     let mut track = ReferenceTrack::new(window * 4, 0.25);
     let dt_ns = (1e9 / rate_hz).round() as i64;

@@ -24,7 +24,7 @@ use mosaic_runtime::model::{softmax, ModelOptions, MosaicModel, K};
 use mosaic_runtime::onnx::{GraphRunner, OrtConfig, OrtRuntime};
 use mosaic_runtime::pipeline::{Phase, Pipeline, PipelineConfig, RING_CAP};
 use mosaic_runtime::ring::SampleRing;
-use mosaic_runtime::sequence::{InitMode, Sequence};
+use mosaic_runtime::sequence::Sequence;
 use serde::{Deserialize, Serialize};
 
 use crate::{alloc_row, alloc_snapshot, pin_to, say, Opts};
@@ -261,9 +261,8 @@ fn start_pipeline(model: MosaicModel, seq: &Sequence, carrier: usize, bundle: &B
 
 /// Initialises from ground truth where the sequence starts moving.
 fn init_reference(p: &mut Pipeline, seq: &Sequence) -> Result<()> {
-    if seq.init == InitMode::Reference {
-        let g = seq.gt.as_ref().and_then(|g| g.first()).context("reference initialisation needs ground truth")?;
-        p.init_from_state(g.t_ns, g.q_wb, g.v_w_mps, g.p_w_m)?;
+    if let Some(state) = seq.initial_state() {
+        p.init_at(&state)?;
     }
     Ok(())
 }

@@ -551,8 +551,8 @@ fn pty_serve_starts_a_moving_car_from_a_given_state_as_replay_does() {
 }
 
 /// `serve --record`: the stream as it came, written as a sequence. Replayed, it gives serve's
-/// trajectory bit for bit (a 200 Hz stream, the network inline), and its rows are the served
-/// sequence's values (bad samples are kept as they came: `serve_record`'s unit test). A folder
+/// trajectory bit for bit (the network inline; a 200 Hz stream, and a 400 Hz one that both
+/// resample), and its rows are the served sequence's values (bad samples are kept as they came: `serve_record`'s unit test). A folder
 /// that holds a recording already is refused.
 #[test]
 fn pty_serve_records_a_stream_that_replays_to_its_trajectory() {
@@ -589,6 +589,26 @@ fn pty_serve_records_a_stream_that_replays_to_its_trajectory() {
     );
     replay_into(&rec, &dir.join("replay_recorded"), &[]);
     assert_eq!(tum(&dir.join("replay_recorded/trajectory.tum"), false), served, "replay of the recording");
+    // The same 20 s as a 400 Hz IMU served with --imu-rate-hz 400: recorded at 400 Hz (before
+    // the resampling), and replay, which resamples it the same way, gives serve's trajectory.
+    let fast = dir.join("fast");
+    f32_sequence(&fast, 4000);
+    let t0 = std::cell::Cell::new(None);
+    rewrite_imu(&fast, |t, _| {
+        let first = *t0.get().get_or_insert(t);
+        t0.set(Some(first));
+        first + (t - first) / 2
+    });
+    let rec_fast = dir.join("recorded_fast");
+    let extra = ["--imu-rate-hz", "400", "--record", rec_fast.to_str().unwrap()];
+    let (_, served_fast) = serve_over_pty(&fast, "postcard", &dir.join("serve_fast.tum"), &extra);
+    assert!(served_fast.len() > 1500, "{} poses", served_fast.len());
+    assert_eq!(parse(&rec_fast.join("imu.csv")), parse(&fast.join("imu.csv")), "the 400 Hz rows");
+    let m: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(rec_fast.join("meta.json")).unwrap()).unwrap();
+    assert_eq!(m["rate_hz"].as_f64(), Some(400.0), "{m}");
+    replay_into(&rec_fast, &dir.join("replay_fast"), &[]);
+    assert_eq!(tum(&dir.join("replay_fast/trajectory.tum"), false), served_fast, "replay of the 400 Hz recording");
     // A second recording into the same folder would overwrite the first: refused at start.
     let out = mosaic()
         .args(["serve", "--protocol", "postcard", "--port", "/dev/null", "--record"])

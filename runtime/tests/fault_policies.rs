@@ -392,23 +392,36 @@ fn fault_gyroscope_in_degrees_per_second_is_reported() {
     assert!(o.final_err_m < 0.5, "rolling final error {} m", o.final_err_m);
     assert_eq!(o.pipeline.gyro_units_problem(), None);
     assert!(!has_event(&o.pipeline, EventKind::GyroUnitsSuspect));
-    // In deg/s (never over 36 "rad/s": the tilt test): reported once, with its evidence.
-    let o = run_as(&rolling(60.0, 180.0 / std::f64::consts::PI), 0);
+    // In deg/s (never over 36 "rad/s"), as a pedestrian: the tilt test reports it once, with its
+    // evidence.
+    let deg = 180.0 / std::f64::consts::PI;
+    let o = run_as(&rolling(60.0, deg), 1);
     match o.pipeline.gyro_units_problem() {
         Some(GyroUnitsEvidence::TiltMismatch { median_ratio, .. }) => assert!(median_ratio < 0.05, "{median_ratio}"),
         other => panic!("expected the tilt evidence, got {other:?}"),
     }
     let events = o.pipeline.events().filter(|e| e.kind == EventKind::GyroUnitsSuspect).count();
     assert_eq!(events, 1);
-    // A turn about the vertical alone cannot tell the units apart: the plain circle in deg/s
-    // (11.5 "rad/s" of yaw) is not flagged, a limit of the check.
-    let circle: Vec<ImuSample> = stream(60.0)
-        .into_iter()
-        .map(|s| ImuSample::new(s.t_ns, s.acc_mps2, s.gyro_rps.map(|g| g * 180.0 / std::f64::consts::PI)))
-        .collect();
-    let mut p: Pipeline = Pipeline::new(None, PipelineConfig::default()).expect("pipeline");
-    circle.iter().for_each(|s| {
-        p.push(s);
-    });
-    assert_eq!(p.gyro_units_problem(), None);
+    // As a vehicle, the sustained-rate test is first: the circle's 0.2 rad/s of yaw reads 11.5
+    // "rad/s", which no car turns at for a second.
+    let o = run_as(&rolling(60.0, deg), 0);
+    match o.pipeline.gyro_units_problem() {
+        Some(GyroUnitsEvidence::SustainedRate { seconds, min_rps, .. }) => {
+            assert!(seconds >= 1.0 && (min_rps - 0.2 * deg).abs() < 0.5, "{seconds} s, {min_rps} rad/s")
+        }
+        other => panic!("expected the sustained-rate evidence, got {other:?}"),
+    }
+    // A turn about the vertical alone: the plain circle in deg/s is caught as a vehicle (the
+    // sustained rate); as a drone nothing can tell the units apart below the over-range limit (a
+    // limit of the check: the drone has neither the tilt nor the sustained-rate test).
+    let circle: Vec<ImuSample> =
+        stream(60.0).into_iter().map(|s| ImuSample::new(s.t_ns, s.acc_mps2, s.gyro_rps.map(|g| g * deg))).collect();
+    for (carrier, caught) in [(0, true), (3, false)] {
+        let cfg = PipelineConfig { carrier, ..PipelineConfig::default() };
+        let mut p: Pipeline = Pipeline::new(None, cfg).expect("pipeline");
+        circle.iter().for_each(|s| {
+            p.push(s);
+        });
+        assert_eq!(p.gyro_units_problem().is_some(), caught, "carrier {carrier}: {:?}", p.gyro_units_problem());
+    }
 }

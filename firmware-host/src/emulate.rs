@@ -15,7 +15,7 @@
 //! Like a real sensor, a real-time emulator does not wait for a slow or absent reader: frames
 //! that cannot be written within 100 ms of their deadline, or while no reader has the pty open,
 //! are dropped and counted. With `--speed 0` it goes as fast as the reader takes the bytes and
-//! drops nothing.
+//! drops nothing. `--faults` injects lost, corrupt, stale and NaN frames on purpose.
 
 use std::io::{IsTerminal, Write};
 use std::path::PathBuf;
@@ -70,6 +70,75 @@ pub struct EmulateArgs {
     /// After the last sample start again from the first; timestamps and frame numbers go on.
     #[arg(long = "loop")]
     pub looping: bool,
+    /// Inject faults, to rehearse a reader's bad-input handling over the wire: a comma-separated
+    /// list of `KIND@N`, each hitting every N-th frame (frames N-1, 2N-1, ...; N >= 2), at most
+    /// one fault a frame (the first of drop, corrupt, stale, nan that hits it). `drop`: the frame
+    /// is not sent (a sequence gap); `corrupt`: one byte of its payload is flipped (a checksum
+    /// failure, and a gap); `stale`: it carries the timestamp of the last frame sent intact (time
+    /// not advancing); `nan`: its x specific force is NaN. The counts are printed at the end.
+    #[arg(long, value_parser = parse_faults)]
+    pub faults: Option<Faults>,
+}
+
+/// `--faults`: the period of each kind of injected fault (0: none).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Faults {
+    pub drop: u64,
+    pub corrupt: u64,
+    pub stale: u64,
+    pub nan: u64,
+}
+
+/// One injected fault.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Fault {
+    Drop,
+    Corrupt,
+    Stale,
+    Nan,
+}
+
+impl Faults {
+    /// The fault frame `k` gets, if any.
+    pub fn at(&self, k: u64) -> Option<Fault> {
+        let hits = |n: u64| n >= 2 && (k + 1) % n == 0;
+        [(self.drop, Fault::Drop), (self.corrupt, Fault::Corrupt), (self.stale, Fault::Stale), (self.nan, Fault::Nan)]
+            .into_iter()
+            .find(|(n, _)| hits(*n))
+            .map(|(_, f)| f)
+    }
+}
+
+fn parse_faults(s: &str) -> std::result::Result<Faults, String> {
+    let mut f = Faults::default();
+    for item in s.split(',').map(str::trim) {
+        let (kind, every) = item.split_once('@').ok_or_else(|| format!("`{item}`: KIND@N, e.g. nan@500"))?;
+        let n: u64 = every.parse().map_err(|_| format!("`{item}`: N must be a whole number"))?;
+        if n < 2 {
+            return Err(format!("`{item}`: N must be 2 or more"));
+        }
+        let slot = match kind {
+            "drop" => &mut f.drop,
+            "corrupt" => &mut f.corrupt,
+            "stale" => &mut f.stale,
+            "nan" => &mut f.nan,
+            _ => return Err(format!("`{kind}`: the kinds are drop, corrupt, stale, nan")),
+        };
+        if *slot != 0 {
+            return Err(format!("`{kind}` given twice"));
+        }
+        *slot = n;
+    }
+    Ok(f)
+}
+
+/// Faults injected so far.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Injected {
+    pub drop: u64,
+    pub corrupt: u64,
+    pub stale: u64,
+    pub nan: u64,
 }
 
 /// Nominal IMU period when a sequence has a single sample, ns (200 Hz).
@@ -279,7 +348,7 @@ pub fn run(args: &EmulateArgs) -> Result<()> {
         eprintln!("mosaic emulate: reader connected, playing");
     }
 
-    let stats = play(&playlist, &mut sink, args.speed)?;
+    let (stats, injected) = play(&playlist, &mut sink, args.speed, args.faults.unwrap_or_default())?;
     #[cfg(unix)]
     if let Sink::Pty { .. } = sink {
         let until = Instant::now() + PTY_LINGER;
@@ -291,6 +360,12 @@ pub fn run(args: &EmulateArgs) -> Result<()> {
         "mosaic emulate: done: {} frames sent, {} dropped without a reader, {} dropped by a stalled reader, {} late",
         stats.sent, stats.no_reader, stats.stalled, stats.late
     );
+    if args.faults.is_some() {
+        eprintln!(
+            "mosaic emulate: faults injected: drop {}, corrupt {}, stale {}, nan {}",
+            injected.drop, injected.corrupt, injected.stale, injected.nan
+        );
+    }
     Ok(())
 }
 
@@ -330,15 +405,17 @@ fn open_pty() -> Result<Sink> {
     bail!("--pty needs a Unix pseudo-terminal; use --port with a virtual COM port pair instead")
 }
 
-fn play(playlist: &Playlist<'_>, sink: &mut Sink, speed: f64) -> Result<PlayStats> {
+fn play(playlist: &Playlist<'_>, sink: &mut Sink, speed: f64, faults: Faults) -> Result<(PlayStats, Injected)> {
     let mut stats = PlayStats::default();
+    let mut injected = Injected::default();
     let mut frame = [0u8; 64];
+    let mut prev_t_ns: Option<i64> = None;
     let start = Instant::now();
     let tty = std::io::stderr().is_terminal();
     let mut next_status = start + Duration::from_secs(1);
     let mut had_reader = true;
     let mut k = 0u64;
-    while let Some((since_start_ns, sample)) = playlist.frame(k) {
+    while let Some((since_start_ns, mut sample)) = playlist.frame(k) {
         let deadline = if speed > 0.0 {
             let d = start + Duration::from_secs_f64((since_start_ns as f64 * 1e-9 / speed).max(0.0));
             sleep_until(d);
@@ -346,7 +423,36 @@ fn play(playlist: &Playlist<'_>, sink: &mut Sink, speed: f64) -> Result<PlayStat
         } else {
             None
         };
+        let fault = faults.at(k);
+        match fault {
+            Some(Fault::Drop) => {
+                injected.drop += 1;
+                k += 1;
+                continue;
+            }
+            Some(Fault::Stale) => {
+                if let Some(t) = prev_t_ns {
+                    sample.t_ns = t;
+                    injected.stale += 1;
+                }
+            }
+            Some(Fault::Nan) => {
+                sample.acc_mps2[0] = f32::NAN;
+                injected.nan += 1;
+            }
+            Some(Fault::Corrupt) | None => {}
+        }
+        if fault != Some(Fault::Corrupt) {
+            prev_t_ns = Some(sample.t_ns);
+        }
         let n = playlist.protocol.encode(&sample, &mut frame).context("encoding a frame")?;
+        if fault == Some(Fault::Corrupt) && n >= 4 {
+            // A payload byte (before the checksum and, for postcard, the 0x00 delimiter), flipped
+            // to a value that is not 0x00, so the frame stays one frame and fails its check.
+            let b = &mut frame[n - 3];
+            *b ^= if *b ^ 0x55 == 0 { 0xaa } else { 0x55 };
+            injected.corrupt += 1;
+        }
         let outcome = sink.send(&frame[..n], deadline.map(|d| d + MAX_WRITE_LAG))?;
         match outcome {
             Sent::All => {
@@ -390,7 +496,7 @@ fn play(playlist: &Playlist<'_>, sink: &mut Sink, speed: f64) -> Result<PlayStat
     if tty {
         eprintln!();
     }
-    Ok(stats)
+    Ok((stats, injected))
 }
 
 #[cfg(test)]
@@ -431,6 +537,22 @@ mod tests {
         let p = Playlist::new(&s, Protocol::Xbus, false).unwrap();
         assert_eq!(p.frame(0).unwrap().1.t_ns, 0);
         assert_eq!(p.frame(3).unwrap().1.t_ns, 15_000_000);
+    }
+
+    #[test]
+    fn faults_hit_every_nth_frame_one_a_frame() {
+        let f = parse_faults("nan@3,drop@4, stale@6").unwrap();
+        assert_eq!(f, Faults { drop: 4, corrupt: 0, stale: 6, nan: 3 });
+        let got: Vec<Option<Fault>> = (0..12).map(|k| f.at(k)).collect();
+        use Fault::{Drop, Nan, Stale};
+        // Frame 11 is hit by drop (12) and nan and stale: drop comes first; frame 5 by nan and
+        // stale: stale first.
+        let want =
+            [None, None, Some(Nan), Some(Drop), None, Some(Stale), None, Some(Drop), Some(Nan), None, None, Some(Drop)];
+        assert_eq!(got, want);
+        for bad in ["nan", "nan@1", "nan@x", "boom@5", "nan@5,nan@7"] {
+            assert!(parse_faults(bad).is_err(), "{bad}");
+        }
     }
 
     #[test]

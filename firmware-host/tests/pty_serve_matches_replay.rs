@@ -619,3 +619,86 @@ fn pty_serve_records_a_stream_that_replays_to_its_trajectory() {
     assert!(!out.status.success() && stderr.contains("holds a recording already"), "{stderr}");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// Bad input over the wire (`mosaic emulate --faults`): lost, corrupt, stale and NaN frames in
+/// EuRoC's first 20 s are each counted by serve where the README's bad-input policy says, one
+/// for one, and the filter runs through them: every pose finite, and within 2 m of the clean
+/// run's at the end.
+#[test]
+fn pty_serve_counts_every_fault_injected_on_the_wire() {
+    let (dir, seq) = euroc_20s_replayed("mosaic-pty-serve-faults");
+    // No stale frame right after a NaN one within the 4,000 frames: the pipeline does not take a
+    // dropped NaN sample's time, so a stale frame repeating it would advance (stale@131 and
+    // nan@97 meet at frame 2619).
+    let (drop, corrupt, stale, nan) = (211u64, 173u64, 139u64, 97u64);
+    // The emulator's rule: every N-th frame, the first kind that hits it.
+    let (mut n_drop, mut n_corrupt, mut n_stale, mut n_nan, mut gaps) = (0u64, 0u64, 0u64, 0u64, 0u64);
+    let mut lost_before = false;
+    for k in 0..4000u64 {
+        let hit = |n: u64| (k + 1) % n == 0;
+        let lost = hit(drop) || hit(corrupt);
+        if hit(drop) {
+            n_drop += 1;
+        } else if hit(corrupt) {
+            n_corrupt += 1;
+        } else if hit(stale) {
+            n_stale += 1;
+        } else if hit(nan) {
+            n_nan += 1;
+        }
+        gaps += u64::from(lost && !lost_before);
+        lost_before = lost;
+    }
+    let (stats, clean_stats) = (dir.join("stats.json"), dir.join("clean.json"));
+    let (mut emu, pty) = {
+        let mut emu = mosaic()
+            .args(["emulate", "--pty", "--speed", "0", "--protocol", "postcard", "--seq"])
+            .arg(&seq)
+            .arg("--faults")
+            .arg(format!("drop@{drop},corrupt@{corrupt},stale@{stale},nan@{nan}"))
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap();
+        let mut first = String::new();
+        BufReader::new(emu.stdout.take().unwrap()).read_line(&mut first).unwrap();
+        (emu, first.trim().to_string())
+    };
+    let serve = mosaic()
+        .args(["serve", "--exit-on-disconnect", "--quiet", "--inline", "--protocol", "postcard", "--port", &pty])
+        .args(["--tum", dir.join("faults.tum").to_str().unwrap(), "--stats-json", stats.to_str().unwrap()])
+        .output()
+        .unwrap();
+    let emu_out = emu.wait_with_output().unwrap();
+    assert!(serve.status.success(), "serve: {}", String::from_utf8_lossy(&serve.stderr));
+    let emu_err = String::from_utf8_lossy(&emu_out.stderr);
+    let said = format!("faults injected: drop {n_drop}, corrupt {n_corrupt}, stale {n_stale}, nan {n_nan}");
+    assert!(emu_err.contains(&said), "{said} not in:\n{emu_err}");
+    let doc: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&stats).unwrap()).unwrap();
+    let (c, src) = (&doc["pipeline"], &doc["source"]);
+    let n = |v: &serde_json::Value| v.as_u64().unwrap_or_else(|| panic!("not a count: {v}"));
+    assert_eq!(n(&src["corrupt_frames"]), n_corrupt, "{src}");
+    assert_eq!((n(&src["dropped_frames"]), n(&src["seq_gaps"])), (n_drop + n_corrupt, gaps), "{src}");
+    assert_eq!(n(&src["non_finite"]), n_nan, "{src}");
+    assert_eq!(n(&c["samples_in"]), 4000 - n_drop - n_corrupt, "{c}");
+    assert_eq!((n(&c["dropped_non_finite"]), n(&c["dropped_time_not_advancing"])), (n_nan, n_stale), "{c}");
+    let dropped = n(&c["dropped_non_finite"]) + n(&c["dropped_time_not_advancing"]);
+    assert!(n(&c["samples_used"]) + dropped <= n(&c["samples_in"]), "{c}");
+    let faulty = tum(&dir.join("faults.tum"), false);
+    let (_, clean) =
+        serve_over_pty(&seq, "postcard", &dir.join("clean.tum"), &["--stats-json", clean_stats.to_str().unwrap()]);
+    let last = |rows: &[String]| -> [f64; 3] {
+        let f: Vec<f64> = rows.last().unwrap().split(' ').skip(1).take(3).map(|x| x.parse().unwrap()).collect();
+        [f[0], f[1], f[2]]
+    };
+    for row in &faulty {
+        assert!(row.split(' ').all(|x| x.parse::<f64>().is_ok_and(f64::is_finite)), "{row}");
+    }
+    let (a, b) = (last(&faulty), last(&clean));
+    let d = ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt();
+    eprintln!("final position {d} m from the clean run's; {} poses against {}", faulty.len(), clean.len());
+    // Measured: 0.65 m (each lost or dropped sample shifts the windows after it); IMU-only dead
+    // reckoning drifts tens of metres in these 20 s.
+    assert!(d < 2.0, "final position {d} m from the clean run's");
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -369,11 +369,6 @@ fn resample_gt(poses: &[Pose], imu: &[ImuSample]) -> Vec<GtState> {
     out
 }
 
-/// Reads a comma-separated table whose first column is an integer timestamp (ns, parsed exactly:
-/// f64 loses nanoseconds beyond 2^53) followed by `cols` numeric columns.
-///
-/// With `header`, the first line must equal it and every row has exactly `cols` values (the
-/// canonical files); without, `#` lines are comments and extra columns are ignored (EuRoC/ASL).
 /// `meta.json`'s `initial_state` for `"init": "given"`: `{"t_ns", "q_wb_wxyz" [w, x, y, z],
 /// "v_w_mps" [3], "p_w_m" [3]}` (world frame, z up), checked as [`InitialState::new`] checks it.
 fn given_state(path: &Path, meta: &serde_json::Value) -> Result<InitialState, Error> {
@@ -394,6 +389,11 @@ fn given_state(path: &Path, meta: &serde_json::Value) -> Result<InitialState, Er
     InitialState::new(t_ns, q, v, p).map_err(|e| Error::file(path, format!("initial_state: {e}")))
 }
 
+/// Reads a comma-separated table whose first column is an integer timestamp (ns, parsed exactly:
+/// f64 loses nanoseconds beyond 2^53) followed by `cols` numeric columns.
+///
+/// With `header`, the first line must equal it and every row has exactly `cols` values (the
+/// canonical files); without, `#` lines are comments and extra columns are ignored (EuRoC/ASL).
 fn read_timed_rows(path: &Path, header: Option<&[&str]>, cols: usize) -> Result<Vec<(i64, Vec<f64>)>, Error> {
     let text = std::fs::read_to_string(path).map_err(|e| Error::file(path, format!("cannot read: {e}")))?;
     let mut lines = text.lines().enumerate();

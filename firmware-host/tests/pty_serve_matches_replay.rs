@@ -53,6 +53,17 @@ fn f32_sequence(dir: &Path, n: usize) {
     f32_sequence_of(dir, "euroc_V1_01_easy", n, meta);
 }
 
+/// EuRoC's first 20 s as [`f32_sequence`], stamped 2.5 ms apart: a 400 Hz IMU.
+fn f32_sequence_at_400_hz(dir: &Path) {
+    f32_sequence(dir, 4000);
+    let t0 = std::cell::Cell::new(None);
+    rewrite_imu(dir, |t, _| {
+        let first = *t0.get().get_or_insert(t);
+        t0.set(Some(first));
+        first + (t - first) / 2
+    });
+}
+
 /// Serves `seq` from `mosaic emulate --pty` with `protocol` into a TUM file, the network inline
 /// and the stream as fast as it goes; returns the serve process's stdout (JSON lines) and the TUM
 /// rows.
@@ -79,11 +90,23 @@ fn serve_over_pty_at(seq: &Path, protocol: &str, speed: &str, out_tum: &Path, ex
 
 /// Starts `mosaic emulate --pty` on `seq`; returns the process and the pty path it printed.
 fn emulate(seq: &Path, protocol: &str, speed: &str) -> (std::process::Child, String) {
+    emulate_with(seq, protocol, speed, &[], Stdio::null())
+}
+
+/// [`emulate`] with `extra` arguments and its stderr going to `stderr`.
+fn emulate_with(
+    seq: &Path,
+    protocol: &str,
+    speed: &str,
+    extra: &[&str],
+    stderr: Stdio,
+) -> (std::process::Child, String) {
     let mut emu = mosaic()
         .args(["emulate", "--pty", "--speed", speed, "--protocol", protocol, "--seq"])
         .arg(seq)
+        .args(extra)
         .stdout(Stdio::piped())
-        .stderr(Stdio::null())
+        .stderr(stderr)
         .spawn()
         .unwrap();
     let mut first = String::new();
@@ -324,13 +347,7 @@ fn pty_serve_warns_about_set_up_mistakes_and_resamples_when_told_or_asked_to_mea
     assert_eq!(doc["gyro_units_suspect"]["OverRange"]["samples"], 10, "{doc}");
     // 20 s of samples stamped 2.5 ms apart (a 400 Hz IMU): poses, but no window updates.
     let fast = dir.join("fast");
-    f32_sequence(&fast, 4000);
-    let t0 = std::cell::Cell::new(None);
-    rewrite_imu(&fast, |t, _| {
-        let first = *t0.get().get_or_insert(t);
-        t0.set(Some(first));
-        first + (t - first) / 2
-    });
+    f32_sequence_at_400_hz(&fast);
     let (stdout, stderr, doc) = serve_capturing_stderr(&fast, &dir.join("fast.json"), &[]);
     assert!(stdout.lines().count() > 3000, "poses from the 400 Hz stream: {}", stdout.lines().count());
     assert!(stderr.contains("timestamps give 400 Hz"), "{stderr}");
@@ -592,13 +609,7 @@ fn pty_serve_records_a_stream_that_replays_to_its_trajectory() {
     // The same 20 s as a 400 Hz IMU served with --imu-rate-hz 400: recorded at 400 Hz (before
     // the resampling), and replay, which resamples it the same way, gives serve's trajectory.
     let fast = dir.join("fast");
-    f32_sequence(&fast, 4000);
-    let t0 = std::cell::Cell::new(None);
-    rewrite_imu(&fast, |t, _| {
-        let first = *t0.get().get_or_insert(t);
-        t0.set(Some(first));
-        first + (t - first) / 2
-    });
+    f32_sequence_at_400_hz(&fast);
     let rec_fast = dir.join("recorded_fast");
     let extra = ["--imu-rate-hz", "400", "--record", rec_fast.to_str().unwrap()];
     let (_, served_fast) = serve_over_pty(&fast, "postcard", &dir.join("serve_fast.tum"), &extra);
@@ -650,20 +661,8 @@ fn pty_serve_counts_every_fault_injected_on_the_wire() {
         lost_before = lost;
     }
     let (stats, clean_stats) = (dir.join("stats.json"), dir.join("clean.json"));
-    let (mut emu, pty) = {
-        let mut emu = mosaic()
-            .args(["emulate", "--pty", "--speed", "0", "--protocol", "postcard", "--seq"])
-            .arg(&seq)
-            .arg("--faults")
-            .arg(format!("drop@{drop},corrupt@{corrupt},stale@{stale},nan@{nan}"))
-            .stdout(Stdio::piped())
-            .stderr(Stdio::piped())
-            .spawn()
-            .unwrap();
-        let mut first = String::new();
-        BufReader::new(emu.stdout.take().unwrap()).read_line(&mut first).unwrap();
-        (emu, first.trim().to_string())
-    };
+    let faults = format!("drop@{drop},corrupt@{corrupt},stale@{stale},nan@{nan}");
+    let (emu, pty) = emulate_with(&seq, "postcard", "0", &["--faults", &faults], Stdio::piped());
     let serve = mosaic()
         .args(["serve", "--exit-on-disconnect", "--quiet", "--inline", "--protocol", "postcard", "--port", &pty])
         .args(["--tum", dir.join("faults.tum").to_str().unwrap(), "--stats-json", stats.to_str().unwrap()])

@@ -110,8 +110,10 @@ typedef struct MosaicOptions {
      * reference velocities given to mosaic_pipeline_push_reference; each round trains the
      * adapter on the 64 buffered windows the router finds least like the expected carrier, keeps
      * the result only if held-back and source-domain windows did not get worse, and the push
-     * swaps a kept adapter in between windows. The network runs inline (MOSAIC_INFERENCE_THREAD
-     * is refused) and adapter_path must be NULL. */
+     * swaps a kept adapter in between windows. With MOSAIC_INFERENCE_THREAD each window's
+     * result comes back with what the adaptation trains on, and kept adapters go to the
+     * inference thread's network, which swaps them in before its next window. adapter_path must
+     * be NULL. */
     const char *adapt_checkpoint;
     /* Least time between the starts of two adaptation rounds, s; 0: back to back (a core busy
      * with training). mosaic_options_init: 1.25, a round per new window. */

@@ -64,7 +64,10 @@ impl MosaicPipeline {
             w.submit(&self.pipeline);
         }
         if let Some((_, feed)) = self.online.as_mut() {
-            feed.after_push(&mut self.pipeline).map_err(msg)?;
+            match self.worker.as_mut() {
+                Some(w) => feed.after_worker_apply(&self.pipeline, w).map_err(msg)?,
+                None => feed.after_push(&mut self.pipeline).map_err(msg)?,
+            };
         }
         Ok(pose.map(|mut p| {
             p.updated |= applied;
@@ -233,10 +236,6 @@ pub fn open(o: &Options) -> Result<MosaicPipeline, String> {
     if o.ort_threads > MAX_ORT_THREADS {
         return Err(format!("ort_threads {}: at most {MAX_ORT_THREADS}, or 0 for one", o.ort_threads));
     }
-    if o.adapt_checkpoint.is_some() && o.has(MOSAIC_INFERENCE_THREAD) {
-        return Err("online adaptation (adapt_checkpoint) runs the network inline: leave MOSAIC_INFERENCE_THREAD out"
-            .to_string());
-    }
     if o.adapt_checkpoint.is_some() && o.adapter.is_some() {
         return Err(
             "online adaptation starts from adapt_checkpoint when that file exists: leave adapter_path out".to_string()
@@ -276,10 +275,17 @@ pub fn open(o: &Options) -> Result<MosaicPipeline, String> {
     };
     let (pipeline, worker) = if o.has(MOSAIC_INFERENCE_THREAD) {
         let pipeline = Pipeline::new(None, cfg.for_model_elsewhere(&model)).map_err(msg)?;
-        let worker = InferenceWorker::with_setup(model, || {
+        let setup = || {
             below_the_caller();
             Ok(())
-        })
+        };
+        // Online adaptation trains on each window's adapter cache row, which then comes back
+        // with the window's result.
+        let worker = if o.adapt_checkpoint.is_some() {
+            InferenceWorker::with_cache_capture(model, setup)
+        } else {
+            InferenceWorker::with_setup(model, setup)
+        }
         .map_err(msg)?;
         (pipeline, Some(worker))
     } else {

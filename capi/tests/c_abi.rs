@@ -635,6 +635,27 @@ fn c_online_adaptation_trains_from_reference_velocities_and_resumes_from_its_che
     assert_eq!(a["resumed_from"], ckpt.display().to_string(), "{a}");
     assert!(a["feed"]["theta_swaps"].as_u64().unwrap() >= 1, "{a}");
     assert!(head(&resumed) != head(&initial), "the resumed adapter changed nothing in the first 10 s");
+
+    // The same with the network on the inference thread (a new checkpoint): every window whose
+    // result was applied is captured and labelled, rounds run, and the kept adapters (and the
+    // initial one) reach the inference thread's network.
+    let ckpt_thread = dir.join("online_thread.ckpt");
+    let env = [
+        ("MOSAIC_TEST_ADAPT_CHECKPOINT", ckpt_thread.as_path()),
+        ("MOSAIC_TEST_REFERENCE", reference.as_path()),
+        ("MOSAIC_TEST_MIN_ROUNDS", Path::new("6")),
+    ];
+    let ((status, lines), _) = run_c_env(&exe, &bundle, "drone", &csv, &["0", "1", "2000"], &env);
+    let (a, w) = (&status["adaptation"], &status["inference_worker"]);
+    eprintln!("{a}\n{w}");
+    let n = |v: &serde_json::Value| v.as_u64().unwrap_or_else(|| panic!("not a count: {v}"));
+    let applied = n(&w["applied"]);
+    assert!(applied >= 25 && n(&a["feed"]["windows_seen"]) == applied, "{applied} applied: {a}");
+    assert!(n(&a["feed"]["windows_queued"]) + 4 >= applied && n(&a["rounds"]) >= 6, "{a}");
+    assert!(n(&a["rounds_kept"]) >= 1 && ckpt_thread.is_file(), "{a}");
+    let (offered, swapped) = (n(&a["feed"]["theta_swaps"]), n(&w["theta_swaps"]));
+    assert!(offered >= 2 && (2..=offered).contains(&swapped) && n(&w["theta_errors"]) == 0, "{a}\n{w}");
+    assert!(lines.len() > 7000, "{} poses", lines.len());
     let _ = std::fs::remove_dir_all(&dir);
 }
 

@@ -3,7 +3,8 @@
 //! samples as a 400 Hz IMU through the resampler, and with the network on its own thread, counted
 //! by a global allocator on the pushing thread, each push followed by a read of the last window,
 //! and with online adaptation (references pushed at 20 Hz, rounds and theta swaps during the
-//! counted stretch); an error return (a null argument) is counted apart.
+//! counted stretch), inline and with the network on its own thread; an error return (a null
+//! argument) is counted apart.
 #![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
 #[path = "../../runtime/tests/common/thread_alloc.rs"]
@@ -52,6 +53,7 @@ fn c_push_allocates_nothing_after_the_first_window() {
         (400.0, &at_400, 0.5, false, false),
         (0.0, &rows, 1.0, true, false),
         (0.0, &rows, 1.0, false, true),
+        (0.0, &rows, 1.0, true, true),
     ] {
         let flags = if thread { mosaic_edge::MOSAIC_INFERENCE_THREAD } else { 0 };
         let options = mosaic_edge::Options {

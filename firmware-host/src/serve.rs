@@ -100,8 +100,9 @@ pub struct ServeArgs {
     #[arg(long)]
     pub stats_json: Option<PathBuf>,
     /// Online adaptation: the adapter checkpoint an adaptation thread (nice 10) writes after each
-    /// round it keeps, and resumes from when it exists. Needs `--reference` and `--inline` (the
-    /// windows are captured on the reading thread) and no `--adapter`.
+    /// round it keeps, and resumes from when it exists. Needs `--reference` and no `--adapter`.
+    /// With the inference worker, each window's adapter cache row comes back with its result and
+    /// kept adapters go to the worker's model; with `--inline` both happen on the reading thread.
     #[arg(long, requires = "reference")]
     pub adapt_checkpoint: Option<PathBuf>,
     /// The reference velocities that label online adaptation's windows: a file or FIFO of CSV
@@ -321,16 +322,23 @@ fn place_reading_thread(args: &ServeArgs) -> Result<ThreadPlacement> {
 /// Starts the worker thread with `model`: pinned like the reading thread (inherited) and at
 /// SCHED_OTHER nice 10 (explicitly, since a SCHED_FIFO reading thread passes its policy on).
 /// Returns the worker, where it runs, and why its priority could not be lowered (not Linux).
+/// With `capture`, each result carries its window's adapter cache row (online adaptation).
 fn start_worker(
     model: mosaic_runtime::model::MosaicModel,
+    capture: bool,
 ) -> Result<(InferenceWorker, ThreadPlacement, Option<String>)> {
     let (tx, rx) = std::sync::mpsc::channel();
-    let worker = InferenceWorker::with_setup(model, move || {
+    let setup = move || {
         let lowered = mosaic_sched::set_low_priority(mosaic_sched::LowPriority::Nice(10));
         // The receiver waits for this message right after the set-up; it cannot be gone.
         let _ = tx.send((ThreadPlacement::current(), lowered.err()));
         Ok(())
-    })?;
+    };
+    let worker = if capture {
+        InferenceWorker::with_cache_capture(model, setup)?
+    } else {
+        InferenceWorker::with_setup(model, setup)?
+    };
     let (placement, warning) = rx.recv().context("the inference worker thread did not report its placement")?;
     Ok((worker, placement, warning))
 }
@@ -564,10 +572,6 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
         .with_context(|| format!("unknown carrier `{}`", args.carrier))?;
     if args.adapt_checkpoint.is_some() {
         anyhow::ensure!(
-            args.inline,
-            "--adapt-checkpoint captures the network's windows on the reading thread: add --inline"
-        );
-        anyhow::ensure!(
             args.adapter.is_none(),
             "--adapt-checkpoint starts from its checkpoint when it exists: leave --adapter out"
         );
@@ -621,7 +625,7 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
     } else {
         // The pipeline leaves due windows pending; the worker owns the model.
         let pipe = Pipeline::new(None, cfg.for_model_elsewhere(&model))?;
-        let (worker, placement, warning) = start_worker(model)?;
+        let (worker, placement, warning) = start_worker(model, online.is_some())?;
         if let Some(w) = warning {
             eprintln!("[serve] the worker thread keeps the reading thread's priority: {w}");
         }
@@ -740,7 +744,10 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
             samples += 1;
             net.after_push(&pipe, samples, t0);
             if let Some(o) = online.as_mut() {
-                o.after_push(&mut pipe)?;
+                match &mut net {
+                    Network::Inline { .. } => o.after_push(&mut pipe)?,
+                    Network::Worker { worker, .. } => o.after_worker_apply(&pipe, worker)?,
+                }
             }
             routing.observe(&pipe);
             if let Some(mut p) = pose {

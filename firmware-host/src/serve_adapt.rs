@@ -17,6 +17,7 @@ use mosaic_runtime::adapt::{
     AdaptFeed, AdaptationStatus, FinishRounds, LearnerConfig, OnlineAdaptation, OnlineConfig, RefSample,
 };
 use mosaic_runtime::bundle::Bundle;
+use mosaic_runtime::inference_worker::InferenceWorker;
 use mosaic_runtime::onnx::OrtRuntime;
 use mosaic_runtime::pipeline::Pipeline;
 
@@ -133,9 +134,17 @@ impl ServeAdaptation {
         }
     }
 
-    /// After a sample: capture the window the push ran, complete labels, swap a kept adapter in.
+    /// After a sample, the network inline: capture the window the push ran, complete labels,
+    /// swap a kept adapter in.
     pub fn after_push(&mut self, pipe: &mut Pipeline) -> Result<()> {
         self.feed.after_push(pipe)?;
+        Ok(())
+    }
+
+    /// After a sample, the network on the inference worker (made with cache capture): capture
+    /// the window whose result was applied, complete labels, offer a kept adapter to the worker.
+    pub fn after_worker_apply(&mut self, pipe: &Pipeline, worker: &mut InferenceWorker) -> Result<()> {
+        self.feed.after_worker_apply(pipe, worker)?;
         Ok(())
     }
 

@@ -305,7 +305,7 @@ mod tests {
             serde_json::from_str(&std::fs::read_to_string(dir.join("meta.json")).unwrap()).unwrap();
         assert_eq!((m["rate_hz"].as_f64(), m["samples"].as_u64()), (Some(400.0), Some(500)), "{m}");
         assert_eq!(m["source"]["files"][0], "/dev/ttyUSB0", "{m}");
-        let again = Recorder::start(&dir, source(), None).err().expect("a second recording is refused");
+        let Err(again) = Recorder::start(&dir, source(), None) else { panic!("a second recording was not refused") };
         assert!(again.to_string().contains("holds a recording already"), "{again}");
         let _ = std::fs::remove_dir_all(&dir);
     }
@@ -324,12 +324,12 @@ mod tests {
         m["initial_state"] =
             serde_json::json!({"t_ns": 0, "q_wb_wxyz": [0, 0, 0, 0], "v_w_mps": [0, 0, 0], "p_w_m": [0, 0, 0]});
         std::fs::write(&meta, m.to_string()).unwrap();
-        let e = Sequence::load(&dir, None).err().expect("a zero quaternion is refused");
+        let e = Sequence::load(&dir, None).expect_err("a zero quaternion is refused");
         assert!(e.to_string().contains("norm is 0.0000"), "{e}");
         m["initial_state"] =
             serde_json::json!({"t_ns": 0, "q_wb_wxyz": [1, 0, 0], "v_w_mps": [0, 0, 0], "p_w_m": [0, 0, 0]});
         std::fs::write(&meta, m.to_string()).unwrap();
-        let e = Sequence::load(&dir, None).err().expect("three numbers for a quaternion are refused");
+        let e = Sequence::load(&dir, None).expect_err("three numbers for a quaternion are refused");
         assert!(e.to_string().contains("q_wb_wxyz"), "{e}");
         let _ = std::fs::remove_dir_all(&dir);
     }

@@ -413,13 +413,14 @@ fn pty_serve_warns_about_set_up_mistakes_and_resamples_when_told_or_asked_to_mea
     let _ = std::fs::remove_dir_all(&dir);
 }
 
-/// Online adaptation on a live stream: `serve --inline --adapt-checkpoint --reference FIFO` with
-/// EuRoC's first 20 s at 2x real time and the ground truth's velocity and yaw at 20 Hz as the
-/// reference (a header line first), written into a FIFO by another thread once serve runs.
-/// Every reference line but the header is kept, every window the network ran is labelled and
-/// handed to the adaptation thread, rounds run (back to back here, and 3 more after the stream,
-/// `--adapt-final-rounds`). Without `--inline` it is refused, naming the flag, as is a reference
-/// path that does not exist.
+/// Online adaptation on a live stream: `serve --adapt-checkpoint --reference FIFO` with EuRoC's
+/// first 20 s at 2x real time and the ground truth's velocity and yaw at 20 Hz as the reference
+/// (a header line first), written into a FIFO by another thread once serve runs; with the
+/// network inline and on the inference worker. Every reference line but the header is kept,
+/// every window the network ran is labelled and handed to the adaptation thread, rounds run
+/// (back to back here, and 3 more after the stream, `--adapt-final-rounds`); on the worker, every
+/// applied result's window is captured and the initial adapter reaches the worker's model. A
+/// reference path that does not exist is refused.
 #[test]
 fn pty_serve_adapts_online_from_a_reference_stream() {
     let (dir, seq) = euroc_20s_replayed("mosaic-pty-serve-adapt");
@@ -431,57 +432,62 @@ fn pty_serve_adapts_online_from_a_reference_stream() {
         reference += &format!("{},{},{},{},{yaw}\n", g.t_ns, v[0], v[1], v[2]);
         refs += 1;
     }
-    let ref_path = dir.join("reference.fifo");
-    let made = Command::new("mkfifo").arg(&ref_path).status().unwrap();
-    assert!(made.success(), "mkfifo");
-    // The writer, as another process would be: it opens the FIFO (blocking until serve's reader
-    // has it open too) and writes every line.
-    let fifo = ref_path.clone();
-    let writer = std::thread::spawn(move || std::fs::write(&fifo, reference).unwrap());
-    let (ckpt, stats) = (dir.join("online.ckpt"), dir.join("stats.json"));
-    let extra = [
-        "--inline",
-        "--adapt-checkpoint",
-        ckpt.to_str().unwrap(),
-        "--reference",
-        ref_path.to_str().unwrap(),
-        "--adapt-round-interval-s",
-        "0",
-        "--adapt-final-rounds",
-        "3",
-        "--stats-json",
-        stats.to_str().unwrap(),
-    ];
-    let (_, poses) = serve_over_pty_at(&seq, "postcard", "2", &dir.join("serve.tum"), &extra);
-    writer.join().unwrap();
-    assert!(poses.len() > 3000, "{} poses", poses.len());
-    let s: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&stats).unwrap()).unwrap();
-    let a = &s["adaptation"];
-    eprintln!("{a}");
-    let n = |v: &serde_json::Value| v.as_u64().unwrap_or_else(|| panic!("not a count: {v} in {a}"));
-    assert_eq!(n(&a["reference_lines"]), refs + 1, "{a}");
-    assert_eq!(n(&a["reference_lines_unparsed"]), 1, "the header: {a}");
-    assert_eq!(n(&a["feed"]["reference_accepted"]), refs, "{a}");
-    let windows = n(&s["pipeline"]["windows"]);
-    assert!(windows >= 10 && n(&a["feed"]["windows_seen"]) == windows, "{windows} windows: {a}");
-    assert!(n(&a["feed"]["windows_queued"]) + 1 >= windows, "{a}");
-    // Rounds while the stream ran depend on how fast this machine trains; three follow it.
-    assert!(n(&a["rounds"]) >= 3 && a["running"] == false, "{a}");
-
-    // The worker owns the model elsewhere: refused.
-    let (mut emu, pty) = emulate(&seq, "postcard", "0");
-    let out = mosaic()
-        .args(["serve", "--exit-on-disconnect", "--quiet", "--protocol", "postcard", "--port", &pty])
-        .args(&extra[1..5])
-        .output()
-        .unwrap();
-    let _ = emu.kill();
-    let _ = emu.wait();
-    let stderr = String::from_utf8_lossy(&out.stderr);
-    assert!(!out.status.success() && stderr.contains("--inline"), "{stderr}");
+    for inline in [true, false] {
+        let tag = if inline { "inline" } else { "worker" };
+        let ref_path = dir.join(format!("reference_{tag}.fifo"));
+        let made = Command::new("mkfifo").arg(&ref_path).status().unwrap();
+        assert!(made.success(), "mkfifo");
+        // The writer, as another process would be: it opens the FIFO (blocking until serve's
+        // reader has it open too) and writes every line.
+        let (fifo, lines) = (ref_path.clone(), reference.clone());
+        let writer = std::thread::spawn(move || std::fs::write(&fifo, lines).unwrap());
+        let (ckpt, stats) = (dir.join(format!("online_{tag}.ckpt")), dir.join(format!("stats_{tag}.json")));
+        let mut extra = vec![
+            "--adapt-checkpoint",
+            ckpt.to_str().unwrap(),
+            "--reference",
+            ref_path.to_str().unwrap(),
+            "--adapt-round-interval-s",
+            "0",
+            "--adapt-final-rounds",
+            "3",
+            "--stats-json",
+            stats.to_str().unwrap(),
+        ];
+        if inline {
+            extra.push("--inline");
+        }
+        let (_, poses) = serve_over_pty_at(&seq, "postcard", "2", &dir.join(format!("serve_{tag}.tum")), &extra);
+        writer.join().unwrap();
+        assert!(poses.len() > 3000, "{tag}: {} poses", poses.len());
+        let s: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&stats).unwrap()).unwrap();
+        let a = &s["adaptation"];
+        eprintln!("{tag}: {a}\n{}", s["worker"]);
+        let n = |v: &serde_json::Value| v.as_u64().unwrap_or_else(|| panic!("{tag}: not a count: {v} in {a}"));
+        assert_eq!(n(&a["reference_lines"]), refs + 1, "{tag}: {a}");
+        assert_eq!(n(&a["reference_lines_unparsed"]), 1, "{tag}: the header: {a}");
+        assert_eq!(n(&a["feed"]["reference_accepted"]), refs, "{tag}: {a}");
+        // The windows the network ran: all of them inline, those whose results were applied on
+        // the worker (at 2x real time, every one).
+        let windows = n(&s["pipeline"]["windows"]);
+        let ran = if inline { windows } else { n(&s["worker"]["applied"]) };
+        assert!(
+            windows >= 10 && ran == windows && n(&a["feed"]["windows_seen"]) == ran,
+            "{tag}: {windows} windows: {a}"
+        );
+        assert!(n(&a["feed"]["windows_queued"]) + 1 >= windows, "{tag}: {a}");
+        // Rounds while the stream ran depend on how fast this machine trains; three follow it.
+        assert!(n(&a["rounds"]) >= 3 && a["running"] == false, "{tag}: {a}");
+        if !inline {
+            // The initial adapter, and any kept during the stream, offered and swapped in.
+            let (offered, swapped) = (n(&a["feed"]["theta_swaps"]), n(&s["worker"]["theta_swaps"]));
+            assert!(offered >= 1 && (1..=offered).contains(&swapped), "{a}\n{}", s["worker"]);
+            assert_eq!(n(&s["worker"]["theta_errors"]), 0, "{}", s["worker"]);
+        }
+    }
     let out = mosaic()
         .args(["serve", "--inline", "--protocol", "postcard", "--port", "/dev/null"])
-        .args(["--adapt-checkpoint", ckpt.to_str().unwrap(), "--reference", "/nonexistent-reference.csv"])
+        .args(["--adapt-checkpoint", dir.join("x.ckpt").to_str().unwrap(), "--reference", "/nonexistent-reference.csv"])
         .output()
         .unwrap();
     let stderr = String::from_utf8_lossy(&out.stderr);

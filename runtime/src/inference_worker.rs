@@ -28,7 +28,8 @@
 //!
 //! New adapter parameters (theta) go through a mailbox ([`InferenceWorker::offer_theta`] or a
 //! [`ThetaHandle`] for another thread); the worker swaps them into its model before its next
-//! window.
+//! window. With [`InferenceWorker::with_cache_capture`] each result also carries the window's
+//! adapter cache row, which online adaptation trains on (`adapt::AdaptFeed::after_worker_apply`).
 //!
 //! # Latency of the update
 //! The window's segment updates are applied when [`InferenceWorker::poll_apply`] sees the result:
@@ -123,6 +124,9 @@ struct Slot {
     weights: [f32; K],
     theta: Vec<f32>,
     theta_fresh: bool,
+    /// With [`InferenceWorker::with_cache_capture`]: the window's adapter train-step cache row
+    /// (`MosaicModel::write_cache_row`), for online adaptation; empty otherwise.
+    cache: Vec<f32>,
     setup_error: Option<String>,
 }
 
@@ -195,6 +199,10 @@ pub struct InferenceWorker {
     dropped_missed: u64,
     results_stale: u64,
     last_weights: Option<[f32; K]>,
+    /// The cache row of the last applied window (with cache capture), and whether it has not
+    /// been taken yet.
+    applied_cache: Vec<f32>,
+    applied_cache_fresh: bool,
 }
 
 impl InferenceWorker {
@@ -205,11 +213,30 @@ impl InferenceWorker {
 
     /// Starts the worker thread with `model`; `setup` runs first on that thread (pin it, lower
     /// its priority). A set-up error stops the thread and is returned here.
-    pub fn with_setup<F>(mut model: MosaicModel, setup: F) -> Result<Self, Error>
+    pub fn with_setup<F>(model: MosaicModel, setup: F) -> Result<Self, Error>
+    where
+        F: FnOnce() -> Result<(), String> + Send + 'static,
+    {
+        Self::start(model, setup, false)
+    }
+
+    /// [`InferenceWorker::with_setup`], and each window's adapter train-step cache row is handed
+    /// back with its result ([`InferenceWorker::take_applied_cache_row`]): online adaptation with
+    /// the network on this thread (`adapt::AdaptFeed::after_worker_apply`). The model needs its
+    /// adapter graphs open.
+    pub fn with_cache_capture<F>(model: MosaicModel, setup: F) -> Result<Self, Error>
+    where
+        F: FnOnce() -> Result<(), String> + Send + 'static,
+    {
+        Self::start(model, setup, true)
+    }
+
+    fn start<F>(mut model: MosaicModel, setup: F, capture: bool) -> Result<Self, Error>
     where
         F: FnOnce() -> Result<(), String> + Send + 'static,
     {
         let t = model.window();
+        let cache_len = if capture { model.cache_len() } else { 0 };
         let input_len = model.input_mut()?.len();
         let channels_ok = input_len == t * IMU_CHANNELS || input_len == t * IMU_UP_CHANNELS;
         if !channels_ok || model.vel_l0().len() != t * 3 || model.var_l0().len() != t * 3 {
@@ -226,6 +253,7 @@ impl InferenceWorker {
                 weights: [0.0; K],
                 theta: vec![0.0; model.theta().len()],
                 theta_fresh: false,
+                cache: vec![0.0; cache_len],
                 setup_error: None,
             }),
             cv: Condvar::new(),
@@ -258,6 +286,8 @@ impl InferenceWorker {
             dropped_missed: 0,
             results_stale: 0,
             last_weights: None,
+            applied_cache: vec![0.0; cache_len],
+            applied_cache_fresh: false,
         })
     }
 
@@ -313,7 +343,22 @@ impl InferenceWorker {
         self.last_weights = Some(g.weights);
         let accepted = p.apply_routed_window(&g.vel, &g.var, g.weights)?;
         self.applied += 1;
+        if !self.applied_cache.is_empty() {
+            self.applied_cache.copy_from_slice(&g.cache);
+            self.applied_cache_fresh = true;
+        }
         Ok(Some(accepted))
+    }
+
+    /// With cache capture: the adapter train-step cache row of the window
+    /// [`InferenceWorker::poll_apply`] applied last, once (None after it was taken, before any,
+    /// or without cache capture).
+    pub fn take_applied_cache_row(&mut self) -> Option<&[f32]> {
+        if !self.applied_cache_fresh {
+            return None;
+        }
+        self.applied_cache_fresh = false;
+        Some(&self.applied_cache)
     }
 
     /// Offers new adapter parameters to the worker's model (see [`ThetaHandle::offer`]).
@@ -424,6 +469,9 @@ where
         drop(g);
         let ok = copied && model.infer().is_ok();
         g = lock(&shared.slot);
+        // The cache row is the window's encoder outputs; without it the window is not one the
+        // adaptation can use, so its failure fails the window.
+        let ok = ok && (g.cache.is_empty() || model.write_cache_row(&mut g.cache).is_ok());
         if ok {
             g.vel.copy_from_slice(model.vel_l0());
             g.var.copy_from_slice(model.var_l0());

@@ -249,7 +249,6 @@ int main(int argc, char **argv) {
         {0, "drone", 1000, NULL, 0, NULL, 1.25, "ort_threads"},
         {0, "drone", 0, "/nonexistent-adapter.ckpt", 0, NULL, 1.25, "nonexistent-adapter.ckpt"},
         {0, "drone", 0, argv[3], 0, NULL, 1.25, "not an adapter checkpoint"},
-        {0, "drone", 0, NULL, MOSAIC_INFERENCE_THREAD, "/tmp/mosaic-c-unused.ckpt", 1.25, "inline"},
         {0, "drone", 0, argv[3], 0, "/tmp/mosaic-c-unused.ckpt", 1.25, "leave adapter_path out"},
         {0, "drone", 0, NULL, 0, "/tmp/mosaic-c-unused.ckpt", -1.0, "adapt_round_interval_s"},
     };

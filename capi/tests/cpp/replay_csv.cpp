@@ -119,12 +119,12 @@ int main(int argc, char **argv) {
         carrier.carrier = "submarine";
         mosaic::Options adapter = o;
         adapter.adapter_path = "/nonexistent-adapter.ckpt";
-        // Online adaptation needs the network inline.
-        mosaic::Options threaded = o;
-        threaded.adapt_checkpoint = "/tmp/mosaic-cpp-unused.ckpt";
-        threaded.flags = MOSAIC_INFERENCE_THREAD;
+        // Online adaptation starts from its own checkpoint, not a given adapter.
+        mosaic::Options both = o;
+        both.adapt_checkpoint = "/tmp/mosaic-cpp-unused.ckpt";
+        both.adapter_path = "/tmp/mosaic-cpp-unused-adapter.ckpt";
         if (!refused(missing, "nonexistent-bundle") || !refused(carrier, "unknown carrier") ||
-            !refused(adapter, "nonexistent-adapter.ckpt") || !refused(threaded, "inline")) {
+            !refused(adapter, "nonexistent-adapter.ckpt") || !refused(both, "leave adapter_path out")) {
             std::cerr << "a bad option was not refused with its reason\n";
             return 3;
         }

@@ -36,8 +36,9 @@ use std::time::{Duration, Instant};
 
 use crate::bundle::{sha256_file, Bundle, CARRIERS};
 use crate::checkpoint::Checkpoint;
+use crate::inference_worker::InferenceWorker;
 use crate::onnx::OrtRuntime;
-use crate::pipeline::Pipeline;
+use crate::pipeline::{Pipeline, WindowInfo};
 use crate::Error;
 
 use super::labels::{LabelError, RefSample, ReferenceTrack};
@@ -277,8 +278,41 @@ impl AdaptFeed {
         Ok(ev)
     }
 
+    /// [`AdaptFeed::after_push`] for a pipeline whose network runs on an [`InferenceWorker`]
+    /// (made with [`InferenceWorker::with_cache_capture`]): call it after every push, after
+    /// [`InferenceWorker::poll_apply`]. Captures the window the worker's last applied result was
+    /// for (its cache row comes with the result), completes pending labels, and offers a new
+    /// theta to the worker, which swaps it in before its next window (never waiting).
+    pub fn after_worker_apply<const N: usize>(
+        &mut self,
+        p: &Pipeline<N>,
+        worker: &mut InferenceWorker,
+    ) -> Result<FeedEvent, Error> {
+        let mut ev = FeedEvent::default();
+        if let (Some(info), Some(row)) = (p.last_window(), worker.take_applied_cache_row()) {
+            self.counters.windows_seen += 1;
+            ev.captured = self.capture_row(info, |dst| {
+                dst.len() == row.len() && {
+                    dst.copy_from_slice(row);
+                    true
+                }
+            });
+        }
+        if !self.pending.is_empty() {
+            ev.queued = self.complete_pending();
+        }
+        ev.swapped = self.offer_theta(worker);
+        Ok(ev)
+    }
+
     fn capture<const N: usize>(&mut self, p: &Pipeline<N>) -> bool {
         let (Some(info), Some(model)) = (p.last_window(), p.model()) else { return false };
+        self.capture_row(info, |dst| model.write_cache_row(dst).is_ok())
+    }
+
+    /// Takes a free slot for the window `info` and fills its cache row with `write` (false: the
+    /// row could not be written).
+    fn capture_row(&mut self, info: WindowInfo, write: impl FnOnce(&mut [f32]) -> bool) -> bool {
         self.newest_t_end_ns = self.newest_t_end_ns.max(info.t_end_ns);
         let n = self.shared.slots.len();
         let mut found = None;
@@ -298,7 +332,7 @@ impl AdaptFeed {
         let slot = &self.shared.slots[i];
         let ok = match slot.data.try_lock() {
             Ok(mut d) => {
-                let wrote = model.write_cache_row(&mut d.cache).is_ok();
+                let wrote = write(&mut d.cache);
                 d.t_end_ns = info.t_end_ns;
                 d.t0_ns = info.t_end_ns - (self.window as i64 - 1) * self.dt_ns;
                 d.mismatch = info.mismatch;
@@ -350,6 +384,26 @@ impl AdaptFeed {
             false
         });
         queued
+    }
+
+    /// The worker-side [`AdaptFeed::poll_theta`]: a published theta goes into the worker's
+    /// mailbox (it swaps it in before its next window).
+    fn offer_theta(&mut self, worker: &InferenceWorker) -> Option<u64> {
+        let published = self.shared.published.load(Ordering::Acquire);
+        if published == self.applied_version {
+            return None;
+        }
+        let Ok(mb) = self.shared.mailbox.try_lock() else {
+            self.counters.theta_swap_deferred += 1;
+            return None;
+        };
+        if !worker.offer_theta(&mb.theta) {
+            self.counters.theta_swap_deferred += 1;
+            return None;
+        }
+        self.applied_version = mb.version;
+        self.counters.theta_swaps += 1;
+        Some(mb.version)
     }
 
     fn poll_theta<const N: usize>(&mut self, p: &mut Pipeline<N>) -> Result<Option<u64>, Error> {

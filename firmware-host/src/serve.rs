@@ -458,6 +458,11 @@ impl InitSpec {
     fn at(&self, first_t_ns: i64) -> InitialState {
         InitialState { t_ns: self.t_ns.unwrap_or(first_t_ns - 1), ..self.state }
     }
+
+    /// The state when its time was given (not `first`), known before any sample.
+    fn explicit(&self) -> Option<InitialState> {
+        self.t_ns.map(|t_ns| InitialState { t_ns, ..self.state })
+    }
 }
 
 fn parse_init_state(s: &str) -> std::result::Result<InitSpec, String> {
@@ -612,8 +617,7 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
                 port: args.port.clone(),
                 protocol: format!("{:?}", args.protocol).to_lowercase(),
             };
-            let given = args.init_state.and_then(|spec| spec.t_ns.map(|_| spec.at(0)));
-            Some(Recorder::start(dir, source, given)?)
+            Some(Recorder::start(dir, source, args.init_state.and_then(|spec| spec.explicit()))?)
         }
         None => None,
     };

@@ -262,7 +262,7 @@ impl InferenceWorker {
         let worker_shared = Arc::clone(&shared);
         let thread = std::thread::Builder::new()
             .name("mosaic-infer".into())
-            .spawn(move || worker_main(&worker_shared, &mut model, setup))
+            .spawn(move || worker_main(&worker_shared, &mut model, vec![0.0; cache_len], setup))
             .map_err(|e| Error::Config(format!("cannot start the inference worker thread: {e}")))?;
         let mut g = lock(&shared.slot);
         while g.state == State::Starting {
@@ -344,7 +344,8 @@ impl InferenceWorker {
         let accepted = p.apply_routed_window(&g.vel, &g.var, g.weights)?;
         self.applied += 1;
         if !self.applied_cache.is_empty() {
-            self.applied_cache.copy_from_slice(&g.cache);
+            // The buffers trade places (no copy on this thread); the worker fills the slot's anew.
+            std::mem::swap(&mut self.applied_cache, &mut g.cache);
             self.applied_cache_fresh = true;
         }
         Ok(Some(accepted))
@@ -428,7 +429,9 @@ impl Drop for InferenceWorker {
     }
 }
 
-fn worker_main<F>(shared: &Shared, model: &mut MosaicModel, setup: F)
+/// `row`: the worker's own cache-row buffer (empty without cache capture), filled outside the
+/// lock and traded with the slot's under it.
+fn worker_main<F>(shared: &Shared, model: &mut MosaicModel, mut row: Vec<f32>, setup: F)
 where
     F: FnOnce() -> Result<(), String>,
 {
@@ -467,12 +470,12 @@ where
         };
         g.state = State::Running;
         drop(g);
-        let ok = copied && model.infer().is_ok();
-        g = lock(&shared.slot);
         // The cache row is the window's encoder outputs; without it the window is not one the
         // adaptation can use, so its failure fails the window.
-        let ok = ok && (g.cache.is_empty() || model.write_cache_row(&mut g.cache).is_ok());
+        let ok = copied && model.infer().is_ok() && (row.is_empty() || model.write_cache_row(&mut row).is_ok());
+        g = lock(&shared.slot);
         if ok {
+            std::mem::swap(&mut g.cache, &mut row);
             g.vel.copy_from_slice(model.vel_l0());
             g.var.copy_from_slice(model.var_l0());
             g.weights = model.routing_weights();

@@ -421,8 +421,9 @@ pub struct Pipeline<const N: usize = 4> {
     /// Ring index the next pushed sample gets.
     next_index: u64,
     last_t_ns: Option<i64>,
-    /// Time of the state [`Pipeline::init_from_state`] gave, until a sample after it is pushed.
-    initial_state_t_ns: Option<i64>,
+    /// A state was given ([`Pipeline::init_from_state`]) and no sample after it pushed yet:
+    /// `last_t_ns` is the state's time.
+    at_given_state: bool,
     counters: PipelineCounters,
     last_window: Option<WindowInfo>,
     /// The window waiting for external velocities: its last sample's ring index, its L0 yaw
@@ -514,7 +515,7 @@ impl<const N: usize> Pipeline<N> {
             epoch_start: 0,
             next_index: 0,
             last_t_ns: None,
-            initial_state_t_ns: None,
+            at_given_state: false,
             counters: PipelineCounters::default(),
             last_window: None,
             pending: None,
@@ -546,7 +547,7 @@ impl<const N: usize> Pipeline<N> {
         self.restart_epoch();
         self.carried_p_cov_m2 = Matrix3::zeros();
         self.last_t_ns = Some(t_ns);
-        self.initial_state_t_ns = Some(t_ns);
+        self.at_given_state = true;
         self.phase = Phase::Running;
         Ok(())
     }
@@ -652,7 +653,7 @@ impl<const N: usize> Pipeline<N> {
         }
         if let Some(last) = self.last_t_ns {
             if s.t_ns <= last {
-                if self.initial_state_t_ns == Some(last) {
+                if self.at_given_state {
                     self.counters.dropped_before_initial_state += 1;
                 } else {
                     self.counters.dropped_time_not_advancing += 1;
@@ -667,7 +668,7 @@ impl<const N: usize> Pipeline<N> {
             }
         }
         self.last_t_ns = Some(s.t_ns);
-        self.initial_state_t_ns = None;
+        self.at_given_state = false;
         if self.gyro_units.push(s).is_some() {
             self.event(s.t_ns, EventKind::GyroUnitsSuspect);
         }

@@ -28,6 +28,13 @@ pub struct GtState {
     pub v_w_mps: Vector3<f64>,
 }
 
+impl From<GtState> for InitialState {
+    /// The ground truth at one sample as the state a filter starts from.
+    fn from(g: GtState) -> Self {
+        Self { t_ns: g.t_ns, q_wb: g.q_wb, v_w_mps: g.v_w_mps, p_w_m: g.p_w_m }
+    }
+}
+
 /// How a filter should start on a sequence.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum InitMode {
@@ -131,12 +138,7 @@ impl Sequence {
     pub fn initial_state(&self) -> Option<InitialState> {
         match self.init {
             InitMode::Static => None,
-            InitMode::Reference => self.gt.as_ref().and_then(|g| g.first()).map(|g| InitialState {
-                t_ns: g.t_ns,
-                q_wb: g.q_wb,
-                v_w_mps: g.v_w_mps,
-                p_w_m: g.p_w_m,
-            }),
+            InitMode::Reference => self.gt.as_ref().and_then(|g| g.first()).copied().map(InitialState::from),
             InitMode::Given(state) => Some(state),
         }
     }

@@ -45,7 +45,7 @@ enum Net {
 }
 
 /// Streams `samples` of `seq` through a pipeline and `feed`, references from the ground truth
-/// at 50 Hz arriving 0.1 s late; returns the pipeline.
+/// at 50 Hz arriving 0.1 s late.
 fn stream(p: &mut Pipeline, net: &mut Net, feed: &mut AdaptFeed, seq: &Sequence, samples: std::ops::Range<usize>) {
     let gt = seq.gt.as_ref().expect("ground truth");
     let noise = ReferenceNoise { velocity_sigma_mps: 0.0, yaw_sigma_rad: 0.0 };

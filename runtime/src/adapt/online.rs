@@ -389,14 +389,7 @@ impl AdaptFeed {
     /// The worker-side [`AdaptFeed::poll_theta`]: a published theta goes into the worker's
     /// mailbox (it swaps it in before its next window).
     fn offer_theta(&mut self, worker: &InferenceWorker) -> Option<u64> {
-        let published = self.shared.published.load(Ordering::Acquire);
-        if published == self.applied_version {
-            return None;
-        }
-        let Ok(mb) = self.shared.mailbox.try_lock() else {
-            self.counters.theta_swap_deferred += 1;
-            return None;
-        };
+        let mb = new_theta(&self.shared, self.applied_version, &mut self.counters)?;
         if !worker.offer_theta(&mb.theta) {
             self.counters.theta_swap_deferred += 1;
             return None;
@@ -407,14 +400,7 @@ impl AdaptFeed {
     }
 
     fn poll_theta<const N: usize>(&mut self, p: &mut Pipeline<N>) -> Result<Option<u64>, Error> {
-        let published = self.shared.published.load(Ordering::Acquire);
-        if published == self.applied_version {
-            return Ok(None);
-        }
-        let Ok(mb) = self.shared.mailbox.try_lock() else {
-            self.counters.theta_swap_deferred += 1;
-            return Ok(None);
-        };
+        let Some(mb) = new_theta(&self.shared, self.applied_version, &mut self.counters) else { return Ok(None) };
         let model =
             p.model_mut().ok_or_else(|| Error::Config("online adaptation needs a pipeline with a model".into()))?;
         if !model.adapter_enabled() {
@@ -425,6 +411,23 @@ impl AdaptFeed {
         self.counters.theta_swaps += 1;
         Ok(Some(mb.version))
     }
+}
+
+/// The mailbox, when it holds a theta newer than `applied_version` and is free right now (a
+/// busy mailbox is counted as a deferred swap and tried again at the next sample).
+fn new_theta<'a>(
+    shared: &'a Shared,
+    applied_version: u64,
+    counters: &mut FeedCounters,
+) -> Option<std::sync::MutexGuard<'a, Mailbox>> {
+    if shared.published.load(Ordering::Acquire) == applied_version {
+        return None;
+    }
+    let mb = shared.mailbox.try_lock().ok();
+    if mb.is_none() {
+        counters.theta_swap_deferred += 1;
+    }
+    mb
 }
 
 /// What the adaptation thread hands back when it ends.

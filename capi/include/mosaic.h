@@ -79,6 +79,11 @@ typedef struct MosaicWindow {
 /* Run every window as given, without the yaw averaging the bundle's manifest asks for
  * (`--no-yaw-average`). */
 #define MOSAIC_NO_YAW_AVERAGE 8u
+/* Online adaptation without the bundle's source anchors (`mosaic serve --no-anchors`): no
+ * rehearsal of the base's training domains and no source guard, for a domain far from them (a
+ * vehicle the base model was not trained on), where the guard refuses most rounds. Needs
+ * MosaicOptions.adapt_checkpoint (mosaic_pipeline_open refuses it without). */
+#define MOSAIC_ADAPT_NO_ANCHORS 16u
 
 /* Everything mosaic_pipeline_open reads. Fill it with mosaic_options_init(&o, sizeof o) first,
  * then set the fields: a library built from another mosaic.h refuses a struct_size that is not
@@ -96,8 +101,8 @@ typedef struct MosaicOptions {
     double imu_rate_hz;
     /* libonnxruntime.so; NULL: MOSAIC_ORT_LIB, then .ort/ found upwards (see the top). */
     const char *ort_library;
-    /* 0, or MOSAIC_INFERENCE_THREAD, MOSAIC_NO_ZUPT, MOSAIC_KEEP_STANCE_SEGMENTS and
-     * MOSAIC_NO_YAW_AVERAGE or-ed together. */
+    /* 0, or MOSAIC_INFERENCE_THREAD, MOSAIC_NO_ZUPT, MOSAIC_KEEP_STANCE_SEGMENTS,
+     * MOSAIC_NO_YAW_AVERAGE and MOSAIC_ADAPT_NO_ANCHORS or-ed together. */
     uint32_t flags;
     /* ONNX Runtime intra-op threads (1 or 2 on a 2-core board, at most 16); 0: one. */
     uint32_t ort_threads;
@@ -197,7 +202,8 @@ int mosaic_pipeline_last_window(const MosaicPipeline *pipeline, MosaicWindow *ou
  * ("adaptation": rounds run and kept, windows ingested, the adapter version in use, the feed's
  * counters, the last round's report) (each null without it). Returns the length the document
  * needs, without the NUL; the document is complete when that is less than `len` (call with len 0
- * to size the buffer). Returns 0 on error. */
+ * to size the buffer; with online adaptation the document changes as its thread runs rounds, so
+ * size it again when the return is not less than `len`). Returns 0 on error. */
 size_t mosaic_pipeline_status_json(const MosaicPipeline *pipeline, char *buf, size_t len);
 
 /* Frees a pipeline (NULL is allowed). */

@@ -124,16 +124,21 @@ class Pipeline {
         return std::nullopt;
     }
 
-    /* The status document (JSON): version, options, phase, counters, last window. Allocates. */
+    /* The status document (JSON): version, options, phase, counters, last window. Allocates.
+     * With online adaptation the document changes as its thread runs rounds: one that grew
+     * between sizing and writing is sized and written again. */
     std::string status_json() const {
         size_t need = mosaic_pipeline_status_json(p_.get(), nullptr, 0);
-        if (need == 0) {
-            throw Error(std::string("status_json: ") + mosaic_last_error());
+        for (int tries = 0; tries < 100 && need > 0; tries++) {
+            std::string doc(need + 1, '\0');
+            size_t got = mosaic_pipeline_status_json(p_.get(), &doc[0], doc.size());
+            if (got > 0 && got < doc.size()) {
+                doc.resize(got);
+                return doc;
+            }
+            need = got;
         }
-        std::string doc(need + 1, '\0');
-        mosaic_pipeline_status_json(p_.get(), &doc[0], doc.size());
-        doc.resize(need);
-        return doc;
+        throw Error(std::string("status_json: ") + (need == 0 ? mosaic_last_error() : "the document kept growing"));
     }
 
     /* The C handle, for calls this wrapper does not cover. */

@@ -16,7 +16,7 @@ use std::ffi::{c_char, c_int, CStr, CString};
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::path::{Path, PathBuf};
 
-use mosaic_runtime::adapt::{AdaptFeed, LearnerConfig, OnlineAdaptation, OnlineConfig, RefSample};
+use mosaic_runtime::adapt::{AdaptFeed, LearnerConfig, OnlineAdaptation, OnlineConfig, RefSample, ThreadSetup};
 use mosaic_runtime::bundle::{Bundle, CARRIERS};
 use mosaic_runtime::checkpoint::Checkpoint;
 use mosaic_runtime::imu::ImuSample;
@@ -157,9 +157,14 @@ pub const MOSAIC_NO_ZUPT: u32 = 2;
 pub const MOSAIC_KEEP_STANCE_SEGMENTS: u32 = 4;
 /// Flag: every window as given, without the bundle's yaw averaging (`--no-yaw-average`).
 pub const MOSAIC_NO_YAW_AVERAGE: u32 = 8;
+/// Flag: online adaptation without the bundle's source anchors (`serve --no-anchors`).
+pub const MOSAIC_ADAPT_NO_ANCHORS: u32 = 16;
 /// Every flag this library knows.
-pub const MOSAIC_FLAGS: u32 =
-    MOSAIC_INFERENCE_THREAD | MOSAIC_NO_ZUPT | MOSAIC_KEEP_STANCE_SEGMENTS | MOSAIC_NO_YAW_AVERAGE;
+pub const MOSAIC_FLAGS: u32 = MOSAIC_INFERENCE_THREAD
+    | MOSAIC_NO_ZUPT
+    | MOSAIC_KEEP_STANCE_SEGMENTS
+    | MOSAIC_NO_YAW_AVERAGE
+    | MOSAIC_ADAPT_NO_ANCHORS;
 
 /// What a pipeline is opened with: `MosaicOptions` of `mosaic.h` in Rust types.
 #[derive(Debug, Clone, Default, PartialEq)]
@@ -173,7 +178,7 @@ pub struct Options {
     /// `libonnxruntime.so`; `None`: `MOSAIC_ORT_LIB`, then `.ort/` found upwards.
     pub ort_library: Option<PathBuf>,
     /// `MOSAIC_INFERENCE_THREAD`, `MOSAIC_NO_ZUPT`, `MOSAIC_KEEP_STANCE_SEGMENTS`,
-    /// `MOSAIC_NO_YAW_AVERAGE`.
+    /// `MOSAIC_NO_YAW_AVERAGE`, `MOSAIC_ADAPT_NO_ANCHORS`.
     pub flags: u32,
     /// An adapter checkpoint (`mosaic adapt`'s, or a raw theta file); `None`: the base model.
     pub adapter: Option<PathBuf>,
@@ -241,6 +246,9 @@ pub fn open(o: &Options) -> Result<MosaicPipeline, String> {
             "online adaptation starts from adapt_checkpoint when that file exists: leave adapter_path out".to_string()
         );
     }
+    if o.has(MOSAIC_ADAPT_NO_ANCHORS) && o.adapt_checkpoint.is_none() {
+        return Err("MOSAIC_ADAPT_NO_ANCHORS is a setting of online adaptation: give adapt_checkpoint".to_string());
+    }
     if o.adapt_checkpoint.is_some() && !(o.adapt_round_interval_s.is_finite() && o.adapt_round_interval_s >= 0.0) {
         return Err(format!("adapt_round_interval_s {}: seconds, 0 or more", o.adapt_round_interval_s));
     }
@@ -297,7 +305,8 @@ pub fn open(o: &Options) -> Result<MosaicPipeline, String> {
                 learner: LearnerConfig { carrier, ..LearnerConfig::default() },
                 checkpoint: Some(path.clone()),
                 min_round_interval: std::time::Duration::from_secs_f64(o.adapt_round_interval_s),
-                thread_setup: Some(below_the_caller),
+                thread_setup: Some(ThreadSetup::new(below_the_caller)),
+                anchors: !o.has(MOSAIC_ADAPT_NO_ANCHORS),
                 ..OnlineConfig::default()
             };
             Some(OnlineAdaptation::start(&runtime, &bundle, cfg).map_err(msg)?)
@@ -645,6 +654,7 @@ pub fn status_json(p: &MosaicPipeline) -> String {
             "ort_threads": o.ort_threads.max(1),
             "adapter": o.adapter.as_deref().map(path),
             "adapt_checkpoint": o.adapt_checkpoint.as_deref().map(path),
+            "adapt_anchors": o.adapt_checkpoint.is_some().then(|| !o.has(MOSAIC_ADAPT_NO_ANCHORS)),
             "adapter_provenance": p.adapter_provenance.as_deref().and_then(|t| serde_json::from_str::<serde_json::Value>(t).ok()),
         },
         "phase": match pipe.phase() { Phase::Initialising => "initialising", Phase::Running => "running" },

@@ -623,6 +623,9 @@ fn c_online_adaptation_trains_from_reference_velocities_and_resumes_from_its_che
     assert!(ckpt.is_file(), "no checkpoint after {kept} kept rounds");
     assert!(lines.len() > 7000, "{} poses", lines.len());
     assert_eq!(status["options"]["adapt_checkpoint"], ckpt.display().to_string());
+    // With the source anchors (the default): each round rehearses them.
+    assert_eq!(status["options"]["adapt_anchors"], true);
+    assert!(a["last_round"]["anchor_steps"].as_u64().unwrap() > 0, "{a}");
     // Poses of the first 10 s (8 windows: before any round can have been kept).
     let head = |l: &[String]| -> Vec<String> {
         l.iter().take_while(|x| x.split(' ').next().unwrap().parse::<f64>().unwrap() < 10.0).cloned().collect()
@@ -636,18 +639,22 @@ fn c_online_adaptation_trains_from_reference_velocities_and_resumes_from_its_che
     assert!(a["feed"]["theta_swaps"].as_u64().unwrap() >= 1, "{a}");
     assert!(head(&resumed) != head(&initial), "the resumed adapter changed nothing in the first 10 s");
 
-    // The same with the network on the inference thread (a new checkpoint): every window whose
-    // result was applied is captured and labelled, rounds run, and the kept adapters (and the
-    // initial one) reach the inference thread's network.
+    // The same with the network on the inference thread (a new checkpoint), and without the
+    // source anchors (MOSAIC_ADAPT_NO_ANCHORS): every window whose result was applied is captured
+    // and labelled, rounds run with no anchor step, and the kept adapters (and the initial one)
+    // reach the inference thread's network.
     let ckpt_thread = dir.join("online_thread.ckpt");
     let env = [
         ("MOSAIC_TEST_ADAPT_CHECKPOINT", ckpt_thread.as_path()),
         ("MOSAIC_TEST_REFERENCE", reference.as_path()),
         ("MOSAIC_TEST_MIN_ROUNDS", Path::new("6")),
     ];
-    let ((status, lines), _) = run_c_env(&exe, &bundle, "drone", &csv, &["0", "1", "2000"], &env);
+    let flags = (mosaic_edge::MOSAIC_INFERENCE_THREAD | mosaic_edge::MOSAIC_ADAPT_NO_ANCHORS).to_string();
+    let ((status, lines), _) = run_c_env(&exe, &bundle, "drone", &csv, &["0", &flags, "2000"], &env);
     let (a, w) = (&status["adaptation"], &status["inference_worker"]);
     eprintln!("{a}\n{w}");
+    assert_eq!(status["options"]["adapt_anchors"], false);
+    assert_eq!(a["last_round"]["anchor_steps"], 0, "{a}");
     let n = |v: &serde_json::Value| v.as_u64().unwrap_or_else(|| panic!("not a count: {v}"));
     let applied = n(&w["applied"]);
     assert!(applied >= 25 && n(&a["feed"]["windows_seen"]) == applied, "{applied} applied: {a}");

@@ -11,12 +11,12 @@ use std::time::{Duration, Instant};
 use anyhow::{bail, Context, Result};
 use clap::Args;
 use mosaic_runtime::adapt::domain::DomainShift;
-use mosaic_runtime::adapt::offline::collect_windows;
+use mosaic_runtime::adapt::offline::{collect_windows, LabelSource};
 use mosaic_runtime::adapt::online::graph_hashes;
 use mosaic_runtime::adapt::rng::SplitMix;
 use mosaic_runtime::adapt::{
-    reference_from_gt, CheckpointSink, FeedCounters, FinishRounds, Learner, LearnerConfig, OnlineAdaptation,
-    OnlineConfig, ReferenceNoise, RoundReport,
+    read_reference_csv, reference_from_gt, CheckpointSink, FeedCounters, FinishRounds, Learner, LearnerConfig,
+    OnlineAdaptation, OnlineConfig, ReferenceNoise, RoundReport,
 };
 use mosaic_runtime::bundle::{Bundle, CARRIERS};
 use mosaic_runtime::checkpoint::Checkpoint;
@@ -28,6 +28,7 @@ use mosaic_runtime::sequence::Sequence;
 use serde::Serialize;
 
 use crate::replay::{self, ReplayOptions, Run};
+use crate::serve_record::REFERENCE_FILE;
 use crate::OrtArgs;
 
 fn carrier_of(name: Option<&str>, seq: &Sequence) -> Result<usize> {
@@ -73,11 +74,11 @@ fn parse_shift(name: &str, mount_deg: Option<[f64; 3]>) -> Result<Option<DomainS
 
 /// Source-domain anchors of the bundle (rehearsal and source guard), shared by `adapt` and
 /// `adapt-demo`.
-#[derive(Debug, Args)]
+#[derive(Debug, Clone, Args)]
 pub struct AnchorArgs {
     /// Ignore the bundle's source-domain anchors (no rehearsal, no source guard).
     #[arg(long)]
-    no_anchors: bool,
+    pub no_anchors: bool,
     /// One anchor train step after every this-many target steps (0: anchors only guard).
     #[arg(long, default_value_t = 1)]
     anchor_every: usize,
@@ -92,7 +93,7 @@ pub struct AnchorArgs {
 
 impl AnchorArgs {
     /// The learner defaults with these anchor settings (rehearsal period, tolerance, per-carrier).
-    fn learner_defaults(&self) -> LearnerConfig {
+    pub fn learner_defaults(&self) -> LearnerConfig {
         LearnerConfig {
             anchor_every: self.anchor_every,
             anchor_tolerance: self.anchor_tolerance,
@@ -108,7 +109,9 @@ pub struct AdaptArgs {
     /// Model bundle folder.
     #[arg(long, default_value = "models/mosaic-v1")]
     model: PathBuf,
-    /// Target-domain sequences with ground truth (repeatable).
+    /// Target-domain sequences (repeatable), labelled by their ground truth, or where they have
+    /// none by the reference stream recorded beside them (`reference.csv`: a `mosaic serve
+    /// --record` recording of a run with online adaptation).
     #[arg(long, required = true)]
     seq: Vec<PathBuf>,
     /// Adapter checkpoint to write (atomically, after every kept epoch).
@@ -152,6 +155,8 @@ pub struct AdaptArgs {
 struct AdaptReport {
     bundle: String,
     sequences: Vec<String>,
+    /// What labelled each sequence's windows: `ground truth` or its reference file.
+    labels: Vec<String>,
     carrier: String,
     shift: Option<DomainShift>,
     windows: u64,
@@ -170,9 +175,33 @@ pub fn run_adapt(a: &AdaptArgs) -> Result<()> {
     let p_len = bundle.manifest.theta_len;
     let shift = parse_shift(&a.shift, None)?;
     let mut seqs = Vec::new();
+    // Per sequence: the reference file that labels it, where it has no ground truth.
+    let mut references = Vec::new();
     let max_gap_s = PipelineConfig::default().max_gap_s;
     for d in &a.seq {
         let s = Sequence::load(d, None)?;
+        let reference = match &s.gt {
+            Some(_) => None,
+            None => {
+                let path = d.join(REFERENCE_FILE);
+                anyhow::ensure!(
+                    path.exists(),
+                    "{}: no ground truth (gt.csv) and no reference ({REFERENCE_FILE}, as `mosaic serve --record` writes with online adaptation) to label its windows",
+                    d.display()
+                );
+                anyhow::ensure!(
+                    shift.is_none(),
+                    "{}: --shift rotates ground truth, and this sequence is labelled by its reference",
+                    d.display()
+                );
+                let r = read_reference_csv(&path)?;
+                if r.skipped_lines > 0 {
+                    println!("{}: {} lines that are not reference samples skipped", path.display(), r.skipped_lines);
+                }
+                Some((path, r.samples))
+            }
+        };
+        references.push(reference);
         let s = match replay::at_model_rate(&s, bundle.manifest.rate_hz, max_gap_s)? {
             Some((resampled, _)) => resampled,
             None => s,
@@ -207,19 +236,20 @@ pub fn run_adapt(a: &AdaptArgs) -> Result<()> {
     let noise = ReferenceNoise { velocity_sigma_mps: 0.0, yaw_sigma_rad: 0.0 };
     let mut rng = SplitMix::new(a.seed);
     let mut windows = 0;
-    for s in &seqs {
+    let labelled_by: Vec<String> = references
+        .iter()
+        .map(|r| r.as_ref().map_or_else(|| "ground truth".to_string(), |(p, _)| p.display().to_string()))
+        .collect();
+    for ((s, reference), by) in seqs.iter().zip(&references).zip(&labelled_by) {
         let model =
             MosaicModel::new(&rt, &bundle, ModelOptions { adapter: true, theta: Some(learner.theta().to_vec()) })?;
-        let c = collect_windows(
-            s,
-            model,
-            pipeline_config(carrier, s, &bundle),
-            bundle.manifest.rate_hz,
-            &mut learner,
-            &noise,
-            &mut rng,
-        )?;
-        println!("{:<40} {} windows, {} labelled", s.name, c.windows, c.added);
+        let labels = match reference {
+            Some((_, refs)) => LabelSource::Reference(refs),
+            None => LabelSource::GroundTruth { noise: &noise, rng: &mut rng },
+        };
+        let cfg = pipeline_config(carrier, s, &bundle);
+        let c = collect_windows(s, model, cfg, bundle.manifest.rate_hz, &mut learner, labels)?;
+        println!("{:<40} {} windows, {} labelled (by {by})", s.name, c.windows, c.added);
         windows += c.added;
     }
     if !learner.ready() {
@@ -269,6 +299,7 @@ pub fn run_adapt(a: &AdaptArgs) -> Result<()> {
     let report = AdaptReport {
         bundle: bundle.manifest.name.clone(),
         sequences: seqs.iter().map(|s| s.name.clone()).collect(),
+        labels: labelled_by,
         carrier: CARRIERS[carrier].into(),
         shift,
         windows,
@@ -573,8 +604,7 @@ fn stream_online(
     let deadline_us = (a.deadline_ms * 1e3 / if paced { a.speed } else { 1.0 }) as u64;
     let mut latency_us: Vec<u32> = Vec::with_capacity(n);
     let mut window_us: Vec<u32> = Vec::with_capacity(n / 200 + 8);
-    let mut points = Vec::with_capacity(n);
-    let mut p_cov_m2 = Vec::with_capacity(n);
+    let mut run = Run::with_capacity(n);
     let mut misses = 0u64;
     let (mut samples_in_round, mut windows_in_round, mut misses_in_round) = (0u64, 0u64, 0u64);
     let mut routing = RoutingTally::default();
@@ -618,8 +648,7 @@ fn stream_online(
         }
         routing.observe(&p);
         if let Some(pose) = pose {
-            points.push((i, TrajPoint { t_ns: pose.t_ns, p_w_m: pose.p_w_m, q_wb: pose.q_wb }));
-            p_cov_m2.push(pose.p_cov_m2);
+            run.push_pose(i, &pose);
         }
         let t_s = (s.t_ns - t_first) as f64 * 1e-9;
         if t_s >= next_progress {
@@ -664,11 +693,7 @@ fn stream_online(
         updates_rejected: p.counters().updates_rejected_gate + p.counters().updates_rejected_invalid,
         feed: feed.counters(),
     };
-    let mean_weights = routing.mean_weights();
-    Ok((
-        Run { points, p_cov_m2, counters: p.counters(), wall_s, mean_weights, gyro_units: p.gyro_units_problem() },
-        stats,
-    ))
+    Ok((run.finish(&p, wall_s, &routing), stats))
 }
 
 /// `mosaic adapt-demo`.

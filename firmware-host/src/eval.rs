@@ -202,6 +202,7 @@ pub fn markdown(rep: &EvalReport) -> String {
             r.counters.segments_skipped_still
         ));
     }
+    s.push_str(&reference_table(&rep.sequences));
     let suspect: Vec<_> = rep.sequences.iter().filter_map(|r| r.gyro_units_suspect.map(|e| (&r.sequence, e))).collect();
     if !suspect.is_empty() {
         s.push_str(
@@ -210,6 +211,35 @@ pub fn markdown(rep: &EvalReport) -> String {
         for (name, e) in suspect {
             s.push_str(&format!("- `{name}`: {e}\n"));
         }
+    }
+    s
+}
+
+/// The sequences judged by a velocity reference recorded beside them (`reference.csv`: field
+/// recordings, which have no ground truth); empty when none has one.
+fn reference_table(reports: &[ReplayReport]) -> String {
+    let with: Vec<_> = reports.iter().filter_map(|r| r.reference_velocity.as_ref().map(|v| (r, v))).collect();
+    if with.is_empty() {
+        return String::new();
+    }
+    let mut s = String::from(
+        "\nAgainst the velocity reference recorded beside the sequence (`reference.csv`; README, \"Metric definitions\"): the distance by the reference's and by the estimate's velocity, the RMS of the horizontal speed error (MosaicIMU and dead reckoning), of the vertical velocity error, and of the horizontal velocity error after the rotation about z that fits best:\n\n| sequence | carrier | samples | distance, reference [m] | distance, estimate [m] | speed RMSE [m/s] | dead reckoning speed RMSE [m/s] | vertical RMSE [m/s] | horizontal RMSE [m/s] (fitted yaw [deg]) |\n|---|---|---:|---:|---:|---:|---:|---:|---:|\n",
+    );
+    for (r, v) in with {
+        let dr =
+            r.dead_reckoning_reference_velocity.as_ref().map_or("–".into(), |d| format!("{:.2}", d.speed_rmse_mps));
+        s.push_str(&format!(
+            "| {} | {} | {} | {:.1} | {:.1} | {:.2} | {dr} | {:.2} | {:.2} ({:.1}) |\n",
+            r.sequence,
+            r.carrier,
+            v.samples,
+            v.distance_reference_m,
+            v.distance_estimate_m,
+            v.speed_rmse_mps,
+            v.vertical_rmse_mps,
+            v.horizontal_rmse_mps,
+            v.frame_yaw_deg
+        ));
     }
     s
 }

@@ -6,6 +6,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
+use mosaic_runtime::adapt::{read_reference_csv, RefSample};
 use mosaic_runtime::bundle::{Bundle, CARRIERS};
 use mosaic_runtime::ekf::StaticInitProblem;
 use mosaic_runtime::geometry::rz;
@@ -196,6 +197,15 @@ pub struct ReplayReport {
     /// said so; absent otherwise.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub gyro_units_suspect: Option<GyroUnitsEvidence>,
+    /// With a velocity reference recorded beside the sequence (`reference.csv`, as `mosaic serve
+    /// --record` writes with online adaptation): the run's velocity against it (speed, vertical
+    /// and horizontal RMS error, distance; `metrics::velocity_against_reference`). What a field
+    /// recording without ground truth is judged by. Absent without one.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub reference_velocity: Option<metrics::ReferenceVelocity>,
+    /// The same for IMU dead reckoning through the same filter.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub dead_reckoning_reference_velocity: Option<metrics::ReferenceVelocity>,
 }
 
 /// Whether a run used zero-velocity updates, and why not when it did not.
@@ -229,12 +239,55 @@ pub struct Run {
     pub points: Vec<(usize, TrajPoint)>,
     /// Per point: the filter's position covariance, world frame, m^2.
     pub p_cov_m2: Vec<nalgebra::Matrix3<f64>>,
+    /// Per point: the filter's velocity, world frame, m/s.
+    pub v_w_mps: Vec<nalgebra::Vector3<f64>>,
     pub counters: PipelineCounters,
     pub wall_s: f64,
     pub mean_weights: [f64; 4],
     /// The pipeline's gyroscope-units verdict at the end of the run.
     pub gyro_units: Option<GyroUnitsEvidence>,
 }
+
+impl Run {
+    /// A run of no poses yet, with room for `n`.
+    pub fn with_capacity(n: usize) -> Self {
+        Self {
+            points: Vec::with_capacity(n),
+            p_cov_m2: Vec::with_capacity(n),
+            v_w_mps: Vec::with_capacity(n),
+            counters: PipelineCounters::default(),
+            wall_s: 0.0,
+            mean_weights: [0.0; 4],
+            gyro_units: None,
+        }
+    }
+
+    /// Adds the pose of IMU sample `i`.
+    pub fn push_pose(&mut self, i: usize, pose: &mosaic_runtime::pipeline::PoseEstimate) {
+        self.points.push((i, TrajPoint { t_ns: pose.t_ns, p_w_m: pose.p_w_m, q_wb: pose.q_wb }));
+        self.p_cov_m2.push(pose.p_cov_m2);
+        self.v_w_mps.push(pose.v_w_mps);
+    }
+
+    /// Ends the run with the pipeline's counters and verdicts, the wall time and the routing.
+    pub fn finish(mut self, p: &Pipeline, wall_s: f64, routing: &RoutingTally) -> Self {
+        self.counters = p.counters();
+        self.wall_s = wall_s;
+        self.mean_weights = routing.mean_weights();
+        self.gyro_units = p.gyro_units_problem();
+        self
+    }
+
+    /// The velocity against the recorded reference `refs` ([`metrics::velocity_against_reference`]).
+    pub fn against_reference(&self, refs: &[RefSample]) -> Option<metrics::ReferenceVelocity> {
+        let est: Vec<(i64, nalgebra::Vector3<f64>)> =
+            self.points.iter().zip(&self.v_w_mps).map(|((_, p), v)| (p.t_ns, *v)).collect();
+        metrics::velocity_against_reference(&est, refs, REFERENCE_MAX_GAP_S)
+    }
+}
+
+/// Largest gap between reference samples to interpolate across, s (as online adaptation's).
+const REFERENCE_MAX_GAP_S: f64 = 0.25;
 
 /// Streams `seq` through a pipeline, sample by sample.
 pub fn run_pipeline(seq: &Sequence, model: Option<MosaicModel>, cfg: PipelineConfig, progress: bool) -> Result<Run> {
@@ -303,8 +356,7 @@ fn run_with(
     } else {
         None
     };
-    let mut points = Vec::with_capacity(seq.imu.len());
-    let mut p_cov_m2 = Vec::with_capacity(seq.imu.len());
+    let mut run = Run::with_capacity(seq.imu.len());
     let mut routing = RoutingTally::default();
     let gt = seq.gt.as_deref().unwrap_or(&[]);
     let (mut vel, mut var) = (vec![0f32; p.window_len() * 3], vec![0f32; p.window_len() * 3]);
@@ -317,12 +369,11 @@ fn run_with(
             if r_fw_gw.is_none() {
                 r_fw_gw = gt.get(i).map(|g| rz(metrics::yaw(&pose.q_wb) - metrics::yaw(&g.q_wb)));
             }
-            points.push((i, TrajPoint { t_ns: pose.t_ns, p_w_m: pose.p_w_m, q_wb: pose.q_wb }));
-            p_cov_m2.push(pose.p_cov_m2);
+            run.push_pose(i, &pose);
         }
         if let (Some(axes), Some(w)) = (oracle, p.pending_window()) {
             let r = r_fw_gw.unwrap_or_else(nalgebra::Matrix3::identity);
-            fill_oracle(&w, &points, gt, &r, axes, &mut vel, &mut var);
+            fill_oracle(&w, &run.points, gt, &r, axes, &mut vel, &mut var);
             p.apply_window(&vel, &var)?;
         }
         routing.observe(&p);
@@ -336,7 +387,7 @@ fn run_with(
     if let Some(b) = bar {
         b.finish_and_clear();
     }
-    if points.is_empty() {
+    if run.points.is_empty() {
         // Metrics of no trajectory are no result: say why instead.
         let why = match p.init_problem() {
             Some(problem @ StaticInitProblem::GravityMismatch { .. }) => {
@@ -347,8 +398,7 @@ fn run_with(
         };
         bail!("{}: no pose, the filter never initialised: {why}", seq.name);
     }
-    let mean_weights = routing.mean_weights();
-    Ok(Run { points, p_cov_m2, counters: p.counters(), wall_s, mean_weights, gyro_units: p.gyro_units_problem() })
+    Ok(run.finish(&p, wall_s, &routing))
 }
 
 /// ATE, RTE and z-drift of a run against the sequence's ground truth (`None` without it).
@@ -443,6 +493,8 @@ pub fn at_model_rate(seq: &Sequence, model_rate_hz: f64, max_gap_s: f64) -> Resu
 /// Replays one sequence into `out` and returns its report.
 pub fn replay(rt: &OrtRuntime, opts: &ReplayOptions, seq: &Sequence, out: &Path) -> Result<ReplayReport> {
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    let reference_path = seq.dir.join(crate::serve_record::REFERENCE_FILE);
+    let reference = if reference_path.is_file() { Some(read_reference_csv(&reference_path)?) } else { None };
     let (bundle, model) = open_model(rt, opts)?;
     let carrier = carrier_index(opts, seq)?;
     let mut cfg = PipelineConfig { carrier, ..PipelineConfig::default() }.with_bundle_calibration(&bundle);
@@ -529,6 +581,8 @@ pub fn replay(rt: &OrtRuntime, opts: &ReplayOptions, seq: &Sequence, out: &Path)
         counters: c,
         mean_routing_weights: run.mean_weights,
         gyro_units_suspect: run.gyro_units,
+        reference_velocity: reference.as_ref().and_then(|r| run.against_reference(&r.samples)),
+        dead_reckoning_reference_velocity: reference.as_ref().and_then(|r| dr.against_reference(&r.samples)),
     };
     let json = serde_json::to_string_pretty(&report)?;
     std::fs::write(out.join("metrics.json"), json + "\n")?;
@@ -642,6 +696,20 @@ pub fn print_summary(r: &ReplayReport) {
     }
     if let Some(a) = r.position_anees {
         println!("NEES            position {a:.1} on average (3 for a consistent filter)");
+    }
+    if let Some(v) = &r.reference_velocity {
+        let dr = r.dead_reckoning_reference_velocity.as_ref();
+        let dr_speed = dr.map_or("n/a".to_string(), |d| format!("{:.3}", d.speed_rmse_mps));
+        println!(
+            "reference       speed RMSE {:.3} m/s (dead reckoning {dr_speed}), vertical {:.3} m/s, horizontal {:.3} m/s after a {:.1} deg frame yaw; distance {:.1} m against the reference's {:.1} m ({} samples of reference.csv)",
+            v.speed_rmse_mps,
+            v.vertical_rmse_mps,
+            v.horizontal_rmse_mps,
+            v.frame_yaw_deg,
+            v.distance_estimate_m,
+            v.distance_reference_m,
+            v.samples
+        );
     }
     println!(
         "windows         {}   updates accepted {} (inflated {}) rejected {}",

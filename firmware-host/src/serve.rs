@@ -61,7 +61,9 @@ pub struct ServeArgs {
     #[arg(long)]
     pub inline: bool,
     /// Pin the reading thread and the network's worker thread to this CPU (0-based; one of the
-    /// CPUs the process may use). Threads the reading thread starts inherit it.
+    /// CPUs the process may use). The background threads (online adaptation, the reference
+    /// reader, the recorder; nice 10) are then kept on the process's other CPUs, where it has any.
+    /// `--stats-json`'s `threads` says where each thread ran.
     #[arg(long)]
     pub cpu: Option<usize>,
     /// Run the reading thread (the filter, and with `--inline` the network) under SCHED_FIFO at
@@ -107,8 +109,10 @@ pub struct ServeArgs {
     pub adapt_checkpoint: Option<PathBuf>,
     /// The reference velocities that label online adaptation's windows: a file or FIFO of CSV
     /// lines `t_ns,v_x_mps,v_y_mps,v_z_mps,yaw_rad` (the IMU body's velocity and ZYX yaw in any
-    /// world frame with z up, at times on the IMU's clock, in order, at 4 Hz or faster), read as
-    /// they come; other lines are counted and skipped.
+    /// world frame with z up, at times on the IMU's clock, in order, at 4 Hz or faster); other
+    /// lines are counted and skipped. A FIFO is read as its lines come (dropped and counted when
+    /// serve falls behind); a file at the stream's pace, its samples handed over up to 10 s ahead
+    /// of the IMU's (a recording's `reference.csv` re-runs its adaptation).
     #[arg(long, requires = "adapt_checkpoint")]
     pub reference: Option<PathBuf>,
     /// Least time between the starts of two adaptation rounds, s (0: back to back).
@@ -118,6 +122,10 @@ pub struct ServeArgs {
     /// buffered windows before the command ends (their kept adapters are checkpointed).
     #[arg(long, default_value_t = 0)]
     pub adapt_final_rounds: u32,
+    /// Online adaptation's source anchors (`--no-anchors` for a domain far from the base's, such
+    /// as a vehicle it was not trained on, where their guard refuses most rounds).
+    #[command(flatten)]
+    pub anchors: crate::adapt_cmd::AnchorArgs,
     /// Print every N-th pose on stdout (1 = every sample).
     #[arg(long, default_value_t = 1)]
     pub every: u64,
@@ -279,7 +287,7 @@ impl std::fmt::Display for RouterStatus {
 
 /// Where a thread runs, as read back from the kernel after its set-up.
 #[derive(Debug, Clone, serde::Serialize)]
-struct ThreadPlacement {
+pub(crate) struct ThreadPlacement {
     /// CPUs the thread may run on.
     cpus: Vec<usize>,
     /// Its scheduling policy, e.g. `SCHED_FIFO 50` (`unknown` where it cannot be read).
@@ -298,6 +306,81 @@ impl std::fmt::Display for ThreadPlacement {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         write!(f, "CPUs {:?}, {}", self.cpus, self.policy)
     }
+}
+
+/// Where serve's background threads run (online adaptation's trainer, the reference reader, the
+/// recorder): at SCHED_OTHER nice 10 and, with `--cpu`, on the process's other CPUs, so that a
+/// training round or a slow disk never takes the CPU of the reading and worker threads (with one
+/// CPU allowed, they share it). Each thread reports where it ended up, for the `threads` list.
+#[derive(Clone)]
+pub(crate) struct Background {
+    /// CPUs to pin to; `None` (no `--cpu`): the process's.
+    cpus: Option<Vec<usize>>,
+    report: std::sync::mpsc::Sender<(&'static str, ThreadPlacement, Option<String>)>,
+}
+
+/// The receiving end of [`Background`]'s reports.
+type BackgroundReports = std::sync::mpsc::Receiver<(&'static str, ThreadPlacement, Option<String>)>;
+
+impl Background {
+    fn new(args: &ServeArgs) -> (Self, BackgroundReports) {
+        let cpus = args.cpu.map(|cpu| {
+            let others: Vec<usize> = mosaic_sched::allowed_cpus().into_iter().filter(|&c| c != cpu).collect();
+            if others.is_empty() {
+                vec![cpu]
+            } else {
+                others
+            }
+        });
+        let (report, rx) = std::sync::mpsc::channel();
+        (Self { cpus, report }, rx)
+    }
+
+    /// Run first on the background thread `name`: its CPUs, its priority, and the report.
+    pub(crate) fn enter(&self, name: &'static str) {
+        let (placement, problem) = lower_this_thread(self.cpus.as_deref());
+        // serve waits for the report right after starting its threads; it cannot be gone.
+        let _ = self.report.send((name, placement, problem));
+    }
+
+    /// [`Background::enter`] as a set-up closure for a thread another crate starts.
+    pub(crate) fn setup(&self, name: &'static str) -> impl Fn() + Send + Sync + 'static {
+        let me = self.clone();
+        move || me.enter(name)
+    }
+}
+
+/// Puts the calling thread at SCHED_OTHER nice 10 (below the reading thread, whatever its policy),
+/// on `cpus` when given (else on the CPUs it inherited); returns where it ended up and what
+/// could not be done.
+fn lower_this_thread(cpus: Option<&[usize]>) -> (ThreadPlacement, Option<String>) {
+    let mut problems = Vec::new();
+    if let Some(cpus) = cpus {
+        if let Err(e) = mosaic_sched::pin_current_thread(cpus) {
+            problems.push(e);
+        }
+    }
+    if let Err(e) = mosaic_sched::set_low_priority(mosaic_sched::LowPriority::Nice(10)) {
+        problems.push(e);
+    }
+    (ThreadPlacement::current(), (!problems.is_empty()).then(|| problems.join("; ")))
+}
+
+/// Waits for the reports of the `expected` background threads started; one missing after a few
+/// seconds is an error (its thread did not start).
+fn background_placements(rx: &BackgroundReports, expected: usize) -> Result<Vec<(&'static str, ThreadPlacement)>> {
+    let mut out = Vec::with_capacity(expected);
+    for _ in 0..expected {
+        let (name, placement, problem) = rx
+            .recv_timeout(std::time::Duration::from_secs(10))
+            .context("a background thread did not report where it runs")?;
+        if let Some(p) = problem {
+            eprintln!("[serve] warning: the {name} thread could not be placed as asked: {p}");
+        }
+        out.push((name, placement));
+    }
+    out.sort_by_key(|(name, _)| *name);
+    Ok(out)
 }
 
 /// Pins the reading thread (`--cpu`) and puts it under SCHED_FIFO (`--fifo`).
@@ -329,9 +412,8 @@ fn start_worker(
 ) -> Result<(InferenceWorker, ThreadPlacement, Option<String>)> {
     let (tx, rx) = std::sync::mpsc::channel();
     let setup = move || {
-        let lowered = mosaic_sched::set_low_priority(mosaic_sched::LowPriority::Nice(10));
         // The receiver waits for this message right after the set-up; it cannot be gone.
-        let _ = tx.send((ThreadPlacement::current(), lowered.err()));
+        let _ = tx.send(lower_this_thread(None));
         Ok(())
     };
     let worker = if capture {
@@ -581,14 +663,28 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
             "--adapt-checkpoint starts from its checkpoint when it exists: leave --adapter out"
         );
     }
+    anyhow::ensure!(
+        !args.anchors.no_anchors || args.adapt_checkpoint.is_some(),
+        "--no-anchors is a setting of online adaptation: give --adapt-checkpoint and --reference"
+    );
     let opts = ReplayOptions { filter: args.filter, ..ReplayOptions::quiet(&args.model, args.adapter.as_deref()) };
     let (bundle, mut model) = open_model(rt, &opts)?;
-    let mut online = match (&args.adapt_checkpoint, &args.reference) {
-        (Some(ckpt), Some(reference)) => {
-            // Kept adapters are swapped into the adapter graphs, which are then open from the start.
-            let m = mosaic_runtime::model::ModelOptions { adapter: true, theta: None };
-            model = mosaic_runtime::model::MosaicModel::for_bundle(rt, &bundle, m, !args.filter.no_yaw_average)?;
-            Some(ServeAdaptation::start(rt, &bundle, carrier, ckpt, reference, args.adapt_round_interval_s)?)
+    let (background, background_reports) = Background::new(args);
+    let mut background_threads = 0;
+    // Online adaptation's settings, checked before a recording is created; the recording's copy of
+    // the reference stream is named once the recorder has its folder.
+    let mut adapt_start = match (&args.adapt_checkpoint, &args.reference) {
+        (Some(checkpoint), Some(reference)) => {
+            let a = crate::serve_adapt::AdaptStart {
+                carrier,
+                checkpoint,
+                reference,
+                round_interval_s: args.adapt_round_interval_s,
+                anchors: &args.anchors,
+                record_reference: None,
+            };
+            a.check()?;
+            Some(a)
         }
         _ => None,
     };
@@ -616,13 +712,30 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
                 },
                 port: args.port.clone(),
                 protocol: format!("{:?}", args.protocol).to_lowercase(),
+                reference: adapt_start.as_ref().map(|a| a.reference.display().to_string()),
             };
-            Some(Recorder::start(dir, source, args.init_state.and_then(|spec| spec.explicit()))?)
+            let init = args.init_state.and_then(|spec| spec.explicit());
+            let recorder = Recorder::start(dir, source, init, background.setup("record"))?;
+            background_threads += 1;
+            Some(recorder)
+        }
+        None => None,
+    };
+    let mut online = match adapt_start.as_mut() {
+        Some(start) => {
+            // Kept adapters are swapped into the adapter graphs, which are then open from the start.
+            let m = mosaic_runtime::model::ModelOptions { adapter: true, theta: None };
+            model = mosaic_runtime::model::MosaicModel::for_bundle(rt, &bundle, m, !args.filter.no_yaw_average)?;
+            start.record_reference = recorder.as_ref().map(|r| r.dir().join(crate::serve_record::REFERENCE_FILE));
+            let a = ServeAdaptation::start(rt, &bundle, start, &background)?;
+            background_threads += 2;
+            Some(a)
         }
         None => None,
     };
     let reader = place_reading_thread(args)?;
     let mut threads = vec![("reader", reader)];
+    threads.extend(background_placements(&background_reports, background_threads)?);
     let (mut pipe, mut net): (Pipeline, Network) = if args.inline {
         let net = Network::Inline { window_ms_last: 0.0, window_ms_max: 0.0, windows_seen: 0 };
         (Pipeline::new(Some(model), cfg)?, net)
@@ -729,7 +842,7 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
             let t0 = Instant::now();
             let applied = net.apply_finished(&mut pipe, samples)?;
             if let Some(o) = online.as_mut() {
-                o.before_push();
+                o.before_push(sample.t_ns);
             }
             if let Some(spec) = init_state.take() {
                 let state = spec.at(sample.t_ns);

@@ -5,24 +5,32 @@
 //! swap after it (`mosaic_runtime::adapt::online`). The channel is allocated at start and its
 //! `try_recv` allocates nothing, so the real-time loop stays allocation-free.
 
-use std::io::BufRead;
+use std::io::{BufRead, Write};
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::mpsc::{sync_channel, Receiver, TrySendError};
 use std::sync::Arc;
 use std::time::Duration;
 
 use anyhow::{Context, Result};
 use mosaic_runtime::adapt::{
-    AdaptFeed, AdaptationStatus, FinishRounds, LearnerConfig, OnlineAdaptation, OnlineConfig, RefSample,
+    AdaptFeed, AdaptationStatus, FinishRounds, LearnerConfig, OnlineAdaptation, OnlineConfig, RefSample, ThreadSetup,
 };
 use mosaic_runtime::bundle::Bundle;
 use mosaic_runtime::inference_worker::InferenceWorker;
 use mosaic_runtime::onnx::OrtRuntime;
 use mosaic_runtime::pipeline::Pipeline;
 
+use crate::serve::Background;
+
 /// Reference samples the channel holds (at 200 Hz, 5 s).
 const CHANNEL: usize = 1024;
+
+/// How far ahead of the IMU sample being pushed reference samples are handed to the feed, ns. A
+/// reference file (a recording's `reference.csv`, say) is read far ahead of the stream, and the
+/// feed keeps only its latest 4096 samples: the rest wait in the channel, and the file's reader
+/// waits for room there.
+const LOOKAHEAD_NS: i64 = 10_000_000_000;
 
 /// The reference reader's counts.
 #[derive(Debug, Default)]
@@ -31,6 +39,8 @@ struct ReaderCounts {
     unparsed: AtomicU64,
     /// Parsed but dropped: the channel was full (the reading thread behind).
     dropped_full: AtomicU64,
+    /// With `--record`: writing the copy of the lines failed (and stopped).
+    record_failed: AtomicBool,
 }
 
 /// Online adaptation beside the serve loop.
@@ -38,60 +48,75 @@ pub struct ServeAdaptation {
     adapt: OnlineAdaptation,
     feed: AdaptFeed,
     rx: Receiver<RefSample>,
+    /// A reference sample taken from the channel that was more than [`LOOKAHEAD_NS`] ahead.
+    held: Option<RefSample>,
     counts: Arc<ReaderCounts>,
     checkpoint: PathBuf,
 }
 
-/// One reference line `t_ns,v_x_mps,v_y_mps,v_z_mps,yaw_rad`; `None` for anything else (a header,
-/// a comment, a short or garbled line).
-pub fn parse_reference(line: &str) -> Option<RefSample> {
-    let mut f = line.trim().split(',');
-    let t_ns = f.next()?.trim().parse().ok()?;
-    let mut v = [0f64; 4];
-    for x in &mut v {
-        *x = f.next()?.trim().parse().ok()?;
+/// What [`ServeAdaptation::start`] needs from the command line.
+pub struct AdaptStart<'a> {
+    /// The expected carrier (index into the model's carriers).
+    pub carrier: usize,
+    pub checkpoint: &'a Path,
+    /// The reference stream (file or FIFO).
+    pub reference: &'a Path,
+    pub round_interval_s: f64,
+    /// The source anchors' settings (`--no-anchors`, ...).
+    pub anchors: &'a crate::adapt_cmd::AnchorArgs,
+    /// With `--record`: where the reference lines go, each as it was read.
+    pub record_reference: Option<PathBuf>,
+}
+
+impl AdaptStart<'_> {
+    /// The checks that need nothing started: serve makes them before it creates a recording.
+    pub fn check(&self) -> Result<()> {
+        anyhow::ensure!(
+            self.round_interval_s.is_finite() && self.round_interval_s >= 0.0,
+            "--adapt-round-interval-s {}: seconds, 0 or more",
+            self.round_interval_s
+        );
+        // A FIFO's open blocks until a writer opens it: it is opened on the reader thread, so that
+        // serve starts at once; a path that is not there is an error now.
+        anyhow::ensure!(self.reference.exists(), "the reference stream {} does not exist", self.reference.display());
+        Ok(())
     }
-    if f.next().is_some() {
-        return None;
-    }
-    Some(RefSample { t_ns, v_w_mps: [v[0], v[1], v[2]], yaw_rad: v[3] })
 }
 
 impl ServeAdaptation {
     /// Starts the adaptation thread (its checkpoint resumed when it exists) and the reader of
-    /// `reference`.
-    pub fn start(
-        rt: &OrtRuntime,
-        bundle: &Bundle,
-        carrier: usize,
-        checkpoint: &Path,
-        reference: &Path,
-        round_interval_s: f64,
-    ) -> Result<Self> {
-        anyhow::ensure!(
-            round_interval_s.is_finite() && round_interval_s >= 0.0,
-            "--adapt-round-interval-s {round_interval_s}: seconds, 0 or more"
-        );
-        // A FIFO's open blocks until a writer opens it: it is opened on the reader thread, so that
-        // serve starts at once; a path that is not there is an error now.
-        anyhow::ensure!(reference.exists(), "the reference stream {} does not exist", reference.display());
+    /// the reference stream, both placed by `background`.
+    pub fn start(rt: &OrtRuntime, bundle: &Bundle, a: &AdaptStart<'_>, background: &Background) -> Result<Self> {
+        a.check()?;
+        // The recording's copy is created now, so that a folder that cannot take it fails at start.
+        let mut copy = match &a.record_reference {
+            Some(p) => Some(std::io::LineWriter::new(
+                std::fs::File::create(p).with_context(|| format!("--record: creating {}", p.display()))?,
+            )),
+            None => None,
+        };
         let cfg = OnlineConfig {
-            learner: LearnerConfig { carrier, ..LearnerConfig::default() },
-            checkpoint: Some(checkpoint.to_path_buf()),
-            min_round_interval: Duration::from_secs_f64(round_interval_s),
-            thread_setup: Some(|| {
-                let _ = mosaic_sched::set_low_priority(mosaic_sched::LowPriority::Nice(10));
-            }),
+            learner: LearnerConfig { carrier: a.carrier, ..a.anchors.learner_defaults() },
+            anchors: !a.anchors.no_anchors,
+            checkpoint: Some(a.checkpoint.to_path_buf()),
+            min_round_interval: Duration::from_secs_f64(a.round_interval_s),
+            thread_setup: Some(ThreadSetup::new(background.setup("adapt"))),
             ..OnlineConfig::default()
         };
         let (adapt, feed) = OnlineAdaptation::start(rt, bundle, cfg)?;
         let (tx, rx) = sync_channel(CHANNEL);
         let counts = Arc::new(ReaderCounts::default());
         let c = Arc::clone(&counts);
-        let (name, path) = (reference.display().to_string(), reference.to_path_buf());
+        let (name, path) = (a.reference.display().to_string(), a.reference.to_path_buf());
+        // A file is read at the stream's pace (the reader waits for room in the channel); a FIFO
+        // as it comes, its lines dropped and counted when the channel is full, so that the
+        // process writing it is never held up.
+        let paced = std::fs::metadata(a.reference).is_ok_and(|m| m.is_file());
+        let background = background.clone();
         std::thread::Builder::new()
             .name("mosaic-reference".into())
             .spawn(move || {
+                background.enter("reference");
                 let file = match std::fs::File::open(&path) {
                     Ok(f) => f,
                     Err(e) => {
@@ -105,12 +130,25 @@ impl ServeAdaptation {
                         break;
                     };
                     c.lines.fetch_add(1, Ordering::Relaxed);
-                    let Some(r) = parse_reference(&line) else {
+                    if let Some(w) = &mut copy {
+                        if let Err(e) = writeln!(w, "{line}") {
+                            eprintln!("\n[serve] warning: the recording of the reference stream stopped: {e}");
+                            c.record_failed.store(true, Ordering::Relaxed);
+                            copy = None;
+                        }
+                    }
+                    let Some(r) = RefSample::parse_csv(&line) else {
                         if c.unparsed.fetch_add(1, Ordering::Relaxed) == 0 && c.lines.load(Ordering::Relaxed) > 1 {
                             eprintln!("\n[serve] reference line `{line}` is not t_ns,v_x_mps,v_y_mps,v_z_mps,yaw_rad");
                         }
                         continue;
                     };
+                    if paced {
+                        if tx.send(r).is_err() {
+                            break;
+                        }
+                        continue;
+                    }
                     match tx.try_send(r) {
                         Ok(()) => {}
                         Err(TrySendError::Full(_)) => {
@@ -124,12 +162,17 @@ impl ServeAdaptation {
         if let Some(r) = adapt.resumed_from() {
             eprintln!("[serve] online adaptation resumed from {}", r.display());
         }
-        Ok(Self { adapt, feed, rx, counts, checkpoint: checkpoint.to_path_buf() })
+        Ok(Self { adapt, feed, rx, held: None, counts, checkpoint: a.checkpoint.to_path_buf() })
     }
 
-    /// Before a sample: the reference samples that have arrived.
-    pub fn before_push(&mut self) {
-        while let Ok(r) = self.rx.try_recv() {
+    /// Before the sample at `t_ns`: the reference samples that have arrived, up to
+    /// [`LOOKAHEAD_NS`] after it.
+    pub fn before_push(&mut self, t_ns: i64) {
+        while let Some(r) = self.held.take().or_else(|| self.rx.try_recv().ok()) {
+            if r.t_ns > t_ns.saturating_add(LOOKAHEAD_NS) {
+                self.held = Some(r);
+                break;
+            }
             self.feed.push_reference(r);
         }
     }
@@ -182,6 +225,8 @@ impl ServeAdaptation {
             reference_lines: self.counts.lines.load(Ordering::Relaxed),
             reference_lines_unparsed: self.counts.unparsed.load(Ordering::Relaxed),
             reference_dropped_channel_full: self.counts.dropped_full.load(Ordering::Relaxed),
+            reference_record_failed: self.counts.record_failed.load(Ordering::Relaxed),
+            reference_waiting_ahead: self.held.is_some(),
         }
     }
 }
@@ -196,6 +241,11 @@ pub struct ServeAdaptationStats {
     reference_lines_unparsed: u64,
     /// Parsed but dropped: the channel was full (the reading thread behind).
     reference_dropped_channel_full: u64,
+    /// With `--record`: writing the reference lines into the recording failed (and stopped).
+    reference_record_failed: bool,
+    /// A reference sample more than 10 s ahead of the last IMU sample was waiting at the end (a
+    /// file that goes on past the stream, or a reference on another clock than the IMU's).
+    reference_waiting_ahead: bool,
 }
 
 /// `adapt rounds R, windows W labelled, references N`.
@@ -214,22 +264,5 @@ impl std::fmt::Display for AdaptStatus<'_> {
             c.windows_seen,
             c.reference_accepted
         )
-    }
-}
-
-#[cfg(test)]
-#[allow(clippy::unwrap_used)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn reference_lines_parse_or_are_refused() {
-        let r = parse_reference("1000, 1.5,-2,0.25, 3.0").unwrap();
-        assert_eq!((r.t_ns, r.v_w_mps, r.yaw_rad), (1000, [1.5, -2.0, 0.25], 3.0));
-        for bad in
-            ["t_ns,v_x_mps,v_y_mps,v_z_mps,yaw_rad", "1000,1,2,3", "1000,1,2,3,4,5", "", "# comment", "1.5,1,2,3,4"]
-        {
-            assert!(parse_reference(bad).is_none(), "{bad:?}");
-        }
     }
 }

@@ -22,12 +22,17 @@ use std::sync::mpsc::{sync_channel, Receiver, SyncSender, TrySendError};
 use std::thread::JoinHandle;
 
 use anyhow::{Context, Result};
+use mosaic_runtime::checkpoint::write_atomic;
 use mosaic_runtime::imu::ImuSample;
 use mosaic_runtime::pipeline::InitialState;
 use mosaic_runtime::sequence::InitMode;
 
 /// Samples the channel holds (at 200 Hz, 20 s of a stalled disk).
 const CHANNEL: usize = 4096;
+
+/// With online adaptation (`--reference`): the reference stream's lines, each as it was read, in
+/// this file of the recording.
+pub const REFERENCE_FILE: &str = "reference.csv";
 
 /// What the reading thread hands the writer.
 enum Record {
@@ -48,6 +53,8 @@ pub struct RecordSource {
     pub rate_hz: Option<f64>,
     pub port: String,
     pub protocol: String,
+    /// The reference stream recorded beside it ([`REFERENCE_FILE`]), if any: its path as given.
+    pub reference: Option<String>,
 }
 
 /// Counts of the recording (`--stats-json`'s `record`).
@@ -94,6 +101,11 @@ fn meta(
         "init": init.name(),
         "initial_state": init.initial_state_json(),
         "samples": samples,
+        "reference": src.reference.as_ref().map(|from| serde_json::json!({
+            "file": REFERENCE_FILE,
+            "from": from,
+            "columns": "t_ns,v_x_mps,v_y_mps,v_z_mps,yaw_rad (the IMU body's velocity and ZYX yaw in a world frame with z up, on the IMU's clock), every line as it was read",
+        })),
         "source": {
             "dataset": "mosaic serve --record",
             "files": [src.port],
@@ -107,12 +119,9 @@ fn meta(
     })
 }
 
-/// Writes `value` to `path` through a temporary file and a rename.
+/// Writes `value` to `path` atomically (the checkpoints' temporary file, fsync and rename).
 fn write_json_atomically(path: &Path, value: &serde_json::Value) -> Result<()> {
-    let tmp = path.with_extension("json.tmp");
-    std::fs::write(&tmp, serde_json::to_string_pretty(value)? + "\n")
-        .with_context(|| format!("writing {}", tmp.display()))?;
-    std::fs::rename(&tmp, path).with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))
+    Ok(write_atomic(path, (serde_json::to_string_pretty(value)? + "\n").as_bytes())?)
 }
 
 /// The writer thread: rows into `imu.csv`; `meta.json` rewritten when the initial state comes and
@@ -147,9 +156,15 @@ fn write_loop(dir: PathBuf, mut src: RecordSource, mut init: InitMode, rx: Recei
 
 impl Recorder {
     /// Creates `dir` (refusing one that holds a recording already), writes the header and a first
-    /// `meta.json`, and starts the writer thread (at nice 10). `init`: a state given with an
-    /// explicit time, if any; one given as `first` comes with [`Recorder::initial_state`].
-    pub fn start(dir: &Path, source: RecordSource, init: Option<InitialState>) -> Result<Self> {
+    /// `meta.json`, and starts the writer thread, which runs `setup` first (serve's places it at
+    /// nice 10, off the real-time CPU). `init`: a state given with an explicit time, if any; one
+    /// given as `first` comes with [`Recorder::initial_state`].
+    pub fn start(
+        dir: &Path,
+        source: RecordSource,
+        init: Option<InitialState>,
+        setup: impl FnOnce() + Send + 'static,
+    ) -> Result<Self> {
         std::fs::create_dir_all(dir).with_context(|| format!("--record: creating {}", dir.display()))?;
         let imu = dir.join("imu.csv");
         anyhow::ensure!(
@@ -167,7 +182,7 @@ impl Recorder {
             .name("mosaic-record".into())
             .spawn(move || {
                 // Formatting and disk writes are background work: below the reading thread.
-                let _ = mosaic_sched::set_low_priority(mosaic_sched::LowPriority::Nice(10));
+                setup();
                 write_loop(d, source, init, rx)
             })
             .context("starting the recorder thread")?;
@@ -179,6 +194,11 @@ impl Recorder {
             dropped_full: 0,
             dropped_writer_stopped: 0,
         })
+    }
+
+    /// The recording's folder.
+    pub fn dir(&self) -> &Path {
+        &self.dir
     }
 
     fn send(&mut self, r: Record) -> Result<(), TrySendError<Record>> {
@@ -251,6 +271,7 @@ mod tests {
             rate_hz: None,
             port: "/dev/ttyUSB0".into(),
             protocol: "xbus".into(),
+            reference: None,
         }
     }
 
@@ -261,7 +282,7 @@ mod tests {
     fn a_recording_loads_back_as_the_samples_and_state_it_was_given() {
         let dir = std::env::temp_dir().join(format!("mosaic-record-unit-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);
-        let mut r = Recorder::start(&dir, source(), None).unwrap();
+        let mut r = Recorder::start(&dir, source(), None, || {}).unwrap();
         let mut sent = Vec::new();
         for i in 0..500_i64 {
             let x = 0.1 + i as f64 / 3.0;
@@ -305,7 +326,9 @@ mod tests {
             serde_json::from_str(&std::fs::read_to_string(dir.join("meta.json")).unwrap()).unwrap();
         assert_eq!((m["rate_hz"].as_f64(), m["samples"].as_u64()), (Some(400.0), Some(500)), "{m}");
         assert_eq!(m["source"]["files"][0], "/dev/ttyUSB0", "{m}");
-        let Err(again) = Recorder::start(&dir, source(), None) else { panic!("a second recording was not refused") };
+        let Err(again) = Recorder::start(&dir, source(), None, || {}) else {
+            panic!("a second recording was not refused")
+        };
         assert!(again.to_string().contains("holds a recording already"), "{again}");
         let _ = std::fs::remove_dir_all(&dir);
     }
@@ -315,7 +338,7 @@ mod tests {
     fn a_given_state_that_is_not_one_is_refused_on_load() {
         let dir = std::env::temp_dir().join(format!("mosaic-record-unit-bad-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);
-        let mut r = Recorder::start(&dir, source(), None).unwrap();
+        let mut r = Recorder::start(&dir, source(), None, || {}).unwrap();
         r.sample(&ImuSample::new(0, [0.0, 0.0, 9.81], [0.0; 3]));
         let _ = r.finish();
         let meta = dir.join("meta.json");

@@ -419,28 +419,49 @@ fn pty_serve_warns_about_set_up_mistakes_and_resamples_when_told_or_asked_to_mea
 /// network inline and on the inference worker. Every reference line but the header is kept,
 /// every window the network ran is labelled and handed to the adaptation thread, rounds run
 /// (back to back here, and 3 more after the stream, `--adapt-final-rounds`); on the worker, every
-/// applied result's window is captured and the initial adapter reaches the worker's model. A
-/// reference path that does not exist is refused.
+/// applied result's window is captured and the initial adapter reaches the worker's model, and
+/// with `--cpu` and `--record` the background threads stay off the reading CPU and the recording
+/// holds the reference lines as written. The reference as a file at 200 Hz that goes on past the
+/// stream, far more than the reader's channel and the feed hold, is read at the stream's pace and
+/// handed over up to 10 s ahead of it, none of it dropped. A reference path that does not exist
+/// is refused.
 #[test]
 fn pty_serve_adapts_online_from_a_reference_stream() {
     let (dir, seq) = euroc_20s_replayed("mosaic-pty-serve-adapt");
     let euroc = mosaic_runtime::sequence::Sequence::load(repo().join("data/eval/euroc_V1_01_easy"), None).unwrap();
-    let mut reference = String::from("t_ns,v_x_mps,v_y_mps,v_z_mps,yaw_rad\n");
-    let mut refs = 0u64;
-    for g in euroc.gt.unwrap().iter().take(4000).step_by(10) {
-        let (v, yaw) = (g.v_w_mps, mosaic_runtime::geometry::yaw_of_quat(&g.q_wb));
-        reference += &format!("{},{},{},{},{yaw}\n", g.t_ns, v[0], v[1], v[2]);
-        refs += 1;
-    }
-    for inline in [true, false] {
-        let tag = if inline { "inline" } else { "worker" };
+    let gt = euroc.gt.unwrap();
+    let reference_every = |rows: usize, step: usize| {
+        let mut lines = String::from("t_ns,v_x_mps,v_y_mps,v_z_mps,yaw_rad\n");
+        for g in gt.iter().take(rows).step_by(step) {
+            let (v, yaw) = (g.v_w_mps, mosaic_runtime::geometry::yaw_of_quat(&g.q_wb));
+            lines += &format!("{},{},{},{},{yaw}\n", g.t_ns, v[0], v[1], v[2]);
+        }
+        lines
+    };
+    // The last IMU sample served.
+    let last_t_ns: i64 = {
+        let imu = std::fs::read_to_string(seq.join("imu.csv")).unwrap();
+        imu.lines().last().unwrap().split(',').next().unwrap().parse().unwrap()
+    };
+    for tag in ["inline", "worker", "file"] {
+        let inline = tag == "inline";
+        // The FIFO runs at 20 Hz over the stream's 20 s. The file at 200 Hz over 40 s: eight
+        // times what the reader's channel holds and twice what the feed keeps, all of it there at
+        // the start. It is read at the stream's pace, none of it dropped, and handed to the feed
+        // up to 10 s ahead of the last sample; the rest waits.
+        let reference = if tag == "file" { reference_every(8000, 1) } else { reference_every(4000, 10) };
+        let refs = if tag == "file" {
+            gt.iter().take(8000).filter(|g| g.t_ns <= last_t_ns + 10_000_000_000).count() as u64
+        } else {
+            reference.lines().count() as u64 - 1
+        };
         let ref_path = dir.join(format!("reference_{tag}.fifo"));
-        let made = Command::new("mkfifo").arg(&ref_path).status().unwrap();
-        assert!(made.success(), "mkfifo");
-        // The writer, as another process would be: it opens the FIFO (blocking until serve's
-        // reader has it open too) and writes every line.
-        let (fifo, lines) = (ref_path.clone(), reference.clone());
-        let writer = std::thread::spawn(move || std::fs::write(&fifo, lines).unwrap());
+        let writer = if tag == "file" {
+            std::fs::write(&ref_path, &reference).unwrap();
+            None
+        } else {
+            Some(reference_fifo(&ref_path, reference.clone()))
+        };
         let (ckpt, stats) = (dir.join(format!("online_{tag}.ckpt")), dir.join(format!("stats_{tag}.json")));
         let mut extra = vec![
             "--adapt-checkpoint",
@@ -454,19 +475,31 @@ fn pty_serve_adapts_online_from_a_reference_stream() {
             "--stats-json",
             stats.to_str().unwrap(),
         ];
+        // On the worker, pinned (`--cpu`) and recorded: the background threads off the reading
+        // CPU, and the reference lines recorded beside the stream.
+        let cpu = *mosaic_sched::allowed_cpus().last().unwrap();
+        let (cpu_arg, rec) = (cpu.to_string(), dir.join("recorded_worker"));
         if inline {
             extra.push("--inline");
+        } else if tag == "worker" {
+            extra.extend(["--cpu", &cpu_arg, "--record", rec.to_str().unwrap()]);
         }
         let (_, poses) = serve_over_pty_at(&seq, "postcard", "2", &dir.join(format!("serve_{tag}.tum")), &extra);
-        writer.join().unwrap();
+        if let Some(w) = writer {
+            w.join().unwrap();
+        }
         assert!(poses.len() > 3000, "{tag}: {} poses", poses.len());
         let s: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&stats).unwrap()).unwrap();
         let a = &s["adaptation"];
         eprintln!("{tag}: {a}\n{}", s["worker"]);
         let n = |v: &serde_json::Value| v.as_u64().unwrap_or_else(|| panic!("{tag}: not a count: {v} in {a}"));
-        assert_eq!(n(&a["reference_lines"]), refs + 1, "{tag}: {a}");
+        if tag != "file" {
+            assert_eq!(n(&a["reference_lines"]), refs + 1, "{tag}: {a}");
+        }
         assert_eq!(n(&a["reference_lines_unparsed"]), 1, "{tag}: the header: {a}");
         assert_eq!(n(&a["feed"]["reference_accepted"]), refs, "{tag}: {a}");
+        assert_eq!(n(&a["reference_dropped_channel_full"]), 0, "{tag}: {a}");
+        assert_eq!(a["reference_waiting_ahead"], tag == "file", "{tag}: {a}");
         // The windows the network ran: all of them inline, those whose results were applied on
         // the worker (at 2x real time, every one).
         let windows = n(&s["pipeline"]["windows"]);
@@ -478,21 +511,83 @@ fn pty_serve_adapts_online_from_a_reference_stream() {
         assert!(n(&a["feed"]["windows_queued"]) + 1 >= windows, "{tag}: {a}");
         // Rounds while the stream ran depend on how fast this machine trains; three follow it.
         assert!(n(&a["rounds"]) >= 3 && a["running"] == false, "{tag}: {a}");
-        if !inline {
+        if tag == "worker" {
             // The initial adapter, and any kept during the stream, offered and swapped in.
             let (offered, swapped) = (n(&a["feed"]["theta_swaps"]), n(&s["worker"]["theta_swaps"]));
             assert!(offered >= 1 && (1..=offered).contains(&swapped), "{a}\n{}", s["worker"]);
             assert_eq!(n(&s["worker"]["theta_errors"]), 0, "{}", s["worker"]);
+            background_threads_off_the_reading_cpu(&s["threads"], cpu);
+            let recorded = std::fs::read_to_string(rec.join("reference.csv")).unwrap();
+            assert_eq!(recorded, reference, "the recorded reference lines");
+            let m: serde_json::Value =
+                serde_json::from_str(&std::fs::read_to_string(rec.join("meta.json")).unwrap()).unwrap();
+            assert_eq!(m["reference"]["file"], "reference.csv", "{m}");
+            assert_eq!(m["reference"]["from"].as_str(), ref_path.to_str(), "{m}");
+            assert_eq!(s["record"]["samples"], 4000, "{}", s["record"]);
+            assert_eq!(a["reference_record_failed"], false, "{a}");
+            // The recording adapts offline, its windows labelled by the recorded reference.
+            let ckpt = dir.join("offline_from_recording.ckpt");
+            let out = mosaic()
+                .args(["adapt", "--epochs", "2", "--seq", rec.to_str().unwrap(), "--out", ckpt.to_str().unwrap()])
+                .output()
+                .unwrap();
+            let stdout = String::from_utf8_lossy(&out.stdout);
+            assert!(out.status.success(), "{stdout}{}", String::from_utf8_lossy(&out.stderr));
+            eprintln!("{stdout}");
+            let report: serde_json::Value = serde_json::from_str(
+                &std::fs::read_to_string(dir.join("offline_from_recording.ckpt.report.json")).unwrap(),
+            )
+            .unwrap();
+            assert!(report["labels"][0].as_str().unwrap().ends_with("reference.csv"), "{report}");
+            // Every window but the last, which ends after the last 20 Hz reference sample.
+            assert!(n(&report["windows"]) + 1 >= windows, "{windows} windows: {stdout}");
+            assert!(ckpt.exists());
         }
     }
     let out = mosaic()
         .args(["serve", "--inline", "--protocol", "postcard", "--port", "/dev/null"])
         .args(["--adapt-checkpoint", dir.join("x.ckpt").to_str().unwrap(), "--reference", "/nonexistent-reference.csv"])
+        .arg("--record")
+        .arg(dir.join("not_recorded"))
         .output()
         .unwrap();
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success() && stderr.contains("nonexistent-reference.csv"), "{stderr}");
+    // Refused before a recording was started.
+    assert!(!dir.join("not_recorded").exists());
+    // The anchors' settings belong to online adaptation.
+    let out = mosaic()
+        .args(["serve", "--inline", "--protocol", "postcard", "--port", "/dev/null", "--no-anchors"])
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && stderr.contains("--no-anchors is a setting of online adaptation"), "{stderr}");
     let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// Makes the FIFO `path` and starts its writer, as another process would be: it opens the FIFO
+/// (blocking until serve's reader has it open too) and writes every line of `lines`.
+fn reference_fifo(path: &Path, lines: String) -> std::thread::JoinHandle<()> {
+    assert!(Command::new("mkfifo").arg(path).status().unwrap().success(), "mkfifo {}", path.display());
+    let fifo = path.to_path_buf();
+    std::thread::spawn(move || std::fs::write(&fifo, lines).unwrap())
+}
+
+/// With `--cpu`, the reading and worker threads run on that CPU and the background threads
+/// (adaptation, reference reader, recorder) at nice 10 on the other CPUs the test may use (on the
+/// same one where it may use only one).
+fn background_threads_off_the_reading_cpu(threads: &serde_json::Value, cpu: usize) {
+    let others: Vec<usize> = mosaic_sched::allowed_cpus().into_iter().filter(|&c| c != cpu).collect();
+    let background = if others.is_empty() { vec![cpu] } else { others };
+    for t in ["reader", "worker"] {
+        assert_eq!(threads[t]["cpus"], serde_json::json!([cpu]), "{t}: {threads}");
+    }
+    for t in ["adapt", "reference", "record"] {
+        assert_eq!(threads[t]["cpus"], serde_json::json!(background), "{t}: {threads}");
+        if cfg!(target_os = "linux") {
+            assert_eq!(threads[t]["policy"], "SCHED_OTHER nice 10", "{t}: {threads}");
+        }
+    }
 }
 
 /// A car that is already driving (comma2k19's first 20 s, `"init": "reference"`): `serve
@@ -634,6 +729,13 @@ fn pty_serve_records_a_stream_that_replays_to_its_trajectory() {
         .unwrap();
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success() && stderr.contains("holds a recording already"), "{stderr}");
+    // Without ground truth or a recorded reference there is nothing to adapt on: refused by name.
+    let out = mosaic()
+        .args(["adapt", "--seq", rec.to_str().unwrap(), "--out", dir.join("x.ckpt").to_str().unwrap()])
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && stderr.contains("reference.csv"), "{stderr}");
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -705,5 +807,69 @@ fn pty_serve_counts_every_fault_injected_on_the_wire() {
     // Measured: 0.65 m (each lost or dropped sample shifts the windows after it); IMU-only dead
     // reckoning drifts tens of metres in these 20 s.
     assert!(d < 2.0, "final position {d} m from the clean run's");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// Online adaptation on a vehicle the base model was not trained on: comma2k19's first 30 s
+/// served as the car it is (started from its state, `--init-state`), the ground truth's velocity
+/// and yaw at 20 Hz as the reference over a FIFO, without the source anchors (`--no-anchors`: their
+/// guard refuses most rounds this far from the base's domains) and 60 rounds after the stream.
+/// The checkpoint it writes, applied to the held-out second 30 s (`mosaic replay --adapter`),
+/// more than halves the base model's ATE there.
+#[test]
+fn pty_serve_adapts_online_to_a_car_it_was_not_trained_on() {
+    let dir = std::env::temp_dir().join(format!("mosaic-pty-serve-car-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let rows =
+        std::fs::read_to_string(repo().join("data/eval/comma2k19_example1/imu.csv")).unwrap().lines().count() - 1;
+    let (first, second) = (dir.join("first"), dir.join("second"));
+    common::drive_recording(&first, 0..rows / 2, false);
+    common::drive_recording(&second, rows / 2..rows, true);
+    let meta: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(first.join("meta.json")).unwrap()).unwrap();
+    let s = &meta["initial_state"];
+    let mut init = vec![s["t_ns"].to_string()];
+    for (k, n) in [("q_wb_wxyz", 4), ("v_w_mps", 3), ("p_w_m", 3)] {
+        init.extend((0..n).map(|i| s[k][i].to_string()));
+    }
+    let init = init.join(",");
+    let fifo = dir.join("reference.fifo");
+    let writer = reference_fifo(&fifo, std::fs::read_to_string(first.join("reference.csv")).unwrap());
+    let (ckpt, stats) = (dir.join("car.ckpt"), dir.join("stats.json"));
+    let extra = [
+        "--carrier",
+        "vehicle",
+        "--init-state",
+        &init,
+        "--adapt-checkpoint",
+        ckpt.to_str().unwrap(),
+        "--reference",
+        fifo.to_str().unwrap(),
+        "--adapt-round-interval-s",
+        "0",
+        "--adapt-final-rounds",
+        "60",
+        "--no-anchors",
+        "--stats-json",
+        stats.to_str().unwrap(),
+    ];
+    let (_, poses) = serve_over_pty_at(&first, "postcard", "4", &dir.join("serve.tum"), &extra);
+    writer.join().unwrap();
+    assert!(poses.len() > 5000, "{} poses", poses.len());
+    let st: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&stats).unwrap()).unwrap();
+    let a = &st["adaptation"];
+    let n = |v: &serde_json::Value| v.as_u64().unwrap_or_else(|| panic!("not a count: {v} in {a}"));
+    assert!(n(&a["windows_ingested"]) >= 15 && n(&a["rounds"]) >= 60 && n(&a["rounds_kept"]) >= 1, "{a}");
+    assert!(ckpt.is_file(), "{a}");
+    replay_into(&second, &dir.join("base"), &[]);
+    replay_into(&second, &dir.join("adapted"), &["--adapter", ckpt.to_str().unwrap()]);
+    let ate = |d: &str| -> f64 {
+        let m: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(dir.join(d).join("metrics.json")).unwrap()).unwrap();
+        m["ate_m"].as_f64().unwrap()
+    };
+    let (base, adapted) = (ate("base"), ate("adapted"));
+    eprintln!("second half: ATE {base:.1} m with the base model, {adapted:.1} m adapted online ({a})");
+    assert!(adapted < 0.5 * base, "ATE {base} -> {adapted} m");
     let _ = std::fs::remove_dir_all(&dir);
 }

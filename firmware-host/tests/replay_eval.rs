@@ -7,7 +7,7 @@ mod common;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 
-use common::{mosaic, replay_with, repo};
+use common::{drive_recording, mosaic, replay_with, repo};
 
 fn tmp(tag: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("mosaic-{tag}-{}", std::process::id()));
@@ -220,6 +220,8 @@ fn eval_suite_writes_the_per_carrier_table() {
     let lines: Vec<&str> = md.lines().filter(|l| l.starts_with("Dead reckoning ATE / MosaicIMU ATE")).collect();
     assert_eq!(lines.len(), 2, "a ratio line under each table");
     assert!(!lines[1].contains("quadruped"), "{}", lines[1]);
+    // No evaluation sequence has a recorded velocity reference, so no such table.
+    assert!(!md.contains("Against the velocity reference"), "{md}");
     let _ = std::fs::remove_dir_all(&d);
 }
 
@@ -573,5 +575,110 @@ fn replay_resamples_a_recording_at_another_rate_onto_the_models_grid() {
     // The resampled IMU has the 200 Hz sample count, and so has the trajectory.
     let poses = |dir: &str| std::fs::read_to_string(d.join(dir).join("trajectory.tum")).unwrap().lines().count();
     assert!(poses("out_400").abs_diff(poses("out_200")) <= 2, "{} against {}", poses("out_400"), poses("out_200"));
+    let _ = std::fs::remove_dir_all(&d);
+}
+
+/// A drive recorded without ground truth but with a velocity reference beside it, as `mosaic
+/// serve --record` writes one with online adaptation (`reference.csv`; here comma2k19 started
+/// from a given state, its ground truth at 20 Hz as the reference): the replay judges the run by
+/// it. The network reads this car well short of its speed, which the distance against the
+/// reference's shows; the same filter fed the ground truth's velocities (`--oracle xyz`, ground
+/// truth put back for it) covers the reference's distance, with the frames' yaw fitted near 0 (the
+/// filter starts from the reference's state). Without a reference the figures are absent; a
+/// reference that holds no sample is refused, naming it.
+#[test]
+fn replay_judges_a_recording_without_ground_truth_by_its_recorded_reference() {
+    let d = tmp("reference");
+    let (src, seq) = (repo().join("data/eval/comma2k19_example1"), d.join("drive"));
+    let rows = std::fs::read_to_string(src.join("imu.csv")).unwrap().lines().count() - 1;
+    drive_recording(&seq, 0..rows, false);
+    let read = |dir: &Path| -> serde_json::Value {
+        serde_json::from_str(&std::fs::read_to_string(dir.join("metrics.json")).unwrap()).unwrap()
+    };
+    let f = |v: &serde_json::Value, k: &str| v[k].as_f64().unwrap_or_else(|| panic!("no {k} in {v}"));
+    replay(&seq, &d.join("net"));
+    let m = read(&d.join("net"));
+    assert!(m["ate_m"].is_null(), "no ground truth: {m}");
+    let (r, dr) = (&m["reference_velocity"], &m["dead_reckoning_reference_velocity"]);
+    assert!(f(r, "samples") > 10_000.0, "{r}");
+    let d_ref = f(r, "distance_reference_m");
+    assert!((d_ref - 1011.5).abs() < 30.0, "the reference's distance {d_ref} m against the drive's 1011.5 m");
+    let read_fraction = f(r, "distance_estimate_m") / d_ref;
+    // (0.41-0.52 of it, depending on whether the first sample is propagated: the car's filter is
+    // that sensitive to its start, docs/accuracy.md.)
+    assert!(read_fraction < 0.75, "the network covered {read_fraction} of the reference's distance: {r}");
+    assert!(f(r, "speed_rmse_mps") > 5.0 && f(dr, "speed_rmse_mps") > 0.0, "{r}\n{dr}");
+    // A suite of recordings lists them by their reference (the evaluation suite, which has none,
+    // has no such table: `eval_suite_writes_the_per_carrier_table`).
+    let st =
+        mosaic().args(["eval", "--no-plots", "--suite"]).arg(&d).arg("--out").arg(d.join("eval")).output().unwrap();
+    assert!(st.status.success(), "{}", String::from_utf8_lossy(&st.stderr));
+    let md = std::fs::read_to_string(d.join("eval/eval.md")).unwrap();
+    let row = md.lines().find(|l| l.starts_with("| drive | vehicle |") && l.contains(&format!("{d_ref:.1}")));
+    assert!(md.contains("Against the velocity reference") && row.is_some(), "{md}");
+    // The oracle needs ground truth: put it back beside the reference.
+    drive_recording(&seq, 0..rows, true);
+    replay_with(&seq, &d.join("oracle"), &["--oracle", "xyz"]);
+    let o = read(&d.join("oracle"));
+    let ro = &o["reference_velocity"];
+    eprintln!("network {r}\ndead reckoning {dr}\noracle {ro}");
+    let covered = f(ro, "distance_estimate_m") / f(ro, "distance_reference_m");
+    assert!((covered - 1.0).abs() < 0.03, "the oracle covered {covered} of the reference's distance: {ro}");
+    assert!(f(ro, "speed_rmse_mps") < 0.5 && f(ro, "speed_rmse_mps") < f(r, "speed_rmse_mps") / 10.0, "{ro}");
+    assert!(f(ro, "frame_yaw_deg").abs() < 5.0, "{ro}");
+    assert!(f(ro, "horizontal_rmse_mps") < 1.0, "{ro}");
+    // No reference: no such figures. A reference without a sample: refused by name.
+    std::fs::remove_file(seq.join("reference.csv")).unwrap();
+    replay(&seq, &d.join("without"));
+    assert!(read(&d.join("without")).get("reference_velocity").is_none());
+    std::fs::write(seq.join("reference.csv"), "t_ns,v_x_mps,v_y_mps,v_z_mps,yaw_rad\nnot a sample\n").unwrap();
+    let out = mosaic().args(["replay", "--seq"]).arg(&seq).arg("--out").arg(d.join("bad")).output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && stderr.contains("reference.csv"), "{stderr}");
+    let _ = std::fs::remove_dir_all(&d);
+}
+
+/// The field loop on the one real car: the drive's first 30 s recorded with a reference and no
+/// ground truth, the adapter trained on it at the desk (`mosaic adapt`, labelled by its
+/// `reference.csv`; without the source anchors, whose guard keeps the base's other domains and
+/// refuses most rounds this far from them), and the held-out second 30 s replayed with and without
+/// it, against its ground truth. The base reads this car far short of its speed (no real car is
+/// in its training data); 30 s of reference close most of it.
+#[test]
+fn an_adapter_trained_on_a_recorded_drive_carries_over_to_the_rest_of_it() {
+    let d = tmp("field-loop");
+    let rows =
+        std::fs::read_to_string(repo().join("data/eval/comma2k19_example1/imu.csv")).unwrap().lines().count() - 1;
+    let (first, second) = (d.join("first"), d.join("second"));
+    drive_recording(&first, 0..rows / 2, false);
+    drive_recording(&second, rows / 2..rows, true);
+    let ckpt = d.join("car.ckpt");
+    let out = mosaic()
+        .args(["adapt", "--epochs", "60", "--no-anchors", "--seq"])
+        .arg(&first)
+        .arg("--out")
+        .arg(&ckpt)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let read = |dir: &Path| -> serde_json::Value {
+        serde_json::from_str(&std::fs::read_to_string(dir.join("metrics.json")).unwrap()).unwrap()
+    };
+    replay(&second, &d.join("base"));
+    replay_with(&second, &d.join("adapted"), &["--adapter", ckpt.to_str().unwrap()]);
+    let (base, adapted) = (read(&d.join("base")), read(&d.join("adapted")));
+    let f = |v: &serde_json::Value, k: &str| v[k].as_f64().unwrap_or_else(|| panic!("no {k} in {v}"));
+    let (ate_base, ate_adapted, ate_dr) = (f(&base, "ate_m"), f(&adapted, "ate_m"), f(&base, "dead_reckoning_ate_m"));
+    let speed = |m: &serde_json::Value| f(&m["reference_velocity"], "speed_rmse_mps");
+    eprintln!(
+        "second half ({:.0} m): ATE base {ate_base:.1} m, adapted {ate_adapted:.1} m, dead reckoning {ate_dr:.1} m; speed RMSE {:.2} -> {:.2} m/s",
+        f(&base, "path_length_m"),
+        speed(&base),
+        speed(&adapted)
+    );
+    assert!(ate_adapted < 0.5 * ate_base, "ATE {ate_base} -> {ate_adapted} m");
+    // (Adapter seeds 1 / 2 / 3 on this machine: ATE 23.5 / 25.1 / 30.4 m, speed RMSE 2.89 /
+    // 3.42 / 3.60 m/s.)
+    assert!(speed(&adapted) < 0.7 * speed(&base), "{} -> {}", speed(&base), speed(&adapted));
     let _ = std::fs::remove_dir_all(&d);
 }

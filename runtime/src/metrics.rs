@@ -20,9 +20,16 @@
 //!   with `|e| <= 3 sqrt(trace P)` ("within 3 sigma"), and the position ANEES, the mean over
 //!   samples of the NEES `e^T P^-1 e` (3 degrees of freedom: 3 for a consistent filter, larger
 //!   for an overconfident one).
+//! - **Velocity against a reference** ([`velocity_against_reference`]): for a run without ground
+//!   truth whose recording holds a velocity reference (`reference.csv` of `mosaic serve --record`
+//!   with online adaptation), the estimate's velocity at each sample against the reference's,
+//!   interpolated linearly: the RMS of the horizontal speed error and of the vertical velocity
+//!   error (neither depends on the yaw between the two world frames), and of the horizontal
+//!   velocity error after the one rotation about z that fits all pairs (least squares).
 
 use nalgebra::{Cholesky, Matrix3, Rotation3, UnitQuaternion, Vector3};
 
+use crate::adapt::RefSample;
 use crate::sequence::GtState;
 
 /// One estimated pose.
@@ -207,6 +214,103 @@ pub fn consistency_of(errors: &[PositionError]) -> Option<Consistency> {
     })
 }
 
+/// The estimate's velocity against a velocity reference (module doc).
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct ReferenceVelocity {
+    /// Estimate samples paired with the reference: inside its span, between two of its samples
+    /// at most `max_gap_s` apart.
+    pub samples: usize,
+    /// RMS of the horizontal speed error `|v_xy| - |v_xy,ref|`, m/s.
+    pub speed_rmse_mps: f64,
+    /// RMS of the vertical velocity error, m/s.
+    pub vertical_rmse_mps: f64,
+    /// RMS of the horizontal velocity error after the fitted rotation about z, m/s.
+    pub horizontal_rmse_mps: f64,
+    /// That rotation, from the filter's world frame to the reference's, deg.
+    pub frame_yaw_deg: f64,
+    /// Horizontal distance over the paired samples by the reference's velocity: the sum of its
+    /// horizontal displacements over blocks of 1 s, m.
+    pub distance_reference_m: f64,
+    /// The same by the estimate's velocity, m.
+    pub distance_estimate_m: f64,
+}
+
+/// The blocks of [`ReferenceVelocity`]'s distances, ns.
+const DISTANCE_BLOCK_NS: i64 = 1_000_000_000;
+
+/// [`ReferenceVelocity`] of `est` (time in ns on the IMU's clock, velocity in the filter's world
+/// frame, m/s) against `refs` (time-ordered; samples that are not finite or do not advance are
+/// left out); `None` when no sample pairs.
+pub fn velocity_against_reference(
+    est: &[(i64, Vector3<f64>)],
+    refs: &[RefSample],
+    max_gap_s: f64,
+) -> Option<ReferenceVelocity> {
+    let mut clean: Vec<&RefSample> = Vec::with_capacity(refs.len());
+    for r in refs.iter().filter(|r| r.is_finite()) {
+        if clean.last().is_none_or(|last| r.t_ns > last.t_ns) {
+            clean.push(r);
+        }
+    }
+    let max_gap_ns = (max_gap_s * 1e9) as i64;
+    let at = |t: i64| -> Option<Vector3<f64>> {
+        let k = clean.partition_point(|r| r.t_ns <= t);
+        let a = clean.get(k.checked_sub(1)?)?;
+        if a.t_ns == t {
+            return Some(Vector3::from(a.v_w_mps));
+        }
+        let b = clean.get(k)?;
+        if b.t_ns - a.t_ns > max_gap_ns {
+            return None;
+        }
+        let f = (t - a.t_ns) as f64 / (b.t_ns - a.t_ns) as f64;
+        Some(Vector3::from(a.v_w_mps) * (1.0 - f) + Vector3::from(b.v_w_mps) * f)
+    };
+    // (t_ns, the estimate's velocity, the reference's), m/s.
+    type Pair = (i64, Vector3<f64>, Vector3<f64>);
+    let pairs: Vec<Pair> = est.iter().filter_map(|(t, v)| at(*t).map(|r| (*t, *v, r))).collect();
+    if pairs.is_empty() {
+        return None;
+    }
+    let n = pairs.len() as f64;
+    let h = |v: &Vector3<f64>| v.xy().norm();
+    let rms = |f: &dyn Fn(&Pair) -> f64| (pairs.iter().map(|p| f(p).powi(2)).sum::<f64>() / n).sqrt();
+    let (mut dot, mut cross) = (0.0, 0.0);
+    for (_, e, r) in &pairs {
+        dot += e.x * r.x + e.y * r.y;
+        cross += e.x * r.y - e.y * r.x;
+    }
+    let yaw = cross.atan2(dot);
+    let rot = rz(yaw);
+    // Distance as the sum of horizontal displacements over blocks of 1 s, so that the noise of a
+    // velocity (which a sum of speeds would add up) cancels within each block.
+    let (mut d_ref, mut d_est) = (0.0, 0.0);
+    let (mut block_ref, mut block_est, mut block_ns) = (Vector3::zeros(), Vector3::zeros(), 0i64);
+    for (k, w) in pairs.windows(2).enumerate() {
+        let dt_ns = w[1].0 - w[0].0;
+        if dt_ns <= max_gap_ns {
+            let dt_s = dt_ns as f64 * 1e-9;
+            block_ref += w[1].2 * dt_s;
+            block_est += w[1].1 * dt_s;
+            block_ns += dt_ns;
+        }
+        if dt_ns > max_gap_ns || block_ns >= DISTANCE_BLOCK_NS || k + 2 == pairs.len() {
+            d_ref += h(&block_ref);
+            d_est += h(&block_est);
+            (block_ref, block_est, block_ns) = (Vector3::zeros(), Vector3::zeros(), 0);
+        }
+    }
+    Some(ReferenceVelocity {
+        samples: pairs.len(),
+        speed_rmse_mps: rms(&|(_, e, r)| h(e) - h(r)),
+        vertical_rmse_mps: rms(&|(_, e, r)| e.z - r.z),
+        horizontal_rmse_mps: rms(&|(_, e, r)| ((rot * e) - r).xy().norm()),
+        frame_yaw_deg: yaw.to_degrees(),
+        distance_reference_m: d_ref,
+        distance_estimate_m: d_est,
+    })
+}
+
 /// RTE over `delta` samples with windows starting every `every` samples (see module doc).
 pub fn rte(est: &[TrajPoint], gt: &[GtState], delta: usize, every: usize) -> Option<f64> {
     let n = est.len().min(gt.len());
@@ -230,6 +334,38 @@ pub fn rte(est: &[TrajPoint], gt: &[GtState], delta: usize, every: usize) -> Opt
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A reference at 20 Hz, 2 m/s along a heading of 40 degrees in its frame, climbing at
+    /// 0.5 m/s, with a 0.5 s hole; an estimate at 200 Hz in a frame turned by 30 degrees, at half
+    /// the speed and 0.1 m/s too fast upwards. The fit finds the 30 degrees, the errors are those
+    /// built in, the hole and the samples outside the reference's span are not paired.
+    #[test]
+    fn velocity_against_a_reference_in_another_frame() {
+        let (yaw_ref, frame) = (40f64.to_radians(), 30f64.to_radians());
+        let v_ref = Vector3::new(2.0 * yaw_ref.cos(), 2.0 * yaw_ref.sin(), 0.5);
+        let refs: Vec<RefSample> = (0..=200)
+            .map(|k| k * 50_000_000)
+            .filter(|t| !(3_000_000_000..3_500_000_000).contains(t))
+            .map(|t_ns| RefSample { t_ns, v_w_mps: v_ref.into(), yaw_rad: yaw_ref })
+            .collect();
+        let v_est = rz(-frame) * Vector3::new(v_ref.x * 0.5, v_ref.y * 0.5, 0.6);
+        // From 1 s before the reference to 1 s after it.
+        let est: Vec<(i64, Vector3<f64>)> = (-200..2200).map(|k| (k * 5_000_000, v_est)).collect();
+        let r = velocity_against_reference(&est, &refs, 0.25).unwrap();
+        // 10 s of pairs at 200 Hz, less the hole's 0.55 s between the samples around it.
+        assert_eq!(r.samples, 2001 - 109, "{r:?}");
+        assert!((r.frame_yaw_deg - 30.0).abs() < 1e-9, "{r:?}");
+        assert!((r.speed_rmse_mps - 1.0).abs() < 1e-9, "{r:?}");
+        assert!((r.horizontal_rmse_mps - 1.0).abs() < 1e-9, "{r:?}");
+        assert!((r.vertical_rmse_mps - 0.1).abs() < 1e-9, "{r:?}");
+        assert!((r.distance_estimate_m / r.distance_reference_m - 0.5).abs() < 1e-9, "{r:?}");
+        assert!((r.distance_reference_m - 2.0 * 9.45).abs() < 0.02, "{r:?}");
+        // The estimate turned onto the reference: no error left.
+        let same: Vec<_> = est.iter().map(|(t, _)| (*t, v_ref)).collect();
+        let r = velocity_against_reference(&same, &refs, 0.25).unwrap();
+        assert!(r.frame_yaw_deg.abs() < 1e-9 && r.speed_rmse_mps < 1e-12 && r.horizontal_rmse_mps < 1e-12, "{r:?}");
+        assert!(velocity_against_reference(&est[..100], &refs, 0.25).is_none(), "before the reference");
+    }
 
     fn gt_line(n: usize, yaw0: f64) -> Vec<GtState> {
         (0..n)

@@ -106,7 +106,8 @@ impl fmt::Display for GyroUnitsEvidence {
             ),
             Self::SustainedRate { seconds, min_rps, limit_rps } => write!(
                 f,
-                "the gyroscope read at least {min_rps:.2} rad/s for {seconds:.1} s, which no road vehicle turns                  (limit {limit_rps} rad/s; a turn at {limit_rps} deg/s or more reads so in deg/s)"
+                "the gyroscope read at least {min_rps:.2} rad/s for {seconds:.1} s, which no road vehicle turns \
+                 (limit {limit_rps} rad/s; a turn at {limit_rps} deg/s or more reads so in deg/s)"
             ),
         }
     }

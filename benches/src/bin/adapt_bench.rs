@@ -17,7 +17,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
 use mosaic_benches::{percentiles, Percentiles};
-use mosaic_runtime::adapt::offline::collect_windows;
+use mosaic_runtime::adapt::offline::{collect_windows, LabelSource};
 use mosaic_runtime::adapt::rng::SplitMix;
 use mosaic_runtime::adapt::{
     reference_from_gt, Learner, LearnerConfig, MismatchScorer, OnlineAdaptation, OnlineConfig, ReferenceNoise,
@@ -230,7 +230,8 @@ fn main() -> Result<()> {
     for name in ["euroc_V1_01_easy", "sim_quadruped_eval"] {
         let s = load(&data(name))?;
         let model = MosaicModel::new(&rt, &bundle, ModelOptions { adapter: true, theta: None })?;
-        collect_windows(&s, model, cfg_for(&s), m.rate_hz, &mut learner, &noise, &mut rng)?;
+        let labels = LabelSource::GroundTruth { noise: &noise, rng: &mut rng };
+        collect_windows(&s, model, cfg_for(&s), m.rate_hz, &mut learner, labels)?;
     }
     let buffered = learner.buffer().train_len();
     if buffered < 64 {

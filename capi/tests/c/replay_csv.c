@@ -178,16 +178,31 @@ int main(int argc, char **argv) {
         fprintf(stderr, "a null pipeline's window was not an error\n");
         return 3;
     }
-    size_t need = mosaic_pipeline_status_json(p, NULL, 0);
-    char *status = malloc(need + 1);
-    if (status == NULL || mosaic_pipeline_status_json(p, status, need + 1) != need || strlen(status) != need) {
+    /* Sized with len 0, then written; with online adaptation the document changes while its
+     * thread runs rounds, so one that grew in between is sized and written again. */
+    size_t cap = mosaic_pipeline_status_json(p, NULL, 0) + 1, need = 0;
+    char *status = NULL;
+    for (int tries = 0; cap > 1 && tries < 100; tries++) {
+        char *grown = realloc(status, cap);
+        if (grown == NULL) {
+            break;
+        }
+        status = grown;
+        need = mosaic_pipeline_status_json(p, status, cap);
+        if (need < cap) {
+            break;
+        }
+        cap = need + 1;
+    }
+    if (status == NULL || need == 0 || need >= cap || strlen(status) != need) {
         fprintf(stderr, "status: %s\n", mosaic_last_error());
         return 1;
     }
     printf("%s\n", status);
     /* A buffer too short gets a NUL-terminated prefix and the length it needed. */
     char small[8];
-    if (mosaic_pipeline_status_json(p, small, sizeof small) != need || strlen(small) != sizeof small - 1) {
+    size_t need_small = mosaic_pipeline_status_json(p, small, sizeof small);
+    if (need_small < sizeof small || strlen(small) != sizeof small - 1 || strncmp(small, status, sizeof small - 1) != 0) {
         fprintf(stderr, "a short status buffer was not truncated\n");
         return 3;
     }
@@ -223,7 +238,7 @@ int main(int argc, char **argv) {
         fprintf(stderr, "a negative rate was not an error: %s\n", mosaic_last_error());
         return 3;
     }
-    MosaicPipeline *unknown = mosaic_pipeline_new(argv[1], "drone", 0.0, NULL, 0x10u);
+    MosaicPipeline *unknown = mosaic_pipeline_new(argv[1], "drone", 0.0, NULL, 0x8000u);
     if (unknown != NULL || strstr(mosaic_last_error(), "unknown bits") == NULL) {
         fprintf(stderr, "an unknown flag was not an error: %s\n", mosaic_last_error());
         return 3;
@@ -251,6 +266,7 @@ int main(int argc, char **argv) {
         {0, "drone", 0, argv[3], 0, NULL, 1.25, "not an adapter checkpoint"},
         {0, "drone", 0, argv[3], 0, "/tmp/mosaic-c-unused.ckpt", 1.25, "leave adapter_path out"},
         {0, "drone", 0, NULL, 0, "/tmp/mosaic-c-unused.ckpt", -1.0, "adapt_round_interval_s"},
+        {0, "drone", 0, NULL, MOSAIC_ADAPT_NO_ANCHORS, NULL, 1.25, "give adapt_checkpoint"},
     };
     for (size_t i = 0; i < sizeof bad / sizeof bad[0]; i++) {
         MosaicOptions options;

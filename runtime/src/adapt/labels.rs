@@ -38,6 +38,53 @@ impl RefSample {
     pub fn is_finite(&self) -> bool {
         self.v_w_mps.iter().all(|v| v.is_finite()) && self.yaw_rad.is_finite()
     }
+
+    /// One line of a reference stream, `t_ns,v_x_mps,v_y_mps,v_z_mps,yaw_rad` (the columns of
+    /// [`REFERENCE_CSV_HEADER`]; spaces around the values allowed); `None` for anything else (a
+    /// header, a comment, a short or garbled line).
+    pub fn parse_csv(line: &str) -> Option<Self> {
+        let mut f = line.trim().split(',');
+        let t_ns = f.next()?.trim().parse().ok()?;
+        let mut v = [0f64; 4];
+        for x in &mut v {
+            *x = f.next()?.trim().parse().ok()?;
+        }
+        if f.next().is_some() {
+            return None;
+        }
+        Some(Self { t_ns, v_w_mps: [v[0], v[1], v[2]], yaw_rad: v[3] })
+    }
+}
+
+/// The header of a reference stream's CSV (`mosaic serve --reference`, a recording's
+/// `reference.csv`).
+pub const REFERENCE_CSV_HEADER: &str = "t_ns,v_x_mps,v_y_mps,v_z_mps,yaw_rad";
+
+/// A reference file read whole ([`read_reference_csv`]).
+#[derive(Debug, Clone, Default)]
+pub struct ReferenceFile {
+    /// The samples, in file order.
+    pub samples: Vec<RefSample>,
+    /// Lines that are not a sample, the header left out (as a live reader skips and counts them).
+    pub skipped_lines: usize,
+}
+
+/// Reads a reference CSV (a recording's `reference.csv`) whole. Lines that are not samples are
+/// skipped and counted; a file without a single sample is an error.
+pub fn read_reference_csv(path: &std::path::Path) -> Result<ReferenceFile, crate::Error> {
+    let text = std::fs::read_to_string(path).map_err(|e| crate::Error::file(path, e.to_string()))?;
+    let mut out = ReferenceFile::default();
+    for (k, line) in text.lines().enumerate() {
+        match RefSample::parse_csv(line) {
+            Some(r) => out.samples.push(r),
+            None if k == 0 && line.trim() == REFERENCE_CSV_HEADER => {}
+            None => out.skipped_lines += 1,
+        }
+    }
+    if out.samples.is_empty() {
+        return Err(crate::Error::file(path, format!("no reference sample (lines `{REFERENCE_CSV_HEADER}`)")));
+    }
+    Ok(out)
 }
 
 /// Why a window could not be labelled (yet).
@@ -251,6 +298,36 @@ pub fn reference_from_gt(gt: &GtState, noise: &ReferenceNoise, rng: &mut SplitMi
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn reference_lines_parse_or_are_refused() {
+        let r = RefSample::parse_csv("1000, 1.5,-2,0.25, 3.0").unwrap();
+        assert_eq!((r.t_ns, r.v_w_mps, r.yaw_rad), (1000, [1.5, -2.0, 0.25], 3.0));
+        for bad in [REFERENCE_CSV_HEADER, "1000,1,2,3", "1000,1,2,3,4,5", "", "# comment", "1.5,1,2,3,4"] {
+            assert!(RefSample::parse_csv(bad).is_none(), "{bad:?}");
+        }
+    }
+
+    /// A reference file: the header left out, other non-sample lines counted, the samples in
+    /// file order; a file with none, or none at all, is an error naming it.
+    #[test]
+    fn reference_files_read_whole() {
+        let dir = std::env::temp_dir().join(format!("mosaic-reference-csv-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("reference.csv");
+        let text = format!("{REFERENCE_CSV_HEADER}\n1000,1,2,3,0.5\ngarbled\n2000,1.5,2,3,nan\n\n3000,0,0,0,-3\n");
+        std::fs::write(&path, text).unwrap();
+        let f = read_reference_csv(&path).unwrap();
+        assert_eq!(f.samples.iter().map(|r| r.t_ns).collect::<Vec<_>>(), [1000, 2000, 3000]);
+        assert!(f.samples[1].yaw_rad.is_nan() && f.samples[2].v_w_mps == [0.0; 3]);
+        assert_eq!(f.skipped_lines, 2, "the garbled and the empty line");
+        std::fs::write(&path, format!("{REFERENCE_CSV_HEADER}\n")).unwrap();
+        let e = read_reference_csv(&path).unwrap_err().to_string();
+        assert!(e.contains("reference.csv") && e.contains("no reference sample"), "{e}");
+        let e = read_reference_csv(&dir.join("missing.csv")).unwrap_err().to_string();
+        assert!(e.contains("missing.csv"), "{e}");
+        let _ = std::fs::remove_dir_all(&dir);
+    }
 
     const DT: i64 = 5_000_000;
 

@@ -42,10 +42,14 @@ pub mod train_step;
 pub use anchors::AnchorSet;
 pub use buffer::{OnlineBuffer, Placement, RowMeta};
 pub use domain::DomainShift;
-pub use labels::{reference_from_gt, LabelError, RefSample, ReferenceNoise, ReferenceTrack};
+pub use labels::{
+    read_reference_csv, reference_from_gt, LabelError, RefSample, ReferenceFile, ReferenceNoise, ReferenceTrack,
+    REFERENCE_CSV_HEADER,
+};
 pub use learner::{GuardOutcome, Learner, LearnerConfig, RoundReport};
 pub use online::{
-    AdaptFeed, AdaptationStatus, FeedCounters, FeedEvent, FinishRounds, OnlineAdaptation, OnlineConfig, WorkerSummary,
+    AdaptFeed, AdaptationStatus, FeedCounters, FeedEvent, FinishRounds, OnlineAdaptation, OnlineConfig, ThreadSetup,
+    WorkerSummary,
 };
 pub use scorer::MismatchScorer;
 pub use sink::CheckpointSink;

@@ -84,8 +84,26 @@ pub struct OnlineConfig {
     /// Use the bundle's source-domain anchors when it has them (`super::anchors`).
     pub anchors: bool,
     /// Run first on the adaptation thread (e.g. to lower its scheduling priority below the
-    /// inference thread's, as the C interface does); `None`: nothing.
-    pub thread_setup: Option<fn()>,
+    /// inference thread's, as the C interface does, or to keep it off a real-time CPU, as `mosaic
+    /// serve --cpu` does); `None`: nothing.
+    pub thread_setup: Option<ThreadSetup>,
+}
+
+/// What the adaptation thread runs first ([`OnlineConfig::thread_setup`]): any closure, shared so
+/// that the settings stay `Clone`.
+#[derive(Clone)]
+pub struct ThreadSetup(Arc<dyn Fn() + Send + Sync>);
+
+impl ThreadSetup {
+    pub fn new(f: impl Fn() + Send + Sync + 'static) -> Self {
+        Self(Arc::new(f))
+    }
+}
+
+impl std::fmt::Debug for ThreadSetup {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("ThreadSetup(..)")
+    }
 }
 
 impl Default for OnlineConfig {
@@ -599,7 +617,7 @@ impl OnlineAdaptation {
             .name("mosaic-adapt".into())
             .spawn(move || {
                 if let Some(f) = setup {
-                    f();
+                    (f.0)();
                 }
                 worker(learner, sink, worker_shared, wcfg)
             })

@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
-use mosaic_runtime::adapt::{read_reference_csv, RefSample};
+use mosaic_runtime::adapt::{read_reference_csv, RefSample, MAX_REFERENCE_GAP_S};
 use mosaic_runtime::bundle::{Bundle, CARRIERS};
 use mosaic_runtime::ekf::StaticInitProblem;
 use mosaic_runtime::geometry::rz;
@@ -282,12 +282,9 @@ impl Run {
     pub fn against_reference(&self, refs: &[RefSample]) -> Option<metrics::ReferenceVelocity> {
         let est: Vec<(i64, nalgebra::Vector3<f64>)> =
             self.points.iter().zip(&self.v_w_mps).map(|((_, p), v)| (p.t_ns, *v)).collect();
-        metrics::velocity_against_reference(&est, refs, REFERENCE_MAX_GAP_S)
+        metrics::velocity_against_reference(&est, refs, MAX_REFERENCE_GAP_S)
     }
 }
-
-/// Largest gap between reference samples to interpolate across, s (as online adaptation's).
-const REFERENCE_MAX_GAP_S: f64 = 0.25;
 
 /// Streams `seq` through a pipeline, sample by sample.
 pub fn run_pipeline(seq: &Sequence, model: Option<MosaicModel>, cfg: PipelineConfig, progress: bool) -> Result<Run> {

@@ -15,6 +15,7 @@ use std::time::Duration;
 use anyhow::{Context, Result};
 use mosaic_runtime::adapt::{
     AdaptFeed, AdaptationStatus, FinishRounds, LearnerConfig, OnlineAdaptation, OnlineConfig, RefSample, ThreadSetup,
+    REFERENCE_CSV_HEADER,
 };
 use mosaic_runtime::bundle::Bundle;
 use mosaic_runtime::inference_worker::InferenceWorker;
@@ -139,7 +140,7 @@ impl ServeAdaptation {
                     }
                     let Some(r) = RefSample::parse_csv(&line) else {
                         if c.unparsed.fetch_add(1, Ordering::Relaxed) == 0 && c.lines.load(Ordering::Relaxed) > 1 {
-                            eprintln!("\n[serve] reference line `{line}` is not t_ns,v_x_mps,v_y_mps,v_z_mps,yaw_rad");
+                            eprintln!("\n[serve] reference line `{line}` is not {REFERENCE_CSV_HEADER}");
                         }
                         continue;
                     };

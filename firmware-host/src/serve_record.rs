@@ -22,6 +22,7 @@ use std::sync::mpsc::{sync_channel, Receiver, SyncSender, TrySendError};
 use std::thread::JoinHandle;
 
 use anyhow::{Context, Result};
+use mosaic_runtime::adapt::REFERENCE_CSV_HEADER;
 use mosaic_runtime::checkpoint::write_atomic;
 use mosaic_runtime::imu::ImuSample;
 use mosaic_runtime::pipeline::InitialState;
@@ -104,7 +105,7 @@ fn meta(
         "reference": src.reference.as_ref().map(|from| serde_json::json!({
             "file": REFERENCE_FILE,
             "from": from,
-            "columns": "t_ns,v_x_mps,v_y_mps,v_z_mps,yaw_rad (the IMU body's velocity and ZYX yaw in a world frame with z up, on the IMU's clock), every line as it was read",
+            "columns": format!("{REFERENCE_CSV_HEADER} (the IMU body's velocity and ZYX yaw in a world frame with z up, on the IMU's clock), every line as it was read"),
         })),
         "source": {
             "dataset": "mosaic serve --record",

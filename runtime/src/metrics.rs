@@ -29,7 +29,7 @@
 
 use nalgebra::{Cholesky, Matrix3, Rotation3, UnitQuaternion, Vector3};
 
-use crate::adapt::RefSample;
+use crate::adapt::{RefSample, ReferenceTrack};
 use crate::sequence::GtState;
 
 /// One estimated pose.
@@ -246,29 +246,16 @@ pub fn velocity_against_reference(
     refs: &[RefSample],
     max_gap_s: f64,
 ) -> Option<ReferenceVelocity> {
-    let mut clean: Vec<&RefSample> = Vec::with_capacity(refs.len());
-    for r in refs.iter().filter(|r| r.is_finite()) {
-        if clean.last().is_none_or(|last| r.t_ns > last.t_ns) {
-            clean.push(r);
-        }
+    // The labelling's track, holding every sample: the same refusals and interpolation.
+    let mut track = ReferenceTrack::new(refs.len(), max_gap_s);
+    for r in refs {
+        track.push(*r);
     }
     let max_gap_ns = (max_gap_s * 1e9) as i64;
-    let at = |t: i64| -> Option<Vector3<f64>> {
-        let k = clean.partition_point(|r| r.t_ns <= t);
-        let a = clean.get(k.checked_sub(1)?)?;
-        if a.t_ns == t {
-            return Some(Vector3::from(a.v_w_mps));
-        }
-        let b = clean.get(k)?;
-        if b.t_ns - a.t_ns > max_gap_ns {
-            return None;
-        }
-        let f = (t - a.t_ns) as f64 / (b.t_ns - a.t_ns) as f64;
-        Some(Vector3::from(a.v_w_mps) * (1.0 - f) + Vector3::from(b.v_w_mps) * f)
-    };
     // (t_ns, the estimate's velocity, the reference's), m/s.
     type Pair = (i64, Vector3<f64>, Vector3<f64>);
-    let pairs: Vec<Pair> = est.iter().filter_map(|(t, v)| at(*t).map(|r| (*t, *v, r))).collect();
+    let pairs: Vec<Pair> =
+        est.iter().filter_map(|(t, v)| track.velocity_at(*t).map(|r| (*t, *v, Vector3::from(r)))).collect();
     if pairs.is_empty() {
         return None;
     }

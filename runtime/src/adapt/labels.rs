@@ -56,6 +56,10 @@ impl RefSample {
     }
 }
 
+/// Largest gap between two reference samples that a velocity is interpolated across, s (online
+/// and offline labelling, and judging a run by a recorded reference).
+pub const MAX_REFERENCE_GAP_S: f64 = 0.25;
+
 /// The header of a reference stream's CSV (`mosaic serve --reference`, a recording's
 /// `reference.csv`).
 pub const REFERENCE_CSV_HEADER: &str = "t_ns,v_x_mps,v_y_mps,v_z_mps,yaw_rad";
@@ -212,6 +216,29 @@ impl ReferenceTrack {
         Some(lo)
     }
 
+    /// The velocity at `t`, world frame, m/s: interpolated linearly between the samples around
+    /// it; `None` before the oldest sample, after the newest, or across a gap over the limit.
+    pub fn velocity_at(&self, t: i64) -> Option<[f64; 3]> {
+        self.velocity_between(self.floor_index(t)?, t).ok()
+    }
+
+    /// The velocity at `t` from sample `i` (the last at or before `t`) and the next.
+    fn velocity_between(&self, i: usize, t: i64) -> Result<[f64; 3], LabelError> {
+        let a = self.at(i);
+        if a.t_ns == t {
+            return Ok(a.v_w_mps);
+        }
+        if i + 1 >= self.len {
+            return Err(LabelError::NotYet);
+        }
+        let b = self.at(i + 1);
+        if b.t_ns - a.t_ns > self.max_gap_ns {
+            return Err(LabelError::Gap);
+        }
+        let f = (t - a.t_ns) as f64 / (b.t_ns - a.t_ns) as f64;
+        Ok([0, 1, 2].map(|j| a.v_w_mps[j] + f * (b.v_w_mps[j] - a.v_w_mps[j])))
+    }
+
     /// Writes the L0 velocity labels of a window with `n` samples at `t0_ns + k * dt_ns` into
     /// `out` (`[n, 3]` row-major, m/s, frame L0 of the reference) and returns psi0_ref (rad).
     pub fn fill_labels(&self, t0_ns: i64, dt_ns: i64, n: usize, out: &mut [f32]) -> Result<f64, LabelError> {
@@ -244,18 +271,8 @@ impl ReferenceTrack {
             while i + 1 < self.len && self.at(i + 1).t_ns <= t {
                 i += 1;
             }
-            let a = self.at(i);
-            let v = if a.t_ns == t {
-                a.v_w_mps
-            } else {
-                // i + 1 exists: the newest sample is at or after t_last >= t.
-                let b = self.at(i + 1);
-                if b.t_ns - a.t_ns > self.max_gap_ns {
-                    return Err(LabelError::Gap);
-                }
-                let f = (t - a.t_ns) as f64 / (b.t_ns - a.t_ns) as f64;
-                [0, 1, 2].map(|j| a.v_w_mps[j] + f * (b.v_w_mps[j] - a.v_w_mps[j]))
-            };
+            // Sample i + 1 exists where it is needed: the newest is at or after t_last >= t.
+            let v = self.velocity_between(i, t)?;
             // R_z(psi0)^T v.
             row[0] = (c * v[0] + s * v[1]) as f32;
             row[1] = (-s * v[0] + c * v[1]) as f32;

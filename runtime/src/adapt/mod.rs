@@ -44,7 +44,7 @@ pub use buffer::{OnlineBuffer, Placement, RowMeta};
 pub use domain::DomainShift;
 pub use labels::{
     read_reference_csv, reference_from_gt, LabelError, RefSample, ReferenceFile, ReferenceNoise, ReferenceTrack,
-    REFERENCE_CSV_HEADER,
+    MAX_REFERENCE_GAP_S, REFERENCE_CSV_HEADER,
 };
 pub use learner::{GuardOutcome, Learner, LearnerConfig, RoundReport};
 pub use online::{

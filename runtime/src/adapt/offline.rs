@@ -10,7 +10,7 @@ use crate::pipeline::{Pipeline, PipelineConfig};
 use crate::sequence::Sequence;
 use crate::Error;
 
-use super::labels::{reference_from_gt, RefSample, ReferenceNoise, ReferenceTrack};
+use super::labels::{reference_from_gt, RefSample, ReferenceNoise, ReferenceTrack, MAX_REFERENCE_GAP_S};
 use super::learner::Learner;
 use super::rng::SplitMix;
 
@@ -70,7 +70,7 @@ pub fn collect_windows(
         Labels::GroundTruth { gt, .. } => (window * 4, &seq.imu[..seq.imu.len().min(gt.len())]),
         Labels::Reference { .. } => (window * 16, &seq.imu[..]),
     };
-    let mut track = ReferenceTrack::new(capacity, 0.25);
+    let mut track = ReferenceTrack::new(capacity, MAX_REFERENCE_GAP_S);
     let dt_ns = (1e9 / rate_hz).round() as i64;
     let mut out = Collected::default();
     for (i, s) in samples.iter().enumerate() {

@@ -112,7 +112,7 @@ impl Default for OnlineConfig {
             learner: LearnerConfig::default(),
             slots: 8,
             reference_capacity: 4096,
-            max_reference_gap_s: 0.25,
+            max_reference_gap_s: super::labels::MAX_REFERENCE_GAP_S,
             max_label_wait_s: 3.0,
             checkpoint: None,
             resume: true,

@@ -72,19 +72,22 @@ fn parse_shift(name: &str, mount_deg: Option<[f64; 3]>) -> Result<Option<DomainS
 // ------------------------------------------------------------------------------------------------
 // Offline fine-tuning
 
-/// Source-domain anchors of the bundle (rehearsal and source guard), shared by `adapt` and
-/// `adapt-demo`.
+/// Source-domain anchors of the bundle (rehearsal and source guard), shared by `adapt`,
+/// `adapt-demo` and `serve`'s online adaptation. A setting left out takes the learner's default
+/// ([`LearnerConfig::default`]), so the defaults are written once.
 #[derive(Debug, Clone, Args)]
 pub struct AnchorArgs {
     /// Ignore the bundle's source-domain anchors (no rehearsal, no source guard).
     #[arg(long)]
     pub no_anchors: bool,
-    /// One anchor train step after every this-many target steps (0: anchors only guard).
-    #[arg(long, default_value_t = 1)]
-    anchor_every: usize,
-    /// The guard rejects a round whose anchor loss exceeds its first-round value by more than this.
-    #[arg(long, default_value_t = 0.6)]
-    anchor_tolerance: f32,
+    /// One anchor train step after every this-many target steps (0: anchors only guard)
+    /// [default: 1].
+    #[arg(long, value_name = "STEPS")]
+    anchor_every: Option<usize>,
+    /// The guard rejects a round whose anchor loss exceeds its first-round value by more than this
+    /// (loss units of the train-step graph) [default: 0.6].
+    #[arg(long, value_name = "LOSS")]
+    anchor_tolerance: Option<f32>,
     /// Apply the anchor tolerance to each source carrier's anchors alone as well (stricter: keeps
     /// fewer rounds, protects every source carrier, not only their mean).
     #[arg(long)]
@@ -94,12 +97,27 @@ pub struct AnchorArgs {
 impl AnchorArgs {
     /// The learner defaults with these anchor settings (rehearsal period, tolerance, per-carrier).
     pub fn learner_defaults(&self) -> LearnerConfig {
+        let d = LearnerConfig::default();
         LearnerConfig {
-            anchor_every: self.anchor_every,
-            anchor_tolerance: self.anchor_tolerance,
+            anchor_every: self.anchor_every.unwrap_or(d.anchor_every),
+            anchor_tolerance: self.anchor_tolerance.unwrap_or(d.anchor_tolerance),
             anchor_per_carrier: self.anchor_per_carrier,
-            ..LearnerConfig::default()
+            ..d
         }
+    }
+
+    /// The options given on the command line, by flag (empty when every one was left out): `serve`
+    /// refuses them without online adaptation rather than ignore them.
+    pub fn given(&self) -> Vec<&'static str> {
+        [
+            (self.no_anchors, "--no-anchors"),
+            (self.anchor_every.is_some(), "--anchor-every"),
+            (self.anchor_tolerance.is_some(), "--anchor-tolerance"),
+            (self.anchor_per_carrier, "--anchor-per-carrier"),
+        ]
+        .into_iter()
+        .filter_map(|(given, flag)| given.then_some(flag))
+        .collect()
     }
 }
 
@@ -961,7 +979,7 @@ pub fn run_demo(a: &DemoArgs) -> Result<()> {
             "ref_yaw_noise_deg": a.ref_yaw_noise_deg, "top_m": a.top_m, "epochs_per_round": a.epochs_per_round, "lr": a.lr,
             "mismatch_threshold": a.mismatch_threshold, "round_interval_s": a.round_interval_s, "guard_tolerance": a.guard_tolerance, "seed": a.seed, "resume": a.resume, "slots": cfg.slots,
             "buffer_capacity": cfg.learner.capacity, "held_back": cfg.learner.held_back, "held_back_every": cfg.learner.held_back_every,
-            "anchors": !a.anchors.no_anchors, "anchor_every": a.anchors.anchor_every, "anchor_tolerance": a.anchors.anchor_tolerance, "anchor_per_carrier": a.anchors.anchor_per_carrier,
+            "anchors": !a.anchors.no_anchors, "anchor_every": cfg.learner.anchor_every, "anchor_tolerance": cfg.learner.anchor_tolerance, "anchor_per_carrier": cfg.learner.anchor_per_carrier,
             "time_stretch": a.time_stretch, "vibration_scale": a.vibration_scale,
             "ort_threads": a.ort.threads,
         }),

@@ -116,11 +116,11 @@ pub struct ServeArgs {
     #[arg(long, requires = "adapt_checkpoint")]
     pub reference: Option<PathBuf>,
     /// Least time between the starts of two adaptation rounds, s (0: back to back).
-    #[arg(long, default_value_t = 1.25)]
+    #[arg(long, default_value_t = 1.25, requires = "adapt_checkpoint")]
     pub adapt_round_interval_s: f64,
     /// When the stream ends (`--exit-on-disconnect`): this many more adaptation rounds on the
     /// buffered windows before the command ends (their kept adapters are checkpointed).
-    #[arg(long, default_value_t = 0)]
+    #[arg(long, default_value_t = 0, requires = "adapt_checkpoint")]
     pub adapt_final_rounds: u32,
     /// Online adaptation's source anchors (`--no-anchors` for a domain far from the base's, such
     /// as a vehicle it was not trained on, where their guard refuses most rounds).
@@ -663,10 +663,17 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
             "--adapt-checkpoint starts from its checkpoint when it exists: leave --adapter out"
         );
     }
-    anyhow::ensure!(
-        !args.anchors.no_anchors || args.adapt_checkpoint.is_some(),
-        "--no-anchors is a setting of online adaptation: give --adapt-checkpoint and --reference"
-    );
+    if args.adapt_checkpoint.is_none() {
+        // (--adapt-round-interval-s and --adapt-final-rounds are refused by the parser.)
+        let given = args.anchors.given();
+        anyhow::ensure!(
+            given.is_empty(),
+            "{} {} online adaptation: give --adapt-checkpoint and --reference, or leave {} out",
+            given.join(", "),
+            if given.len() == 1 { "is a setting of" } else { "are settings of" },
+            if given.len() == 1 { "it" } else { "them" },
+        );
+    }
     let opts = ReplayOptions { filter: args.filter, ..ReplayOptions::quiet(&args.model, args.adapter.as_deref()) };
     let (bundle, mut model) = open_model(rt, &opts)?;
     let (background, background_reports) = Background::new(args);

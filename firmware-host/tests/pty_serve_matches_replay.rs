@@ -555,13 +555,28 @@ fn pty_serve_adapts_online_from_a_reference_stream() {
     assert!(!out.status.success() && stderr.contains("nonexistent-reference.csv"), "{stderr}");
     // Refused before a recording was started.
     assert!(!dir.join("not_recorded").exists());
-    // The anchors' settings belong to online adaptation.
-    let out = mosaic()
-        .args(["serve", "--inline", "--protocol", "postcard", "--port", "/dev/null", "--no-anchors"])
-        .output()
-        .unwrap();
-    let stderr = String::from_utf8_lossy(&out.stderr);
-    assert!(!out.status.success() && stderr.contains("--no-anchors is a setting of online adaptation"), "{stderr}");
+    // Online adaptation's settings are refused without it, not ignored: the anchors' by serve,
+    // naming each one given, the rounds' by the parser.
+    for (given, says) in [
+        (&["--no-anchors"][..], "--no-anchors is a setting of online adaptation"),
+        (&["--anchor-every", "1"][..], "--anchor-every is a setting of online adaptation"),
+        (
+            &["--anchor-tolerance", "0.6", "--anchor-per-carrier"][..],
+            "--anchor-tolerance, --anchor-per-carrier are settings of online adaptation",
+        ),
+        (&["--adapt-round-interval-s", "0"][..], "--adapt-checkpoint"),
+        (&["--adapt-final-rounds", "3"][..], "--adapt-checkpoint"),
+    ] {
+        // (--exit-on-disconnect: were a setting let through, serve would fail on /dev/null at once
+        // rather than wait for the port to come back.)
+        let out = mosaic()
+            .args(["serve", "--inline", "--protocol", "postcard", "--port", "/dev/null", "--exit-on-disconnect"])
+            .args(given)
+            .output()
+            .unwrap();
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success() && stderr.contains(says), "{given:?}: {stderr}");
+    }
     let _ = std::fs::remove_dir_all(&dir);
 }
 

@@ -74,7 +74,8 @@ fn parse_shift(name: &str, mount_deg: Option<[f64; 3]>) -> Result<Option<DomainS
 
 /// Source-domain anchors of the bundle (rehearsal and source guard), shared by `adapt`,
 /// `adapt-demo` and `serve`'s online adaptation. A setting left out takes the learner's default
-/// ([`LearnerConfig::default`]), so the defaults are written once.
+/// ([`LearnerConfig::default`]), so the defaults are written once. The parser refuses the anchors'
+/// settings together with `--no-anchors`, which would leave them unused.
 #[derive(Debug, Clone, Args)]
 pub struct AnchorArgs {
     /// Ignore the bundle's source-domain anchors (no rehearsal, no source guard).
@@ -82,15 +83,15 @@ pub struct AnchorArgs {
     pub no_anchors: bool,
     /// One anchor train step after every this-many target steps (0: anchors only guard)
     /// [default: 1].
-    #[arg(long, value_name = "STEPS")]
+    #[arg(long, value_name = "STEPS", conflicts_with = "no_anchors")]
     anchor_every: Option<usize>,
     /// The guard rejects a round whose anchor loss exceeds its first-round value by more than this
     /// (loss units of the train-step graph) [default: 0.6].
-    #[arg(long, value_name = "LOSS")]
+    #[arg(long, value_name = "LOSS", conflicts_with = "no_anchors")]
     anchor_tolerance: Option<f32>,
     /// Apply the anchor tolerance to each source carrier's anchors alone as well (stricter: keeps
     /// fewer rounds, protects every source carrier, not only their mean).
-    #[arg(long)]
+    #[arg(long, conflicts_with = "no_anchors")]
     anchor_per_carrier: bool,
 }
 

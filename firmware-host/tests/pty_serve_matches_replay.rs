@@ -556,7 +556,7 @@ fn pty_serve_adapts_online_from_a_reference_stream() {
     // Refused before a recording was started.
     assert!(!dir.join("not_recorded").exists());
     // Online adaptation's settings are refused without it, not ignored: the anchors' by serve,
-    // naming each one given, the rounds' by the parser.
+    // naming each one given, the rounds' by the parser, as are the anchors' with --no-anchors.
     for (given, says) in [
         (&["--no-anchors"][..], "--no-anchors is a setting of online adaptation"),
         (&["--anchor-every", "1"][..], "--anchor-every is a setting of online adaptation"),
@@ -565,6 +565,8 @@ fn pty_serve_adapts_online_from_a_reference_stream() {
             "--anchor-tolerance, --anchor-per-carrier are settings of online adaptation",
         ),
         (&["--adapt-round-interval-s", "0"][..], "--adapt-checkpoint"),
+        // The anchors' settings with no anchors would do nothing either.
+        (&["--no-anchors", "--anchor-tolerance", "0.3"][..], "'--no-anchors' cannot be used with '--anchor-tolerance"),
         (&["--adapt-final-rounds", "3"][..], "--adapt-checkpoint"),
     ] {
         // (--exit-on-disconnect: were a setting let through, serve would fail on /dev/null at once

@@ -84,6 +84,11 @@ typedef struct MosaicWindow {
  * vehicle the base model was not trained on), where the guard refuses most rounds. Needs
  * MosaicOptions.adapt_checkpoint (mosaic_pipeline_open refuses it without). */
 #define MOSAIC_ADAPT_NO_ANCHORS 16u
+/* Online adaptation's anchor guard also holds each source carrier's anchors alone to
+ * MosaicOptions.adapt_anchor_tolerance, not only their mean (`mosaic serve --anchor-per-carrier`:
+ * stricter, fewer rounds kept). Needs adapt_checkpoint, and the anchors (not with
+ * MOSAIC_ADAPT_NO_ANCHORS). */
+#define MOSAIC_ADAPT_ANCHOR_PER_CARRIER 32u
 
 /* Everything mosaic_pipeline_open reads. Fill it with mosaic_options_init(&o, sizeof o) first,
  * then set the fields: a library built from another mosaic.h refuses a struct_size that is not
@@ -102,7 +107,8 @@ typedef struct MosaicOptions {
     /* libonnxruntime.so; NULL: MOSAIC_ORT_LIB, then .ort/ found upwards (see the top). */
     const char *ort_library;
     /* 0, or MOSAIC_INFERENCE_THREAD, MOSAIC_NO_ZUPT, MOSAIC_KEEP_STANCE_SEGMENTS,
-     * MOSAIC_NO_YAW_AVERAGE and MOSAIC_ADAPT_NO_ANCHORS or-ed together. */
+     * MOSAIC_NO_YAW_AVERAGE, MOSAIC_ADAPT_NO_ANCHORS and MOSAIC_ADAPT_ANCHOR_PER_CARRIER or-ed
+     * together. */
     uint32_t flags;
     /* ONNX Runtime intra-op threads (1 or 2 on a 2-core board, at most 16); 0: one. */
     uint32_t ort_threads;
@@ -123,6 +129,15 @@ typedef struct MosaicOptions {
     /* Least time between the starts of two adaptation rounds, s; 0: back to back (a core busy
      * with training). mosaic_options_init: 1.25, a round per new window. */
     double adapt_round_interval_s;
+    /* Online adaptation with the source anchors: one anchor step after every this-many target
+     * steps, 0: the anchors only guard (`mosaic serve --anchor-every`). mosaic_options_init: 1. */
+    uint32_t adapt_anchor_every;
+    /* Online adaptation with the source anchors: the guard refuses a round whose anchor loss is
+     * more than this above its first round's, in the train-step graph's loss units, 0 or more
+     * (`mosaic serve --anchor-tolerance`). mosaic_options_init: 0.6.
+     * mosaic_pipeline_open refuses either changed from mosaic_options_init's value without
+     * adapt_checkpoint or with MOSAIC_ADAPT_NO_ANCHORS, where it would do nothing. */
+    float adapt_anchor_tolerance;
 } MosaicOptions;
 
 /* Return values of mosaic_pipeline_push. */

@@ -37,7 +37,7 @@ struct Options {
     double imu_rate_hz = 0.0;
     std::string ort_library;
     /* MOSAIC_INFERENCE_THREAD, MOSAIC_NO_ZUPT, MOSAIC_KEEP_STANCE_SEGMENTS,
-     * MOSAIC_NO_YAW_AVERAGE. */
+     * MOSAIC_NO_YAW_AVERAGE, MOSAIC_ADAPT_NO_ANCHORS, MOSAIC_ADAPT_ANCHOR_PER_CARRIER. */
     uint32_t flags = 0;
     /* ONNX Runtime intra-op threads; 0: one. */
     uint32_t ort_threads = 0;
@@ -47,6 +47,10 @@ struct Options {
     std::string adapt_checkpoint;
     /* Least time between the starts of two adaptation rounds, s. */
     double adapt_round_interval_s = 1.25;
+    /* With the source anchors: an anchor step after every this-many target steps (0: guard
+     * only), and the guard's tolerance (see MosaicOptions). */
+    uint32_t adapt_anchor_every = 1;
+    float adapt_anchor_tolerance = 0.6f;
 };
 
 /* The library's version, e.g. "0.1.0". */
@@ -69,6 +73,8 @@ class Pipeline {
         c.adapter_path = o.adapter_path.empty() ? nullptr : o.adapter_path.c_str();
         c.adapt_checkpoint = o.adapt_checkpoint.empty() ? nullptr : o.adapt_checkpoint.c_str();
         c.adapt_round_interval_s = o.adapt_round_interval_s;
+        c.adapt_anchor_every = o.adapt_anchor_every;
+        c.adapt_anchor_tolerance = o.adapt_anchor_tolerance;
         p_.reset(mosaic_pipeline_open(&c));
         if (!p_) {
             throw Error(std::string("opening the pipeline: ") + mosaic_last_error());

@@ -84,6 +84,8 @@ class _Options(ctypes.Structure):
         ("adapter_path", c_char_p),
         ("adapt_checkpoint", c_char_p),
         ("adapt_round_interval_s", c_double),
+        ("adapt_anchor_every", c_uint32),
+        ("adapt_anchor_tolerance", c_float),
     ]
 
 
@@ -138,6 +140,7 @@ class Pipeline:
     def __init__(self, bundle_dir: os.PathLike | str, carrier: str, imu_rate_hz: float = 0.0, flags: int = 0,
                  adapter_path: Optional[os.PathLike | str] = None,
                  adapt_checkpoint: Optional[os.PathLike | str] = None, adapt_round_interval_s: float = 1.25,
+                 adapt_anchor_every: Optional[int] = None, adapt_anchor_tolerance: Optional[float] = None,
                  ort_library: Optional[os.PathLike | str] = None, ort_threads: int = 0,
                  lib: Optional[ctypes.CDLL | os.PathLike | str] = None):
         self._lib = lib if isinstance(lib, ctypes.CDLL) else load(lib)
@@ -149,6 +152,11 @@ class Pipeline:
         o.bundle_dir, o.carrier, o.ort_library, o.adapter_path, o.adapt_checkpoint = self._strings
         o.imu_rate_hz, o.flags, o.ort_threads = imu_rate_hz, flags, ort_threads
         o.adapt_round_interval_s = adapt_round_interval_s
+        # Left out: mosaic_options_init's values (the library's defaults).
+        if adapt_anchor_every is not None:
+            o.adapt_anchor_every = adapt_anchor_every
+        if adapt_anchor_tolerance is not None:
+            o.adapt_anchor_tolerance = adapt_anchor_tolerance
         self._p = self._lib.mosaic_pipeline_open(ctypes.byref(o))
         if not self._p:
             raise MosaicError(f"opening the pipeline: {self._error()}")

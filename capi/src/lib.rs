@@ -159,12 +159,16 @@ pub const MOSAIC_KEEP_STANCE_SEGMENTS: u32 = 4;
 pub const MOSAIC_NO_YAW_AVERAGE: u32 = 8;
 /// Flag: online adaptation without the bundle's source anchors (`serve --no-anchors`).
 pub const MOSAIC_ADAPT_NO_ANCHORS: u32 = 16;
+/// Flag: online adaptation's anchor guard also holds each source carrier's anchors alone to
+/// `adapt_anchor_tolerance` (`serve --anchor-per-carrier`).
+pub const MOSAIC_ADAPT_ANCHOR_PER_CARRIER: u32 = 32;
 /// Every flag this library knows.
 pub const MOSAIC_FLAGS: u32 = MOSAIC_INFERENCE_THREAD
     | MOSAIC_NO_ZUPT
     | MOSAIC_KEEP_STANCE_SEGMENTS
     | MOSAIC_NO_YAW_AVERAGE
-    | MOSAIC_ADAPT_NO_ANCHORS;
+    | MOSAIC_ADAPT_NO_ANCHORS
+    | MOSAIC_ADAPT_ANCHOR_PER_CARRIER;
 
 /// What a pipeline is opened with: `MosaicOptions` of `mosaic.h` in Rust types.
 #[derive(Debug, Clone, Default, PartialEq)]
@@ -178,7 +182,7 @@ pub struct Options {
     /// `libonnxruntime.so`; `None`: `MOSAIC_ORT_LIB`, then `.ort/` found upwards.
     pub ort_library: Option<PathBuf>,
     /// `MOSAIC_INFERENCE_THREAD`, `MOSAIC_NO_ZUPT`, `MOSAIC_KEEP_STANCE_SEGMENTS`,
-    /// `MOSAIC_NO_YAW_AVERAGE`, `MOSAIC_ADAPT_NO_ANCHORS`.
+    /// `MOSAIC_NO_YAW_AVERAGE`, `MOSAIC_ADAPT_NO_ANCHORS`, `MOSAIC_ADAPT_ANCHOR_PER_CARRIER`.
     pub flags: u32,
     /// An adapter checkpoint (`mosaic adapt`'s, or a raw theta file); `None`: the base model.
     pub adapter: Option<PathBuf>,
@@ -189,17 +193,43 @@ pub struct Options {
     pub adapt_checkpoint: Option<PathBuf>,
     /// Least time between the starts of two adaptation rounds, s (0: back to back).
     pub adapt_round_interval_s: f64,
+    /// With the source anchors: one anchor step after every this-many target steps (0: the
+    /// anchors only guard), as `serve --anchor-every`.
+    pub adapt_anchor_every: u32,
+    /// With the source anchors: the guard refuses a round whose anchor loss is more than this
+    /// above its first round's (loss units of the train-step graph), as `serve --anchor-tolerance`.
+    pub adapt_anchor_tolerance: f32,
 }
 
 impl Options {
     /// The defaults of `mosaic_options_init` for a bundle and a carrier.
     pub fn new(bundle_dir: impl Into<PathBuf>, carrier: &str) -> Self {
+        let (adapt_anchor_every, adapt_anchor_tolerance) = anchor_defaults();
         Self {
             bundle_dir: bundle_dir.into(),
             carrier: carrier.to_string(),
             adapt_round_interval_s: ADAPT_ROUND_INTERVAL_S,
+            adapt_anchor_every,
+            adapt_anchor_tolerance,
             ..Self::default()
         }
+    }
+
+    /// The anchor settings that differ from `mosaic_options_init`'s, by field name.
+    fn anchor_settings_changed(&self) -> Vec<&'static str> {
+        let (every, tolerance) = anchor_defaults();
+        let mut changed = Vec::new();
+        if self.adapt_anchor_every != every {
+            changed.push("adapt_anchor_every");
+        }
+        // (Compared as bits: a NaN is a change too.)
+        if self.adapt_anchor_tolerance.to_bits() != tolerance.to_bits() {
+            changed.push("adapt_anchor_tolerance");
+        }
+        if self.has(MOSAIC_ADAPT_ANCHOR_PER_CARRIER) {
+            changed.push("MOSAIC_ADAPT_ANCHOR_PER_CARRIER");
+        }
+        changed
     }
 
     fn has(&self, flag: u32) -> bool {
@@ -210,6 +240,13 @@ impl Options {
 /// `mosaic_options_init`'s least time between two adaptation rounds, s: one round per new
 /// window (a window every 1.25 s at 200 Hz), as `mosaic adapt-demo`.
 pub const ADAPT_ROUND_INTERVAL_S: f64 = 1.25;
+
+/// `mosaic_options_init`'s anchor rehearsal period and guard tolerance: the learner's defaults,
+/// as `mosaic serve` and `mosaic adapt` have them.
+fn anchor_defaults() -> (u32, f32) {
+    let d = LearnerConfig::default();
+    (u32::try_from(d.anchor_every).unwrap_or(u32::MAX), d.anchor_tolerance)
+}
 
 /// The most intra-op threads a pipeline may ask for (`OrtRuntime`'s limit; an edge board has a
 /// handful of cores).
@@ -246,8 +283,22 @@ pub fn open(o: &Options) -> Result<MosaicPipeline, String> {
             "online adaptation starts from adapt_checkpoint when that file exists: leave adapter_path out".to_string()
         );
     }
-    if o.has(MOSAIC_ADAPT_NO_ANCHORS) && o.adapt_checkpoint.is_none() {
-        return Err("MOSAIC_ADAPT_NO_ANCHORS is a setting of online adaptation: give adapt_checkpoint".to_string());
+    let changed = o.anchor_settings_changed();
+    if o.adapt_checkpoint.is_none() {
+        if let Some(first) =
+            o.has(MOSAIC_ADAPT_NO_ANCHORS).then_some("MOSAIC_ADAPT_NO_ANCHORS").or(changed.first().copied())
+        {
+            return Err(format!("{first} is a setting of online adaptation: give adapt_checkpoint"));
+        }
+    } else if o.has(MOSAIC_ADAPT_NO_ANCHORS) && !changed.is_empty() {
+        let them = if changed.len() == 1 { "it" } else { "them" };
+        return Err(format!(
+            "{} would do nothing with MOSAIC_ADAPT_NO_ANCHORS (no anchors to rehearse or guard): leave {them} as \
+             mosaic_options_init sets {them}",
+            changed.join(", "),
+        ));
+    } else if !(o.adapt_anchor_tolerance.is_finite() && o.adapt_anchor_tolerance >= 0.0) {
+        return Err(format!("adapt_anchor_tolerance {}: loss units, 0 or more", o.adapt_anchor_tolerance));
     }
     if o.adapt_checkpoint.is_some() && !(o.adapt_round_interval_s.is_finite() && o.adapt_round_interval_s >= 0.0) {
         return Err(format!("adapt_round_interval_s {}: seconds, 0 or more", o.adapt_round_interval_s));
@@ -302,7 +353,13 @@ pub fn open(o: &Options) -> Result<MosaicPipeline, String> {
     let online = match &o.adapt_checkpoint {
         Some(path) => {
             let cfg = OnlineConfig {
-                learner: LearnerConfig { carrier, ..LearnerConfig::default() },
+                learner: LearnerConfig {
+                    carrier,
+                    anchor_every: o.adapt_anchor_every as usize,
+                    anchor_tolerance: o.adapt_anchor_tolerance,
+                    anchor_per_carrier: o.has(MOSAIC_ADAPT_ANCHOR_PER_CARRIER),
+                    ..LearnerConfig::default()
+                },
                 checkpoint: Some(path.clone()),
                 min_round_interval: std::time::Duration::from_secs_f64(o.adapt_round_interval_s),
                 thread_setup: Some(ThreadSetup::new(below_the_caller)),
@@ -349,21 +406,27 @@ pub struct MosaicOptions {
     pub adapt_checkpoint: *const c_char,
     /// Least time between the starts of two adaptation rounds, s.
     pub adapt_round_interval_s: f64,
+    /// One anchor step after every this-many target steps (0: the anchors only guard).
+    pub adapt_anchor_every: u32,
+    /// The anchor guard's tolerance, loss units.
+    pub adapt_anchor_tolerance: f32,
 }
 
 /// `sizeof(MosaicOptions)`, as `struct_size` must give it.
 const OPTIONS_SIZE: u32 = std::mem::size_of::<MosaicOptions>() as u32;
 
-/// Sets `options` to the defaults (`mosaic.h`): everything 0 or null but `adapt_round_interval_s`,
-/// and `struct_size` to `struct_size`, the caller's `sizeof(MosaicOptions)`. Writes at most
-/// `struct_size` bytes, so a caller built from another header's smaller struct is not overrun;
-/// `mosaic_pipeline_open` then refuses any size but this library's.
+/// Sets `options` to the defaults (`mosaic.h`): everything 0 or null but `adapt_round_interval_s`
+/// and the anchor settings, and `struct_size` to `struct_size`, the caller's
+/// `sizeof(MosaicOptions)`. Writes at most `struct_size` bytes, so a caller built from another
+/// header's smaller struct is not overrun; `mosaic_pipeline_open` then refuses any size but this
+/// library's.
 ///
 /// # Safety
 /// `options` is null or points to `struct_size` writable bytes.
 #[no_mangle]
 pub unsafe extern "C" fn mosaic_options_init(options: *mut MosaicOptions, struct_size: usize) {
     if !options.is_null() && struct_size >= std::mem::size_of::<u32>() {
+        let (adapt_anchor_every, adapt_anchor_tolerance) = anchor_defaults();
         let o = MosaicOptions {
             struct_size: OPTIONS_SIZE,
             bundle_dir: std::ptr::null(),
@@ -375,6 +438,8 @@ pub unsafe extern "C" fn mosaic_options_init(options: *mut MosaicOptions, struct
             adapter_path: std::ptr::null(),
             adapt_checkpoint: std::ptr::null(),
             adapt_round_interval_s: ADAPT_ROUND_INTERVAL_S,
+            adapt_anchor_every,
+            adapt_anchor_tolerance,
         };
         let n = struct_size.min(std::mem::size_of::<MosaicOptions>());
         let size = u32::try_from(struct_size).unwrap_or(u32::MAX);
@@ -421,6 +486,8 @@ unsafe fn options_of(o: &MosaicOptions) -> Result<Options, String> {
         ort_threads: o.ort_threads,
         adapt_checkpoint: adapt_checkpoint.map(PathBuf::from),
         adapt_round_interval_s: o.adapt_round_interval_s,
+        adapt_anchor_every: o.adapt_anchor_every,
+        adapt_anchor_tolerance: o.adapt_anchor_tolerance,
     })
 }
 
@@ -641,6 +708,8 @@ pub fn status_json(p: &MosaicPipeline) -> String {
     let pipe = &p.pipeline;
     let o = &p.options;
     let path = |p: &Path| p.display().to_string();
+    // The anchor settings apply (and are reported) only with online adaptation's anchors.
+    let anchored = o.adapt_checkpoint.is_some() && !o.has(MOSAIC_ADAPT_NO_ANCHORS);
     serde_json::json!({
         "version": env!("CARGO_PKG_VERSION"),
         "options": {
@@ -655,6 +724,10 @@ pub fn status_json(p: &MosaicPipeline) -> String {
             "adapter": o.adapter.as_deref().map(path),
             "adapt_checkpoint": o.adapt_checkpoint.as_deref().map(path),
             "adapt_anchors": o.adapt_checkpoint.is_some().then(|| !o.has(MOSAIC_ADAPT_NO_ANCHORS)),
+            "adapt_anchor_every": anchored.then_some(o.adapt_anchor_every),
+            // As written (0.6, not the f64 widening of the f32 nearest it, 0.6000000238418579).
+            "adapt_anchor_tolerance": anchored.then(|| o.adapt_anchor_tolerance.to_string().parse::<f64>().ok()).flatten(),
+            "adapt_anchor_per_carrier": anchored.then(|| o.has(MOSAIC_ADAPT_ANCHOR_PER_CARRIER)),
             "adapter_provenance": p.adapter_provenance.as_deref().and_then(|t| serde_json::from_str::<serde_json::Value>(t).ok()),
         },
         "phase": match pipe.phase() { Phase::Initialising => "initialising", Phase::Running => "running" },

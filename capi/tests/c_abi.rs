@@ -626,15 +626,31 @@ fn c_online_adaptation_trains_from_reference_velocities_and_resumes_from_its_che
     // With the source anchors (the default): each round rehearses them.
     assert_eq!(status["options"]["adapt_anchors"], true);
     assert!(a["last_round"]["anchor_steps"].as_u64().unwrap() > 0, "{a}");
+    let anchor_settings = |s: &serde_json::Value| {
+        let o = &s["options"];
+        (o["adapt_anchor_every"].clone(), o["adapt_anchor_tolerance"].clone(), o["adapt_anchor_per_carrier"].clone())
+    };
+    assert_eq!(anchor_settings(&status), (1.into(), 0.6.into(), false.into()), "{}", status["options"]);
     // Poses of the first 10 s (8 windows: before any round can have been kept).
     let head = |l: &[String]| -> Vec<String> {
         l.iter().take_while(|x| x.split(' ').next().unwrap().parse::<f64>().unwrap() < 10.0).cloned().collect()
     };
     same_lines(&head(&lines), &head(&initial), "the first 10 s online against the initial adapter");
 
-    // A new pipeline on the same checkpoint starts from it.
-    let ((status, resumed), _) = run_c_env(&exe, &bundle, "drone", &csv, &[], &env);
+    // A new pipeline on the same checkpoint starts from it; here with the anchors as a guard only
+    // (adapt_anchor_every 0) and another tolerance, which reach the learner: its rounds take no
+    // anchor step.
+    let env_resumed = [
+        env[0],
+        env[1],
+        env[2],
+        ("MOSAIC_TEST_ADAPT_ANCHOR_EVERY", Path::new("0")),
+        ("MOSAIC_TEST_ADAPT_ANCHOR_TOLERANCE", Path::new("0.9")),
+    ];
+    let ((status, resumed), _) = run_c_env(&exe, &bundle, "drone", &csv, &[], &env_resumed);
     let a = &status["adaptation"];
+    assert_eq!(anchor_settings(&status), (0.into(), 0.9.into(), false.into()), "{}", status["options"]);
+    assert!(a["rounds"].as_u64().unwrap() >= 6 && a["last_round"]["anchor_steps"] == 0, "{a}");
     assert_eq!(a["resumed_from"], ckpt.display().to_string(), "{a}");
     assert!(a["feed"]["theta_swaps"].as_u64().unwrap() >= 1, "{a}");
     assert!(head(&resumed) != head(&initial), "the resumed adapter changed nothing in the first 10 s");
@@ -654,6 +670,8 @@ fn c_online_adaptation_trains_from_reference_velocities_and_resumes_from_its_che
     let (a, w) = (&status["adaptation"], &status["inference_worker"]);
     eprintln!("{a}\n{w}");
     assert_eq!(status["options"]["adapt_anchors"], false);
+    let null = serde_json::Value::Null;
+    assert_eq!(anchor_settings(&status), (null.clone(), null.clone(), null), "{}", status["options"]);
     assert_eq!(a["last_round"]["anchor_steps"], 0, "{a}");
     let n = |v: &serde_json::Value| v.as_u64().unwrap_or_else(|| panic!("not a count: {v}"));
     let applied = n(&w["applied"]);

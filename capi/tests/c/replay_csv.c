@@ -6,11 +6,13 @@
  * With MOSAIC_TEST_ADAPT_CHECKPOINT set it adapts online, from the reference velocities of the
  * CSV MOSAIC_TEST_REFERENCE (t_ns,v_x_mps,v_y_mps,v_z_mps,yaw_rad; each row pushed before the
  * first IMU sample at or after its time), and pushes a NaN and an out-of-order reference that
- * must be refused. With MOSAIC_TEST_INIT_STATE ("t_ns,q_w,q_x,q_y,q_z,v_x,v_y,v_z,p_x,p_y,p_z") the
+ * must be refused; MOSAIC_TEST_ADAPT_ANCHOR_EVERY and MOSAIC_TEST_ADAPT_ANCHOR_TOLERANCE, when set,
+ * give the anchor settings. With MOSAIC_TEST_INIT_STATE ("t_ns,q_w,q_x,q_y,q_z,v_x,v_y,v_z,p_x,p_y,p_z") the
  * filter starts from that state (mosaic_pipeline_init_state) instead of waiting to be still.
  * Also checks the error paths: a null argument, a bundle that is not there, an unknown carrier, a
  * negative rate, an unknown flag, a short status buffer, null options, a struct_size of another
- * header, a missing carrier, too many threads, a missing adapter and a file that is not one. Used
+ * header, a missing carrier, too many threads, a missing adapter, a file that is not one, and
+ * online adaptation's settings without it, or the anchors' without the anchors. Used
  * by capi/tests/c_abi.rs. */
 #define _POSIX_C_SOURCE 199309L /* nanosleep */
 #include <stddef.h>
@@ -58,6 +60,12 @@ int main(int argc, char **argv) {
         options.flags = flags;
         options.adapter_path = adapter;
         options.adapt_checkpoint = adapt_checkpoint;
+        if (getenv("MOSAIC_TEST_ADAPT_ANCHOR_EVERY") != NULL) {
+            options.adapt_anchor_every = (uint32_t)atol(getenv("MOSAIC_TEST_ADAPT_ANCHOR_EVERY"));
+        }
+        if (getenv("MOSAIC_TEST_ADAPT_ANCHOR_TOLERANCE") != NULL) {
+            options.adapt_anchor_tolerance = (float)atof(getenv("MOSAIC_TEST_ADAPT_ANCHOR_TOLERANCE"));
+        }
         p = mosaic_pipeline_open(&options);
     }
     if (p == NULL) {
@@ -257,16 +265,25 @@ int main(int argc, char **argv) {
         uint32_t flags;
         const char *adapt_checkpoint;
         double adapt_round_interval_s;
+        uint32_t adapt_anchor_every;
+        float adapt_anchor_tolerance;
         const char *says;
     } bad[] = {
-        {8, "drone", 0, NULL, 0, NULL, 1.25, "struct_size"},
-        {0, NULL, 0, NULL, 0, NULL, 1.25, "carrier is null"},
-        {0, "drone", 1000, NULL, 0, NULL, 1.25, "ort_threads"},
-        {0, "drone", 0, "/nonexistent-adapter.ckpt", 0, NULL, 1.25, "nonexistent-adapter.ckpt"},
-        {0, "drone", 0, argv[3], 0, NULL, 1.25, "not an adapter checkpoint"},
-        {0, "drone", 0, argv[3], 0, "/tmp/mosaic-c-unused.ckpt", 1.25, "leave adapter_path out"},
-        {0, "drone", 0, NULL, 0, "/tmp/mosaic-c-unused.ckpt", -1.0, "adapt_round_interval_s"},
-        {0, "drone", 0, NULL, MOSAIC_ADAPT_NO_ANCHORS, NULL, 1.25, "give adapt_checkpoint"},
+        {8, "drone", 0, NULL, 0, NULL, 1.25, 1, 0.6f, "struct_size"},
+        {0, NULL, 0, NULL, 0, NULL, 1.25, 1, 0.6f, "carrier is null"},
+        {0, "drone", 1000, NULL, 0, NULL, 1.25, 1, 0.6f, "ort_threads"},
+        {0, "drone", 0, "/nonexistent-adapter.ckpt", 0, NULL, 1.25, 1, 0.6f, "nonexistent-adapter.ckpt"},
+        {0, "drone", 0, argv[3], 0, NULL, 1.25, 1, 0.6f, "not an adapter checkpoint"},
+        {0, "drone", 0, argv[3], 0, "/tmp/mosaic-c-unused.ckpt", 1.25, 1, 0.6f, "leave adapter_path out"},
+        {0, "drone", 0, NULL, 0, "/tmp/mosaic-c-unused.ckpt", -1.0, 1, 0.6f, "adapt_round_interval_s"},
+        {0, "drone", 0, NULL, MOSAIC_ADAPT_NO_ANCHORS, NULL, 1.25, 1, 0.6f,
+         "MOSAIC_ADAPT_NO_ANCHORS is a setting of online adaptation: give adapt_checkpoint"},
+        {0, "drone", 0, NULL, MOSAIC_ADAPT_ANCHOR_PER_CARRIER, NULL, 1.25, 1, 0.6f,
+         "MOSAIC_ADAPT_ANCHOR_PER_CARRIER is a setting of online adaptation"},
+        {0, "drone", 0, NULL, 0, NULL, 1.25, 0, 0.6f, "adapt_anchor_every is a setting of online adaptation"},
+        {0, "drone", 0, NULL, MOSAIC_ADAPT_NO_ANCHORS, "/tmp/mosaic-c-unused.ckpt", 1.25, 1, 0.3f,
+         "adapt_anchor_tolerance would do nothing with MOSAIC_ADAPT_NO_ANCHORS"},
+        {0, "drone", 0, NULL, 0, "/tmp/mosaic-c-unused.ckpt", 1.25, 1, -1.0f, "adapt_anchor_tolerance -1"},
     };
     for (size_t i = 0; i < sizeof bad / sizeof bad[0]; i++) {
         MosaicOptions options;
@@ -278,6 +295,8 @@ int main(int argc, char **argv) {
         options.flags = bad[i].flags;
         options.adapt_checkpoint = bad[i].adapt_checkpoint;
         options.adapt_round_interval_s = bad[i].adapt_round_interval_s;
+        options.adapt_anchor_every = bad[i].adapt_anchor_every;
+        options.adapt_anchor_tolerance = bad[i].adapt_anchor_tolerance;
         if (mosaic_pipeline_open(&options) != NULL || strstr(mosaic_last_error(), bad[i].says) == NULL) {
             fprintf(stderr, "bad options %zu were not refused with \"%s\": %s\n", i, bad[i].says,
                     mosaic_last_error());

@@ -1,7 +1,8 @@
 """The C program tests/c/replay_csv.c again, through the Python binding (capi/python/mosaic_edge.py):
 streams a canonical imu.csv (with the adapter ADAPTER when given), writes the poses as TUM lines in
 the format of `mosaic replay`'s trajectory.tum, prints the status JSON on stdout and the counts on
-stderr. Also checks that a missing bundle and an unknown carrier raise MosaicError with the reason,
+stderr. Also checks that a missing bundle, an unknown carrier and the anchor settings (one without
+online adaptation, a negative tolerance) raise MosaicError with the reason,
 that a sample of the wrong length raises ValueError, and that a closed pipeline raises. Used by
 capi/tests/c_abi.rs.
 
@@ -65,7 +66,11 @@ def main() -> int:
     except MosaicError:
         pass
     if not refused("nonexistent-bundle", bundle_dir="/nonexistent-bundle", carrier=carrier, lib=lib) or \
-            not refused("unknown carrier", bundle_dir=bundle, carrier="submarine", lib=lib):
+            not refused("unknown carrier", bundle_dir=bundle, carrier="submarine", lib=lib) or \
+            not refused("adapt_anchor_every is a setting of online adaptation", bundle_dir=bundle,
+                        carrier=carrier, adapt_anchor_every=0, lib=lib) or \
+            not refused("adapt_anchor_tolerance -1", bundle_dir=bundle, carrier=carrier,
+                        adapt_checkpoint="/tmp/mosaic-py-unused.ckpt", adapt_anchor_tolerance=-1.0, lib=lib):
         print("a bad option was not refused with its reason", file=sys.stderr)
         return 3
     print(f"{samples} samples, {poses} poses", file=sys.stderr)

@@ -200,6 +200,17 @@ int mosaic_pipeline_init_state(MosaicPipeline *pipeline, int64_t t_ns, const dou
 int mosaic_pipeline_push_reference(MosaicPipeline *pipeline, int64_t t_ns, const double v_w_mps[3],
                                    double yaw_rad);
 
+/* After the stream (the vehicle parked, the run over): `rounds` more online adaptation rounds on
+ * the buffered windows, then the adaptation thread ends, as `mosaic serve --adapt-final-rounds`
+ * (a car adapted from its first 30 s took 60 such rounds). Kept adapters are checkpointed to
+ * adapt_checkpoint, which a pipeline opened on it next starts from. Blocks until the rounds are done
+ * (at most 60 s + 30 s a round): call it from a thread that may wait, not a real-time one.
+ * 0 rounds ends the adaptation after the round in progress. Returns the rounds run, or
+ * MOSAIC_ERROR: a null pipeline, one without adapt_checkpoint, an adaptation thread that has
+ * ended already (a second call), fewer buffered training windows than a round needs (the
+ * thread is then stopped), or the time ran out (the thread is asked to stop). */
+int mosaic_pipeline_adapt_final_rounds(MosaicPipeline *pipeline, uint32_t rounds);
+
 /* Return values of mosaic_pipeline_last_window. */
 #define MOSAIC_WINDOW 1    /* a window was written to *out */
 #define MOSAIC_NO_WINDOW 0 /* no window has been run yet */

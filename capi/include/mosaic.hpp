@@ -117,6 +117,17 @@ class Pipeline {
         return r == MOSAIC_REFERENCE_KEPT;
     }
 
+    /* After the stream: `rounds` more adaptation rounds on the buffered windows, then the
+     * adaptation ends (see mosaic_pipeline_adapt_final_rounds; blocks). The rounds run; throws
+     * mosaic::Error when they cannot run. */
+    int adapt_final_rounds(uint32_t rounds) {
+        int r = mosaic_pipeline_adapt_final_rounds(p_.get(), rounds);
+        if (r == MOSAIC_ERROR) {
+            throw Error(std::string("adapt_final_rounds: ") + mosaic_last_error());
+        }
+        return r;
+    }
+
     /* The last window the network ran on (routing weights, mismatch), nothing before the first. */
     std::optional<MosaicWindow> last_window() const {
         MosaicWindow w;

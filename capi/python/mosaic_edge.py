@@ -111,6 +111,7 @@ def load(path: Optional[os.PathLike] = None) -> ctypes.CDLL:
         "mosaic_pipeline_open": (ctypes.c_void_p, [POINTER(_Options)]),
         "mosaic_pipeline_push": (c_int, [ctypes.c_void_p, c_int64, d3, d3, POINTER(Pose)]),
         "mosaic_pipeline_push_reference": (c_int, [ctypes.c_void_p, c_int64, d3, c_double]),
+        "mosaic_pipeline_adapt_final_rounds": (c_int, [ctypes.c_void_p, c_uint32]),
         "mosaic_pipeline_init_state": (c_int, [ctypes.c_void_p, c_int64, d4, d3, d3]),
         "mosaic_pipeline_last_window": (c_int, [ctypes.c_void_p, POINTER(Window)]),
         "mosaic_pipeline_status_json": (c_size_t, [ctypes.c_void_p, c_char_p, c_size_t]),
@@ -195,6 +196,14 @@ class Pipeline:
         if r == _ERROR:
             raise MosaicError(f"push_reference: {self._error()}")
         return r == 1
+
+    def adapt_final_rounds(self, rounds: int) -> int:
+        """After the stream: `rounds` more adaptation rounds on the buffered windows, then the
+        adaptation ends (blocks; `mosaic_pipeline_adapt_final_rounds`). The rounds run."""
+        r = self._lib.mosaic_pipeline_adapt_final_rounds(self._handle(), rounds)
+        if r == _ERROR:
+            raise MosaicError(f"adapt_final_rounds: {self._error()}")
+        return r
 
     def last_window(self) -> Optional[Window]:
         """The last window the network ran on, or None before the first."""

@@ -16,7 +16,9 @@ use std::ffi::{c_char, c_int, CStr, CString};
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::path::{Path, PathBuf};
 
-use mosaic_runtime::adapt::{AdaptFeed, LearnerConfig, OnlineAdaptation, OnlineConfig, RefSample, ThreadSetup};
+use mosaic_runtime::adapt::{
+    AdaptFeed, FinishRounds, LearnerConfig, OnlineAdaptation, OnlineConfig, RefSample, ThreadSetup,
+};
 use mosaic_runtime::bundle::{Bundle, CARRIERS};
 use mosaic_runtime::checkpoint::Checkpoint;
 use mosaic_runtime::imu::ImuSample;
@@ -650,6 +652,46 @@ pub unsafe extern "C" fn mosaic_pipeline_push_reference(
         } else {
             MOSAIC_REFERENCE_REFUSED
         })
+    })
+}
+
+/// After the stream (`mosaic.h`): `rounds` more online adaptation rounds on the buffered windows,
+/// then the adaptation thread ends, as `mosaic serve --adapt-final-rounds`; kept adapters are
+/// checkpointed. Blocks until they are done (at most 60 s + 30 s a round). Returns the rounds
+/// run, or [`MOSAIC_ERROR`]: no online adaptation, the thread ended already, too few buffered
+/// training windows for a round, or the time ran out (the thread is then asked to stop).
+///
+/// # Safety
+/// `pipeline` comes from [`mosaic_pipeline_open`] and is not used by another thread during the
+/// call.
+#[no_mangle]
+pub unsafe extern "C" fn mosaic_pipeline_adapt_final_rounds(pipeline: *mut MosaicPipeline, rounds: u32) -> c_int {
+    guarded(MOSAIC_ERROR, || {
+        if pipeline.is_null() {
+            return Err("mosaic_pipeline_adapt_final_rounds: pipeline is null".to_string());
+        }
+        // SAFETY: non-null, and not used elsewhere during the call by the caller's contract.
+        let p = unsafe { &mut *pipeline };
+        let Some((adapt, _)) = p.online.as_ref() else {
+            return Err(
+                "mosaic_pipeline_adapt_final_rounds: no online adaptation (open with adapt_checkpoint)".to_string()
+            );
+        };
+        if !adapt.is_running() {
+            return Err("mosaic_pipeline_adapt_final_rounds: the adaptation thread has ended already".to_string());
+        }
+        let before = adapt.rounds_done();
+        match adapt.finish_rounds(rounds, |_| {}) {
+            FinishRounds::Done => Ok(c_int::try_from(adapt.rounds_done().saturating_sub(before)).unwrap_or(c_int::MAX)),
+            FinishRounds::TooFewWindows { train, needed } => Err(format!(
+                "mosaic_pipeline_adapt_final_rounds: {train} training windows are buffered and a round needs \
+                 {needed}; the adaptation thread was stopped"
+            )),
+            FinishRounds::TimedOut => Err(format!(
+                "mosaic_pipeline_adapt_final_rounds: {rounds} rounds did not finish in time; the adaptation \
+                 thread was asked to stop"
+            )),
+        }
     })
 }
 

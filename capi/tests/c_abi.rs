@@ -659,16 +659,21 @@ fn c_online_adaptation_trains_from_reference_velocities_and_resumes_from_its_che
     // source anchors (MOSAIC_ADAPT_NO_ANCHORS): every window whose result was applied is captured
     // and labelled, rounds run with no anchor step, and the kept adapters (and the initial one)
     // reach the inference thread's network.
+    // After the stream, 3 final rounds (mosaic_pipeline_adapt_final_rounds) end the adaptation.
     let ckpt_thread = dir.join("online_thread.ckpt");
     let env = [
         ("MOSAIC_TEST_ADAPT_CHECKPOINT", ckpt_thread.as_path()),
         ("MOSAIC_TEST_REFERENCE", reference.as_path()),
         ("MOSAIC_TEST_MIN_ROUNDS", Path::new("6")),
+        ("MOSAIC_TEST_FINAL_ROUNDS", Path::new("3")),
     ];
     let flags = (mosaic_edge::MOSAIC_INFERENCE_THREAD | mosaic_edge::MOSAIC_ADAPT_NO_ANCHORS).to_string();
-    let ((status, lines), _) = run_c_env(&exe, &bundle, "drone", &csv, &["0", &flags, "2000"], &env);
+    let ((status, lines), stderr) = run_c_env(&exe, &bundle, "drone", &csv, &["0", &flags, "2000"], &env);
     let (a, w) = (&status["adaptation"], &status["inference_worker"]);
     eprintln!("{a}\n{w}");
+    assert!(stderr.contains("final rounds: 3 of 3"), "{stderr}");
+    assert_eq!(a["running"], false, "{a}");
+    assert!(a["rounds"].as_u64().unwrap() >= 9, "{a}");
     assert_eq!(status["options"]["adapt_anchors"], false);
     let null = serde_json::Value::Null;
     assert_eq!(anchor_settings(&status), (null.clone(), null.clone(), null), "{}", status["options"]);

@@ -6,7 +6,8 @@
  * With MOSAIC_TEST_ADAPT_CHECKPOINT set it adapts online, from the reference velocities of the
  * CSV MOSAIC_TEST_REFERENCE (t_ns,v_x_mps,v_y_mps,v_z_mps,yaw_rad; each row pushed before the
  * first IMU sample at or after its time), and pushes a NaN and an out-of-order reference that
- * must be refused; MOSAIC_TEST_ADAPT_ANCHOR_EVERY and MOSAIC_TEST_ADAPT_ANCHOR_TOLERANCE, when set,
+ * must be refused, and with MOSAIC_TEST_FINAL_ROUNDS runs that many rounds after the stream
+ * (mosaic_pipeline_adapt_final_rounds); MOSAIC_TEST_ADAPT_ANCHOR_EVERY and MOSAIC_TEST_ADAPT_ANCHOR_TOLERANCE, when set,
  * give the anchor settings. With MOSAIC_TEST_INIT_STATE ("t_ns,q_w,q_x,q_y,q_z,v_x,v_y,v_z,p_x,p_y,p_z") the
  * filter starts from that state (mosaic_pipeline_init_state) instead of waiting to be still.
  * Also checks the error paths: a null argument, a bundle that is not there, an unknown carrier, a
@@ -172,9 +173,31 @@ int main(int argc, char **argv) {
             }
             nanosleep(&poll, NULL);
         }
+        /* MOSAIC_TEST_FINAL_ROUNDS: that many more rounds, then the adaptation ends; a second
+         * call finds it ended. */
+        if (getenv("MOSAIC_TEST_FINAL_ROUNDS") != NULL) {
+            uint32_t asked = (uint32_t)atol(getenv("MOSAIC_TEST_FINAL_ROUNDS"));
+            int ran = mosaic_pipeline_adapt_final_rounds(p, asked);
+            if (ran == MOSAIC_ERROR) {
+                fprintf(stderr, "the final rounds failed: %s\n", mosaic_last_error());
+                return 3;
+            }
+            fprintf(stderr, "final rounds: %d of %u\n", ran, asked);
+            if (mosaic_pipeline_adapt_final_rounds(p, 1) != MOSAIC_ERROR ||
+                strstr(mosaic_last_error(), "ended already") == NULL) {
+                fprintf(stderr, "final rounds after the adaptation ended were not an error: %s\n",
+                        mosaic_last_error());
+                return 3;
+            }
+        }
     } else if (mosaic_pipeline_push_reference(p, (int64_t)t_ns, acc_mps2, 0.0) != MOSAIC_ERROR ||
                strstr(mosaic_last_error(), "no online adaptation") == NULL) {
         fprintf(stderr, "a reference without online adaptation was not an error: %s\n", mosaic_last_error());
+        return 3;
+    } else if (mosaic_pipeline_adapt_final_rounds(p, 1) != MOSAIC_ERROR ||
+               strstr(mosaic_last_error(), "no online adaptation") == NULL ||
+               mosaic_pipeline_adapt_final_rounds(NULL, 1) != MOSAIC_ERROR) {
+        fprintf(stderr, "final rounds without online adaptation were not an error: %s\n", mosaic_last_error());
         return 3;
     }
     if (mosaic_pipeline_last_window(p, &window) == MOSAIC_WINDOW) {

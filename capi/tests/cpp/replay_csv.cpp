@@ -4,8 +4,8 @@
 // stdout and, on stderr, the layout of MosaicOptions, the last window and the counts, as the C
 // program does. Also checks that a missing bundle and an unknown carrier throw mosaic::Error with
 // the reason (and online adaptation with the inference thread), that a zero quaternion as the
-// initial state and a reference without online adaptation throw, and that a moved pipeline still
-// works. Used by capi/tests/c_abi.rs.
+// initial state, and a reference or final adaptation rounds without online adaptation throw, and
+// that a moved pipeline still works. Used by capi/tests/c_abi.rs.
 #include <cinttypes>
 #include <cstddef>
 #include <cstdio>
@@ -104,6 +104,17 @@ int main(int argc, char **argv) {
         } catch (const mosaic::Error &e) {
             if (std::string(e.what()).find("no online adaptation") == std::string::npos) {
                 std::cerr << "push_reference threw: " << e.what() << "\n";
+                return 3;
+            }
+        }
+        // And so are final adaptation rounds.
+        try {
+            p.adapt_final_rounds(1);
+            std::cerr << "final rounds without online adaptation did not throw\n";
+            return 3;
+        } catch (const mosaic::Error &e) {
+            if (std::string(e.what()).find("no online adaptation") == std::string::npos) {
+                std::cerr << "adapt_final_rounds threw: " << e.what() << "\n";
                 return 3;
             }
         }

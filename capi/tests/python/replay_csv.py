@@ -59,6 +59,15 @@ def main() -> int:
         except ValueError:
             pass
         print(json.dumps(status))
+    with Pipeline(bundle, carrier, lib=lib) as plain:
+        try:
+            plain.adapt_final_rounds(1)
+            print("final rounds without online adaptation were taken", file=sys.stderr)
+            return 3
+        except MosaicError as e:
+            if "no online adaptation" not in str(e):
+                print(f"final rounds without online adaptation: {e}", file=sys.stderr)
+                return 3
     try:
         p.push(0, [0.0] * 3, [0.0] * 3)
         print("a closed pipeline took a sample", file=sys.stderr)

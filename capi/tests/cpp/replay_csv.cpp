@@ -85,38 +85,29 @@ int main(int argc, char **argv) {
                          w->weights[0], w->weights[1], w->weights[2], w->weights[3], w->mismatch, w->psi0_rad,
                          w->windows);
         }
-        // A zero quaternion is not an attitude.
-        try {
-            p.init_state(0, {0.0, 0.0, 0.0, 0.0}, {0.0, 0.0, 0.0}, {0.0, 0.0, 0.0});
-            std::cerr << "a zero quaternion did not throw\n";
-            return 3;
-        } catch (const mosaic::Error &e) {
-            if (std::string(e.what()).find("norm") == std::string::npos) {
-                std::cerr << "init_state threw: " << e.what() << "\n";
-                return 3;
+        // Each must throw mosaic::Error with `says` in its message.
+        auto throws_with = [](const char *what, const char *says, auto &&call) {
+            try {
+                call();
+                std::cerr << what << " did not throw\n";
+                return false;
+            } catch (const mosaic::Error &e) {
+                if (std::string(e.what()).find(says) == std::string::npos) {
+                    std::cerr << what << " threw: " << e.what() << "\n";
+                    return false;
+                }
             }
-        }
-        // Without online adaptation a reference is an error.
-        try {
-            p.push_reference(0, {0.0, 0.0, 0.0}, 0.0);
-            std::cerr << "a reference without online adaptation did not throw\n";
+            return true;
+        };
+        // A zero quaternion is not an attitude; without online adaptation a reference and final
+        // adaptation rounds are errors.
+        if (!throws_with("a zero quaternion", "norm",
+                         [&] { p.init_state(0, {0.0, 0.0, 0.0, 0.0}, {0.0, 0.0, 0.0}, {0.0, 0.0, 0.0}); }) ||
+            !throws_with("a reference without online adaptation", "no online adaptation",
+                         [&] { p.push_reference(0, {0.0, 0.0, 0.0}, 0.0); }) ||
+            !throws_with("final rounds without online adaptation", "no online adaptation",
+                         [&] { p.adapt_final_rounds(1); })) {
             return 3;
-        } catch (const mosaic::Error &e) {
-            if (std::string(e.what()).find("no online adaptation") == std::string::npos) {
-                std::cerr << "push_reference threw: " << e.what() << "\n";
-                return 3;
-            }
-        }
-        // And so are final adaptation rounds.
-        try {
-            p.adapt_final_rounds(1);
-            std::cerr << "final rounds without online adaptation did not throw\n";
-            return 3;
-        } catch (const mosaic::Error &e) {
-            if (std::string(e.what()).find("no online adaptation") == std::string::npos) {
-                std::cerr << "adapt_final_rounds threw: " << e.what() << "\n";
-                return 3;
-            }
         }
         std::string status = p.status_json();
         if (status.find("\"version\":\"" + mosaic::version() + "\"") == std::string::npos) {

@@ -203,8 +203,8 @@ int mosaic_pipeline_push_reference(MosaicPipeline *pipeline, int64_t t_ns, const
 /* After the stream (the vehicle parked, the run over): `rounds` more online adaptation rounds on
  * the buffered windows, then the adaptation thread ends, as `mosaic serve --adapt-final-rounds`
  * (a car adapted from its first 30 s took 60 such rounds). Kept adapters are checkpointed to
- * adapt_checkpoint, which a pipeline opened on it next starts from. Blocks until the rounds are done
- * (at most 60 s + 30 s a round): call it from a thread that may wait, not a real-time one.
+ * adapt_checkpoint, which a pipeline opened on it next starts from. Blocks until the rounds are
+ * done (at most 60 s + 30 s a round): call it from a thread that may wait, not a real-time one.
  * 0 rounds ends the adaptation after the round in progress. Returns the rounds run, or
  * MOSAIC_ERROR: a null pipeline, one without adapt_checkpoint, an adaptation thread that has
  * ended already (a second call), fewer buffered training windows than a round needs (the

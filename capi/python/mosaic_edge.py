@@ -141,9 +141,9 @@ class Pipeline:
     def __init__(self, bundle_dir: os.PathLike | str, carrier: str, imu_rate_hz: float = 0.0, flags: int = 0,
                  adapter_path: Optional[os.PathLike | str] = None,
                  adapt_checkpoint: Optional[os.PathLike | str] = None, adapt_round_interval_s: float = 1.25,
-                 adapt_anchor_every: Optional[int] = None, adapt_anchor_tolerance: Optional[float] = None,
                  ort_library: Optional[os.PathLike | str] = None, ort_threads: int = 0,
-                 lib: Optional[ctypes.CDLL | os.PathLike | str] = None):
+                 lib: Optional[ctypes.CDLL | os.PathLike | str] = None, *,
+                 adapt_anchor_every: Optional[int] = None, adapt_anchor_tolerance: Optional[float] = None):
         self._lib = lib if isinstance(lib, ctypes.CDLL) else load(lib)
         o = _Options()
         self._lib.mosaic_options_init(ctypes.byref(o), ctypes.sizeof(o))

@@ -7,9 +7,10 @@
  * CSV MOSAIC_TEST_REFERENCE (t_ns,v_x_mps,v_y_mps,v_z_mps,yaw_rad; each row pushed before the
  * first IMU sample at or after its time), and pushes a NaN and an out-of-order reference that
  * must be refused, and with MOSAIC_TEST_FINAL_ROUNDS runs that many rounds after the stream
- * (mosaic_pipeline_adapt_final_rounds); MOSAIC_TEST_ADAPT_ANCHOR_EVERY and MOSAIC_TEST_ADAPT_ANCHOR_TOLERANCE, when set,
- * give the anchor settings. With MOSAIC_TEST_INIT_STATE ("t_ns,q_w,q_x,q_y,q_z,v_x,v_y,v_z,p_x,p_y,p_z") the
- * filter starts from that state (mosaic_pipeline_init_state) instead of waiting to be still.
+ * (mosaic_pipeline_adapt_final_rounds); MOSAIC_TEST_ADAPT_ANCHOR_EVERY and
+ * MOSAIC_TEST_ADAPT_ANCHOR_TOLERANCE, when set, give the anchor settings. With
+ * MOSAIC_TEST_INIT_STATE ("t_ns,q_w,q_x,q_y,q_z,v_x,v_y,v_z,p_x,p_y,p_z") the filter starts
+ * from that state (mosaic_pipeline_init_state) instead of waiting to be still.
  * Also checks the error paths: a null argument, a bundle that is not there, an unknown carrier, a
  * negative rate, an unknown flag, a short status buffer, null options, a struct_size of another
  * header, a missing carrier, too many threads, a missing adapter, a file that is not one, and

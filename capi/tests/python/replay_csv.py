@@ -1,8 +1,8 @@
 """The C program tests/c/replay_csv.c again, through the Python binding (capi/python/mosaic_edge.py):
 streams a canonical imu.csv (with the adapter ADAPTER when given), writes the poses as TUM lines in
 the format of `mosaic replay`'s trajectory.tum, prints the status JSON on stdout and the counts on
-stderr. Also checks that a missing bundle, an unknown carrier and the anchor settings (one without
-online adaptation, a negative tolerance) raise MosaicError with the reason,
+stderr. Also checks that a missing bundle, an unknown carrier and the adaptation flags and anchor
+settings (without online adaptation, a negative tolerance) raise MosaicError with the reason,
 that a sample of the wrong length raises ValueError, and that a closed pipeline raises. Used by
 capi/tests/c_abi.rs.
 
@@ -14,7 +14,7 @@ import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "python"))
-from mosaic_edge import MosaicError, Pipeline, load, version  # noqa: E402
+from mosaic_edge import ADAPT_ANCHOR_PER_CARRIER, ADAPT_NO_ANCHORS, MosaicError, Pipeline, load, version  # noqa: E402
 
 
 def refused(says: str, **kw) -> bool:
@@ -76,6 +76,10 @@ def main() -> int:
         pass
     if not refused("nonexistent-bundle", bundle_dir="/nonexistent-bundle", carrier=carrier, lib=lib) or \
             not refused("unknown carrier", bundle_dir=bundle, carrier="submarine", lib=lib) or \
+            not refused("MOSAIC_ADAPT_NO_ANCHORS is a setting", bundle_dir=bundle, carrier=carrier,
+                        flags=ADAPT_NO_ANCHORS, lib=lib) or \
+            not refused("MOSAIC_ADAPT_ANCHOR_PER_CARRIER is a setting", bundle_dir=bundle, carrier=carrier,
+                        flags=ADAPT_ANCHOR_PER_CARRIER, lib=lib) or \
             not refused("adapt_anchor_every is a setting of online adaptation", bundle_dir=bundle,
                         carrier=carrier, adapt_anchor_every=0, lib=lib) or \
             not refused("adapt_anchor_tolerance -1", bundle_dir=bundle, carrier=carrier,

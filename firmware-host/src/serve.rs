@@ -126,8 +126,8 @@ pub struct ServeArgs {
     /// as a vehicle it was not trained on, where their guard refuses most rounds).
     #[command(flatten)]
     pub anchors: crate::adapt_cmd::AnchorArgs,
-    /// Print every N-th pose on stdout (1 = every sample).
-    #[arg(long, default_value_t = 1)]
+    /// Print every N-th pose on stdout (1 = every sample; not with `--no-stdout`).
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..), conflicts_with = "no_stdout")]
     pub every: u64,
     /// No JSON poses on stdout (status and TUM only).
     #[arg(long)]
@@ -876,7 +876,7 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
             routing.observe(&pipe);
             if let Some(mut p) = pose {
                 p.updated |= applied;
-                if !args.no_stdout && n % args.every.max(1) == 0 {
+                if !args.no_stdout && n % args.every == 0 {
                     write_pose(&mut out, &p)?;
                 }
                 if let Some(f) = tum.as_mut() {

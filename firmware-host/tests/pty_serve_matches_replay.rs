@@ -567,6 +567,9 @@ fn pty_serve_adapts_online_from_a_reference_stream() {
         (&["--adapt-round-interval-s", "0"][..], "--adapt-checkpoint"),
         // The anchors' settings with no anchors would do nothing either.
         (&["--no-anchors", "--anchor-tolerance", "0.3"][..], "'--no-anchors' cannot be used with '--anchor-tolerance"),
+        // Nor is a stdout setting without stdout, or a period of 0.
+        (&["--no-stdout", "--every", "10"][..], "'--no-stdout' cannot be used with '--every"),
+        (&["--every", "0"][..], "--every <EVERY>"),
         (&["--adapt-final-rounds", "3"][..], "--adapt-checkpoint"),
     ] {
         // (--exit-on-disconnect: were a setting let through, serve would fail on /dev/null at once

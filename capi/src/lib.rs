@@ -172,8 +172,10 @@ pub const MOSAIC_FLAGS: u32 = MOSAIC_INFERENCE_THREAD
     | MOSAIC_ADAPT_NO_ANCHORS
     | MOSAIC_ADAPT_ANCHOR_PER_CARRIER;
 
-/// What a pipeline is opened with: `MosaicOptions` of `mosaic.h` in Rust types.
-#[derive(Debug, Clone, Default, PartialEq)]
+/// What a pipeline is opened with: `MosaicOptions` of `mosaic.h` in Rust types. Its `Default` is
+/// `mosaic_options_init`'s (no bundle and no carrier), so `..Options::default()` keeps the round
+/// interval and the anchor settings as the C defaults have them.
+#[derive(Debug, Clone, PartialEq)]
 pub struct Options {
     /// The model bundle folder (its manifest and graphs are verified).
     pub bundle_dir: PathBuf,
@@ -203,18 +205,29 @@ pub struct Options {
     pub adapt_anchor_tolerance: f32,
 }
 
-impl Options {
-    /// The defaults of `mosaic_options_init` for a bundle and a carrier.
-    pub fn new(bundle_dir: impl Into<PathBuf>, carrier: &str) -> Self {
+impl Default for Options {
+    fn default() -> Self {
         let (adapt_anchor_every, adapt_anchor_tolerance) = anchor_defaults();
         Self {
-            bundle_dir: bundle_dir.into(),
-            carrier: carrier.to_string(),
+            bundle_dir: PathBuf::new(),
+            carrier: String::new(),
+            imu_rate_hz: 0.0,
+            ort_library: None,
+            flags: 0,
+            adapter: None,
+            ort_threads: 0,
+            adapt_checkpoint: None,
             adapt_round_interval_s: ADAPT_ROUND_INTERVAL_S,
             adapt_anchor_every,
             adapt_anchor_tolerance,
-            ..Self::default()
         }
+    }
+}
+
+impl Options {
+    /// The defaults of `mosaic_options_init` for a bundle and a carrier.
+    pub fn new(bundle_dir: impl Into<PathBuf>, carrier: &str) -> Self {
+        Self { bundle_dir: bundle_dir.into(), carrier: carrier.to_string(), ..Self::default() }
     }
 
     /// The anchor settings that differ from `mosaic_options_init`'s, by field name.
@@ -671,7 +684,7 @@ pub unsafe extern "C" fn mosaic_pipeline_adapt_final_rounds(pipeline: *mut Mosai
             return Err("mosaic_pipeline_adapt_final_rounds: pipeline is null".to_string());
         }
         // SAFETY: non-null, and not used elsewhere during the call by the caller's contract.
-        let p = unsafe { &mut *pipeline };
+        let p = unsafe { &*pipeline };
         let Some((adapt, _)) = p.online.as_ref() else {
             return Err(
                 "mosaic_pipeline_adapt_final_rounds: no online adaptation (open with adapt_checkpoint)".to_string()
@@ -839,4 +852,30 @@ pub extern "C" fn mosaic_version() -> *const c_char {
 #[no_mangle]
 pub extern "C" fn mosaic_last_error() -> *const c_char {
     LAST_ERROR.try_with(|e| e.borrow().as_ptr()).unwrap_or(c"".as_ptr())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// `Options::default()` is what `mosaic_options_init` writes, field for field (the strings
+    /// aside: the C defaults leave them null).
+    #[test]
+    fn rust_defaults_are_the_c_defaults() {
+        let mut c = std::mem::MaybeUninit::<MosaicOptions>::zeroed();
+        // SAFETY: a whole MosaicOptions of writable bytes.
+        let c = unsafe {
+            mosaic_options_init(c.as_mut_ptr(), std::mem::size_of::<MosaicOptions>());
+            c.assume_init()
+        };
+        let d = Options::default();
+        assert_eq!(c.struct_size, OPTIONS_SIZE);
+        assert!(c.bundle_dir.is_null() && c.carrier.is_null() && c.ort_library.is_null());
+        assert!(c.adapter_path.is_null() && c.adapt_checkpoint.is_null());
+        assert_eq!((c.imu_rate_hz, c.flags, c.ort_threads), (d.imu_rate_hz, d.flags, d.ort_threads));
+        assert_eq!(c.adapt_round_interval_s, d.adapt_round_interval_s);
+        assert_eq!((c.adapt_anchor_every, c.adapt_anchor_tolerance), (d.adapt_anchor_every, d.adapt_anchor_tolerance));
+        assert_eq!((d.adapt_anchor_every, d.adapt_anchor_tolerance), (1, 0.6));
+        assert_eq!(Options::new("b", "drone"), Options { bundle_dir: "b".into(), carrier: "drone".into(), ..d });
+    }
 }

@@ -13,6 +13,7 @@ mod serve;
 mod serve_adapt;
 mod serve_record;
 mod soak;
+mod stop;
 
 use std::path::PathBuf;
 

@@ -118,8 +118,9 @@ pub struct ServeArgs {
     /// Least time between the starts of two adaptation rounds, s (0: back to back).
     #[arg(long, default_value_t = 1.25, requires = "adapt_checkpoint")]
     pub adapt_round_interval_s: f64,
-    /// When the stream ends (`--exit-on-disconnect`): this many more adaptation rounds on the
-    /// buffered windows before the command ends (their kept adapters are checkpointed).
+    /// When the stream ends (`--exit-on-disconnect`) or serve is stopped (SIGINT, SIGTERM): this
+    /// many more adaptation rounds on the buffered windows before the command ends (their kept
+    /// adapters are checkpointed; a second signal ends the command at once).
     #[arg(long, default_value_t = 0, requires = "adapt_checkpoint")]
     pub adapt_final_rounds: u32,
     /// Online adaptation's source anchors (`--no-anchors` for a domain far from the base's, such
@@ -132,7 +133,9 @@ pub struct ServeArgs {
     /// No JSON poses on stdout (status and TUM only).
     #[arg(long)]
     pub no_stdout: bool,
-    /// End when the stream disconnects instead of waiting for it to come back.
+    /// End when the stream disconnects instead of waiting for it to come back. Without it serve
+    /// runs until SIGINT (Ctrl-C) or SIGTERM, and then ends in the same way: the TUM file, the
+    /// recording and `--stats-json` completed (a second signal ends it at once).
     #[arg(long)]
     pub exit_on_disconnect: bool,
     /// No live status line on stderr.
@@ -182,6 +185,9 @@ fn write_pose(out: &mut impl Write, p: &PoseEstimate) -> std::io::Result<()> {
 fn open_until_ready(args: &ServeArgs) -> Result<SerialImuSource> {
     let mut warned = false;
     loop {
+        if let Some(signal) = crate::stop::requested() {
+            anyhow::bail!("stopped by {signal} before {} opened: nothing was served", args.port);
+        }
         match SerialImuSource::open(&args.port, args.baud, args.protocol.into()) {
             Ok(s) => return Ok(s),
             Err(e @ SourceError::Open { .. }) => {
@@ -653,6 +659,7 @@ fn write_stats(path: &std::path::Path, doc: &StatsDoc<'_>) -> Result<()> {
 
 /// Runs the server until the stream ends (with `--exit-on-disconnect`) or forever.
 pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()> {
+    crate::stop::install().context("installing the SIGINT / SIGTERM handler")?;
     let carrier = CARRIERS
         .iter()
         .position(|c| *c == args.carrier)
@@ -779,6 +786,12 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
     let mut warnings = SetupWarnings::default();
     let mut init_state = args.init_state;
     loop {
+        if let Some(signal) = crate::stop::requested() {
+            if !args.quiet {
+                eprintln!("\n[serve] {signal}: stopping as at the end of the stream (a second {signal} ends at once)");
+            }
+            break;
+        }
         let sample = match backlog.pop_front() {
             Some(s) => s,
             None => match src.next_sample() {
@@ -797,7 +810,8 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
                         break;
                     }
                     eprintln!("\n[serve] {e}; reconnecting");
-                    loop {
+                    // Until the port is back, or serve is asked to stop (the loop's top then ends it).
+                    while crate::stop::requested().is_none() {
                         match src.reconnect() {
                             Ok(()) => break,
                             Err(_) => std::thread::sleep(Duration::from_millis(500)),

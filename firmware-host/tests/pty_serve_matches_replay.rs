@@ -893,3 +893,117 @@ fn pty_serve_adapts_online_to_a_car_it_was_not_trained_on() {
     assert!(adapted < 0.5 * base, "ATE {base} -> {adapted} m");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// Without `--exit-on-disconnect` serve runs until it is stopped. SIGINT in the middle of a stream,
+/// and SIGTERM while it waits for the port to come back, each end it as the end of the stream
+/// does: exit 0, every pose in the TUM file and on stdout, the recording's `imu.csv` and
+/// `meta.json` complete, and `--stats-json` written, all agreeing on the counts. (Killed by the
+/// signal's default action instead, serve would write no statistics and lose the buffered tails
+/// of the TUM file and the recording.)
+#[test]
+fn pty_serve_stopped_by_a_signal_completes_its_outputs() {
+    let dir = std::env::temp_dir().join(format!("mosaic-pty-serve-stop-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let seq = dir.join("seq");
+    f32_sequence(&seq, 4000);
+    // SIGINT once 200 poses are out of a stream played in real time; SIGTERM once serve has read
+    // a stream played as fast as it goes and is reconnecting.
+    for (signal, speed) in [("INT", "1"), ("TERM", "0")] {
+        let (mut emu, pty) = emulate(&seq, "postcard", speed);
+        let (tum_path, stats, rec) =
+            (dir.join(format!("{signal}.tum")), dir.join(format!("{signal}.json")), dir.join(format!("rec_{signal}")));
+        let mut serve = mosaic()
+            .args(["serve", "--inline", "--protocol", "postcard", "--carrier", "drone", "--port", &pty, "--tum"])
+            .arg(&tum_path)
+            .arg("--stats-json")
+            .arg(&stats)
+            .arg("--record")
+            .arg(&rec)
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap();
+        // Both pipes are drained on threads (a full pipe would hold serve up); each line counted.
+        let (tx, rx) = std::sync::mpsc::channel::<(bool, String)>();
+        let readers: Vec<_> = [(true, Box::new(serve.stdout.take().unwrap()) as Box<dyn std::io::Read + Send>)]
+            .into_iter()
+            .chain([(false, Box::new(serve.stderr.take().unwrap()) as Box<dyn std::io::Read + Send>)])
+            .map(|(is_stdout, pipe)| {
+                let tx = tx.clone();
+                std::thread::spawn(move || {
+                    for line in BufReader::new(pipe).lines() {
+                        let _ = tx.send((is_stdout, line.unwrap()));
+                    }
+                })
+            })
+            .collect();
+        drop(tx);
+        let (mut poses_out, mut stderr) = (0usize, String::new());
+        let deadline = std::time::Instant::now() + std::time::Duration::from_secs(120);
+        loop {
+            let wait = deadline.saturating_duration_since(std::time::Instant::now());
+            let (is_stdout, line) = rx.recv_timeout(wait).unwrap_or_else(|_| {
+                let _ = serve.kill();
+                panic!("SIG{signal}: serve gave no sign of being ready for the signal: {stderr}")
+            });
+            if is_stdout {
+                poses_out += 1;
+            } else {
+                stderr.push_str(&line);
+                stderr.push('\n');
+            }
+            let ready = if signal == "INT" { poses_out >= 200 } else { line.contains("reconnecting") };
+            if ready {
+                break;
+            }
+        }
+        let pid = serve.id().to_string();
+        assert!(Command::new("kill").args([&format!("-{signal}"), &pid]).status().unwrap().success());
+        // The rest of both pipes (they close when serve ends), then the exit status.
+        let deadline = std::time::Instant::now() + std::time::Duration::from_secs(60);
+        loop {
+            let (is_stdout, line) = match rx.recv_timeout(deadline.saturating_duration_since(std::time::Instant::now()))
+            {
+                Ok(got) => got,
+                Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => break,
+                Err(std::sync::mpsc::RecvTimeoutError::Timeout) => {
+                    let _ = serve.kill();
+                    panic!("SIG{signal}: serve did not end within 60 s of the signal: {stderr}")
+                }
+            };
+            if is_stdout {
+                poses_out += 1;
+            } else {
+                stderr.push_str(&line);
+                stderr.push('\n');
+            }
+        }
+        readers.into_iter().for_each(|r| r.join().unwrap());
+        let status = serve.wait().unwrap();
+        let _ = emu.kill();
+        let _ = emu.wait();
+        assert!(status.success(), "SIG{signal}: serve ended with {status}: {stderr}");
+        assert!(stderr.contains(&format!("SIG{signal}: stopping")), "SIG{signal}: {stderr}");
+        let doc: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&stats).unwrap()).unwrap();
+        let poses = doc["poses"].as_u64().unwrap() as usize;
+        assert_eq!(tum(&tum_path, false).len(), poses, "SIG{signal}: TUM rows against {doc}");
+        assert_eq!(poses_out, poses, "SIG{signal}: JSON poses on stdout against {doc}");
+        let samples = doc["pipeline"]["samples_in"].as_u64().unwrap();
+        assert_eq!(doc["source"]["samples"].as_u64(), Some(samples), "SIG{signal}: {doc}");
+        assert_eq!(doc["record"]["samples"].as_u64(), Some(samples), "SIG{signal}: {doc}");
+        let m: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(rec.join("meta.json")).unwrap()).unwrap();
+        assert_eq!(m["samples"].as_u64(), Some(samples), "SIG{signal}: the recording's meta.json {m}");
+        let rows = std::fs::read_to_string(rec.join("imu.csv")).unwrap().lines().count() as u64 - 1;
+        assert_eq!(rows, samples, "SIG{signal}: rows of the recording's imu.csv");
+        if signal == "INT" {
+            // Stopped in the middle: 200 poses take about 3 s of the stream's 20 s.
+            assert!(samples > 200 && samples < 4000, "SIG{signal}: {samples} samples");
+        } else {
+            // The whole stream was read before the port went away.
+            assert_eq!(samples, 4000, "SIG{signal}: {doc}");
+            assert!(stderr.contains("reconnecting"), "{stderr}");
+        }
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -261,6 +261,9 @@ fn main() -> Result<()> {
                 "soak {:.1} h in {:.0} s ({:.0}x): RSS growth after warm-up {} KiB, allocations after init {}, faults {}, non-finite poses {}, final error {:.1} m over {:.0} m",
                 r.hours, r.wall_s, r.realtime_factor, r.rss_growth_kib_after_warmup, r.allocations_after_init, r.faults_injected, r.non_finite_poses, r.final_position_error_m, r.final_distance_m
             );
+            if let Some(signal) = r.stopped_by {
+                println!("stopped by {signal}: {:.2} of the {} h asked for", r.hours, r.hours_requested);
+            }
             println!("wrote {}/soak_report.json and soak.md", args.out.display());
             Ok(())
         }

@@ -182,7 +182,13 @@ pub struct SoakPoint {
 /// The soak report.
 #[derive(Debug, Clone, Serialize)]
 pub struct SoakReport {
+    /// Simulated hours run: `hours_requested`, or fewer when a signal stopped the run.
     pub hours: f64,
+    /// `--hours`.
+    pub hours_requested: f64,
+    /// "SIGINT" or "SIGTERM" when a signal stopped the run before `hours_requested` (the report
+    /// then covers the hours run); null otherwise.
+    pub stopped_by: Option<&'static str>,
     pub wall_s: f64,
     pub samples: u64,
     pub realtime_factor: f64,
@@ -220,6 +226,8 @@ pub fn run(args: &SoakArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<Soa
         );
     }
     std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
+    // A long run stopped by Ctrl-C or SIGTERM still reports the hours it ran.
+    crate::stop::install().context("installing the SIGINT / SIGTERM handler")?;
     let carrier =
         mosaic_runtime::bundle::CARRIERS.iter().position(|c| *c == args.carrier).context("unknown carrier")?;
     let opts = ReplayOptions::quiet(&args.model, None);
@@ -248,7 +256,16 @@ pub fn run(args: &SoakArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<Soa
     let warmup = (WARMUP_S / DT) as u64;
     let t0 = Instant::now();
     let mut prev_sample: Option<ImuSample> = None;
+    let (mut samples, mut stopped_by) = (total, None);
     for k in 0..total {
+        if let Some(signal) = crate::stop::requested() {
+            if k <= warmup {
+                bail!("stopped by {signal} within the {WARMUP_S} s warm-up: nothing to report");
+            }
+            eprint!("\n[soak] {signal}: stopping, the report covers the {:.2} h simulated", k as f64 * DT / 3600.0);
+            (samples, stopped_by) = (k, Some(signal));
+            break;
+        }
         let (mut s, truth, _q) = stream.step();
         distance += (truth - last_truth).norm();
         last_truth = truth;
@@ -316,11 +333,14 @@ pub fn run(args: &SoakArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<Soa
     eprintln!();
     let wall_s = t0.elapsed().as_secs_f64();
     let rss_end = crate::alloc_count::rss_kib();
+    let hours = if stopped_by.is_some() { samples as f64 * DT / 3600.0 } else { args.hours };
     let report = SoakReport {
-        hours: args.hours,
+        hours,
+        hours_requested: args.hours,
+        stopped_by,
         wall_s,
-        samples: total,
-        realtime_factor: args.hours * 3600.0 / wall_s.max(1e-9),
+        samples,
+        realtime_factor: hours * 3600.0 / wall_s.max(1e-9),
         rss_kib_after_warmup: rss_warm,
         rss_kib_end: rss_end,
         rss_growth_kib_after_warmup: rss_end as i64 - rss_warm as i64,
@@ -347,6 +367,13 @@ pub fn run(args: &SoakArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<Soa
     std::fs::write(args.out.join("soak_report.json"), serde_json::to_string_pretty(&report)? + "\n")?;
     let mut md = std::fs::File::create(args.out.join("soak.md"))?;
     writeln!(md, "# Soak run\n\n`{}`\n", report.command)?;
+    if let Some(signal) = report.stopped_by {
+        writeln!(
+            md,
+            "Stopped by {signal} after {:.2} of the {} simulated hours asked for.\n",
+            report.hours, args.hours
+        )?;
+    }
     writeln!(md, "| simulated | wall | real-time factor | RSS after warm-up | RSS growth | allocations after init | faults injected | non-finite poses | final error | distance |")?;
     writeln!(md, "|---|---|---|---|---|---|---|---|---|---|")?;
     writeln!(

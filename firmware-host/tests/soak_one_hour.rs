@@ -78,3 +78,47 @@ fn soak_refuses_a_run_too_short_for_its_warm_up() {
         assert!(!out.join("soak_report.json").exists(), "a report for --hours {hours}");
     }
 }
+
+/// A soak stopped by SIGTERM after its warm-up reports the hours it ran, says that it was
+/// stopped, and exits 0 (a 24-hour run interrupted late is not lost).
+#[cfg(unix)]
+#[test]
+fn soak_stopped_by_a_signal_reports_the_hours_it_ran() {
+    use std::io::Read;
+    let out = std::env::temp_dir().join(format!("mosaic-soak-stopped-{}", std::process::id()));
+    let mut soak = common::mosaic()
+        .args(["soak", "--hours", "1", "--out"])
+        .arg(&out)
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    // The progress line (`\r`-separated) reaches 10 simulated minutes, past the 5-minute warm-up.
+    let mut stderr = soak.stderr.take().unwrap();
+    let (mut seen, mut buf) = (String::new(), [0u8; 256]);
+    while !seen.contains("[soak] 0.17 / 1.0 h") {
+        let n = stderr.read(&mut buf).unwrap();
+        assert!(n > 0, "soak ended before 10 simulated minutes: {seen}");
+        seen.push_str(&String::from_utf8_lossy(&buf[..n]));
+    }
+    let pid = soak.id().to_string();
+    assert!(std::process::Command::new("kill").args(["-TERM", &pid]).status().unwrap().success());
+    stderr.read_to_string(&mut seen).unwrap();
+    let mut stdout = String::new();
+    soak.stdout.take().unwrap().read_to_string(&mut stdout).unwrap();
+    let status = soak.wait().unwrap();
+    assert!(status.success(), "soak ended with {status}: {seen}");
+    assert!(stdout.contains("stopped by SIGTERM"), "{stdout}");
+    let r: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("soak_report.json")).unwrap()).unwrap();
+    assert_eq!((r["stopped_by"].as_str(), r["hours_requested"].as_f64()), (Some("SIGTERM"), Some(1.0)), "{r}");
+    let hours = r["hours"].as_f64().unwrap();
+    assert!(hours > 1.0 / 6.0 && hours < 1.0, "{hours} h");
+    // 200 Hz samples: the report's count is the hours it gives.
+    assert!((r["samples"].as_f64().unwrap() / 720_000.0 - hours).abs() < 1e-9, "{r}");
+    assert!(!r["series"].as_array().unwrap().is_empty(), "{r}");
+    assert_eq!(r["allocations_after_init"], 0, "{r}");
+    let md = std::fs::read_to_string(out.join("soak.md")).unwrap();
+    assert!(md.contains("Stopped by SIGTERM after"), "{md}");
+    let _ = std::fs::remove_dir_all(&out);
+}

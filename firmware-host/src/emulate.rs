@@ -67,7 +67,8 @@ pub struct EmulateArgs {
     /// Playback speed factor (2 = twice real time); 0 = as fast as the reader takes it.
     #[arg(long, default_value_t = 1.0)]
     pub speed: f64,
-    /// After the last sample start again from the first; timestamps and frame numbers go on.
+    /// After the last sample start again from the first; timestamps and frame numbers go on
+    /// until SIGINT (Ctrl-C) or SIGTERM, which end the play with the counts printed.
     #[arg(long = "loop")]
     pub looping: bool,
     /// Inject faults, to rehearse a reader's bad-input handling over the wire: a comma-separated
@@ -75,7 +76,8 @@ pub struct EmulateArgs {
     /// one fault a frame (the first of drop, corrupt, stale, nan that hits it). `drop`: the frame
     /// is not sent (a sequence gap); `corrupt`: one byte of its payload is flipped (a checksum
     /// failure, and a gap); `stale`: it carries the timestamp of the last frame sent intact (time
-    /// not advancing); `nan`: its x specific force is NaN. The counts are printed at the end.
+    /// not advancing); `nan`: its x specific force is NaN. The counts are printed at the end
+    /// (also when stopped by SIGINT or SIGTERM).
     #[arg(long, value_parser = parse_faults)]
     pub faults: Option<Faults>,
 }
@@ -338,9 +340,15 @@ pub fn run(args: &EmulateArgs) -> Result<()> {
         if args.looping { ", looping" } else { "" },
     );
     // A physical port is always "connected"; a pty waits for its first reader.
+    // Ctrl-C or SIGTERM ends the play (a `--loop` has no other end) with the counts printed.
+    crate::stop::install().context("installing the SIGINT / SIGTERM handler")?;
     if !matches!(sink, Sink::Port { .. }) {
         eprintln!("mosaic emulate: waiting for a reader to open {} ...", sink.name());
         while !sink.reader_present() {
+            if let Some(signal) = crate::stop::requested() {
+                eprintln!("mosaic emulate: stopped by {signal} before a reader connected: nothing sent");
+                return Ok(());
+            }
             std::thread::sleep(Duration::from_millis(10));
         }
         // Let the reader finish configuring the line (raw mode) before the first byte.
@@ -357,8 +365,12 @@ pub fn run(args: &EmulateArgs) -> Result<()> {
         }
     }
     eprintln!(
-        "mosaic emulate: done: {} frames sent, {} dropped without a reader, {} dropped by a stalled reader, {} late",
-        stats.sent, stats.no_reader, stats.stalled, stats.late
+        "mosaic emulate: {}: {} frames sent, {} dropped without a reader, {} dropped by a stalled reader, {} late",
+        crate::stop::requested().map_or_else(|| "done".to_string(), |signal| format!("stopped by {signal}")),
+        stats.sent,
+        stats.no_reader,
+        stats.stalled,
+        stats.late
     );
     if args.faults.is_some() {
         eprintln!(
@@ -416,6 +428,9 @@ fn play(playlist: &Playlist<'_>, sink: &mut Sink, speed: f64, faults: Faults) ->
     let mut had_reader = true;
     let mut k = 0u64;
     while let Some((since_start_ns, mut sample)) = playlist.frame(k) {
+        if crate::stop::requested().is_some() {
+            break;
+        }
         let deadline = if speed > 0.0 {
             let d = start + Duration::from_secs_f64((since_start_ns as f64 * 1e-9 / speed).max(0.0));
             sleep_until(d);

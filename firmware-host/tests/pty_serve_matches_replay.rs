@@ -899,7 +899,7 @@ fn pty_serve_adapts_online_to_a_car_it_was_not_trained_on() {
 /// does: exit 0, every pose in the TUM file and on stdout, the recording's `imu.csv` and
 /// `meta.json` complete, and `--stats-json` written, all agreeing on the counts. (Killed by the
 /// signal's default action instead, serve would write no statistics and lose the buffered tails
-/// of the TUM file and the recording.)
+/// of the TUM file and the recording.) A looping emulator stopped by SIGINT prints its counts.
 #[test]
 fn pty_serve_stopped_by_a_signal_completes_its_outputs() {
     let dir = std::env::temp_dir().join(format!("mosaic-pty-serve-stop-{}", std::process::id()));
@@ -909,7 +909,9 @@ fn pty_serve_stopped_by_a_signal_completes_its_outputs() {
     // SIGINT once 200 poses are out of a stream played in real time; SIGTERM once serve has read
     // a stream played as fast as it goes and is reconnecting.
     for (signal, speed) in [("INT", "1"), ("TERM", "0")] {
-        let (mut emu, pty) = emulate(&seq, "postcard", speed);
+        // The real-time stream loops: the emulator, too, ends only when it is stopped.
+        let looping: &[&str] = if signal == "INT" { &["--loop"] } else { &[] };
+        let (mut emu, pty) = emulate_with(&seq, "postcard", speed, looping, Stdio::piped());
         let (tum_path, stats, rec) =
             (dir.join(format!("{signal}.tum")), dir.join(format!("{signal}.json")), dir.join(format!("rec_{signal}")));
         let mut serve = mosaic()
@@ -980,9 +982,31 @@ fn pty_serve_stopped_by_a_signal_completes_its_outputs() {
         }
         readers.into_iter().for_each(|r| r.join().unwrap());
         let status = serve.wait().unwrap();
-        let _ = emu.kill();
-        let _ = emu.wait();
         assert!(status.success(), "SIG{signal}: serve ended with {status}: {stderr}");
+        let emulated = if signal == "INT" {
+            // Stopped by SIGINT as well, the emulator prints its counts and exits 0.
+            assert!(Command::new("kill").args(["-INT", &emu.id().to_string()]).status().unwrap().success());
+            let deadline = std::time::Instant::now() + std::time::Duration::from_secs(30);
+            let status = loop {
+                if let Some(status) = emu.try_wait().unwrap() {
+                    break status;
+                }
+                if std::time::Instant::now() > deadline {
+                    let _ = emu.kill();
+                    panic!("emulate did not end within 30 s of SIGINT");
+                }
+                std::thread::sleep(std::time::Duration::from_millis(50));
+            };
+            let mut text = String::new();
+            std::io::Read::read_to_string(&mut emu.stderr.take().unwrap(), &mut text).unwrap();
+            assert!(status.success(), "emulate ended with {status}: {text}");
+            let sent = text.split("stopped by SIGINT: ").nth(1).and_then(|t| t.split(' ').next());
+            Some(sent.unwrap_or_else(|| panic!("emulate's counts: {text}")).parse::<u64>().unwrap())
+        } else {
+            let _ = emu.kill();
+            let _ = emu.wait();
+            None
+        };
         assert!(stderr.contains(&format!("SIG{signal}: stopping")), "SIG{signal}: {stderr}");
         let doc: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&stats).unwrap()).unwrap();
         let poses = doc["poses"].as_u64().unwrap() as usize;
@@ -999,6 +1023,8 @@ fn pty_serve_stopped_by_a_signal_completes_its_outputs() {
         if signal == "INT" {
             // Stopped in the middle: 200 poses take about 3 s of the stream's 20 s.
             assert!(samples > 200 && samples < 4000, "SIG{signal}: {samples} samples");
+            let sent = emulated.unwrap();
+            assert!(sent >= samples, "emulate sent {sent} frames, serve read {samples}");
         } else {
             // The whole stream was read before the port went away.
             assert_eq!(samples, 4000, "SIG{signal}: {doc}");

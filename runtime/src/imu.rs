@@ -62,6 +62,49 @@ impl Mounting {
     }
 }
 
+/// Consecutive samples behind the last one taken, each after the one before it by at most the
+/// longest bridged gap, that make a new time base (0.1 s at 200 Hz): a stream on a clock that
+/// jumped back ([`ClockJumpDetector`]).
+pub const CLOCK_JUMP_SAMPLES: u32 = 20;
+/// How far behind the last sample taken such a run must be, s, to make a new time base. A run
+/// less far behind (samples re-sent after a reconnect, say) catches up within that time, so its
+/// samples are dropped as time not advancing instead of being integrated twice.
+pub const CLOCK_JUMP_MIN_S: f64 = 1.0;
+
+/// Tells a clock that jumped back (a device that restarted its clock, or one sample stamped far
+/// ahead, after which every sample is behind it) from samples that are merely out of order: fed
+/// each sample at or before the last one taken, it says when [`CLOCK_JUMP_SAMPLES`] of them in a
+/// row advance among themselves and are more than [`CLOCK_JUMP_MIN_S`] behind. The pipeline and
+/// the resampler then take the new time base instead of dropping every sample until the stream
+/// is past the old one.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct ClockJumpDetector {
+    /// Length of the current run of samples behind.
+    run: u32,
+    /// Time of its last sample, ns.
+    prev_t_ns: i64,
+}
+
+impl ClockJumpDetector {
+    /// A sample at `t_ns`, at or before `last_t_ns` (the last sample taken): whether it makes a
+    /// new time base. `max_gap_ns` is the longest interval within a run.
+    pub fn behind(&mut self, t_ns: i64, last_t_ns: i64, max_gap_ns: i64) -> bool {
+        let follows = self.run > 0 && t_ns > self.prev_t_ns && t_ns - self.prev_t_ns <= max_gap_ns;
+        self.run = if follows { self.run + 1 } else { 1 };
+        self.prev_t_ns = t_ns;
+        let jumped = self.run >= CLOCK_JUMP_SAMPLES && (last_t_ns - t_ns) as f64 * 1e-9 > CLOCK_JUMP_MIN_S;
+        if jumped {
+            self.reset();
+        }
+        jumped
+    }
+
+    /// A sample was taken (after the last one, or as the first of a new time base).
+    pub fn reset(&mut self) {
+        self.run = 0;
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

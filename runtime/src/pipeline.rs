@@ -12,7 +12,11 @@
 //!
 //! # Bad input
 //! Non-finite samples and samples whose timestamp does not advance are dropped and counted.
-//! A gap longer than `max_gap_s` restarts the window (the ring is cleared; propagation bridges
+//! A clock that jumps back (a device that restarted its clock, or one sample stamped far ahead,
+//! after which every sample would be behind it) shows as a run of samples that advance among
+//! themselves but not past the last one taken: [`CLOCK_JUMP_SAMPLES`] of them, more than
+//! [`CLOCK_JUMP_MIN_S`] behind, and the pipeline takes the new time base (`ClockJump`: the filter
+//! re-initialised from its own state, the window restarted). A gap longer than `max_gap_s` restarts the window (the ring is cleared; propagation bridges
 //! the gap when the filter accepts it, otherwise the filter is re-initialised from its current
 //! state). A window whose time span is not the model's (a stream at another rate than the
 //! manifest's `rate_hz`) gives no update. A gyroscope that does not look like it reads rad/s
@@ -26,7 +30,7 @@ use crate::ekf::propagation::{POS, THETA, VEL};
 use crate::ekf::{
     Ekf, EkfConfig, EkfError, StaticInit, StaticInitProblem, StillnessDetector, UpdateOutcome, ZuptConfig,
 };
-use crate::imu::ImuSample;
+use crate::imu::{ClockJumpDetector, ImuSample};
 use crate::model::{MosaicModel, K};
 use crate::ring::SampleRing;
 use crate::units::{GyroUnitsCheck, GyroUnitsEvidence};
@@ -41,6 +45,7 @@ pub const STATIC_CAP: usize = 100;
 /// Gravity tolerance of the relaxed static initialisation (m/s^2): the mean specific force of a
 /// moving IMU is gravity plus its mean acceleration.
 const RELAXED_GRAVITY_TOLERANCE_MPS2: f64 = 5.0;
+pub use crate::imu::{CLOCK_JUMP_MIN_S, CLOCK_JUMP_SAMPLES};
 
 /// Pipeline configuration.
 #[derive(Debug, Clone)]
@@ -263,6 +268,9 @@ pub struct PipelineCounters {
     pub samples_used: u64,
     pub dropped_non_finite: u64,
     pub dropped_time_not_advancing: u64,
+    /// Times the stream's clock jumped back and its new time base was taken ([`EventKind::ClockJump`];
+    /// the run's samples before the one that made it are in `dropped_time_not_advancing`).
+    pub clock_jumps: u64,
     /// Samples at or before the time of a state given by [`Pipeline::init_from_state`], pushed
     /// before the first sample after it (the state already holds them): dropped, but not counted
     /// as bad input in `dropped_time_not_advancing`. A resampled stream gives one or two when the
@@ -303,6 +311,10 @@ pub enum EventKind {
     DroppedNonFinite,
     /// A sample whose timestamp did not advance (duplicate or out of order) was dropped.
     DroppedTimeNotAdvancing,
+    /// The stream's clock jumped back ([`CLOCK_JUMP_SAMPLES`] samples behind the last one taken,
+    /// by more than [`CLOCK_JUMP_MIN_S`]): its new time base was taken, the filter re-initialised
+    /// from its own state and the window restarted.
+    ClockJump,
     /// A gap longer than `max_gap_s`: the window restarted.
     GapWindowRestart,
     /// The filter refused a sample (gap too long to bridge, out of range): re-initialised from
@@ -421,6 +433,9 @@ pub struct Pipeline<const N: usize = 4> {
     /// Ring index the next pushed sample gets.
     next_index: u64,
     last_t_ns: Option<i64>,
+    /// Samples behind `last_t_ns`: a clock that jumped back? (Those before the one that makes a
+    /// new time base are dropped and counted in `dropped_time_not_advancing`.)
+    clock_jump: ClockJumpDetector,
     /// A state was given ([`Pipeline::init_from_state`]) and no sample after it pushed yet:
     /// `last_t_ns` is the state's time.
     at_given_state: bool,
@@ -515,6 +530,7 @@ impl<const N: usize> Pipeline<N> {
             epoch_start: 0,
             next_index: 0,
             last_t_ns: None,
+            clock_jump: ClockJumpDetector::default(),
             at_given_state: false,
             counters: PipelineCounters::default(),
             last_window: None,
@@ -547,6 +563,7 @@ impl<const N: usize> Pipeline<N> {
         self.restart_epoch();
         self.carried_p_cov_m2 = Matrix3::zeros();
         self.last_t_ns = Some(t_ns);
+        self.clock_jump.reset();
         self.at_given_state = true;
         self.phase = Phase::Running;
         Ok(())
@@ -655,19 +672,37 @@ impl<const N: usize> Pipeline<N> {
             if s.t_ns <= last {
                 if self.at_given_state {
                     self.counters.dropped_before_initial_state += 1;
-                } else {
+                    return None;
+                }
+                let max_gap_ns = (self.cfg.max_gap_s * 1e9) as i64;
+                if !self.clock_jump.behind(s.t_ns, last, max_gap_ns) {
                     self.counters.dropped_time_not_advancing += 1;
                     self.event(s.t_ns, EventKind::DroppedTimeNotAdvancing);
+                    return None;
                 }
-                return None;
-            }
-            if (s.t_ns - last) as f64 * 1e-9 > self.cfg.max_gap_s {
+                // The new time base starts at this sample.
+                self.counters.clock_jumps += 1;
+                self.event(s.t_ns, EventKind::ClockJump);
+                match self.phase {
+                    Phase::Running => {
+                        if self.restart_filter(s.t_ns).is_err() {
+                            return None;
+                        }
+                    }
+                    Phase::Initialising => {
+                        self.static_init.clear();
+                        self.static_first_t_ns = None;
+                        self.restart_epoch();
+                    }
+                }
+            } else if (s.t_ns - last) as f64 * 1e-9 > self.cfg.max_gap_s {
                 self.counters.gaps += 1;
                 self.event(s.t_ns, EventKind::GapWindowRestart);
                 self.restart_epoch();
             }
         }
         self.last_t_ns = Some(s.t_ns);
+        self.clock_jump.reset();
         self.at_given_state = false;
         if self.gyro_units.push(s).is_some() {
             self.event(s.t_ns, EventKind::GyroUnitsSuspect);

@@ -19,13 +19,14 @@
 //!   time.
 //!
 //! Bad input is handled before the filter so that it cannot poison its state: non-finite samples
-//! and timestamps that do not advance are dropped and counted, and an interval longer than
-//! `max_gap_s` restarts the filter and the grid at the next sample (the output then has the gap
+//! and timestamps that do not advance are dropped and counted, a clock that jumped back
+//! ([`crate::imu::ClockJumpDetector`]) and an interval longer than
+//! `max_gap_s` restart the filter and the grid at the sample that shows it (the output then has the gap
 //! too, and the pipeline handles it as its own). Allocation-free: the output of one input sample
 //! is at most `max_gap_s * rate_hz + 1` grid samples, returned in a fixed-capacity vector.
 
 use crate::geometry::fm;
-use crate::imu::ImuSample;
+use crate::imu::{ClockJumpDetector, ImuSample};
 
 /// The fastest input taken, Hz. IMUs output at most 32 kHz; a faster "rate" is timestamps in
 /// another unit than ns (a 200 Hz IMU stamped in microseconds reads as 200 kHz).
@@ -68,6 +69,10 @@ pub struct ResampleCounters {
     pub dropped_non_finite: u64,
     /// Input samples whose timestamp did not advance (dropped).
     pub dropped_time_not_advancing: u64,
+    /// Times the input's clock jumped back ([`crate::imu::ClockJumpDetector`]): the filter and
+    /// the grid restarted on the new time base (the run's earlier samples are in
+    /// `dropped_time_not_advancing`).
+    pub clock_jumps: u64,
     /// Intervals longer than `max_gap_s`: the filter and the grid restarted.
     pub gaps: u64,
     /// Input intervals more than 10 % off the configured input rate (the IMU is not at the rate
@@ -225,6 +230,8 @@ pub struct Resampler {
     low_pass: Option<LowPass>,
     /// The last input sample's time, as received.
     last_in_t_ns: Option<i64>,
+    /// Input samples behind `last_in_t_ns`: a clock that jumped back?
+    clock_jump: ClockJumpDetector,
     /// The last filtered sample: its placed time (received minus the filter delay) and values.
     prev: Option<(i64, [f64; 6])>,
     /// Time of the next grid sample to give out, ns.
@@ -255,6 +262,7 @@ impl Resampler {
             max_gap_ns: fm::round(max_gap_s * 1e9) as i64,
             low_pass,
             last_in_t_ns: None,
+            clock_jump: ClockJumpDetector::default(),
             prev: None,
             next_grid_ns: 0,
             counters: ResampleCounters::default(),
@@ -303,19 +311,26 @@ impl Resampler {
         let mut restart = self.prev.is_none();
         if let Some(last) = self.last_in_t_ns {
             if s.t_ns <= last {
-                self.counters.dropped_time_not_advancing += 1;
-                return out;
-            }
-            let dt = (s.t_ns - last) as f64;
-            if (dt / self.input_dt_ns - 1.0).abs() > 0.1 {
-                self.counters.intervals_off_rate += 1;
-            }
-            if s.t_ns - last > self.max_gap_ns {
-                self.counters.gaps += 1;
+                if !self.clock_jump.behind(s.t_ns, last, self.max_gap_ns) {
+                    self.counters.dropped_time_not_advancing += 1;
+                    return out;
+                }
+                // The new time base starts at this sample.
+                self.counters.clock_jumps += 1;
                 restart = true;
+            } else {
+                let dt = (s.t_ns - last) as f64;
+                if (dt / self.input_dt_ns - 1.0).abs() > 0.1 {
+                    self.counters.intervals_off_rate += 1;
+                }
+                if s.t_ns - last > self.max_gap_ns {
+                    self.counters.gaps += 1;
+                    restart = true;
+                }
             }
         }
         self.last_in_t_ns = Some(s.t_ns);
+        self.clock_jump.reset();
         let raw = [s.acc_mps2[0], s.acc_mps2[1], s.acc_mps2[2], s.gyro_rps[0], s.gyro_rps[1], s.gyro_rps[2]];
         let (x, delay_ns) = match self.low_pass.as_mut() {
             Some(lp) => {
@@ -498,6 +513,37 @@ mod tests {
         assert_eq!((c.dropped_non_finite, c.dropped_time_not_advancing, c.gaps), (1, 1, 1), "{c:?}");
         assert_eq!(c.intervals_off_rate, 2, "the 5 ms and the 200 ms interval: {c:?}");
         assert!(n.abs_diff(201) <= 1, "{n} grid samples from 1 s at 400 Hz");
+    }
+
+    #[test]
+    fn a_clock_that_jumps_back_restarts_on_the_new_time_base() {
+        use crate::imu::CLOCK_JUMP_SAMPLES;
+        let mut r = Resampler::new(400.0, 200.0, 0.05).unwrap();
+        let s = |i: i64| ImuSample::new(i * 2_500_000, [0.0, 0.0, 9.81], [0.0, 0.0, 0.0]);
+        for i in 0..400 {
+            r.push(&s(i));
+        }
+        // One sample stamped 1000 s ahead, then the stream as it was: the samples behind it are
+        // dropped until the run of them makes a new time base, which restarts the grid.
+        r.push(&ImuSample::new(1_000_000_000_000, [0.0, 0.0, 9.81], [0.0; 3]));
+        let runs = i64::from(CLOCK_JUMP_SAMPLES);
+        for i in 400..400 + runs - 1 {
+            assert!(r.push(&s(i)).is_empty(), "sample {i} behind the one stamped ahead");
+        }
+        let first = r.push(&s(400 + runs - 1));
+        assert_eq!(first.len(), 1);
+        assert_eq!(first[0].t_ns, (400 + runs - 1) * 2_500_000 - r.delay_ns(), "the grid restarts at the sample");
+        let mut n = 0;
+        for i in 400 + runs..800 {
+            n += r.push(&s(i)).len();
+        }
+        let c = r.counters();
+        assert_eq!(
+            (c.clock_jumps, c.dropped_time_not_advancing, c.gaps),
+            (1, u64::from(CLOCK_JUMP_SAMPLES) - 1, 1),
+            "{c:?}"
+        );
+        assert!(n.abs_diff(190) <= 1, "{n} grid samples after the new time base");
     }
 
     #[test]

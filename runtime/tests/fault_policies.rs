@@ -6,6 +6,7 @@
 //! |---|---|
 //! | NaN / Inf value | sample dropped, counted, event |
 //! | duplicate or out-of-order timestamp | sample dropped, counted, event |
+//! | clock jumped back (20 samples advancing among themselves, > 1 s behind the last taken) | new time base: filter re-initialised from its own state, window restarted, counted, event |
 //! | sample at or before a given initial state | dropped, counted apart (not bad input), no event |
 //! | gap <= 50 ms | bridged by propagation over the longer interval |
 //! | gap > 50 ms | window restarted (ring cleared); > 100 ms also re-initialises the filter from its own state |
@@ -18,7 +19,7 @@
 //! | gyroscope in deg/s | used as it comes; `gyro_units_problem` says why, event once |
 
 use mosaic_runtime::imu::ImuSample;
-use mosaic_runtime::pipeline::{EventKind, Pipeline, PipelineConfig, PoseEstimate};
+use mosaic_runtime::pipeline::{EventKind, Pipeline, PipelineConfig, PoseEstimate, CLOCK_JUMP_SAMPLES};
 use nalgebra::{UnitQuaternion, Vector3};
 
 const RATE: f64 = 200.0;
@@ -161,6 +162,62 @@ fn fault_duplicate_and_out_of_order_timestamps_are_dropped() {
     let c = o.pipeline.counters();
     assert_eq!(c.dropped_time_not_advancing, 2, "{c:?}");
     assert!(has_event(&o.pipeline, EventKind::DroppedTimeNotAdvancing));
+    assert!(o.final_err_m < 0.5, "final error {} m", o.final_err_m);
+}
+
+/// Period of the simulated circle, s: a clock moved by it leaves the truth where it was.
+const PERIOD_S: f64 = 2.0 * std::f64::consts::PI * R_M / SPEED;
+
+#[test]
+fn fault_clock_jumping_back_starts_a_new_time_base() {
+    // One sample stamped 1000 s ahead: every later sample is behind it. Without a new time base
+    // the remaining 30 s would all be dropped; with it, 19 are.
+    let mut s = stream(40.0);
+    s[2000].t_ns += 1_000_000_000_000;
+    let o = run(&s);
+    let c = o.pipeline.counters();
+    let dropped = u64::from(CLOCK_JUMP_SAMPLES) - 1;
+    assert_eq!((c.clock_jumps, c.dropped_time_not_advancing), (1, dropped), "{c:?}");
+    assert!(has_event(&o.pipeline, EventKind::ClockJump));
+    assert_eq!(c.samples_used, s.len() as u64 - dropped, "{c:?}");
+    // 32 windows in 40 s; the two restarts, 0.1 s apart, cost the three that would span them.
+    assert!(c.windows >= 28 && c.updates_accepted >= 2 * c.windows - 2, "windows go on after the jump: {c:?}");
+    assert!(o.final_err_m < 1.0, "final error {} m", o.final_err_m);
+
+    // A device whose clock restarts 30 s in, one circle's period back (so the truth is the same
+    // at the new stamps): the stream goes on from the new time base.
+    let mut s = stream(60.0);
+    let back_ns = (PERIOD_S * 1e9).round() as i64;
+    s[6000..].iter_mut().for_each(|x| x.t_ns -= back_ns);
+    let o = run(&s);
+    let c = o.pipeline.counters();
+    assert_eq!((c.clock_jumps, c.dropped_time_not_advancing), (1, dropped), "{c:?}");
+    let last = o.poses.last().unwrap();
+    assert_eq!(last.t_ns, s.last().unwrap().t_ns, "poses go on to the end of the stream");
+    assert!(c.updates_accepted > 80, "{c:?}");
+    assert!(o.final_err_m < 1.0, "final error {} m", o.final_err_m);
+    // Across the jump the position is continuous (the filter restarts from its own state).
+    let i = o.poses.iter().position(|p| p.t_ns == s[6000 + dropped as usize].t_ns).unwrap();
+    let step = (o.poses[i].p_w_m - o.poses[i - 1].p_w_m).norm();
+    assert!(step < 0.5, "the position jumped by {step} m at the new time base");
+
+    // Samples re-sent after a reconnect, 0.5 s behind: not a new time base. They are dropped
+    // until the stream catches up (none is integrated twice).
+    let mut s = stream(30.0);
+    let resent: Vec<ImuSample> = s[3000..3100].to_vec();
+    s.splice(3100..3100, resent);
+    let o = run(&s);
+    let c = o.pipeline.counters();
+    assert_eq!((c.clock_jumps, c.dropped_time_not_advancing), (0, 100), "{c:?}");
+    assert!(o.final_err_m < 0.5, "final error {} m", o.final_err_m);
+    // Nor is a run of 19 samples far behind (1000 s): the 20th behind makes it.
+    let mut s = stream(30.0);
+    for x in &mut s[3000..3019] {
+        x.t_ns -= 1_000_000_000_000;
+    }
+    let o = run(&s);
+    let c = o.pipeline.counters();
+    assert_eq!((c.clock_jumps, c.dropped_time_not_advancing), (0, 19), "{c:?}");
     assert!(o.final_err_m < 0.5, "final error {} m", o.final_err_m);
 }
 

@@ -466,6 +466,8 @@ struct SetupWarnings {
     gravity: bool,
     given_rate: bool,
     gyro_units: bool,
+    /// Clock jumps already reported.
+    clock_jumps: u64,
 }
 
 impl SetupWarnings {
@@ -497,6 +499,15 @@ impl SetupWarnings {
                  windows need {model_rate_hz} Hz: windows skipped, no network updates (counter \
                  windows_skipped_rate). Give the IMU's rate with --imu-rate-hz (or auto) to resample it; timestamps are in ns",
                 s.device_rate_hz, s.rate_hz
+            );
+        }
+        let jumps = pipe.counters().clock_jumps;
+        if jumps > self.clock_jumps {
+            self.clock_jumps = jumps;
+            eprintln!(
+                "\n[serve] warning: the IMU's clock jumped back ({jumps} so far: a device that restarted its clock, or \
+                 a frame stamped far ahead): the stream goes on from the new time base, the filter restarted from \
+                 its own state (counter clock_jumps)"
             );
         }
         if let (false, Some(evidence)) = (self.gyro_units, pipe.gyro_units_problem()) {

@@ -762,7 +762,7 @@ fn pty_serve_records_a_stream_that_replays_to_its_trajectory() {
 /// Bad input over the wire (`mosaic emulate --faults`): lost, corrupt, stale and NaN frames in
 /// EuRoC's first 20 s are each counted by serve where the README's bad-input policy says, one
 /// for one, and the filter runs through them: every pose finite, and within 2 m of the clean
-/// run's at the end.
+/// run's at the end. Frames stamped far ahead each make one clock jump, and the stream goes on.
 #[test]
 fn pty_serve_counts_every_fault_injected_on_the_wire() {
     let (dir, seq) = euroc_20s_replayed("mosaic-pty-serve-faults");
@@ -827,6 +827,35 @@ fn pty_serve_counts_every_fault_injected_on_the_wire() {
     // Measured: 0.65 m (each lost or dropped sample shifts the windows after it); IMU-only dead
     // reckoning drifts tens of metres in these 20 s.
     assert!(d < 2.0, "final position {d} m from the clean run's");
+
+    // Every 900th frame stamped 1000 s ahead (frames 899, 1799, 2699, 3599): the frames after
+    // each are behind it, until 20 in a row make a new time base; the 19 before are dropped.
+    let ahead_stats = dir.join("ahead.json");
+    let (emu, pty) = emulate_with(&seq, "postcard", "0", &["--faults", "ahead@900"], Stdio::piped());
+    let serve = mosaic()
+        .args(["serve", "--exit-on-disconnect", "--quiet", "--inline", "--protocol", "postcard", "--port", &pty])
+        .args(["--tum", dir.join("ahead.tum").to_str().unwrap(), "--stats-json", ahead_stats.to_str().unwrap()])
+        .output()
+        .unwrap();
+    let emu_err = String::from_utf8_lossy(&emu.wait_with_output().unwrap().stderr).into_owned();
+    let serve_err = String::from_utf8_lossy(&serve.stderr);
+    assert!(serve.status.success(), "serve: {serve_err}");
+    assert!(emu_err.contains("nan 0, ahead 4"), "{emu_err}");
+    assert!(serve_err.contains("warning: the IMU's clock jumped back ("), "{serve_err}");
+    let doc: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&ahead_stats).unwrap()).unwrap();
+    let c = &doc["pipeline"];
+    assert_eq!((n(&c["samples_in"]), n(&c["clock_jumps"]), n(&c["gaps"])), (4000, 4, 4), "{c}");
+    assert_eq!(n(&c["dropped_time_not_advancing"]), 4 * 19, "{c}");
+    let ahead = tum(&dir.join("ahead.tum"), false);
+    for row in &ahead {
+        assert!(row.split(' ').all(|x| x.parse::<f64>().is_ok_and(f64::is_finite)), "{row}");
+    }
+    // The poses go on to the last frame, on its time base.
+    assert_eq!(ahead.last().unwrap().split(' ').next(), clean.last().unwrap().split(' ').next());
+    let (a, b) = (last(&ahead), last(&clean));
+    let d = ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt();
+    eprintln!("with frames stamped ahead: final position {d} m from the clean run's");
+    assert!(d < 3.0, "with frames stamped ahead: final position {d} m from the clean run's");
     let _ = std::fs::remove_dir_all(&dir);
 }
 

@@ -268,8 +268,9 @@ pub struct PipelineCounters {
     pub samples_used: u64,
     pub dropped_non_finite: u64,
     pub dropped_time_not_advancing: u64,
-    /// Times the stream's clock jumped back and its new time base was taken ([`EventKind::ClockJump`];
-    /// the run's samples before the one that made it are in `dropped_time_not_advancing`).
+    /// Times the stream's clock jumped back and its new time base was taken
+    /// ([`EventKind::ClockJump`]; the run's samples before the one that made it are in
+    /// `dropped_time_not_advancing`).
     pub clock_jumps: u64,
     /// Samples at or before the time of a state given by [`Pipeline::init_from_state`], pushed
     /// before the first sample after it (the state already holds them): dropped, but not counted

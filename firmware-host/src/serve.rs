@@ -75,7 +75,7 @@ pub struct ServeArgs {
     /// 200 Hz): the stream is then low-passed (above the model's rate) and interpolated onto the
     /// model's sample grid, as the training data were (`mosaic_runtime::resample`). `auto`
     /// measures it from the device timestamps (the median of the first 128 intervals; those
-    /// samples are held, then used). Without it the stream is taken to be at the model's rate, and
+    /// samples are held, then used), and again after each reconnect. Without it the stream is taken to be at the model's rate, and
     /// windows of another span give no update.
     #[arg(long, value_parser = parse_imu_rate)]
     pub imu_rate_hz: Option<ImuRate>,
@@ -722,6 +722,8 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
         Some(ImuRate::Hz(rate)) => (resampler_for(rate, model_rate_hz, max_gap_s)?, None),
         Some(ImuRate::Auto) => (None, Some(AutoRate::new())),
     };
+    // With `auto`: the rate measured first (measured again after each reconnect).
+    let mut measured_rate: Option<f64> = None;
     // Samples held while the rate was measured, fed before the next ones from the source.
     let mut backlog =
         std::collections::VecDeque::with_capacity(if auto_rate.is_some() { 2 * PROBE_INTERVALS } else { 0 });
@@ -824,7 +826,14 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
                     // Until the port is back, or serve is asked to stop (the loop's top then ends it).
                     while crate::stop::requested().is_none() {
                         match src.reconnect() {
-                            Ok(()) => break,
+                            Ok(()) => {
+                                if args.imu_rate_hz == Some(ImuRate::Auto) {
+                                    // The device may have come back at another rate (another
+                                    // unit, or one configured afresh): measured again.
+                                    auto_rate = Some(AutoRate::new());
+                                }
+                                break;
+                            }
                             Err(_) => std::thread::sleep(Duration::from_millis(500)),
                         }
                     }
@@ -836,10 +845,13 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
         if let Some(auto) = auto_rate.as_mut() {
             let Some(rate) = auto.take(sample) else { continue };
             eprintln!(
-                "[serve] --imu-rate-hz auto: the IMU's timestamps give {rate} Hz (median of {PROBE_INTERVALS} intervals)"
+                "{}[serve] --imu-rate-hz auto: the IMU's timestamps give {rate} Hz (median of {PROBE_INTERVALS} intervals)",
+                if measured_rate.is_some() { "\n" } else { "" }
             );
+            let first_rate = *measured_rate.get_or_insert(rate);
             if rate > MAX_INPUT_HZ {
                 // Not resampled: the pipeline's rate check then skips the windows and says so.
+                resampler = None;
                 eprintln!(
                     "\n[serve] warning: --imu-rate-hz auto: {rate} Hz is faster than any IMU (over \
                      {MAX_INPUT_HZ} Hz): the timestamps must be in ns (microseconds read as ns give 1000 \
@@ -847,7 +859,14 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
                 );
             } else {
                 if let Some(r) = recorder.as_mut() {
-                    r.measured_rate(rate);
+                    if rate == first_rate {
+                        r.measured_rate(rate);
+                    } else {
+                        eprintln!(
+                            "[serve] warning: the recording now holds samples at {first_rate} and {rate} Hz; its \
+                             meta.json says {first_rate} Hz"
+                        );
+                    }
                 }
                 resampler = resampler_for(rate, model_rate_hz, max_gap_s)?;
                 if resampler.is_none() {

@@ -954,62 +954,20 @@ fn pty_serve_stopped_by_a_signal_completes_its_outputs() {
             .stderr(Stdio::piped())
             .spawn()
             .unwrap();
-        // Both pipes are drained on threads (a full pipe would hold serve up); each line counted.
-        let (tx, rx) = std::sync::mpsc::channel::<(bool, String)>();
-        let readers: Vec<_> = [(true, Box::new(serve.stdout.take().unwrap()) as Box<dyn std::io::Read + Send>)]
-            .into_iter()
-            .chain([(false, Box::new(serve.stderr.take().unwrap()) as Box<dyn std::io::Read + Send>)])
-            .map(|(is_stdout, pipe)| {
-                let tx = tx.clone();
-                std::thread::spawn(move || {
-                    for line in BufReader::new(pipe).lines() {
-                        let _ = tx.send((is_stdout, line.unwrap()));
-                    }
-                })
-            })
-            .collect();
-        drop(tx);
-        let (mut poses_out, mut stderr) = (0usize, String::new());
-        let deadline = std::time::Instant::now() + std::time::Duration::from_secs(120);
-        loop {
-            let wait = deadline.saturating_duration_since(std::time::Instant::now());
-            let (is_stdout, line) = rx.recv_timeout(wait).unwrap_or_else(|_| {
-                let _ = serve.kill();
-                panic!("SIG{signal}: serve gave no sign of being ready for the signal: {stderr}")
-            });
-            if is_stdout {
-                poses_out += 1;
-            } else {
-                stderr.push_str(&line);
-                stderr.push('\n');
-            }
-            let ready = if signal == "INT" { poses_out >= 200 } else { line.contains("reconnecting") };
-            if ready {
-                break;
-            }
+        let mut out = ChildLines::of(&mut serve);
+        let ready =
+            |o: &ChildLines, line: &str| if signal == "INT" { o.stdout >= 200 } else { line.contains("reconnecting") };
+        if !out.until(120, ready) {
+            let _ = serve.kill();
+            panic!("SIG{signal}: serve gave no sign of being ready for the signal: {}", out.stderr);
         }
         let pid = serve.id().to_string();
         assert!(Command::new("kill").args([&format!("-{signal}"), &pid]).status().unwrap().success());
-        // The rest of both pipes (they close when serve ends), then the exit status.
-        let deadline = std::time::Instant::now() + std::time::Duration::from_secs(60);
-        loop {
-            let (is_stdout, line) = match rx.recv_timeout(deadline.saturating_duration_since(std::time::Instant::now()))
-            {
-                Ok(got) => got,
-                Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => break,
-                Err(std::sync::mpsc::RecvTimeoutError::Timeout) => {
-                    let _ = serve.kill();
-                    panic!("SIG{signal}: serve did not end within 60 s of the signal: {stderr}")
-                }
-            };
-            if is_stdout {
-                poses_out += 1;
-            } else {
-                stderr.push_str(&line);
-                stderr.push('\n');
-            }
+        if !out.to_end(60) {
+            let _ = serve.kill();
+            panic!("SIG{signal}: serve did not end within 60 s of the signal: {}", out.stderr);
         }
-        readers.into_iter().for_each(|r| r.join().unwrap());
+        let (poses_out, stderr) = (out.stdout, out.stderr);
         let status = serve.wait().unwrap();
         assert!(status.success(), "SIG{signal}: serve ended with {status}: {stderr}");
         let emulated = if signal == "INT" {
@@ -1061,4 +1019,138 @@ fn pty_serve_stopped_by_a_signal_completes_its_outputs() {
         }
     }
     let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// `--imu-rate-hz auto` measures the rate again after a reconnect: the port (a symlink, repointed
+/// meanwhile) comes back as a 400 Hz IMU whose clock restarted, after 20 s of a 200 Hz one. Serve
+/// measures 400 Hz, resamples it, takes the new time base, and every window of the second stream
+/// has the model's span.
+#[test]
+fn pty_serve_measures_the_rate_again_after_a_reconnect() {
+    let dir = std::env::temp_dir().join(format!("mosaic-pty-serve-rerate-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let (slow, fast) = (dir.join("slow"), dir.join("fast"));
+    f32_sequence(&slow, 4000);
+    // The same first 20 s stamped 2.5 ms apart: 10 s at 400 Hz from the first stream's start.
+    f32_sequence_at_400_hz(&fast);
+    let port = dir.join("imu");
+    let point_at = |pty: &str| {
+        let tmp = dir.join("imu.new");
+        let _ = std::fs::remove_file(&tmp);
+        std::os::unix::fs::symlink(pty, &tmp).unwrap();
+        std::fs::rename(&tmp, &port).unwrap();
+    };
+    let (mut first, pty) = emulate(&slow, "postcard", "0");
+    point_at(&pty);
+    let stats = dir.join("stats.json");
+    let mut serve = mosaic()
+        .args(["serve", "--inline", "--no-stdout", "--protocol", "postcard", "--carrier", "drone"])
+        .args(["--imu-rate-hz", "auto", "--port", port.to_str().unwrap(), "--stats-json", stats.to_str().unwrap()])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut out = ChildLines::of(&mut serve);
+    let reconnecting = |o: &ChildLines, _: &str| o.stderr.matches("reconnecting").count();
+    let ok = out.until(120, |o, l| reconnecting(o, l) == 1);
+    let _ = first.wait();
+    if !ok {
+        let _ = serve.kill();
+        panic!("serve did not see the first stream end: {}", out.stderr);
+    }
+    let (mut second, pty) = emulate(&fast, "postcard", "0");
+    point_at(&pty);
+    let ok = out.until(120, |o, l| reconnecting(o, l) == 2);
+    let _ = second.wait();
+    assert!(Command::new("kill").args(["-TERM", &serve.id().to_string()]).status().unwrap().success());
+    let ended = out.to_end(60);
+    let status = serve.wait().unwrap();
+    let stderr = &out.stderr;
+    assert!(ok && ended && status.success(), "serve ({status}): {stderr}");
+    let at_200 = stderr.find("auto: the IMU's timestamps give 200 Hz").unwrap_or_else(|| panic!("{stderr}"));
+    let at_400 = stderr.find("auto: the IMU's timestamps give 400 Hz").unwrap_or_else(|| panic!("{stderr}"));
+    assert!(at_200 < at_400, "{stderr}");
+    assert!(stderr.contains("the 400 Hz stream is low-passed at 90 Hz"), "{stderr}");
+    let doc: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&stats).unwrap()).unwrap();
+    let (c, r) = (&doc["pipeline"], &doc["resampler"]);
+    // The resampler is the second stream's: all of its 4,000 samples, no clock jump of its own.
+    assert_eq!((r["samples_in"].as_u64(), r["clock_jumps"].as_u64()), (Some(4000), Some(0)), "{r}");
+    let grid = r["samples_out"].as_u64().unwrap();
+    assert!(grid.abs_diff(2000) <= 2, "{r}");
+    assert_eq!(c["samples_in"].as_u64(), Some(4000 + grid), "{c}");
+    // The second stream's clock is behind the first's last sample: one new time base.
+    assert_eq!(c["clock_jumps"], 1, "{c}");
+    assert_eq!(c["windows_skipped_rate"], 0, "{c}");
+    // Windows come every 1.25 s once 2.5 s have filled the ring: at most 15 from the first 20 s,
+    // so the second stream gave some too.
+    assert!(c["windows"].as_u64().unwrap() >= 17, "{c}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// A child's stdout and stderr read line by line on threads (so that a full pipe never holds it
+/// up): stdout's lines counted, stderr's kept.
+struct ChildLines {
+    rx: std::sync::mpsc::Receiver<(bool, String)>,
+    readers: Vec<std::thread::JoinHandle<()>>,
+    /// Lines read from stdout so far.
+    stdout: usize,
+    /// Stderr so far.
+    stderr: String,
+}
+
+impl ChildLines {
+    fn of(child: &mut std::process::Child) -> Self {
+        let (tx, rx) = std::sync::mpsc::channel::<(bool, String)>();
+        let pipes: [(bool, Box<dyn std::io::Read + Send>); 2] =
+            [(true, Box::new(child.stdout.take().unwrap())), (false, Box::new(child.stderr.take().unwrap()))];
+        let readers = pipes
+            .into_iter()
+            .map(|(is_stdout, pipe)| {
+                let tx = tx.clone();
+                std::thread::spawn(move || {
+                    for line in BufReader::new(pipe).lines() {
+                        let _ = tx.send((is_stdout, line.unwrap()));
+                    }
+                })
+            })
+            .collect();
+        Self { rx, readers, stdout: 0, stderr: String::new() }
+    }
+
+    /// Takes one line read.
+    fn take(&mut self, (is_stdout, line): &(bool, String)) {
+        if *is_stdout {
+            self.stdout += 1;
+        } else {
+            self.stderr.push_str(line);
+            self.stderr.push('\n');
+        }
+    }
+
+    /// Reads until `ready(self, the line just read)`; false if `limit_s` passed or both pipes
+    /// closed first.
+    fn until(&mut self, limit_s: u64, ready: impl Fn(&Self, &str) -> bool) -> bool {
+        let deadline = std::time::Instant::now() + std::time::Duration::from_secs(limit_s);
+        while let Ok(got) = self.rx.recv_timeout(deadline.saturating_duration_since(std::time::Instant::now())) {
+            self.take(&got);
+            if ready(self, &got.1) {
+                return true;
+            }
+        }
+        false
+    }
+
+    /// Reads until both pipes close (the child ended); false if `limit_s` passed first.
+    fn to_end(&mut self, limit_s: u64) -> bool {
+        let deadline = std::time::Instant::now() + std::time::Duration::from_secs(limit_s);
+        loop {
+            match self.rx.recv_timeout(deadline.saturating_duration_since(std::time::Instant::now())) {
+                Ok(got) => self.take(&got),
+                Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => break,
+                Err(std::sync::mpsc::RecvTimeoutError::Timeout) => return false,
+            }
+        }
+        self.readers.drain(..).for_each(|r| r.join().unwrap());
+        true
+    }
 }

@@ -671,6 +671,9 @@ fn write_stats(path: &std::path::Path, doc: &StatsDoc<'_>) -> Result<()> {
 /// Runs the server until the stream ends (with `--exit-on-disconnect`) or forever.
 pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()> {
     crate::stop::install().context("installing the SIGINT / SIGTERM handler")?;
+    // A stdout that closes (the process reading the poses went away) is a write error that ends
+    // serve as the end of the stream does, not a SIGPIPE that kills it with its files unfinished.
+    crate::stop::ignore_sigpipe();
     let carrier = CARRIERS
         .iter()
         .position(|c| *c == args.carrier)
@@ -798,7 +801,10 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
     let mut routing = RoutingTally::default();
     let mut warnings = SetupWarnings::default();
     let mut init_state = args.init_state;
-    loop {
+    // Why the JSON poses could not be written further (the process reading stdout went away):
+    // serve then ends as at the end of the stream, and fails with it.
+    let mut stdout_failed: Option<std::io::Error> = None;
+    'stream: loop {
         if let Some(signal) = crate::stop::requested() {
             if !args.quiet {
                 eprintln!("\n[serve] {signal}: stopping as at the end of the stream (a second {signal} ends at once)");
@@ -921,7 +927,11 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
             if let Some(mut p) = pose {
                 p.updated |= applied;
                 if !args.no_stdout && n % args.every == 0 {
-                    write_pose(&mut out, &p)?;
+                    if let Err(e) = write_pose(&mut out, &p) {
+                        eprintln!("\n[serve] stdout: {e}: stopping as at the end of the stream");
+                        stdout_failed = Some(e);
+                        break 'stream;
+                    }
                 }
                 if let Some(f) = tum.as_mut() {
                     write_tum_line(f, p.t_ns, &p.p_w_m, &p.q_wb)?;
@@ -951,7 +961,11 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
             if let Some(o) = &online {
                 eprint!(" {}   ", o.status());
             }
-            out.flush()?;
+            if let Err(e) = out.flush() {
+                eprintln!("\n[serve] stdout: {e}: stopping as at the end of the stream");
+                stdout_failed = Some(e);
+                break 'stream;
+            }
         }
     }
     if let Some(auto) = auto_rate.filter(|a| !a.held.is_empty()) {
@@ -968,7 +982,11 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
     if let Some(o) = &online {
         o.final_rounds(args.adapt_final_rounds);
     }
-    out.flush()?;
+    if stdout_failed.is_none() {
+        if let Err(e) = out.flush() {
+            stdout_failed = Some(e);
+        }
+    }
     if let Some(mut f) = tum {
         f.flush()?;
     }
@@ -1010,5 +1028,11 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
             n, c.windows, c.updates_accepted, c.zero_velocity_accepted, c.segments_skipped_still, net.status()
         );
     }
-    Ok(())
+    match stdout_failed {
+        // Everything else is written: the failure is the poses that stdout could not take.
+        Some(e) => {
+            Err(anyhow::Error::new(e).context("writing the JSON poses to stdout (the process reading it went away?)"))
+        }
+        None => Ok(()),
+    }
 }

@@ -39,6 +39,16 @@ pub fn install() -> std::io::Result<()> {
     Ok(())
 }
 
+/// Ignores SIGPIPE, so that a write to a closed pipe returns an error (EPIPE) to the writer
+/// instead of ending the process.
+#[allow(unsafe_code)]
+pub fn ignore_sigpipe() {
+    // SAFETY: sets a standard disposition; no handler runs.
+    unsafe {
+        libc::signal(libc::SIGPIPE, libc::SIG_IGN);
+    }
+}
+
 /// The stop signal received, by name; None while none was.
 pub fn requested() -> Option<&'static str> {
     match RECEIVED.load(Ordering::Relaxed) {

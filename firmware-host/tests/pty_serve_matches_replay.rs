@@ -1087,6 +1087,59 @@ fn pty_serve_measures_the_rate_again_after_a_reconnect() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+/// A stdout that closes (the process reading the poses went away) ends serve as the end of the
+/// stream does, with its TUM file, recording and statistics complete, and then an error exit:
+/// not a SIGPIPE that kills it with its files unfinished.
+#[test]
+fn pty_serve_whose_stdout_closes_ends_with_its_files_complete() {
+    let dir = std::env::temp_dir().join(format!("mosaic-pty-serve-stdout-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let seq = dir.join("seq");
+    f32_sequence(&seq, 4000);
+    let (mut emu, pty) = emulate(&seq, "postcard", "1");
+    let (tum_path, stats, rec) = (dir.join("serve.tum"), dir.join("stats.json"), dir.join("rec"));
+    let mut serve = mosaic()
+        .args(["serve", "--inline", "--quiet", "--protocol", "postcard", "--carrier", "drone", "--port", &pty])
+        .args(["--tum", tum_path.to_str().unwrap(), "--stats-json", stats.to_str().unwrap()])
+        .args(["--record", rec.to_str().unwrap()])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    // The reader takes 100 poses and goes away.
+    let mut lines = BufReader::new(serve.stdout.take().unwrap()).lines();
+    for k in 0..100 {
+        assert!(lines.next().is_some_and(|l| l.is_ok()), "pose {k} on stdout");
+    }
+    drop(lines);
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(60);
+    let status = loop {
+        if let Some(status) = serve.try_wait().unwrap() {
+            break status;
+        }
+        if std::time::Instant::now() > deadline {
+            let _ = serve.kill();
+            panic!("serve went on for 60 s after its stdout closed");
+        }
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    };
+    let _ = emu.kill();
+    let _ = emu.wait();
+    let mut stderr = String::new();
+    std::io::Read::read_to_string(&mut serve.stderr.take().unwrap(), &mut stderr).unwrap();
+    assert_eq!(status.code(), Some(1), "{status}: {stderr}");
+    assert!(stderr.contains("stopping as at the end of the stream"), "{stderr}");
+    assert!(stderr.contains("writing the JSON poses to stdout"), "{stderr}");
+    let doc: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&stats).unwrap()).unwrap();
+    let poses = doc["poses"].as_u64().unwrap();
+    assert!((100..3900).contains(&poses), "{doc}");
+    assert_eq!(tum(&tum_path, false).len() as u64, poses, "TUM rows against {doc}");
+    let samples = doc["pipeline"]["samples_in"].as_u64().unwrap();
+    let m: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(rec.join("meta.json")).unwrap()).unwrap();
+    assert_eq!((m["samples"].as_u64(), doc["record"]["samples"].as_u64()), (Some(samples), Some(samples)), "{m}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
 /// A child's stdout and stderr read line by line on threads (so that a full pipe never holds it
 /// up): stdout's lines counted, stderr's kept.
 struct ChildLines {

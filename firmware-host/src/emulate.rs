@@ -75,10 +75,10 @@ pub struct EmulateArgs {
     /// list of `KIND@N`, each hitting every N-th frame (frames N-1, 2N-1, ...; N >= 2), at most
     /// one fault a frame (the first of drop, corrupt, stale, nan, ahead that hits it). `drop`: the
     /// frame is not sent (a sequence gap); `corrupt`: one byte of its payload is flipped (a
-    /// checksum failure, and a gap); `stale`: it carries the timestamp of the last frame sent intact (time
-    /// not advancing); `nan`: its x specific force is NaN; `ahead`: it is stamped 1000 s ahead (a
-    /// clock glitch, which every later frame is behind). The counts are printed at the end
-    /// (also when stopped by SIGINT or SIGTERM).
+    /// checksum failure, and a gap); `stale`: it carries the timestamp of the last frame sent
+    /// intact (time not advancing); `nan`: its x specific force is NaN; `ahead`: it is stamped
+    /// 1000 s ahead (a clock glitch, which every later frame is behind). The counts are printed at
+    /// the end (also when stopped by SIGINT or SIGTERM).
     #[arg(long, value_parser = parse_faults)]
     pub faults: Option<Faults>,
 }

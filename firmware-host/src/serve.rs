@@ -75,8 +75,8 @@ pub struct ServeArgs {
     /// 200 Hz): the stream is then low-passed (above the model's rate) and interpolated onto the
     /// model's sample grid, as the training data were (`mosaic_runtime::resample`). `auto`
     /// measures it from the device timestamps (the median of the first 128 intervals; those
-    /// samples are held, then used), and again after each reconnect. Without it the stream is taken to be at the model's rate, and
-    /// windows of another span give no update.
+    /// samples are held, then used), and again after each reconnect. Without it the stream is
+    /// taken to be at the model's rate, and windows of another span give no update.
     #[arg(long, value_parser = parse_imu_rate)]
     pub imu_rate_hz: Option<ImuRate>,
     /// Start the filter from a known state instead of waiting for a still half-second (a car
@@ -668,7 +668,8 @@ fn write_stats(path: &std::path::Path, doc: &StatsDoc<'_>) -> Result<()> {
     std::fs::write(path, text + "\n").with_context(|| format!("writing {}", path.display()))
 }
 
-/// Runs the server until the stream ends (with `--exit-on-disconnect`) or forever.
+/// Runs the server until the stream ends (with `--exit-on-disconnect`), SIGINT or SIGTERM, or
+/// stdout closes (an error, once everything else is written).
 pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()> {
     crate::stop::install().context("installing the SIGINT / SIGTERM handler")?;
     // A stdout that closes (the process reading the poses went away) is a write error that ends
@@ -850,11 +851,12 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
         };
         if let Some(auto) = auto_rate.as_mut() {
             let Some(rate) = auto.take(sample) else { continue };
+            let first_rate = measured_rate;
             eprintln!(
                 "{}[serve] --imu-rate-hz auto: the IMU's timestamps give {rate} Hz (median of {PROBE_INTERVALS} intervals)",
-                if measured_rate.is_some() { "\n" } else { "" }
+                if first_rate.is_some() { "\n" } else { "" }
             );
-            let first_rate = *measured_rate.get_or_insert(rate);
+            measured_rate.get_or_insert(rate);
             if rate > MAX_INPUT_HZ {
                 // Not resampled: the pipeline's rate check then skips the windows and says so.
                 resampler = None;
@@ -865,13 +867,15 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
                 );
             } else {
                 if let Some(r) = recorder.as_mut() {
-                    if rate == first_rate {
-                        r.measured_rate(rate);
-                    } else {
-                        eprintln!(
-                            "[serve] warning: the recording now holds samples at {first_rate} and {rate} Hz; its \
-                             meta.json says {first_rate} Hz"
-                        );
+                    match first_rate {
+                        None => r.measured_rate(rate),
+                        Some(first) if (rate / first - 1.0).abs() > mosaic_runtime::resample::SAME_RATE_TOLERANCE => {
+                            eprintln!(
+                                "[serve] warning: the recording now holds samples at {first} and {rate} Hz; its \
+                                 meta.json says {first} Hz"
+                            );
+                        }
+                        Some(_) => {}
                     }
                 }
                 resampler = resampler_for(rate, model_rate_hz, max_gap_s)?;

@@ -41,10 +41,17 @@ fn f32_sequence_of(dir: &Path, source: &str, n: usize, meta: &str) {
 /// A temporary folder `<tag>-<pid>` with EuRoC's first 20 s as an f32 sequence (`seq/`) and its
 /// replay (`replay/`); returns the folder and the sequence.
 fn euroc_20s_replayed(tag: &str) -> (std::path::PathBuf, std::path::PathBuf) {
+    let (dir, seq) = euroc_20s(tag);
+    replay_into(&seq, &dir.join("replay"), &[]);
+    (dir, seq)
+}
+
+/// [`euroc_20s_replayed`] without the replay, in a folder emptied first.
+fn euroc_20s(tag: &str) -> (std::path::PathBuf, std::path::PathBuf) {
     let dir = std::env::temp_dir().join(format!("{tag}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
     let seq = dir.join("seq");
     f32_sequence(&seq, 4000);
-    replay_into(&seq, &dir.join("replay"), &[]);
     (dir, seq)
 }
 
@@ -931,10 +938,7 @@ fn pty_serve_adapts_online_to_a_car_it_was_not_trained_on() {
 /// of the TUM file and the recording.) A looping emulator stopped by SIGINT prints its counts.
 #[test]
 fn pty_serve_stopped_by_a_signal_completes_its_outputs() {
-    let dir = std::env::temp_dir().join(format!("mosaic-pty-serve-stop-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    let seq = dir.join("seq");
-    f32_sequence(&seq, 4000);
+    let (dir, seq) = euroc_20s("mosaic-pty-serve-stop");
     // SIGINT once 200 poses are out of a stream played in real time; SIGTERM once serve has read
     // a stream played as fast as it goes and is reconnecting.
     for (signal, speed) in [("INT", "1"), ("TERM", "0")] {
@@ -973,17 +977,7 @@ fn pty_serve_stopped_by_a_signal_completes_its_outputs() {
         let emulated = if signal == "INT" {
             // Stopped by SIGINT as well, the emulator prints its counts and exits 0.
             assert!(Command::new("kill").args(["-INT", &emu.id().to_string()]).status().unwrap().success());
-            let deadline = std::time::Instant::now() + std::time::Duration::from_secs(30);
-            let status = loop {
-                if let Some(status) = emu.try_wait().unwrap() {
-                    break status;
-                }
-                if std::time::Instant::now() > deadline {
-                    let _ = emu.kill();
-                    panic!("emulate did not end within 30 s of SIGINT");
-                }
-                std::thread::sleep(std::time::Duration::from_millis(50));
-            };
+            let status = wait_or_kill(&mut emu, 30).unwrap_or_else(|| panic!("emulate went on for 30 s after SIGINT"));
             let mut text = String::new();
             std::io::Read::read_to_string(&mut emu.stderr.take().unwrap(), &mut text).unwrap();
             assert!(status.success(), "emulate ended with {status}: {text}");
@@ -1027,10 +1021,8 @@ fn pty_serve_stopped_by_a_signal_completes_its_outputs() {
 /// has the model's span.
 #[test]
 fn pty_serve_measures_the_rate_again_after_a_reconnect() {
-    let dir = std::env::temp_dir().join(format!("mosaic-pty-serve-rerate-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    let (slow, fast) = (dir.join("slow"), dir.join("fast"));
-    f32_sequence(&slow, 4000);
+    let (dir, slow) = euroc_20s("mosaic-pty-serve-rerate");
+    let fast = dir.join("fast");
     // The same first 20 s stamped 2.5 ms apart: 10 s at 400 Hz from the first stream's start.
     f32_sequence_at_400_hz(&fast);
     let port = dir.join("imu");
@@ -1092,10 +1084,7 @@ fn pty_serve_measures_the_rate_again_after_a_reconnect() {
 /// not a SIGPIPE that kills it with its files unfinished.
 #[test]
 fn pty_serve_whose_stdout_closes_ends_with_its_files_complete() {
-    let dir = std::env::temp_dir().join(format!("mosaic-pty-serve-stdout-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    let seq = dir.join("seq");
-    f32_sequence(&seq, 4000);
+    let (dir, seq) = euroc_20s("mosaic-pty-serve-stdout");
     let (mut emu, pty) = emulate(&seq, "postcard", "1");
     let (tum_path, stats, rec) = (dir.join("serve.tum"), dir.join("stats.json"), dir.join("rec"));
     let mut serve = mosaic()
@@ -1112,17 +1101,8 @@ fn pty_serve_whose_stdout_closes_ends_with_its_files_complete() {
         assert!(lines.next().is_some_and(|l| l.is_ok()), "pose {k} on stdout");
     }
     drop(lines);
-    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(60);
-    let status = loop {
-        if let Some(status) = serve.try_wait().unwrap() {
-            break status;
-        }
-        if std::time::Instant::now() > deadline {
-            let _ = serve.kill();
-            panic!("serve went on for 60 s after its stdout closed");
-        }
-        std::thread::sleep(std::time::Duration::from_millis(50));
-    };
+    let status =
+        wait_or_kill(&mut serve, 60).unwrap_or_else(|| panic!("serve went on for 60 s after its stdout closed"));
     let _ = emu.kill();
     let _ = emu.wait();
     let mut stderr = String::new();
@@ -1138,6 +1118,20 @@ fn pty_serve_whose_stdout_closes_ends_with_its_files_complete() {
     let m: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(rec.join("meta.json")).unwrap()).unwrap();
     assert_eq!((m["samples"].as_u64(), doc["record"]["samples"].as_u64()), (Some(samples), Some(samples)), "{m}");
     let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// The child's exit status once it ends within `limit_s`; otherwise it is killed and None.
+fn wait_or_kill(child: &mut std::process::Child, limit_s: u64) -> Option<std::process::ExitStatus> {
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(limit_s);
+    while std::time::Instant::now() < deadline {
+        if let Some(status) = child.try_wait().unwrap() {
+            return Some(status);
+        }
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    }
+    let _ = child.kill();
+    let _ = child.wait();
+    None
 }
 
 /// A child's stdout and stderr read line by line on threads (so that a full pipe never holds it

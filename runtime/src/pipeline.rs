@@ -16,10 +16,10 @@
 //! after which every sample would be behind it) shows as a run of samples that advance among
 //! themselves but not past the last one taken: [`CLOCK_JUMP_SAMPLES`] of them, more than
 //! [`CLOCK_JUMP_MIN_S`] behind, and the pipeline takes the new time base (`ClockJump`: the filter
-//! re-initialised from its own state, the window restarted). A gap longer than `max_gap_s` restarts the window (the ring is cleared; propagation bridges
-//! the gap when the filter accepts it, otherwise the filter is re-initialised from its current
-//! state). A window whose time span is not the model's (a stream at another rate than the
-//! manifest's `rate_hz`) gives no update. A gyroscope that does not look like it reads rad/s
+//! re-initialised from its own state, the window restarted). A gap longer than `max_gap_s`
+//! restarts the window (the ring is cleared; propagation bridges the gap when the filter accepts
+//! it, otherwise the filter is re-initialised from its current state). A window whose time span
+//! is not the model's (a stream at another rate than the manifest's `rate_hz`) gives no update. A gyroscope that does not look like it reads rad/s
 //! (`crate::units`) is reported once (`GyroUnitsSuspect`). Filter faults are reported as events;
 //! poses are never non-finite.
 

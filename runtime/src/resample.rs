@@ -19,10 +19,10 @@
 //!   time.
 //!
 //! Bad input is handled before the filter so that it cannot poison its state: non-finite samples
-//! and timestamps that do not advance are dropped and counted, a clock that jumped back
-//! ([`crate::imu::ClockJumpDetector`]) and an interval longer than
-//! `max_gap_s` restart the filter and the grid at the sample that shows it (the output then has the gap
-//! too, and the pipeline handles it as its own). Allocation-free: the output of one input sample
+//! and timestamps that do not advance are dropped and counted, and a clock that jumped back
+//! ([`crate::imu::ClockJumpDetector`]) or an interval longer than `max_gap_s` restarts the filter
+//! and the grid at the sample that shows it (the output then has the gap or the jump too, and the
+//! pipeline handles it as its own). Allocation-free: the output of one input sample
 //! is at most `max_gap_s * rate_hz + 1` grid samples, returned in a fixed-capacity vector.
 
 use crate::geometry::fm;

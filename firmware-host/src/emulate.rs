@@ -15,7 +15,8 @@
 //! Like a real sensor, a real-time emulator does not wait for a slow or absent reader: frames
 //! that cannot be written within 100 ms of their deadline, or while no reader has the pty open,
 //! are dropped and counted. With `--speed 0` it goes as fast as the reader takes the bytes and
-//! drops nothing. `--faults` injects lost, corrupt, stale, NaN and far-ahead frames on purpose.
+//! drops nothing. `--faults` injects lost, corrupt, stale, NaN, far-ahead and out-of-range frames on
+//! purpose.
 
 use std::io::{IsTerminal, Write};
 use std::path::PathBuf;
@@ -73,11 +74,12 @@ pub struct EmulateArgs {
     pub looping: bool,
     /// Inject faults, to rehearse a reader's bad-input handling over the wire: a comma-separated
     /// list of `KIND@N`, each hitting every N-th frame (frames N-1, 2N-1, ...; N >= 2), at most
-    /// one fault a frame (the first of drop, corrupt, stale, nan, ahead that hits it). `drop`: the
-    /// frame is not sent (a sequence gap); `corrupt`: one byte of its payload is flipped (a
-    /// checksum failure, and a gap); `stale`: it carries the timestamp of the last frame sent
-    /// intact (time not advancing); `nan`: its x specific force is NaN; `ahead`: it is stamped
-    /// 1000 s ahead (a clock glitch, which every later frame is behind). The counts are printed at
+    /// one fault a frame (the first of drop, corrupt, stale, nan, ahead, spike that hits it).
+    /// `drop`: the frame is not sent (a sequence gap); `corrupt`: one byte of its payload is
+    /// flipped (a checksum failure, and a gap); `stale`: it carries the timestamp of the last frame
+    /// sent intact (time not advancing); `nan`: its x specific force is NaN; `ahead`: it is stamped
+    /// 1000 s ahead (a clock glitch, which every later frame is behind); `spike`: its x specific
+    /// force is 5000 m/s^2 (a corrupt value beyond any IMU's range). The counts are printed at
     /// the end (also when stopped by SIGINT or SIGTERM).
     #[arg(long, value_parser = parse_faults)]
     pub faults: Option<Faults>,
@@ -91,6 +93,7 @@ pub struct Faults {
     pub stale: u64,
     pub nan: u64,
     pub ahead: u64,
+    pub spike: u64,
 }
 
 /// One injected fault.
@@ -101,7 +104,11 @@ pub enum Fault {
     Stale,
     Nan,
     Ahead,
+    Spike,
 }
+
+/// The x specific force of a `spike` frame, m/s^2.
+pub const SPIKE_MPS2: f32 = 5000.0;
 
 /// How far ahead an `ahead` frame is stamped, ns.
 pub const AHEAD_NS: i64 = 1_000_000_000_000;
@@ -116,6 +123,7 @@ impl Faults {
             (self.stale, Fault::Stale),
             (self.nan, Fault::Nan),
             (self.ahead, Fault::Ahead),
+            (self.spike, Fault::Spike),
         ]
         .into_iter()
         .find(|(n, _)| hits(*n))
@@ -137,7 +145,8 @@ fn parse_faults(s: &str) -> std::result::Result<Faults, String> {
             "stale" => &mut f.stale,
             "nan" => &mut f.nan,
             "ahead" => &mut f.ahead,
-            _ => return Err(format!("`{kind}`: the kinds are drop, corrupt, stale, nan, ahead")),
+            "spike" => &mut f.spike,
+            _ => return Err(format!("`{kind}`: the kinds are drop, corrupt, stale, nan, ahead, spike")),
         };
         if *slot != 0 {
             return Err(format!("`{kind}` given twice"));
@@ -155,6 +164,7 @@ pub struct Injected {
     pub stale: u64,
     pub nan: u64,
     pub ahead: u64,
+    pub spike: u64,
 }
 
 /// Nominal IMU period when a sequence has a single sample, ns (200 Hz).
@@ -388,8 +398,8 @@ pub fn run(args: &EmulateArgs) -> Result<()> {
     );
     if args.faults.is_some() {
         eprintln!(
-            "mosaic emulate: faults injected: drop {}, corrupt {}, stale {}, nan {}, ahead {}",
-            injected.drop, injected.corrupt, injected.stale, injected.nan, injected.ahead
+            "mosaic emulate: faults injected: drop {}, corrupt {}, stale {}, nan {}, ahead {}, spike {}",
+            injected.drop, injected.corrupt, injected.stale, injected.nan, injected.ahead, injected.spike
         );
     }
     Ok(())
@@ -472,6 +482,10 @@ fn play(playlist: &Playlist<'_>, sink: &mut Sink, speed: f64, faults: Faults) ->
             Some(Fault::Ahead) => {
                 sample.t_ns = sample.t_ns.saturating_add(AHEAD_NS);
                 injected.ahead += 1;
+            }
+            Some(Fault::Spike) => {
+                sample.acc_mps2[0] = SPIKE_MPS2;
+                injected.spike += 1;
             }
             Some(Fault::Corrupt) | None => {}
         }
@@ -575,8 +589,8 @@ mod tests {
     #[test]
     fn faults_hit_every_nth_frame_one_a_frame() {
         let f = parse_faults("nan@3,drop@4, stale@6").unwrap();
-        assert_eq!(f, Faults { drop: 4, corrupt: 0, stale: 6, nan: 3, ahead: 0 });
-        assert_eq!(parse_faults("ahead@500").unwrap(), Faults { ahead: 500, ..Faults::default() });
+        assert_eq!(f, Faults { drop: 4, corrupt: 0, stale: 6, nan: 3, ahead: 0, spike: 0 });
+        assert_eq!(parse_faults("ahead@500,spike@7").unwrap(), Faults { ahead: 500, spike: 7, ..Faults::default() });
         let got: Vec<Option<Fault>> = (0..12).map(|k| f.at(k)).collect();
         use Fault::{Drop, Nan, Stale};
         // Frame 11 is hit by drop (12) and nan and stale: drop comes first; frame 5 by nan and

@@ -769,7 +769,8 @@ fn pty_serve_records_a_stream_that_replays_to_its_trajectory() {
 /// Bad input over the wire (`mosaic emulate --faults`): lost, corrupt, stale and NaN frames in
 /// EuRoC's first 20 s are each counted by serve where the README's bad-input policy says, one
 /// for one, and the filter runs through them: every pose finite, and within 2 m of the clean
-/// run's at the end. Frames stamped far ahead each make one clock jump, and the stream goes on.
+/// run's at the end. Frames stamped far ahead each make one clock jump, and the stream goes on;
+/// readings beyond any IMU's range are dropped.
 #[test]
 fn pty_serve_counts_every_fault_injected_on_the_wire() {
     let (dir, seq) = euroc_20s_replayed("mosaic-pty-serve-faults");
@@ -837,8 +838,9 @@ fn pty_serve_counts_every_fault_injected_on_the_wire() {
 
     // Every 900th frame stamped 1000 s ahead (frames 899, 1799, 2699, 3599): the frames after
     // each are behind it, until 20 in a row make a new time base; the 19 before are dropped.
+    // Every 700th frame (699 to 3499, none of them among those 19) reads 5000 m/s^2: dropped.
     let ahead_stats = dir.join("ahead.json");
-    let (emu, pty) = emulate_with(&seq, "postcard", "0", &["--faults", "ahead@900"], Stdio::piped());
+    let (emu, pty) = emulate_with(&seq, "postcard", "0", &["--faults", "ahead@900,spike@700"], Stdio::piped());
     let serve = mosaic()
         .args(["serve", "--exit-on-disconnect", "--quiet", "--inline", "--protocol", "postcard", "--port", &pty])
         .args(["--tum", dir.join("ahead.tum").to_str().unwrap(), "--stats-json", ahead_stats.to_str().unwrap()])
@@ -847,12 +849,14 @@ fn pty_serve_counts_every_fault_injected_on_the_wire() {
     let emu_err = String::from_utf8_lossy(&emu.wait_with_output().unwrap().stderr).into_owned();
     let serve_err = String::from_utf8_lossy(&serve.stderr);
     assert!(serve.status.success(), "serve: {serve_err}");
-    assert!(emu_err.contains("nan 0, ahead 4"), "{emu_err}");
+    assert!(emu_err.contains("nan 0, ahead 4, spike 5"), "{emu_err}");
     assert!(serve_err.contains("warning: the IMU's clock jumped back ("), "{serve_err}");
     let doc: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&ahead_stats).unwrap()).unwrap();
     let c = &doc["pipeline"];
     assert_eq!((n(&c["samples_in"]), n(&c["clock_jumps"]), n(&c["gaps"])), (4000, 4, 4), "{c}");
     assert_eq!(n(&c["dropped_time_not_advancing"]), 4 * 19, "{c}");
+    // The filter refuses only the frames stamped ahead (a gap it cannot bridge), not the spikes.
+    assert_eq!((n(&c["dropped_out_of_range"]), n(&c["filter_rejected_samples"])), (5, 4), "{c}");
     let ahead = tum(&dir.join("ahead.tum"), false);
     for row in &ahead {
         assert!(row.split(' ').all(|x| x.parse::<f64>().is_ok_and(f64::is_finite)), "{row}");

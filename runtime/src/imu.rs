@@ -33,7 +33,23 @@ impl ImuSample {
     pub fn is_finite(&self) -> bool {
         self.acc_mps2.iter().chain(self.gyro_rps.iter()).all(|v| v.is_finite())
     }
+
+    /// Whether every specific-force component is within `max_abs_acc_mps2` and every rate
+    /// component within `max_abs_gyro_rps` (a NaN is not within).
+    pub fn within(&self, max_abs_acc_mps2: f64, max_abs_gyro_rps: f64) -> bool {
+        self.acc_mps2.iter().all(|v| v.abs() <= max_abs_acc_mps2)
+            && self.gyro_rps.iter().all(|v| v.abs() <= max_abs_gyro_rps)
+    }
 }
+
+/// Largest specific-force component taken, m/s^2 (about 100 g). The IMUs of these carriers read
+/// +-16 g at most (157 m/s^2, where they saturate), so a value beyond it is a corrupt reading (a
+/// frame that passed its checksum, a glitch of the sensor's bus), not motion: the pipeline and the
+/// resampler drop it as they drop a NaN, instead of integrating it or restarting the filter.
+pub const MAX_ABS_ACC_MPS2: f64 = 1000.0;
+/// Largest angular-rate component taken, rad/s (5,700 deg/s; +-2000 deg/s parts saturate at
+/// 35 rad/s). See [`MAX_ABS_ACC_MPS2`].
+pub const MAX_ABS_GYRO_RPS: f64 = 100.0;
 
 /// The fixed rotation from the sensor frame S to the body frame B (how the IMU is mounted).
 #[derive(Debug, Clone, Copy, PartialEq)]

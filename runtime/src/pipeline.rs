@@ -11,7 +11,9 @@
 //! at an update, so the default clone window N = 4 suffices.
 //!
 //! # Bad input
-//! Non-finite samples and samples whose timestamp does not advance are dropped and counted.
+//! Non-finite samples, samples beyond any IMU's range (the filter's `max_abs_acc_mps2` /
+//! `max_abs_gyro_rps`: a corrupt reading) and samples whose timestamp does not advance are
+//! dropped and counted.
 //! A clock that jumps back (a device that restarted its clock, or one sample stamped far ahead,
 //! after which every sample would be behind it) shows as a run of samples that advance among
 //! themselves but not past the last one taken: [`CLOCK_JUMP_SAMPLES`] of them, more than
@@ -267,6 +269,9 @@ pub struct PipelineCounters {
     pub samples_in: u64,
     pub samples_used: u64,
     pub dropped_non_finite: u64,
+    /// Samples with a component beyond the filter's `max_abs_acc_mps2` / `max_abs_gyro_rps`
+    /// ([`crate::imu::MAX_ABS_ACC_MPS2`]: beyond any IMU's range, a corrupt reading), dropped.
+    pub dropped_out_of_range: u64,
     pub dropped_time_not_advancing: u64,
     /// Times the stream's clock jumped back and its new time base was taken
     /// ([`EventKind::ClockJump`]; the run's samples before the one that made it are in
@@ -310,6 +315,9 @@ pub struct PipelineCounters {
 pub enum EventKind {
     /// A sample with NaN/Inf was dropped.
     DroppedNonFinite,
+    /// A sample beyond the filter's `max_abs_acc_mps2` / `max_abs_gyro_rps` (beyond any IMU's
+    /// range: a corrupt reading) was dropped.
+    DroppedOutOfRange,
     /// A sample whose timestamp did not advance (duplicate or out of order) was dropped.
     DroppedTimeNotAdvancing,
     /// The stream's clock jumped back ([`CLOCK_JUMP_SAMPLES`] samples behind the last one taken,
@@ -667,6 +675,12 @@ impl<const N: usize> Pipeline<N> {
         if !s.is_finite() {
             self.counters.dropped_non_finite += 1;
             self.event(s.t_ns, EventKind::DroppedNonFinite);
+            return None;
+        }
+        if !s.within(self.cfg.ekf.max_abs_acc_mps2, self.cfg.ekf.max_abs_gyro_rps) {
+            // Beyond any IMU's range: a corrupt reading, dropped as a NaN is (its time not taken).
+            self.counters.dropped_out_of_range += 1;
+            self.event(s.t_ns, EventKind::DroppedOutOfRange);
             return None;
         }
         if let Some(last) = self.last_t_ns {

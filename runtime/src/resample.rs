@@ -18,15 +18,15 @@
 //! - then linear interpolation onto the grid `t0 + k / rate_hz`, `t0` the first sample's placed
 //!   time.
 //!
-//! Bad input is handled before the filter so that it cannot poison its state: non-finite samples
-//! and timestamps that do not advance are dropped and counted, and a clock that jumped back
+//! Bad input is handled before the filter so that it cannot poison its state: non-finite samples,
+//! samples beyond any IMU's range and timestamps that do not advance are dropped and counted, and a clock that jumped back
 //! ([`crate::imu::ClockJumpDetector`]) or an interval longer than `max_gap_s` restarts the filter
 //! and the grid at the sample that shows it (the output then has the gap or the jump too, and the
 //! pipeline handles it as its own). Allocation-free: the output of one input sample
 //! is at most `max_gap_s * rate_hz + 1` grid samples, returned in a fixed-capacity vector.
 
 use crate::geometry::fm;
-use crate::imu::{ClockJumpDetector, ImuSample};
+use crate::imu::{ClockJumpDetector, ImuSample, MAX_ABS_ACC_MPS2, MAX_ABS_GYRO_RPS};
 
 /// The fastest input taken, Hz. IMUs output at most 32 kHz; a faster "rate" is timestamps in
 /// another unit than ns (a 200 Hz IMU stamped in microseconds reads as 200 kHz).
@@ -67,6 +67,10 @@ pub struct ResampleCounters {
     pub samples_out: u64,
     /// Input samples with a NaN or infinite value (dropped).
     pub dropped_non_finite: u64,
+    /// Input samples beyond any IMU's range ([`crate::imu::MAX_ABS_ACC_MPS2`],
+    /// [`crate::imu::MAX_ABS_GYRO_RPS`]: a corrupt reading), dropped before the low-pass, which
+    /// would spread one over the grid samples around it.
+    pub dropped_out_of_range: u64,
     /// Input samples whose timestamp did not advance (dropped).
     pub dropped_time_not_advancing: u64,
     /// Times the input's clock jumped back ([`crate::imu::ClockJumpDetector`]): the filter and
@@ -308,6 +312,10 @@ impl Resampler {
             self.counters.dropped_non_finite += 1;
             return out;
         }
+        if !s.within(MAX_ABS_ACC_MPS2, MAX_ABS_GYRO_RPS) {
+            self.counters.dropped_out_of_range += 1;
+            return out;
+        }
         let mut restart = self.prev.is_none();
         if let Some(last) = self.last_in_t_ns {
             if s.t_ns <= last {
@@ -513,6 +521,25 @@ mod tests {
         assert_eq!((c.dropped_non_finite, c.dropped_time_not_advancing, c.gaps), (1, 1, 1), "{c:?}");
         assert_eq!(c.intervals_off_rate, 2, "the 5 ms and the 200 ms interval: {c:?}");
         assert!(n.abs_diff(201) <= 1, "{n} grid samples from 1 s at 400 Hz");
+    }
+
+    #[test]
+    fn a_reading_beyond_any_imu_range_is_dropped_before_the_low_pass() {
+        let mut r = Resampler::new(400.0, 200.0, 0.05).unwrap();
+        let s = |i: i64| ImuSample::new(i * 2_500_000, [0.0, 0.0, 9.81], [0.0, 0.0, 0.0]);
+        let mut out = Vec::new();
+        for i in 0..800 {
+            let mut x = s(i);
+            if i == 400 {
+                x.acc_mps2[0] = 5000.0;
+            }
+            out.extend(r.push(&x));
+        }
+        assert_eq!(r.counters().dropped_out_of_range, 1, "{:?}", r.counters());
+        // Filtered, the spike would have spread over the grid samples after it.
+        let worst = out.iter().map(|x| x.acc_mps2[0].abs()).fold(0.0, f64::max);
+        assert!(worst < 1e-9, "x specific force up to {worst} m/s^2 after the spike");
+        assert!(out.len().abs_diff(400) <= 1, "{} grid samples", out.len());
     }
 
     #[test]

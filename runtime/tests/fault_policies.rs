@@ -5,6 +5,7 @@
 //! | fault | policy |
 //! |---|---|
 //! | NaN / Inf value | sample dropped, counted, event |
+//! | reading beyond any IMU's range (> 1000 m/s^2, > 100 rad/s) | sample dropped, counted, event |
 //! | duplicate or out-of-order timestamp | sample dropped, counted, event |
 //! | clock jumped back (20 samples advancing among themselves, > 1 s behind the last taken) | new time base: filter re-initialised from its own state, window restarted, counted, event |
 //! | sample at or before a given initial state | dropped, counted apart (not bad input), no event |
@@ -123,6 +124,30 @@ fn fault_nan_and_inf_samples_are_dropped_and_counted() {
     assert!(has_event(&o.pipeline, EventKind::DroppedNonFinite));
     assert_eq!(o.poses.len(), s.len() - 5);
     assert!(o.final_err_m < 0.5, "final error {} m", o.final_err_m);
+}
+
+/// A reading beyond any IMU's range (a corrupt value) is dropped like a NaN: not integrated, no
+/// filter restart, and no window skipped as saturated. (Before, the filter refused it and was
+/// restarted, and the sample, past the saturation level, cost its windows their updates.)
+#[test]
+fn fault_readings_beyond_any_imu_range_are_dropped_and_counted() {
+    let mut s = stream(40.0);
+    for k in [1000usize, 3000, 5000] {
+        s[k].acc_mps2[0] = 5000.0;
+    }
+    s[6000].gyro_rps[1] = -400.0;
+    let o = run(&s);
+    let c = o.pipeline.counters();
+    assert_eq!(c.dropped_out_of_range, 4, "{c:?}");
+    assert!(has_event(&o.pipeline, EventKind::DroppedOutOfRange));
+    assert_eq!((c.filter_restarts, c.filter_rejected_samples, c.windows_skipped_saturation), (0, 0, 0), "{c:?}");
+    assert_eq!(o.poses.len(), s.len() - 4);
+    assert!(o.final_err_m < 0.5, "final error {} m", o.final_err_m);
+    // A saturated reading within the range is still propagated, and counted as saturated.
+    let mut s = stream(40.0);
+    s[3000].acc_mps2[0] = 200.0;
+    let c = run(&s).pipeline.counters();
+    assert_eq!((c.dropped_out_of_range, c.saturated_samples), (0, 1), "{c:?}");
 }
 
 /// Samples at or before the time of a given initial state (a resampled stream's lagging grid,

@@ -574,6 +574,8 @@ class Model:
 
 RING_CAP = 1024
 MAX_CONSECUTIVE_REJECTIONS = 8  # PipelineConfig::max_consecutive_rejections
+CLOCK_JUMP_SAMPLES = 20  # runtime/src/imu.rs
+CLOCK_JUMP_MIN_S = 1.0
 
 
 class Pipeline:
@@ -597,6 +599,8 @@ class Pipeline:
         self.last_t = None
         self.consecutive_rejections = 0
         self.c = collections.Counter()
+        # The run of samples behind last_t: its length and its last sample's time (ns).
+        self.behind = (0, 0)
         # ring: samples and the filter attitude at each
         self.r_acc = np.zeros((RING_CAP, 3))
         self.r_gyro = np.zeros((RING_CAP, 3))
@@ -663,14 +667,31 @@ class Pipeline:
         if not (np.all(np.isfinite(acc)) and np.all(np.isfinite(gyro))):
             self.c["dropped_non_finite"] += 1
             return None
+        cfg = self.ekf.cfg
+        if np.any(np.abs(acc) > cfg.max_abs_acc) or np.any(np.abs(gyro) > cfg.max_abs_gyro):
+            self.c["dropped_out_of_range"] += 1
+            return None
         if self.last_t is not None:
             if t_ns <= self.last_t:
-                self.c["dropped_time_not_advancing"] += 1
-                return None
-            if (t_ns - self.last_t) * 1e-9 > self.max_gap_s:
+                # A clock that jumped back: CLOCK_JUMP_SAMPLES in a row behind, advancing among
+                # themselves, more than CLOCK_JUMP_MIN_S behind (runtime/src/imu.rs).
+                run, prev = self.behind
+                follows = run > 0 and prev < t_ns <= prev + int(self.max_gap_s * 1e9)
+                self.behind = (run + 1 if follows else 1, t_ns)
+                if self.behind[0] < CLOCK_JUMP_SAMPLES or (self.last_t - t_ns) * 1e-9 <= CLOCK_JUMP_MIN_S:
+                    self.c["dropped_time_not_advancing"] += 1
+                    return None
+                self.c["clock_jumps"] += 1
+                if self.running:
+                    self.restart_filter(t_ns)
+                else:
+                    self.static = StaticInit()
+                    self.restart_epoch()
+            elif (t_ns - self.last_t) * 1e-9 > self.max_gap_s:
                 self.c["gaps"] += 1
                 self.restart_epoch()
         self.last_t = t_ns
+        self.behind = (0, 0)
         if not self.running:
             if not self.static.push(t_ns, acc, gyro):
                 self.static = StaticInit()
@@ -941,7 +962,8 @@ def main(argv=None):
         print("[reference] numpy EKF, N = 4, 8, 16", file=sys.stderr)
         ekf = [run_ekf_bench(seq, n, args.ekf_passes) for n in (4, 8, 16)]
     counters = {k: int(p.c.get(k, 0)) for k in (
-        "samples_in", "samples_used", "dropped_non_finite", "dropped_time_not_advancing", "gaps",
+        "samples_in", "samples_used", "dropped_non_finite", "dropped_out_of_range", "dropped_time_not_advancing",
+        "clock_jumps", "gaps",
         "filter_rejected_samples", "filter_restarts", "windows", "updates_accepted", "updates_inflated",
         "updates_rejected_gate", "updates_rejected_invalid", "segments_missing_clone", "filter_faults",
         "rejection_resets")}

@@ -1,5 +1,24 @@
 //! `mosaic`: the MosaicIMU Edge command-line tool.
 
+/// `eprintln!` that ignores a failed write instead of panicking, in place of std's in every module
+/// below (textual scope): `serve` ignores SIGPIPE to handle a closed stdout, so a closed stderr
+/// (a log pipe that went away) would otherwise turn any message into a panic.
+macro_rules! eprintln {
+    () => {{
+        let _ = std::io::Write::write_all(&mut std::io::stderr(), b"\n");
+    }};
+    ($($arg:tt)*) => {{
+        let _ = std::io::Write::write_fmt(&mut std::io::stderr(), format_args!("{}\n", format_args!($($arg)*)));
+    }};
+}
+
+/// `eprint!` that ignores a failed write (see `eprintln!` above).
+macro_rules! eprint {
+    ($($arg:tt)*) => {{
+        let _ = std::io::Write::write_fmt(&mut std::io::stderr(), format_args!($($arg)*));
+    }};
+}
+
 mod adapt_cmd;
 mod adapt_io;
 mod alloc_count;

@@ -1121,6 +1121,30 @@ fn pty_serve_whose_stdout_closes_ends_with_its_files_complete() {
     let samples = doc["pipeline"]["samples_in"].as_u64().unwrap();
     let m: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(rec.join("meta.json")).unwrap()).unwrap();
     assert_eq!((m["samples"].as_u64(), doc["record"]["samples"].as_u64()), (Some(samples), Some(samples)), "{m}");
+
+    // Stdout and stderr into one pipe that closes (`2>&1 | head`): the messages saying so cannot
+    // be written either, and serve still ends the same way, without a panic (exit 101).
+    let (mut emu, pty) = emulate(&seq, "postcard", "1");
+    let (tum_path, stats) = (dir.join("both.tum"), dir.join("both.json"));
+    let script = format!(
+        "\"$MOSAIC\" serve --inline --protocol postcard --carrier drone --port {pty} --tum '{}' --stats-json '{}' \
+         2>&1 | head -n 100 > /dev/null; echo ${{PIPESTATUS[0]}}",
+        tum_path.display(),
+        stats.display()
+    );
+    let out = Command::new("bash")
+        .args(["-c", &script])
+        .current_dir(repo())
+        .env("MOSAIC", env!("CARGO_BIN_EXE_mosaic"))
+        .env("MOSAIC_ORT_LIB", repo().join(".ort/libonnxruntime.so.1.32.0"))
+        .env("RUST_BACKTRACE", "0")
+        .output()
+        .unwrap();
+    let _ = emu.kill();
+    let _ = emu.wait();
+    assert_eq!(String::from_utf8_lossy(&out.stdout).trim(), "1", "serve's exit status with stderr closed too");
+    let doc: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&stats).unwrap()).unwrap();
+    assert_eq!(tum(&tum_path, false).len() as u64, doc["poses"].as_u64().unwrap(), "TUM rows against {doc}");
     let _ = std::fs::remove_dir_all(&dir);
 }
 

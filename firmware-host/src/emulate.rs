@@ -69,7 +69,7 @@ pub struct EmulateArgs {
     #[arg(long, default_value_t = 1.0)]
     pub speed: f64,
     /// After the last sample start again from the first; timestamps and frame numbers go on
-    /// until SIGINT (Ctrl-C) or SIGTERM, which end the play with the counts printed.
+    /// until SIGINT (Ctrl-C), SIGTERM or SIGHUP, which end the play with the counts printed.
     #[arg(long = "loop")]
     pub looping: bool,
     /// Inject faults, to rehearse a reader's bad-input handling over the wire: a comma-separated
@@ -80,7 +80,7 @@ pub struct EmulateArgs {
     /// sent intact (time not advancing); `nan`: its x specific force is NaN; `ahead`: it is stamped
     /// 1000 s ahead (a clock glitch, which every later frame is behind); `spike`: its x specific
     /// force is 5000 m/s^2 (a corrupt value beyond any IMU's range). The counts are printed at
-    /// the end (also when stopped by SIGINT or SIGTERM).
+    /// the end (also when stopped by SIGINT, SIGTERM or SIGHUP).
     #[arg(long, value_parser = parse_faults)]
     pub faults: Option<Faults>,
 }
@@ -365,7 +365,7 @@ pub fn run(args: &EmulateArgs) -> Result<()> {
     );
     // A physical port is always "connected"; a pty waits for its first reader.
     // Ctrl-C or SIGTERM ends the play (a `--loop` has no other end) with the counts printed.
-    crate::stop::install().context("installing the SIGINT / SIGTERM handler")?;
+    crate::stop::install().context("installing the SIGINT / SIGTERM / SIGHUP handler")?;
     if !matches!(sink, Sink::Port { .. }) {
         eprintln!("mosaic emulate: waiting for a reader to open {} ...", sink.name());
         while !sink.reader_present() {

@@ -118,9 +118,9 @@ pub struct ServeArgs {
     /// Least time between the starts of two adaptation rounds, s (0: back to back).
     #[arg(long, default_value_t = 1.25, requires = "adapt_checkpoint")]
     pub adapt_round_interval_s: f64,
-    /// When the stream ends (`--exit-on-disconnect`) or serve is stopped (SIGINT, SIGTERM): this
-    /// many more adaptation rounds on the buffered windows before the command ends (their kept
-    /// adapters are checkpointed; a second signal ends the command at once).
+    /// When the stream ends (`--exit-on-disconnect`) or serve is stopped (SIGINT, SIGTERM,
+    /// SIGHUP): this many more adaptation rounds on the buffered windows before the command ends
+    /// (their kept adapters are checkpointed; a second signal ends the command at once).
     #[arg(long, default_value_t = 0, requires = "adapt_checkpoint")]
     pub adapt_final_rounds: u32,
     /// Online adaptation's source anchors (`--no-anchors` for a domain far from the base's, such
@@ -134,8 +134,8 @@ pub struct ServeArgs {
     #[arg(long)]
     pub no_stdout: bool,
     /// End when the stream disconnects instead of waiting for it to come back. Without it serve
-    /// runs until SIGINT (Ctrl-C) or SIGTERM, and then ends in the same way: the TUM file, the
-    /// recording and `--stats-json` completed (a second signal ends it at once).
+    /// runs until SIGINT (Ctrl-C), SIGTERM or SIGHUP, and then ends in the same way: the TUM
+    /// file, the recording and `--stats-json` completed (a second signal ends it at once).
     #[arg(long)]
     pub exit_on_disconnect: bool,
     /// No live status line on stderr.
@@ -668,10 +668,10 @@ fn write_stats(path: &std::path::Path, doc: &StatsDoc<'_>) -> Result<()> {
     std::fs::write(path, text + "\n").with_context(|| format!("writing {}", path.display()))
 }
 
-/// Runs the server until the stream ends (with `--exit-on-disconnect`), SIGINT or SIGTERM, or
-/// stdout closes (an error, once everything else is written).
+/// Runs the server until the stream ends (with `--exit-on-disconnect`), SIGINT, SIGTERM or
+/// SIGHUP, or stdout closes (an error, once everything else is written).
 pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()> {
-    crate::stop::install().context("installing the SIGINT / SIGTERM handler")?;
+    crate::stop::install().context("installing the SIGINT / SIGTERM / SIGHUP handler")?;
     // A stdout that closes (the process reading the poses went away) is a write error that ends
     // serve as the end of the stream does, not a SIGPIPE that kills it with its files unfinished.
     crate::stop::ignore_sigpipe();

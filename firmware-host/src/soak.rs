@@ -186,8 +186,8 @@ pub struct SoakReport {
     pub hours: f64,
     /// `--hours`.
     pub hours_requested: f64,
-    /// "SIGINT" or "SIGTERM" when a signal stopped the run before `hours_requested` (the report
-    /// then covers the hours run); null otherwise.
+    /// "SIGINT", "SIGTERM" or "SIGHUP" when a signal stopped the run before `hours_requested`
+    /// (the report then covers the hours run); null otherwise.
     pub stopped_by: Option<&'static str>,
     pub wall_s: f64,
     pub samples: u64,
@@ -227,7 +227,7 @@ pub fn run(args: &SoakArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<Soa
     }
     std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
     // A long run stopped by Ctrl-C or SIGTERM still reports the hours it ran.
-    crate::stop::install().context("installing the SIGINT / SIGTERM handler")?;
+    crate::stop::install().context("installing the SIGINT / SIGTERM / SIGHUP handler")?;
     let carrier =
         mosaic_runtime::bundle::CARRIERS.iter().position(|c| *c == args.carrier).context("unknown carrier")?;
     let opts = ReplayOptions::quiet(&args.model, None);

@@ -1,7 +1,8 @@
-//! SIGINT (Ctrl-C) and SIGTERM (`kill`, systemd's stop) as a request to stop `mosaic serve`
-//! cleanly: the serve loop polls [`requested`] once per sample or read timeout and then ends as
-//! when the stream ends with `--exit-on-disconnect` (the TUM file flushed, the recording's
-//! `imu.csv` and `meta.json` completed, `--stats-json` written, `--adapt-final-rounds` run).
+//! SIGINT (Ctrl-C), SIGTERM (`kill`, systemd's stop) and SIGHUP (the terminal went away, an
+//! ssh session that dropped) as a request to stop `mosaic serve` cleanly: the serve loop polls
+//! [`requested`] once per sample or read timeout and then ends as when the stream ends with
+//! `--exit-on-disconnect` (the TUM file flushed, the recording's `imu.csv` and `meta.json`
+//! completed, `--stats-json` written, `--adapt-final-rounds` run).
 //!
 //! The handler only stores the signal's number in an atomic (async-signal-safe). It is installed
 //! with `SA_RESTART`, so that no other thread's blocking call fails with EINTR (the serial read
@@ -18,10 +19,10 @@ extern "C" fn on_stop_signal(signal: libc::c_int) {
     RECEIVED.store(signal, Ordering::Relaxed);
 }
 
-/// Installs the handler for SIGINT and SIGTERM.
+/// Installs the handler for SIGINT, SIGTERM and SIGHUP.
 #[allow(unsafe_code)]
 pub fn install() -> std::io::Result<()> {
-    for signal in [libc::SIGINT, libc::SIGTERM] {
+    for signal in [libc::SIGINT, libc::SIGTERM, libc::SIGHUP] {
         // SAFETY: `action` is fully initialised (zeroed, then its mask emptied) before
         // `sigaction` reads it; the handler only performs an atomic store, which is
         // async-signal-safe.
@@ -55,6 +56,7 @@ pub fn requested() -> Option<&'static str> {
         0 => None,
         libc::SIGINT => Some("SIGINT"),
         libc::SIGTERM => Some("SIGTERM"),
+        libc::SIGHUP => Some("SIGHUP"),
         _ => Some("a stop signal"),
     }
 }

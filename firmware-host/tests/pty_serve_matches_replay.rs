@@ -935,17 +935,18 @@ fn pty_serve_adapts_online_to_a_car_it_was_not_trained_on() {
 }
 
 /// Without `--exit-on-disconnect` serve runs until it is stopped. SIGINT in the middle of a stream,
-/// and SIGTERM while it waits for the port to come back, each end it as the end of the stream
-/// does: exit 0, every pose in the TUM file and on stdout, the recording's `imu.csv` and
+/// and SIGTERM or SIGHUP while it waits for the port to come back, each end it as the end of the
+/// stream does: exit 0, every pose in the TUM file and on stdout, the recording's `imu.csv` and
 /// `meta.json` complete, and `--stats-json` written, all agreeing on the counts. (Killed by the
 /// signal's default action instead, serve would write no statistics and lose the buffered tails
 /// of the TUM file and the recording.) A looping emulator stopped by SIGINT prints its counts.
 #[test]
 fn pty_serve_stopped_by_a_signal_completes_its_outputs() {
     let (dir, seq) = euroc_20s("mosaic-pty-serve-stop");
-    // SIGINT once 200 poses are out of a stream played in real time; SIGTERM once serve has read
-    // a stream played as fast as it goes and is reconnecting.
-    for (signal, speed) in [("INT", "1"), ("TERM", "0")] {
+    // SIGINT once 200 poses are out of a stream played in real time; SIGTERM, and SIGHUP (the
+    // terminal went away), once serve has read a stream played as fast as it goes and is
+    // reconnecting.
+    for (signal, speed) in [("INT", "1"), ("TERM", "0"), ("HUP", "0")] {
         // The real-time stream loops: the emulator, too, ends only when it is stopped.
         let looping: &[&str] = if signal == "INT" { &["--loop"] } else { &[] };
         let (mut emu, pty) = emulate_with(&seq, "postcard", speed, looping, Stdio::piped());

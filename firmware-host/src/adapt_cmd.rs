@@ -139,7 +139,8 @@ pub struct AdaptArgs {
     /// Expected carrier (vehicle, pedestrian, quadruped, drone); default: the first sequence's.
     #[arg(long)]
     carrier: Option<String>,
-    /// Passes over the buffered windows.
+    /// Passes over the buffered windows. SIGINT, SIGTERM or SIGHUP stops the training after the
+    /// epoch it comes in, with the checkpoint and the report of the epochs run.
     #[arg(long, default_value_t = 20)]
     epochs: u32,
     /// Adam learning rate.
@@ -181,6 +182,11 @@ struct AdaptReport {
     windows: u64,
     held_back: usize,
     epochs: Vec<RoundReport>,
+    /// `--epochs`: fewer were run when a signal stopped the training (`stopped_by`).
+    epochs_requested: u32,
+    /// "SIGINT", "SIGTERM" or "SIGHUP" when a signal stopped the training after the epoch it was
+    /// in; null otherwise.
+    stopped_by: Option<&'static str>,
     checkpoint: String,
     adam_step: u64,
     wall_s: f64,
@@ -189,6 +195,9 @@ struct AdaptReport {
 /// `mosaic adapt`.
 pub fn run_adapt(a: &AdaptArgs) -> Result<()> {
     let t0 = Instant::now();
+    // A signal stops the training after the epoch it comes in, with the checkpoint and the report
+    // of the epochs run.
+    crate::stop::install().context("installing the SIGINT / SIGTERM / SIGHUP handler")?;
     let rt = a.ort.runtime()?;
     let bundle = Bundle::load(&a.model)?;
     let p_len = bundle.manifest.theta_len;
@@ -291,8 +300,14 @@ pub fn run_adapt(a: &AdaptArgs) -> Result<()> {
     }
     let mut sink = CheckpointSink::new(&a.out, p_len, &prov)?;
     let mut epochs = Vec::new();
+    let mut stopped_by = None;
     println!("epoch  rows  held  steps  train loss  held-back loss      guard      time");
     for _ in 0..a.epochs {
+        if let Some(signal) = crate::stop::requested() {
+            println!("{signal}: stopping after {} of {} epochs", epochs.len(), a.epochs);
+            stopped_by = Some(signal);
+            break;
+        }
         let r = learner.round()?;
         println!(
             "{:>5} {:>5} {:>5} {:>6} {:>11.4} {:>9} -> {:<9} {:<10} {:.2} s",
@@ -324,6 +339,8 @@ pub fn run_adapt(a: &AdaptArgs) -> Result<()> {
         windows,
         held_back: learner.buffer().held_len(),
         epochs,
+        epochs_requested: a.epochs,
+        stopped_by,
         checkpoint: a.out.display().to_string(),
         adam_step: learner.train_step().step(),
         wall_s: t0.elapsed().as_secs_f64(),

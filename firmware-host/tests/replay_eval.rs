@@ -682,3 +682,50 @@ fn an_adapter_trained_on_a_recorded_drive_carries_over_to_the_rest_of_it() {
     assert!(speed(&adapted) < 0.7 * speed(&base), "{} -> {}", speed(&base), speed(&adapted));
     let _ = std::fs::remove_dir_all(&d);
 }
+
+/// `mosaic adapt` stopped by SIGINT finishes the epoch it is in, then writes its checkpoint and a
+/// report of the epochs it ran, and exits 0 (an hour of training interrupted is not lost).
+#[cfg(unix)]
+#[test]
+fn adapt_stopped_by_a_signal_keeps_the_epochs_it_ran() {
+    use std::io::{BufRead, BufReader, Read};
+    let d = tmp("adapt-stop");
+    let rows =
+        std::fs::read_to_string(repo().join("data/eval/comma2k19_example1/imu.csv")).unwrap().lines().count() - 1;
+    let first = d.join("first");
+    drive_recording(&first, 0..rows / 2, false);
+    let ckpt = d.join("car.ckpt");
+    let mut adapt = mosaic()
+        .args(["adapt", "--epochs", "1000", "--no-anchors", "--seq"])
+        .arg(&first)
+        .arg("--out")
+        .arg(&ckpt)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    // The epoch table's first row, then the signal.
+    let mut stdout = BufReader::new(adapt.stdout.take().unwrap());
+    let mut seen = String::new();
+    loop {
+        let mut line = String::new();
+        assert!(stdout.read_line(&mut line).unwrap() > 0, "adapt ended before its first epoch: {seen}");
+        seen.push_str(&line);
+        if line.trim_start().starts_with("1 ") {
+            break;
+        }
+    }
+    assert!(Command::new("kill").args(["-INT", &adapt.id().to_string()]).status().unwrap().success());
+    stdout.read_to_string(&mut seen).unwrap();
+    let status = adapt.wait().unwrap();
+    assert!(status.success(), "adapt ended with {status}: {seen}");
+    assert!(seen.contains("SIGINT: stopping after"), "{seen}");
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(d.join("car.ckpt.report.json")).unwrap()).unwrap();
+    let ran = report["epochs"].as_array().unwrap().len();
+    assert!((1..1000).contains(&ran), "{ran} epochs in the report");
+    assert_eq!((report["stopped_by"].as_str(), report["epochs_requested"].as_u64()), (Some("SIGINT"), Some(1000)));
+    assert!(seen.contains(&format!("stopping after {ran} of 1000 epochs")), "{seen}");
+    assert!(ckpt.is_file(), "no checkpoint");
+    let _ = std::fs::remove_dir_all(&d);
+}

@@ -184,18 +184,8 @@ fn default_ablations(model: &std::path::Path) -> Vec<(String, PathBuf)> {
     v
 }
 
-/// A closed stdout (`mosaic info | head`) ends the process quietly, as for other command-line
-/// tools, instead of panicking inside `println!`.
-#[allow(unsafe_code)]
-fn default_sigpipe() {
-    // SAFETY: restores the default disposition of SIGPIPE before any thread exists.
-    unsafe {
-        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
-    }
-}
-
 fn main() -> Result<()> {
-    default_sigpipe();
+    stop::default_sigpipe();
     let cli = Cli::parse();
     let interactive = std::io::IsTerminal::is_terminal(&std::io::stderr());
     match cli.command {

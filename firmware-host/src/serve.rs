@@ -932,7 +932,6 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
                 p.updated |= applied;
                 if !args.no_stdout && n % args.every == 0 {
                     if let Err(e) = write_pose(&mut out, &p) {
-                        eprintln!("\n[serve] stdout: {e}: stopping as at the end of the stream");
                         stdout_failed = Some(e);
                         break 'stream;
                     }
@@ -966,11 +965,13 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
                 eprint!(" {}   ", o.status());
             }
             if let Err(e) = out.flush() {
-                eprintln!("\n[serve] stdout: {e}: stopping as at the end of the stream");
                 stdout_failed = Some(e);
                 break 'stream;
             }
         }
+    }
+    if let Some(e) = &stdout_failed {
+        eprintln!("\n[serve] stdout: {e}: stopping as at the end of the stream");
     }
     if let Some(auto) = auto_rate.filter(|a| !a.held.is_empty()) {
         eprintln!(
@@ -987,9 +988,7 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
         o.final_rounds(args.adapt_final_rounds);
     }
     if stdout_failed.is_none() {
-        if let Err(e) = out.flush() {
-            stdout_failed = Some(e);
-        }
+        stdout_failed = out.flush().err();
     }
     if let Some(mut f) = tum {
         f.flush()?;

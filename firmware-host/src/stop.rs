@@ -40,13 +40,24 @@ pub fn install() -> std::io::Result<()> {
     Ok(())
 }
 
-/// Ignores SIGPIPE, so that a write to a closed pipe returns an error (EPIPE) to the writer
-/// instead of ending the process.
-#[allow(unsafe_code)]
+/// The default SIGPIPE, set at start for every command: a closed stdout (`mosaic info | head`)
+/// ends the process quietly, as for other command-line tools, instead of panicking inside
+/// `println!`.
+pub fn default_sigpipe() {
+    set_sigpipe(libc::SIG_DFL);
+}
+
+/// Ignores SIGPIPE (`serve`), so that a write to a closed pipe returns an error (EPIPE) to the
+/// writer instead of ending the process.
 pub fn ignore_sigpipe() {
-    // SAFETY: sets a standard disposition; no handler runs.
+    set_sigpipe(libc::SIG_IGN);
+}
+
+#[allow(unsafe_code)]
+fn set_sigpipe(disposition: libc::sighandler_t) {
+    // SAFETY: sets a standard disposition (SIG_DFL or SIG_IGN); no handler of ours runs.
     unsafe {
-        libc::signal(libc::SIGPIPE, libc::SIG_IGN);
+        libc::signal(libc::SIGPIPE, disposition);
     }
 }
 

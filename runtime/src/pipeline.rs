@@ -695,20 +695,8 @@ impl<const N: usize> Pipeline<N> {
                     self.event(s.t_ns, EventKind::DroppedTimeNotAdvancing);
                     return None;
                 }
-                // The new time base starts at this sample.
-                self.counters.clock_jumps += 1;
-                self.event(s.t_ns, EventKind::ClockJump);
-                match self.phase {
-                    Phase::Running => {
-                        if self.restart_filter(s.t_ns).is_err() {
-                            return None;
-                        }
-                    }
-                    Phase::Initialising => {
-                        self.static_init.clear();
-                        self.static_first_t_ns = None;
-                        self.restart_epoch();
-                    }
+                if !self.start_time_base(s.t_ns) {
+                    return None;
                 }
             } else if (s.t_ns - last) as f64 * 1e-9 > self.cfg.max_gap_s {
                 self.counters.gaps += 1;
@@ -728,6 +716,24 @@ impl<const N: usize> Pipeline<N> {
                 None
             }
             Phase::Running => self.step(s),
+        }
+    }
+
+    /// The stream's clock jumped back ([`ClockJumpDetector`]): a new time base from the sample at
+    /// `t_ns`. Running, the filter restarts from its own state; initialising, the static
+    /// initialisation starts over. False when the filter could not restart (the sample is then
+    /// not taken).
+    fn start_time_base(&mut self, t_ns: i64) -> bool {
+        self.counters.clock_jumps += 1;
+        self.event(t_ns, EventKind::ClockJump);
+        match self.phase {
+            Phase::Running => self.restart_filter(t_ns).is_ok(),
+            Phase::Initialising => {
+                self.static_init.clear();
+                self.static_first_t_ns = None;
+                self.restart_epoch();
+                true
+            }
         }
     }
 

@@ -601,6 +601,9 @@ class Pipeline:
         self.c = collections.Counter()
         # The run of samples behind last_t: its length and its last sample's time (ns).
         self.behind = (0, 0)
+        # A sample more than max_gap_s after last_t, held until the next one (GapHold in
+        # runtime/src/imu.rs): its time (ns), or None.
+        self.held_t = None
         # ring: samples and the filter attitude at each
         self.r_acc = np.zeros((RING_CAP, 3))
         self.r_gyro = np.zeros((RING_CAP, 3))
@@ -614,6 +617,7 @@ class Pipeline:
         self.ekf.init_from_state(t_ns, q, v, p, np.zeros(3), np.zeros(3))
         self.restart_epoch()
         self.last_t = t_ns
+        self.held_t = None
         self.running = True
 
     def restart_epoch(self):
@@ -671,6 +675,16 @@ class Pipeline:
         if np.any(np.abs(acc) > cfg.max_abs_acc) or np.any(np.abs(gyro) > cfg.max_abs_gyro):
             self.c["dropped_out_of_range"] += 1
             return None
+        # The sample held after a gap: dropped either way; stamped ahead when this one comes
+        # between the last one taken and it, else the first after a real gap.
+        after_gap = False
+        if self.held_t is not None:
+            if self.last_t < t_ns < self.held_t:
+                self.c["dropped_stamped_ahead"] += 1
+            else:
+                self.c["dropped_after_gap"] += 1
+                after_gap = True
+            self.held_t = None
         if self.last_t is not None:
             if t_ns <= self.last_t:
                 # A clock that jumped back: CLOCK_JUMP_SAMPLES in a row behind, advancing among
@@ -688,6 +702,9 @@ class Pipeline:
                     self.static = StaticInit()
                     self.restart_epoch()
             elif (t_ns - self.last_t) * 1e-9 > self.max_gap_s:
+                if not after_gap:
+                    self.held_t = t_ns
+                    return None
                 self.c["gaps"] += 1
                 self.restart_epoch()
         self.last_t = t_ns
@@ -963,7 +980,7 @@ def main(argv=None):
         ekf = [run_ekf_bench(seq, n, args.ekf_passes) for n in (4, 8, 16)]
     counters = {k: int(p.c.get(k, 0)) for k in (
         "samples_in", "samples_used", "dropped_non_finite", "dropped_out_of_range", "dropped_time_not_advancing",
-        "clock_jumps", "gaps",
+        "clock_jumps", "dropped_stamped_ahead", "dropped_after_gap", "gaps",
         "filter_rejected_samples", "filter_restarts", "windows", "updates_accepted", "updates_inflated",
         "updates_rejected_gate", "updates_rejected_invalid", "segments_missing_clone", "filter_faults",
         "rejection_resets")}

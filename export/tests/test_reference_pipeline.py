@@ -1,8 +1,9 @@
 """The benchmark's Python reference pipeline (benches/python/reference_pipeline.py) keeps the
-runtime's bad-input policies for timestamps and ranges (runtime/src/pipeline.rs, imu.rs): a clock
-that jumps back starts a new time base after 20 samples in a row more than 1 s behind, samples
-less far behind are dropped until the stream catches up, and a reading beyond any IMU's range is
-dropped without restarting the filter. The network's window step is stubbed out: these policies
+runtime's bad-input policies for timestamps and ranges (runtime/src/pipeline.rs, imu.rs): a sample
+more than max_gap_s ahead is held until the next one and dropped, alone when the next one comes
+between (a stamp ahead), a clock that jumps back starts a new time base after 20 samples in a row
+more than 1 s behind, samples less far behind are dropped until the stream catches up, and a
+reading beyond any IMU's range is dropped without restarting the filter. The network's window step is stubbed out: these policies
 act before it."""
 
 import sys
@@ -44,15 +45,29 @@ def test_a_clean_stream_drops_nothing(euroc, monkeypatch):
     assert last[0] == int(t[-1])
 
 
-def test_one_sample_stamped_far_ahead_starts_a_new_time_base(euroc, monkeypatch):
+def test_one_sample_stamped_far_ahead_is_dropped_alone(euroc, monkeypatch):
     def ahead(t, acc, gyro):
         t[4000] += 10**12
+        t[6000] += 3 * 10**8
+        return t, acc, gyro
+
+    clean, _, _ = _run(euroc, monkeypatch)
+    c, last, t = _run(euroc, monkeypatch, ahead)
+    assert (c["dropped_stamped_ahead"], c["dropped_after_gap"], c["gaps"]) == (2, 0, 0)
+    assert (c["clock_jumps"], c["dropped_time_not_advancing"], c["filter_restarts"]) == (0, 0, 0)
+    assert c["samples_used"] == clean["samples_used"] - 2
+    assert last[0] == int(t[-1]), "poses go on to the end of the stream"
+
+
+def test_two_samples_stamped_far_ahead_start_a_new_time_base(euroc, monkeypatch):
+    def ahead(t, acc, gyro):
+        t[4000:4002] += 10**12
         return t, acc, gyro
 
     c, last, t = _run(euroc, monkeypatch, ahead)
     assert (c["clock_jumps"], c["dropped_time_not_advancing"]) == (1, rp.CLOCK_JUMP_SAMPLES - 1)
-    # the gap at the sample ahead, then the new time base
-    assert c["filter_restarts"] == 2
+    # the first held and dropped, the second taken after the gap, then the new time base
+    assert (c["dropped_after_gap"], c["gaps"], c["filter_restarts"]) == (1, 1, 2)
     assert last[0] == int(t[-1]), "poses go on to the end of the stream"
 
 

@@ -78,7 +78,7 @@ pub struct EmulateArgs {
     /// `drop`: the frame is not sent (a sequence gap); `corrupt`: one byte of its payload is
     /// flipped (a checksum failure, and a gap); `stale`: it carries the timestamp of the last frame
     /// sent intact (time not advancing); `nan`: its x specific force is NaN; `ahead`: it is stamped
-    /// 1000 s ahead (a clock glitch, which every later frame is behind); `spike`: its x specific
+    /// 1000 s ahead (a clock glitch; the next frame comes back on time); `spike`: its x specific
     /// force is 5000 m/s^2 (a corrupt value beyond any IMU's range). The counts are printed at
     /// the end (also when stopped by SIGINT, SIGTERM or SIGHUP).
     #[arg(long, value_parser = parse_faults)]

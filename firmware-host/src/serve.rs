@@ -466,6 +466,8 @@ struct SetupWarnings {
     gravity: bool,
     given_rate: bool,
     gyro_units: bool,
+    /// A frame stamped ahead was reported.
+    stamped_ahead: bool,
     /// Clock jumps already reported.
     clock_jumps: u64,
 }
@@ -506,8 +508,17 @@ impl SetupWarnings {
             self.clock_jumps = jumps;
             eprintln!(
                 "\n[serve] warning: the IMU's clock jumped back ({jumps} so far: a device that restarted its clock, or \
-                 a frame stamped far ahead): the stream goes on from the new time base, the filter restarted from \
-                 its own state (counter clock_jumps)"
+                 frames stamped far ahead in a row): the stream goes on from the new time base, the filter restarted \
+                 from its own state (counter clock_jumps)"
+            );
+        }
+        let ahead = pipe.counters().dropped_stamped_ahead + resampler.map_or(0, |r| r.counters().dropped_stamped_ahead);
+        if !self.stamped_ahead && ahead > 0 {
+            self.stamped_ahead = true;
+            eprintln!(
+                "\n[serve] warning: a frame stamped more than {:.0} ms ahead of the frames before and after it was \
+                 dropped (a glitched timestamp; counter dropped_stamped_ahead counts them, this warning is not repeated)",
+                pipe.config().max_gap_s * 1e3
             );
         }
         if let (false, Some(evidence)) = (self.gyro_units, pipe.gyro_units_problem()) {

@@ -769,8 +769,8 @@ fn pty_serve_records_a_stream_that_replays_to_its_trajectory() {
 /// Bad input over the wire (`mosaic emulate --faults`): lost, corrupt, stale and NaN frames in
 /// EuRoC's first 20 s are each counted by serve where the README's bad-input policy says, one
 /// for one, and the filter runs through them: every pose finite, and within 2 m of the clean
-/// run's at the end. Frames stamped far ahead each make one clock jump, and the stream goes on;
-/// readings beyond any IMU's range are dropped.
+/// run's at the end. Frames stamped far ahead and readings beyond any IMU's range are dropped
+/// alone, and nothing restarts.
 #[test]
 fn pty_serve_counts_every_fault_injected_on_the_wire() {
     let (dir, seq) = euroc_20s_replayed("mosaic-pty-serve-faults");
@@ -822,6 +822,7 @@ fn pty_serve_counts_every_fault_injected_on_the_wire() {
     let faulty = tum(&dir.join("faults.tum"), false);
     let (_, clean) =
         serve_over_pty(&seq, "postcard", &dir.join("clean.tum"), &["--stats-json", clean_stats.to_str().unwrap()]);
+    let clean_doc: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&clean_stats).unwrap()).unwrap();
     let last = |rows: &[String]| -> [f64; 3] {
         let f: Vec<f64> = rows.last().unwrap().split(' ').skip(1).take(3).map(|x| x.parse().unwrap()).collect();
         [f[0], f[1], f[2]]
@@ -836,9 +837,9 @@ fn pty_serve_counts_every_fault_injected_on_the_wire() {
     // reckoning drifts tens of metres in these 20 s.
     assert!(d < 2.0, "final position {d} m from the clean run's");
 
-    // Every 900th frame stamped 1000 s ahead (frames 899, 1799, 2699, 3599): the frames after
-    // each are behind it, until 20 in a row make a new time base; the 19 before are dropped.
-    // Every 700th frame (699 to 3499, none of them among those 19) reads 5000 m/s^2: dropped.
+    // Every 900th frame stamped 1000 s ahead (frames 899, 1799, 2699, 3599): each is held until
+    // the next frame, which comes between the last one taken and it, and dropped. Every 700th
+    // frame (699 to 3499) reads 5000 m/s^2: dropped.
     let ahead_stats = dir.join("ahead.json");
     let (emu, pty) = emulate_with(&seq, "postcard", "0", &["--faults", "ahead@900,spike@700"], Stdio::piped());
     let serve = mosaic()
@@ -850,13 +851,20 @@ fn pty_serve_counts_every_fault_injected_on_the_wire() {
     let serve_err = String::from_utf8_lossy(&serve.stderr);
     assert!(serve.status.success(), "serve: {serve_err}");
     assert!(emu_err.contains("nan 0, ahead 4, spike 5"), "{emu_err}");
-    assert!(serve_err.contains("warning: the IMU's clock jumped back ("), "{serve_err}");
+    assert_eq!(serve_err.matches("warning: a frame stamped more than 50 ms ahead").count(), 1, "{serve_err}");
     let doc: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&ahead_stats).unwrap()).unwrap();
     let c = &doc["pipeline"];
-    assert_eq!((n(&c["samples_in"]), n(&c["clock_jumps"]), n(&c["gaps"])), (4000, 4, 4), "{c}");
-    assert_eq!(n(&c["dropped_time_not_advancing"]), 4 * 19, "{c}");
-    // The filter refuses only the frames stamped ahead (a gap it cannot bridge), not the spikes.
-    assert_eq!((n(&c["dropped_out_of_range"]), n(&c["filter_rejected_samples"])), (5, 4), "{c}");
+    assert_eq!(
+        (n(&c["samples_in"]), n(&c["dropped_stamped_ahead"]), n(&c["dropped_out_of_range"])),
+        (4000, 4, 5),
+        "{c}"
+    );
+    assert_eq!(n(&c["samples_used"]), n(&clean_doc["pipeline"]["samples_used"]) - 9, "{c}");
+    // Nothing restarts, and every window the samples make gives its updates.
+    let restarts = ["clock_jumps", "gaps", "dropped_after_gap", "dropped_time_not_advancing", "filter_restarts"];
+    assert!(restarts.iter().all(|k| n(&c[*k]) == 0), "{c}");
+    assert_eq!(n(&c["windows"]), (n(&c["samples_used"]) - 500) / 250 + 1, "{c}");
+    assert_eq!(n(&c["updates_accepted"]), 2 * n(&c["windows"]), "{c}");
     let ahead = tum(&dir.join("ahead.tum"), false);
     for row in &ahead {
         assert!(row.split(' ').all(|x| x.parse::<f64>().is_ok_and(f64::is_finite)), "{row}");
@@ -866,7 +874,8 @@ fn pty_serve_counts_every_fault_injected_on_the_wire() {
     let (a, b) = (last(&ahead), last(&clean));
     let d = ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt();
     eprintln!("with frames stamped ahead: final position {d} m from the clean run's");
-    assert!(d < 3.0, "with frames stamped ahead: final position {d} m from the clean run's");
+    // Measured: 0.13 m (2.10 m when each frame stamped ahead made a gap and a clock jump).
+    assert!(d < 0.5, "with frames stamped ahead: final position {d} m from the clean run's");
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -1075,8 +1084,10 @@ fn pty_serve_measures_the_rate_again_after_a_reconnect() {
     let grid = r["samples_out"].as_u64().unwrap();
     assert!(grid.abs_diff(2000) <= 2, "{r}");
     assert_eq!(c["samples_in"].as_u64(), Some(4000 + grid), "{c}");
-    // The second stream's clock is behind the first's last sample: one new time base.
+    // The second stream's clock is behind the first's last sample: one new time base, of which
+    // serve warns.
     assert_eq!(c["clock_jumps"], 1, "{c}");
+    assert!(stderr.contains("warning: the IMU's clock jumped back (1 so far"), "{stderr}");
     assert_eq!(c["windows_skipped_rate"], 0, "{c}");
     // Windows come every 1.25 s once 2.5 s have filled the ring: at most 15 from the first 20 s,
     // so the second stream gave some too.

@@ -87,6 +87,57 @@ pub const CLOCK_JUMP_SAMPLES: u32 = 20;
 /// samples are dropped as time not advancing instead of being integrated twice.
 pub const CLOCK_JUMP_MIN_S: f64 = 1.0;
 
+/// Holds back a sample that comes more than the longest bridged interval after the last one
+/// taken, until the next sample tells which it is: the start of a gap (the stream goes on after
+/// it) or a single sample stamped ahead (a glitched timestamp: the stream goes on between the
+/// last one taken and it). Taken at once, a stamp ahead would restart the window and the filter,
+/// and every later sample would be behind it until the clock is taken to have jumped back
+/// ([`ClockJumpDetector`]). The pipeline and the resampler hold such a sample and drop it either
+/// way: a real gap is then one sample interval longer, and a stamp ahead costs one sample.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct GapHold {
+    held: Option<ImuSample>,
+}
+
+/// What the sample held by [`GapHold`] turned out to be.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum HeldSample {
+    /// None was held.
+    None,
+    /// Stamped ahead: the next sample lies between the last one taken and it. Drop it.
+    StampedAhead(ImuSample),
+    /// Not shown to be stamped ahead (the next sample is not between the last one taken and it):
+    /// the first sample after a real gap.
+    AfterGap(ImuSample),
+}
+
+impl GapHold {
+    /// Holds `s`, more than the longest bridged interval after the last sample taken.
+    pub fn hold(&mut self, s: ImuSample) {
+        self.held = Some(s);
+    }
+
+    /// The sample held, if any.
+    pub fn held(&self) -> Option<&ImuSample> {
+        self.held.as_ref()
+    }
+
+    /// The next sample comes at `t_ns`, with `last_t_ns` the last one taken: what the held
+    /// sample was (it is no longer held).
+    pub fn resolve(&mut self, t_ns: i64, last_t_ns: i64) -> HeldSample {
+        match self.held.take() {
+            None => HeldSample::None,
+            Some(h) if t_ns > last_t_ns && t_ns < h.t_ns => HeldSample::StampedAhead(h),
+            Some(h) => HeldSample::AfterGap(h),
+        }
+    }
+
+    /// Forgets the held sample (a new start).
+    pub fn clear(&mut self) {
+        self.held = None;
+    }
+}
+
 /// Tells a clock that jumped back (a device that restarted its clock, or one sample stamped far
 /// ahead, after which every sample is behind it) from samples that are merely out of order: fed
 /// each sample at or before the last one taken, it says when [`CLOCK_JUMP_SAMPLES`] of them in a
@@ -132,6 +183,30 @@ mod tests {
         assert!((s.acc_mps2[1] - 1.0).abs() < 1e-12 && s.acc_mps2[0].abs() < 1e-12);
         assert!((s.gyro_rps[0] + 0.1).abs() < 1e-12);
         assert_eq!(s.t_ns, 5);
+    }
+
+    #[test]
+    fn a_held_sample_is_told_apart_by_the_next_one() {
+        let at = |t_ns| ImuSample::new(t_ns, [0.0, 0.0, 9.81], [0.0; 3]);
+        let last = 1_000_000_000;
+        let mut h = GapHold::default();
+        assert_eq!(h.resolve(last + 5_000_000, last), HeldSample::None);
+        // 1000 s ahead, then the stream goes on 5 ms after the last sample taken: stamped ahead.
+        h.hold(at(last + 1_000_000_000_000));
+        assert_eq!(h.resolve(last + 5_000_000, last), HeldSample::StampedAhead(at(last + 1_000_000_000_000)));
+        assert!(h.held().is_none());
+        // 200 ms ahead, then 5 ms after it: a gap.
+        h.hold(at(last + 200_000_000));
+        assert_eq!(h.resolve(last + 205_000_000, last), HeldSample::AfterGap(at(last + 200_000_000)));
+        // The same stamp again, or one behind the last taken: a gap all the same (the next
+        // sample is then dropped or starts a clock jump's run, as without the hold).
+        for next in [last + 200_000_000, last - 5_000_000, last] {
+            h.hold(at(last + 200_000_000));
+            assert_eq!(h.resolve(next, last), HeldSample::AfterGap(at(last + 200_000_000)), "{next}");
+        }
+        h.hold(at(last + 200_000_000));
+        h.clear();
+        assert_eq!(h.resolve(last + 5_000_000, last), HeldSample::None);
     }
 
     #[test]

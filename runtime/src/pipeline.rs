@@ -14,14 +14,18 @@
 //! Non-finite samples, samples beyond any IMU's range (the filter's `max_abs_acc_mps2` /
 //! `max_abs_gyro_rps`: a corrupt reading) and samples whose timestamp does not advance are
 //! dropped and counted.
-//! A clock that jumps back (a device that restarted its clock, or one sample stamped far ahead,
-//! after which every sample would be behind it) shows as a run of samples that advance among
-//! themselves but not past the last one taken: [`CLOCK_JUMP_SAMPLES`] of them, more than
-//! [`CLOCK_JUMP_MIN_S`] behind, and the pipeline takes the new time base (`ClockJump`: the filter
-//! re-initialised from its own state, the window restarted). A gap longer than `max_gap_s`
-//! restarts the window (the ring is cleared; propagation bridges the gap when the filter accepts
-//! it, otherwise the filter is re-initialised from its current state). A window whose time span
-//! is not the model's (a stream at another rate than the manifest's `rate_hz`) gives no update. A gyroscope that does not look like it reads rad/s
+//! A sample more than `max_gap_s` after the last one taken is held until the next one comes
+//! ([`GapHold`]): if that one lies between the two, the held sample was stamped ahead (a glitched
+//! timestamp) and is dropped (`dropped_stamped_ahead`); otherwise it started a real gap, and is
+//! dropped as well (`dropped_after_gap`: one sample interval more of the gap), and the gap
+//! restarts the window at the next sample (the ring is cleared; propagation bridges the gap when
+//! the filter accepts it, otherwise the filter is re-initialised from its current state). A clock that jumps back (a
+//! device that restarted its clock) shows as a run of samples that advance among themselves but
+//! not past the last one taken: [`CLOCK_JUMP_SAMPLES`] of them, more than [`CLOCK_JUMP_MIN_S`]
+//! behind, and the pipeline takes the new time base (`ClockJump`: the filter re-initialised from
+//! its own state, the window restarted). A window whose time span is not the model's (a stream
+//! at another rate than the manifest's `rate_hz`) gives no update. A gyroscope that does not
+//! look like it reads rad/s
 //! (`crate::units`) is reported once (`GyroUnitsSuspect`). Filter faults are reported as events;
 //! poses are never non-finite.
 
@@ -32,7 +36,7 @@ use crate::ekf::propagation::{POS, THETA, VEL};
 use crate::ekf::{
     Ekf, EkfConfig, EkfError, StaticInit, StaticInitProblem, StillnessDetector, UpdateOutcome, ZuptConfig,
 };
-use crate::imu::{ClockJumpDetector, ImuSample};
+use crate::imu::{ClockJumpDetector, GapHold, HeldSample, ImuSample};
 use crate::model::{MosaicModel, K};
 use crate::ring::SampleRing;
 use crate::units::{GyroUnitsCheck, GyroUnitsEvidence};
@@ -277,6 +281,16 @@ pub struct PipelineCounters {
     /// ([`EventKind::ClockJump`]; the run's samples before the one that made it are in
     /// `dropped_time_not_advancing`).
     pub clock_jumps: u64,
+    /// Samples more than `max_gap_s` after the last one taken whose next sample came between
+    /// the two (a glitched timestamp: [`crate::imu::GapHold`]), dropped. Taken, each would have
+    /// restarted the window and the filter and made a clock jump.
+    pub dropped_stamped_ahead: u64,
+    /// Samples held as [`dropped_stamped_ahead`]'s are (more than `max_gap_s` after the last one
+    /// taken) whose next sample did not come between the two: the first sample after a real gap,
+    /// dropped. The gap (`gaps`) restarts the window at the sample after it.
+    ///
+    /// [`dropped_stamped_ahead`]: PipelineCounters::dropped_stamped_ahead
+    pub dropped_after_gap: u64,
     /// Samples at or before the time of a state given by [`Pipeline::init_from_state`], pushed
     /// before the first sample after it (the state already holds them): dropped, but not counted
     /// as bad input in `dropped_time_not_advancing`. A resampled stream gives one or two when the
@@ -324,6 +338,9 @@ pub enum EventKind {
     /// by more than [`CLOCK_JUMP_MIN_S`]): its new time base was taken, the filter re-initialised
     /// from its own state and the window restarted.
     ClockJump,
+    /// A sample stamped more than `max_gap_s` ahead of the one before and the one after it was
+    /// dropped (its time is that sample's).
+    DroppedStampedAhead,
     /// A gap longer than `max_gap_s`: the window restarted.
     GapWindowRestart,
     /// The filter refused a sample (gap too long to bridge, out of range): re-initialised from
@@ -445,6 +462,9 @@ pub struct Pipeline<const N: usize = 4> {
     /// Samples behind `last_t_ns`: a clock that jumped back? (Those before the one that makes a
     /// new time base are dropped and counted in `dropped_time_not_advancing`.)
     clock_jump: ClockJumpDetector,
+    /// A sample more than `max_gap_s` after `last_t_ns`, held until the next one tells a gap
+    /// from a stamp ahead.
+    gap_hold: GapHold,
     /// A state was given ([`Pipeline::init_from_state`]) and no sample after it pushed yet:
     /// `last_t_ns` is the state's time.
     at_given_state: bool,
@@ -540,6 +560,7 @@ impl<const N: usize> Pipeline<N> {
             next_index: 0,
             last_t_ns: None,
             clock_jump: ClockJumpDetector::default(),
+            gap_hold: GapHold::default(),
             at_given_state: false,
             counters: PipelineCounters::default(),
             last_window: None,
@@ -573,6 +594,7 @@ impl<const N: usize> Pipeline<N> {
         self.carried_p_cov_m2 = Matrix3::zeros();
         self.last_t_ns = Some(t_ns);
         self.clock_jump.reset();
+        self.gap_hold.clear();
         self.at_given_state = true;
         self.phase = Phase::Running;
         Ok(())
@@ -669,7 +691,8 @@ impl<const N: usize> Pipeline<N> {
     }
 
     /// Feeds one body-frame sample. Returns the pose after it, or `None` while initialising or
-    /// when the sample was dropped (counted).
+    /// when the sample was dropped (counted) or is held ([`GapHold`]). Each pose is of the
+    /// sample pushed.
     pub fn push(&mut self, s: &ImuSample) -> Option<PoseEstimate> {
         self.counters.samples_in += 1;
         if !s.is_finite() {
@@ -682,6 +705,21 @@ impl<const N: usize> Pipeline<N> {
             self.counters.dropped_out_of_range += 1;
             self.event(s.t_ns, EventKind::DroppedOutOfRange);
             return None;
+        }
+        // Whether the sample held before this one started a real gap.
+        let mut after_gap = false;
+        if let Some(last) = self.last_t_ns {
+            match self.gap_hold.resolve(s.t_ns, last) {
+                HeldSample::None => {}
+                HeldSample::StampedAhead(h) => {
+                    self.counters.dropped_stamped_ahead += 1;
+                    self.event(h.t_ns, EventKind::DroppedStampedAhead);
+                }
+                HeldSample::AfterGap(_) => {
+                    self.counters.dropped_after_gap += 1;
+                    after_gap = true;
+                }
+            }
         }
         if let Some(last) = self.last_t_ns {
             if s.t_ns <= last {
@@ -699,6 +737,11 @@ impl<const N: usize> Pipeline<N> {
                     return None;
                 }
             } else if (s.t_ns - last) as f64 * 1e-9 > self.cfg.max_gap_s {
+                if !after_gap {
+                    // A gap, or a sample stamped ahead: the next sample tells.
+                    self.gap_hold.hold(*s);
+                    return None;
+                }
                 self.counters.gaps += 1;
                 self.event(s.t_ns, EventKind::GapWindowRestart);
                 self.restart_epoch();

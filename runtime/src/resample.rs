@@ -19,14 +19,17 @@
 //!   time.
 //!
 //! Bad input is handled before the filter so that it cannot poison its state: non-finite samples,
-//! samples beyond any IMU's range and timestamps that do not advance are dropped and counted, and a clock that jumped back
-//! ([`crate::imu::ClockJumpDetector`]) or an interval longer than `max_gap_s` restarts the filter
-//! and the grid at the sample that shows it (the output then has the gap or the jump too, and the
-//! pipeline handles it as its own). Allocation-free: the output of one input sample
-//! is at most `max_gap_s * rate_hz + 1` grid samples, returned in a fixed-capacity vector.
+//! samples beyond any IMU's range and timestamps that do not advance are dropped and counted. A
+//! sample more than `max_gap_s` after the last one is held until the next one
+//! ([`crate::imu::GapHold`]) and dropped: stamped ahead if the next one comes between the two, else
+//! the first after a gap, which restarts the filter and the grid at the next sample. A clock that
+//! jumped back ([`crate::imu::ClockJumpDetector`]) restarts them at the sample that shows it. The
+//! output then has the gap or the jump too, and the pipeline handles it as its own.
+//! Allocation-free: the output of one input sample is at most `max_gap_s * rate_hz + 1` grid
+//! samples, returned in a fixed-capacity vector.
 
 use crate::geometry::fm;
-use crate::imu::{ClockJumpDetector, ImuSample, MAX_ABS_ACC_MPS2, MAX_ABS_GYRO_RPS};
+use crate::imu::{ClockJumpDetector, GapHold, HeldSample, ImuSample, MAX_ABS_ACC_MPS2, MAX_ABS_GYRO_RPS};
 
 /// The fastest input taken, Hz. IMUs output at most 32 kHz; a faster "rate" is timestamps in
 /// another unit than ns (a 200 Hz IMU stamped in microseconds reads as 200 kHz).
@@ -73,6 +76,12 @@ pub struct ResampleCounters {
     pub dropped_out_of_range: u64,
     /// Input samples whose timestamp did not advance (dropped).
     pub dropped_time_not_advancing: u64,
+    /// Input samples more than `max_gap_s` after the last one whose next sample came between the
+    /// two (a glitched timestamp, [`crate::imu::GapHold`]): dropped.
+    pub dropped_stamped_ahead: u64,
+    /// The first input sample after each gap, held as those are and dropped: the filter and the
+    /// grid restart at the one after it.
+    pub dropped_after_gap: u64,
     /// Times the input's clock jumped back ([`crate::imu::ClockJumpDetector`]): the filter and
     /// the grid restarted on the new time base (the run's earlier samples are in
     /// `dropped_time_not_advancing`).
@@ -236,6 +245,9 @@ pub struct Resampler {
     last_in_t_ns: Option<i64>,
     /// Input samples behind `last_in_t_ns`: a clock that jumped back?
     clock_jump: ClockJumpDetector,
+    /// An input sample more than `max_gap_s` after `last_in_t_ns`, held until the next one tells
+    /// a gap from a stamp ahead.
+    gap_hold: GapHold,
     /// The last filtered sample: its placed time (received minus the filter delay) and values.
     prev: Option<(i64, [f64; 6])>,
     /// Time of the next grid sample to give out, ns.
@@ -267,6 +279,7 @@ impl Resampler {
             low_pass,
             last_in_t_ns: None,
             clock_jump: ClockJumpDetector::default(),
+            gap_hold: GapHold::default(),
             prev: None,
             next_grid_ns: 0,
             counters: ResampleCounters::default(),
@@ -317,6 +330,17 @@ impl Resampler {
             return out;
         }
         let mut restart = self.prev.is_none();
+        let mut after_gap = false;
+        if let Some(last) = self.last_in_t_ns {
+            match self.gap_hold.resolve(s.t_ns, last) {
+                HeldSample::None => {}
+                HeldSample::StampedAhead(_) => self.counters.dropped_stamped_ahead += 1,
+                HeldSample::AfterGap(_) => {
+                    self.counters.dropped_after_gap += 1;
+                    after_gap = true;
+                }
+            }
+        }
         if let Some(last) = self.last_in_t_ns {
             if s.t_ns <= last {
                 if !self.clock_jump.behind(s.t_ns, last, self.max_gap_ns) {
@@ -327,13 +351,18 @@ impl Resampler {
                 self.counters.clock_jumps += 1;
                 restart = true;
             } else {
+                if s.t_ns - last > self.max_gap_ns {
+                    if !after_gap {
+                        // A gap, or a sample stamped ahead: the next sample tells.
+                        self.gap_hold.hold(*s);
+                        return out;
+                    }
+                    self.counters.gaps += 1;
+                    restart = true;
+                }
                 let dt = (s.t_ns - last) as f64;
                 if (dt / self.input_dt_ns - 1.0).abs() > 0.1 {
                     self.counters.intervals_off_rate += 1;
-                }
-                if s.t_ns - last > self.max_gap_ns {
-                    self.counters.gaps += 1;
-                    restart = true;
                 }
             }
         }
@@ -512,14 +541,17 @@ mod tests {
         assert!(r.push(&nan).is_empty());
         assert!(r.push(&s(399)).is_empty(), "not advancing");
         n += r.push(&s(401)).len();
-        // 200 ms without samples: the next sample restarts the grid at its own time.
-        let after = r.push(&s(481));
+        // 200 ms without samples: the first sample after it is held (it might be stamped ahead),
+        // and the one after that shows the gap real and restarts the grid at its own time.
+        assert!(r.push(&s(481)).is_empty(), "held");
+        let after = r.push(&s(482));
         assert_eq!(after.len(), 1);
-        assert_eq!(after[0].t_ns, 481 * 2_500_000 - r.delay_ns());
+        assert_eq!(after[0].t_ns, 482 * 2_500_000 - r.delay_ns());
         assert!(after.iter().all(|x| (x.acc_mps2[2] - 9.81).abs() < 1e-9), "the filter restarted at the sample");
         let c = r.counters();
         assert_eq!((c.dropped_non_finite, c.dropped_time_not_advancing, c.gaps), (1, 1, 1), "{c:?}");
-        assert_eq!(c.intervals_off_rate, 2, "the 5 ms and the 200 ms interval: {c:?}");
+        assert_eq!((c.dropped_after_gap, c.dropped_stamped_ahead), (1, 0), "{c:?}");
+        assert_eq!(c.intervals_off_rate, 2, "the 5 ms and the 202.5 ms interval: {c:?}");
         assert!(n.abs_diff(201) <= 1, "{n} grid samples from 1 s at 400 Hz");
     }
 
@@ -550,9 +582,12 @@ mod tests {
         for i in 0..400 {
             r.push(&s(i));
         }
-        // One sample stamped 1000 s ahead, then the stream as it was: the samples behind it are
-        // dropped until the run of them makes a new time base, which restarts the grid.
+        // Two samples stamped 1000 s ahead, then the stream as it was. (One alone is dropped as
+        // stamped ahead: `a_sample_stamped_ahead_is_dropped_alone`.) The first is held and
+        // dropped, the second taken after the gap they make; the samples behind it are dropped
+        // until the run of them makes a new time base, which restarts the grid.
         r.push(&ImuSample::new(1_000_000_000_000, [0.0, 0.0, 9.81], [0.0; 3]));
+        assert_eq!(r.push(&ImuSample::new(1_000_002_500_000, [0.0, 0.0, 9.81], [0.0; 3])).len(), 1);
         let runs = i64::from(CLOCK_JUMP_SAMPLES);
         for i in 400..400 + runs - 1 {
             assert!(r.push(&s(i)).is_empty(), "sample {i} behind the one stamped ahead");
@@ -571,6 +606,29 @@ mod tests {
             "{c:?}"
         );
         assert!(n.abs_diff(190) <= 1, "{n} grid samples after the new time base");
+        assert_eq!((c.dropped_after_gap, c.dropped_stamped_ahead), (1, 0), "{c:?}");
+    }
+
+    #[test]
+    fn a_sample_stamped_ahead_is_dropped_alone() {
+        let mut r = Resampler::new(400.0, 200.0, 0.05).unwrap();
+        let s = |i: i64| ImuSample::new(i * 2_500_000, [0.0, 0.0, 9.81], [0.0, 0.0, 0.0]);
+        let mut out = Vec::new();
+        for i in 0..800 {
+            // Samples 300 and 500 stamped ahead, by 1000 s and by 0.3 s.
+            let x = match i {
+                300 => ImuSample::new(1_000_000_000_000, [0.0, 0.0, 9.81], [0.0; 3]),
+                500 => s(620),
+                _ => s(i),
+            };
+            out.extend(r.push(&x));
+        }
+        let c = r.counters();
+        assert_eq!((c.dropped_stamped_ahead, c.dropped_after_gap), (2, 0), "{c:?}");
+        assert_eq!((c.gaps, c.clock_jumps, c.dropped_time_not_advancing), (0, 0, 0), "{c:?}");
+        // One grid with no restart: 2 s at 200 Hz, 5 ms apart throughout.
+        assert!(out.len().abs_diff(400) <= 1, "{} grid samples", out.len());
+        assert!(out.windows(2).all(|w| w[1].t_ns - w[0].t_ns == 5_000_000), "the grid is unbroken");
     }
 
     #[test]

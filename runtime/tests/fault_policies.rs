@@ -194,17 +194,45 @@ fn fault_duplicate_and_out_of_order_timestamps_are_dropped() {
 const PERIOD_S: f64 = 2.0 * std::f64::consts::PI * R_M / SPEED;
 
 #[test]
-fn fault_clock_jumping_back_starts_a_new_time_base() {
-    // One sample stamped 1000 s ahead: every later sample is behind it. Without a new time base
-    // the remaining 30 s would all be dropped; with it, 19 are.
+fn fault_a_sample_stamped_ahead_is_dropped_alone() {
+    // One sample stamped 1000 s ahead, one 0.3 s ahead: each is held until the next sample, which
+    // comes between the last one taken and it, and is dropped. Nothing restarts: taken, each
+    // would have restarted the window and the filter and left the stream behind it.
+    let clean = run(&stream(40.0));
     let mut s = stream(40.0);
     s[2000].t_ns += 1_000_000_000_000;
+    s[5000].t_ns += 300_000_000;
+    let o = run(&s);
+    let c = o.pipeline.counters();
+    assert_eq!((c.dropped_stamped_ahead, c.dropped_after_gap), (2, 0), "{c:?}");
+    assert!(has_event(&o.pipeline, EventKind::DroppedStampedAhead));
+    assert_eq!((c.gaps, c.clock_jumps, c.filter_restarts, c.dropped_time_not_advancing), (0, 0, 0, 0), "{c:?}");
+    assert_eq!(c.samples_used, s.len() as u64 - 2, "{c:?}");
+    // Every window the samples make (one every 250 after the first 500), with both its updates.
+    let cc = clean.pipeline.counters();
+    assert_eq!(cc.windows, (cc.samples_used - 500) / 250 + 1, "{cc:?}");
+    assert_eq!(c.windows, (c.samples_used - 500) / 250 + 1, "no window lost: {c:?}");
+    assert_eq!(c.updates_accepted, 2 * c.windows, "{c:?}");
+    assert!(o.final_err_m < 0.5, "final error {} m", o.final_err_m);
+    let apart = (o.poses.last().unwrap().p_w_m - clean.poses.last().unwrap().p_w_m).norm();
+    assert!(apart < 0.05, "{apart} m from the clean run at the end");
+}
+
+#[test]
+fn fault_clock_jumping_back_starts_a_new_time_base() {
+    // Two samples in a row stamped 1000 s ahead: the first is held and dropped, the second taken
+    // after the gap they make, and every later sample is behind it. Without a new time base the
+    // remaining 30 s would all be dropped; with it, 19 are.
+    let mut s = stream(40.0);
+    s[2000].t_ns += 1_000_000_000_000;
+    s[2001].t_ns += 1_000_000_000_000;
     let o = run(&s);
     let c = o.pipeline.counters();
     let dropped = u64::from(CLOCK_JUMP_SAMPLES) - 1;
     assert_eq!((c.clock_jumps, c.dropped_time_not_advancing), (1, dropped), "{c:?}");
+    assert_eq!((c.gaps, c.dropped_after_gap, c.dropped_stamped_ahead), (1, 1, 0), "{c:?}");
     assert!(has_event(&o.pipeline, EventKind::ClockJump));
-    assert_eq!(c.samples_used, s.len() as u64 - dropped, "{c:?}");
+    assert_eq!(c.samples_used, s.len() as u64 - dropped - 1, "{c:?}");
     // 32 windows in 40 s; the two restarts, 0.1 s apart, cost the three that would span them.
     assert!(c.windows >= 28 && c.updates_accepted >= 2 * c.windows - 2, "windows go on after the jump: {c:?}");
     assert!(o.final_err_m < 1.0, "final error {} m", o.final_err_m);
@@ -379,9 +407,9 @@ fn fault_stalled_stream_resumes() {
     s.drain(3000..4000);
     let o = run(&s);
     let c = o.pipeline.counters();
-    assert_eq!(c.gaps, 1, "{c:?}");
+    assert_eq!((c.gaps, c.dropped_after_gap), (1, 1), "{c:?}");
     assert!(c.filter_restarts >= 1, "{c:?}");
-    assert!(o.poses.len() == s.len(), "every sample after the stall gives a pose");
+    assert_eq!(o.poses.len(), s.len() - 1, "every sample after the stall but the first gives a pose");
     assert!(o.final_err_m < 8.0, "final error {} m", o.final_err_m);
 }
 

@@ -411,6 +411,20 @@ fn fault_stalled_stream_resumes() {
     assert!(c.filter_restarts >= 1, "{c:?}");
     assert_eq!(o.poses.len(), s.len() - 1, "every sample after the stall but the first gives a pose");
     assert!(o.final_err_m < 8.0, "final error {} m", o.final_err_m);
+
+    // An Xbus device restarted after 70 h reads 49.3 h forward (`wire::xbus`): a gap like any
+    // other. (Shifted by whole circle periods, so the truth is the same at the new stamps.)
+    let mut s = stream(40.0);
+    let periods = (49.3 * 3600.0 / PERIOD_S).round();
+    let forward_ns = (periods * PERIOD_S * 1e9).round() as i64;
+    s[4000..].iter_mut().for_each(|x| x.t_ns += forward_ns);
+    let o = run(&s);
+    let c = o.pipeline.counters();
+    assert_eq!((c.gaps, c.dropped_after_gap, c.clock_jumps), (1, 1, 0), "{c:?}");
+    assert!(c.filter_restarts >= 1, "{c:?}");
+    assert_eq!(o.poses.last().unwrap().t_ns, s.last().unwrap().t_ns, "poses go on to the end");
+    assert!(c.updates_accepted >= 2 * 12, "windows go on after the gap: {c:?}");
+    assert!(o.final_err_m < 1.0, "final error {} m", o.final_err_m);
 }
 
 #[test]

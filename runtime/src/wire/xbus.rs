@@ -458,6 +458,15 @@ mod tests {
         assert_eq!(u.time_ns(50), (i64::from(u32::MAX) + 51) * TICK_NS);
         // A backward jump (device restart) goes back, not 4.97 days forward.
         assert_eq!(u.time_ns(40), (i64::from(u32::MAX) + 41) * TICK_NS);
+        // A device restarted after more than 2^31 ticks (59.7 h) is read forward instead: after
+        // 70 h, by the 49.3 h left to the wrap. The pipeline then takes it as a gap (the filter
+        // restarts from its own state and the stream goes on), not as a clock jump.
+        let mut w = Unwrapper::default();
+        let after_70_h = 70 * 3600 * 10_000u32;
+        let t = w.time_ns(after_70_h);
+        let forward_ns = w.time_ns(0) - t;
+        assert_eq!(forward_ns, i64::from(u32::MAX - after_70_h + 1) * TICK_NS);
+        assert!((forward_ns as f64 / 3.6e12 - 49.3).abs() < 0.1, "{forward_ns} ns");
     }
 
     #[test]

@@ -14,6 +14,7 @@ use mosaic_runtime::metrics::{self, Metrics, TrajPoint};
 use mosaic_runtime::model::{ModelOptions, MosaicModel};
 use mosaic_runtime::onnx::OrtRuntime;
 use mosaic_runtime::pipeline::{default_filter_config, Pipeline, PipelineConfig, PipelineCounters, RoutingTally};
+use mosaic_runtime::resample::SAME_RATE_TOLERANCE;
 use mosaic_runtime::sequence::{GtState, Origin, Sequence};
 use mosaic_runtime::units::GyroUnitsEvidence;
 use serde::Serialize;
@@ -482,7 +483,20 @@ fn carrier_index(opts: &ReplayOptions, seq: &Sequence) -> Result<usize> {
 pub fn at_model_rate(seq: &Sequence, model_rate_hz: f64, max_gap_s: f64) -> Result<Option<(Sequence, f64)>> {
     let resampled = seq.resampled_unless_at(model_rate_hz, max_gap_s)?;
     if let Some((_, from)) = &resampled {
-        eprintln!("[{}] IMU at {from:.1} Hz, resampled onto the model's {model_rate_hz} Hz grid", seq.name);
+        let bases = seq.imu_time_bases(max_gap_s);
+        if bases.iter().all(|b| (b.rate_hz / from - 1.0).abs() <= SAME_RATE_TOLERANCE) {
+            eprintln!("[{}] IMU at {from:.1} Hz, resampled onto the model's {model_rate_hz} Hz grid", seq.name);
+        } else {
+            let rates: Vec<String> =
+                bases.iter().map(|b| format!("{:.1} Hz from sample {}", b.rate_hz, b.first)).collect();
+            eprintln!(
+                "[{}] IMU at different rates in its {} time bases ({}): each resampled from its own onto the \
+                 model's {model_rate_hz} Hz grid (one at that rate is left as it is)",
+                seq.name,
+                bases.len(),
+                rates.join(", ")
+            );
+        }
     }
     Ok(resampled)
 }

@@ -883,7 +883,8 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
                         Some(first) if (rate / first - 1.0).abs() > mosaic_runtime::resample::SAME_RATE_TOLERANCE => {
                             eprintln!(
                                 "[serve] warning: the recording now holds samples at {first} and {rate} Hz; its \
-                                 meta.json says {first} Hz"
+                                 meta.json says {first} Hz (mosaic replay and adapt resample each time base from \
+                                 its own rate)"
                             );
                         }
                         Some(_) => {}

@@ -1032,7 +1032,8 @@ fn pty_serve_stopped_by_a_signal_completes_its_outputs() {
 /// `--imu-rate-hz auto` measures the rate again after a reconnect: the port (a symlink, repointed
 /// meanwhile) comes back as a 400 Hz IMU whose clock restarted, after 20 s of a 200 Hz one. Serve
 /// measures 400 Hz, resamples it, takes the new time base, and every window of the second stream
-/// has the model's span.
+/// has the model's span. Its recording, replayed, resamples the second stream from its own rate
+/// too, and gives the same windows.
 #[test]
 fn pty_serve_measures_the_rate_again_after_a_reconnect() {
     let (dir, slow) = euroc_20s("mosaic-pty-serve-rerate");
@@ -1048,10 +1049,11 @@ fn pty_serve_measures_the_rate_again_after_a_reconnect() {
     };
     let (mut first, pty) = emulate(&slow, "postcard", "0");
     point_at(&pty);
-    let stats = dir.join("stats.json");
+    let (stats, rec) = (dir.join("stats.json"), dir.join("rec"));
     let mut serve = mosaic()
         .args(["serve", "--inline", "--no-stdout", "--protocol", "postcard", "--carrier", "drone"])
         .args(["--imu-rate-hz", "auto", "--port", port.to_str().unwrap(), "--stats-json", stats.to_str().unwrap()])
+        .args(["--record", rec.to_str().unwrap()])
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
         .spawn()
@@ -1092,6 +1094,21 @@ fn pty_serve_measures_the_rate_again_after_a_reconnect() {
     // Windows come every 1.25 s once 2.5 s have filled the ring: at most 15 from the first 20 s,
     // so the second stream gave some too.
     assert!(c["windows"].as_u64().unwrap() >= 17, "{c}");
+    // The recording holds both streams as they came, 200 then 400 Hz. Replayed, the second is
+    // resampled from its own rate: the same windows, none skipped for its rate.
+    let out = dir.join("replayed");
+    let replay = mosaic()
+        .args(["replay", "--seq", rec.to_str().unwrap(), "--out", out.to_str().unwrap(), "--carrier", "drone"])
+        .output()
+        .unwrap();
+    let replay_err = String::from_utf8_lossy(&replay.stderr);
+    assert!(replay.status.success(), "replay: {replay_err}");
+    assert!(replay_err.contains("200.0 Hz from sample 0, 400.0 Hz from sample 4000"), "{replay_err}");
+    let m: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("metrics.json")).unwrap()).unwrap();
+    let rc = &m["counters"];
+    assert_eq!((rc["windows_skipped_rate"].as_u64(), rc["clock_jumps"].as_u64()), (Some(0), Some(1)), "{rc}");
+    assert_eq!(rc["windows"], c["windows"], "replayed {rc}, served {c}");
     let _ = std::fs::remove_dir_all(&dir);
 }
 

@@ -11,9 +11,37 @@ use std::path::{Path, PathBuf};
 use nalgebra::{Quaternion, UnitQuaternion, Vector3};
 
 use crate::bundle::CARRIERS;
-use crate::imu::ImuSample;
+use crate::imu::{ImuSample, CLOCK_JUMP_MIN_S};
 use crate::pipeline::InitialState;
-use crate::resample::Resampler;
+use crate::resample::{Resampler, SAME_RATE_TOLERANCE};
+
+/// Intervals a time base of a sequence needs for its own rate ([`Sequence::imu_time_bases`]);
+/// a shorter one is taken to be at the rate of the one before it.
+pub const MIN_RATE_INTERVALS: usize = 200;
+
+/// One time base of a sequence's IMU ([`Sequence::imu_time_bases`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TimeBase {
+    /// Index of its first sample in the sequence's `imu`.
+    pub first: usize,
+    /// Its samples.
+    pub len: usize,
+    /// Its rate from the median sample interval, Hz: its own with at least
+    /// [`MIN_RATE_INTERVALS`] intervals, else the one before it's (the first measured one's for
+    /// those at the start, the whole sequence's when none is measured).
+    pub rate_hz: f64,
+}
+
+/// The rate of `imu` from its median interval, Hz (None without an advancing interval).
+fn median_rate_hz(imu: &[ImuSample]) -> Option<(f64, usize)> {
+    let mut dt: Vec<i64> = imu.windows(2).map(|w| w[1].t_ns - w[0].t_ns).filter(|d| *d > 0).collect();
+    if dt.is_empty() {
+        return None;
+    }
+    let n = dt.len();
+    let (_, median, _) = dt.select_nth_unstable(n / 2);
+    Some((1e9 / *median as f64, n))
+}
 use crate::Error;
 
 /// Ground-truth state at one IMU timestamp (world frame, z up).
@@ -151,13 +179,37 @@ impl Sequence {
     /// The IMU rate from the median sample interval, Hz (None with fewer than two samples or no
     /// advancing time).
     pub fn imu_rate_hz(&self) -> Option<f64> {
-        let mut dt: Vec<i64> = self.imu.windows(2).map(|w| w[1].t_ns - w[0].t_ns).filter(|d| *d > 0).collect();
-        if dt.is_empty() {
-            return None;
-        }
-        let mid = dt.len() / 2;
-        let (_, median, _) = dt.select_nth_unstable(mid);
-        Some(1e9 / *median as f64)
+        median_rate_hz(&self.imu).map(|(rate, _)| rate)
+    }
+
+    /// The IMU's time bases, each with its rate: the sequence split where its clock stops for
+    /// longer than `max_gap_s` or goes back by more than [`CLOCK_JUMP_MIN_S`]. A recording of a
+    /// device that reconnected, perhaps at another rate (`serve --imu-rate-hz auto` measures the
+    /// rate again at each reconnect), or restarted its clock has several. Empty without a rate.
+    pub fn imu_time_bases(&self, max_gap_s: f64) -> Vec<TimeBase> {
+        let Some(whole) = self.imu_rate_hz() else { return Vec::new() };
+        let (gap_ns, back_ns) = ((max_gap_s * 1e9) as i64, (CLOCK_JUMP_MIN_S * 1e9) as i64);
+        let mut starts: Vec<usize> = vec![0];
+        starts.extend(self.imu.windows(2).enumerate().filter_map(|(i, w)| {
+            let dt = w[1].t_ns - w[0].t_ns;
+            (dt > gap_ns || dt < -back_ns).then_some(i + 1)
+        }));
+        let ends = starts.iter().skip(1).copied().chain([self.imu.len()]);
+        let own: Vec<(usize, usize, Option<f64>)> = starts
+            .iter()
+            .zip(ends)
+            .map(|(&a, b)| {
+                let rate = median_rate_hz(&self.imu[a..b]).filter(|(_, n)| *n >= MIN_RATE_INTERVALS).map(|(r, _)| r);
+                (a, b - a, rate)
+            })
+            .collect();
+        let mut rate = own.iter().find_map(|(_, _, r)| *r).unwrap_or(whole);
+        own.into_iter()
+            .map(|(first, len, r)| {
+                rate = r.unwrap_or(rate);
+                TimeBase { first, len, rate_hz: rate }
+            })
+            .collect()
     }
 
     /// This sequence at `rate_hz` when its IMU is at another rate (its median rate more than 1 %
@@ -165,13 +217,51 @@ impl Sequence {
     /// to tell). The IMU goes through [`Resampler`] (gaps over `max_gap_s` restart it) and the
     /// ground truth is interpolated at the new sample times (position and velocity linearly,
     /// attitude by slerp; held at the ends): a model's input rate from any recording.
+    ///
+    /// When its time bases ([`Sequence::imu_time_bases`]) are at different rates (more than 1 %
+    /// apart), each is resampled from its own rate, or left as it is when at `rate_hz`, as
+    /// `serve --imu-rate-hz auto` did live; the rate returned is then the whole sequence's median.
     pub fn resampled_unless_at(&self, rate_hz: f64, max_gap_s: f64) -> Result<Option<(Self, f64)>, Error> {
         let Some(from) = self.imu_rate_hz() else { return Ok(None) };
+        let bases = self.imu_time_bases(max_gap_s);
+        if bases.iter().any(|b| (b.rate_hz / from - 1.0).abs() > SAME_RATE_TOLERANCE) {
+            return self.resampled_by_time_base(&bases, rate_hz, max_gap_s).map(|seq| Some((seq, from)));
+        }
         let resampler = Resampler::unless_at(from, rate_hz, max_gap_s);
         let Some(mut r) = resampler.map_err(|e| Error::Config(format!("{}: {e}", self.name)))? else { return Ok(None) };
         let imu: Vec<ImuSample> = self.imu.iter().flat_map(|s| r.push(s)).collect();
         let gt = self.gt.as_ref().map(|gt| gt_at(gt, &imu));
-        let seq = Self {
+        Ok(Some((self.with_imu(imu, gt), from)))
+    }
+
+    /// [`Sequence::resampled_unless_at`] for time bases at different rates: each on its own.
+    fn resampled_by_time_base(&self, bases: &[TimeBase], rate_hz: f64, max_gap_s: f64) -> Result<Self, Error> {
+        let mut imu = Vec::with_capacity(self.imu.len());
+        let mut gt_out = self.gt.as_ref().map(|_| Vec::with_capacity(self.imu.len()));
+        for b in bases {
+            let part = &self.imu[b.first..b.first + b.len];
+            let resampler = Resampler::unless_at(b.rate_hz, rate_hz, max_gap_s)
+                .map_err(|e| Error::Config(format!("{}, samples from {}: {e}", self.name, b.first)))?;
+            let gt_part = self.gt.as_ref().map(|gt| &gt[b.first..b.first + b.len]);
+            let (out, gt_part) = match resampler {
+                Some(mut r) => {
+                    let out: Vec<ImuSample> = part.iter().flat_map(|s| r.push(s)).collect();
+                    let gt_part = gt_part.map(|gt| gt_at(gt, &out));
+                    (out, gt_part)
+                }
+                None => (part.to_vec(), gt_part.map(<[GtState]>::to_vec)),
+            };
+            if let (Some(g), Some(part)) = (gt_out.as_mut(), gt_part) {
+                g.extend(part);
+            }
+            imu.extend(out);
+        }
+        Ok(self.with_imu(imu, gt_out))
+    }
+
+    /// This sequence with another IMU and ground truth (as many rows).
+    fn with_imu(&self, imu: Vec<ImuSample>, gt: Option<Vec<GtState>>) -> Self {
+        Self {
             name: self.name.clone(),
             dir: self.dir.clone(),
             carrier: self.carrier,
@@ -180,8 +270,7 @@ impl Sequence {
             init: self.init,
             gravity_mps2: self.gravity_mps2,
             origin: self.origin,
-        };
-        Ok(Some((seq, from)))
+        }
     }
 
     fn load_canonical(dir: &Path) -> Result<Self, Error> {
@@ -444,6 +533,58 @@ fn read_timed_rows(path: &Path, header: Option<&[&str]>, cols: usize) -> Result<
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A still IMU: `n` samples at `rate_hz` from `t0_ns`.
+    fn still(t0_ns: i64, n: usize, rate_hz: f64) -> impl Iterator<Item = ImuSample> {
+        (0..n).map(move |k| ImuSample::new(t0_ns + (k as f64 * 1e9 / rate_hz) as i64, [0.0, 0.0, 9.81], [0.0; 3]))
+    }
+
+    fn sequence_of(imu: Vec<ImuSample>) -> Sequence {
+        Sequence {
+            name: "t".into(),
+            dir: PathBuf::new(),
+            carrier: Some(3),
+            imu,
+            gt: None,
+            init: InitMode::Static,
+            gravity_mps2: 9.81,
+            origin: Origin::Unknown,
+        }
+    }
+
+    #[test]
+    fn time_bases_at_other_rates_are_each_resampled_from_their_own() {
+        // 30 s at 200 Hz, then the device back after a reconnect, its clock restarted at 1 s, at
+        // 400 Hz for 10 s: the median interval is the 200 Hz part's.
+        let mut imu: Vec<ImuSample> = still(100_000_000_000, 6000, 200.0).collect();
+        imu.extend(still(1_000_000_000, 4000, 400.0));
+        let seq = sequence_of(imu);
+        let bases = seq.imu_time_bases(0.05);
+        assert_eq!(bases.len(), 2, "{bases:?}");
+        assert_eq!((bases[0].first, bases[0].len, bases[1].first, bases[1].len), (0, 6000, 6000, 4000));
+        assert!((bases[0].rate_hz - 200.0).abs() < 0.1 && (bases[1].rate_hz - 400.0).abs() < 0.1, "{bases:?}");
+        let (out, from) = seq.resampled_unless_at(200.0, 0.05).expect("resample").expect("a part to resample");
+        assert!((from - 200.0).abs() < 0.1, "{from}");
+        // The 200 Hz part as it was, the 400 Hz part on a 200 Hz grid: 5 ms apart within each.
+        assert_eq!(out.imu[..6000], seq.imu[..6000]);
+        let second = &out.imu[6000..];
+        assert!(second.len().abs_diff(2000) <= 1, "{}", second.len());
+        assert!(second.windows(2).all(|w| w[1].t_ns - w[0].t_ns == 5_000_000), "the second part on a 5 ms grid");
+        // One rate throughout (and a gap in it): the whole-sequence rule, unchanged.
+        let mut imu: Vec<ImuSample> = still(0, 3000, 400.0).collect();
+        imu.extend(still(9_000_000_000, 3000, 400.0));
+        let seq = sequence_of(imu);
+        assert_eq!(seq.imu_time_bases(0.05).len(), 2);
+        let (out, _) = seq.resampled_unless_at(200.0, 0.05).expect("resample").expect("resampled");
+        let mut r = Resampler::new(400.0, 200.0, 0.05).expect("resampler");
+        let whole: Vec<ImuSample> = seq.imu.iter().flat_map(|s| r.push(s)).collect();
+        assert_eq!(out.imu, whole);
+        // A time base too short to measure (under MIN_RATE_INTERVALS) takes the one before's rate.
+        let mut imu: Vec<ImuSample> = still(0, 3000, 400.0).collect();
+        imu.extend(still(9_000_000_000, 50, 200.0));
+        let bases = sequence_of(imu).imu_time_bases(0.05);
+        assert!((bases[1].rate_hz - 400.0).abs() < 0.1, "{bases:?}");
+    }
 
     #[test]
     fn canonical_round_trip_and_errors() {

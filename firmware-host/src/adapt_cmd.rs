@@ -268,7 +268,15 @@ pub fn run_adapt(a: &AdaptArgs) -> Result<()> {
         .iter()
         .map(|r| r.as_ref().map_or_else(|| "ground truth".to_string(), |(p, _)| p.display().to_string()))
         .collect();
-    for ((s, reference), by) in seqs.iter().zip(&references).zip(&labelled_by) {
+    for (k, ((s, reference), by)) in seqs.iter().zip(&references).zip(&labelled_by).enumerate() {
+        if let Some(signal) = crate::stop::requested() {
+            // Nothing is trained yet, so nothing is written: the checkpoint would be the start.
+            bail!(
+                "{signal}: stopped while collecting windows ({k} of {} sequences read); nothing trained, no \
+                 checkpoint written",
+                seqs.len()
+            );
+        }
         let model =
             MosaicModel::new(&rt, &bundle, ModelOptions { adapter: true, theta: Some(learner.theta().to_vec()) })?;
         let labels = match reference {

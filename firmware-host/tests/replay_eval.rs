@@ -727,5 +727,30 @@ fn adapt_stopped_by_a_signal_keeps_the_epochs_it_ran() {
     assert_eq!((report["stopped_by"].as_str(), report["epochs_requested"].as_u64()), (Some("SIGINT"), Some(1000)));
     assert!(seen.contains(&format!("stopping after {ran} of 1000 epochs")), "{seen}");
     assert!(ckpt.is_file(), "no checkpoint");
+
+    // Stopped while it collects the windows (the drive's half given 40 times, each read in turn):
+    // it stops at the next sequence, writes nothing and says so.
+    let ckpt = d.join("early.ckpt");
+    let mut adapt = mosaic();
+    adapt.args(["adapt", "--epochs", "5", "--no-anchors", "--out"]).arg(&ckpt);
+    for _ in 0..40 {
+        adapt.arg("--seq").arg(&first);
+    }
+    let mut adapt = adapt.stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap();
+    let mut stdout = BufReader::new(adapt.stdout.take().unwrap());
+    let mut seen = String::new();
+    let mut line = String::new();
+    assert!(stdout.read_line(&mut line).unwrap() > 0 && line.contains("labelled (by"), "{line}");
+    assert!(Command::new("kill").args(["-INT", &adapt.id().to_string()]).status().unwrap().success());
+    stdout.read_to_string(&mut seen).unwrap();
+    let mut stderr = String::new();
+    adapt.stderr.take().unwrap().read_to_string(&mut stderr).unwrap();
+    let status = adapt.wait().unwrap();
+    assert!(!status.success() && status.code().is_some(), "adapt ended with {status}: {seen}{stderr}");
+    assert!(stderr.contains("SIGINT: stopped while collecting windows ("), "{stderr}");
+    let read = 1 + seen.matches("labelled (by").count();
+    assert!(read < 40, "{read} of 40 sequences read after the signal: {seen}");
+    assert!(!seen.contains("epoch "), "training started: {seen}");
+    assert!(!ckpt.exists() && !d.join("early.ckpt.report.json").exists(), "a checkpoint or report was written");
     let _ = std::fs::remove_dir_all(&d);
 }

@@ -4,9 +4,11 @@
 //!
 //! The stream: a planar carrier that alternates still periods (10-60 s) with drives (1-5 min) at
 //! 0.5-2.5 m/s with turns, speed changes ramped over 2 s; exact IMU from the kinematics plus white
-//! noise and a constant bias. Every 10 simulated minutes one fault is injected, cycling through:
-//! NaN sample, duplicate timestamp, out-of-order sample, 200 ms gap, 3 s stall, 20-sample
-//! saturation burst, gyro bias jump.
+//! noise and a constant bias. Every 5 simulated minutes one fault is injected, cycling through
+//! the ten of the README's bad-input policy, so that one simulated hour has each: NaN sample,
+//! duplicate timestamp, out-of-order sample, 200 ms gap, 3 s stall, 20-sample saturation burst,
+//! a sample stamped 1000 s ahead, a reading beyond any IMU's range, a clock restarted 60 s
+//! back (every later timestamp with it), gyro bias jump.
 
 use std::io::Write;
 use std::path::PathBuf;
@@ -242,6 +244,7 @@ pub fn run(args: &SoakArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<Soa
     let mut stream = Stream::new(args.seed);
     let total = (args.hours * 3600.0 / DT) as u64;
     let every = (600.0 / DT) as u64; // 10 simulated minutes
+    let fault_every = every / 2;
     let mut series = Vec::with_capacity((total / every + 2) as usize);
     let mut allocs_inside = 0u64;
     let mut faults = 0u64;
@@ -252,6 +255,8 @@ pub fn run(args: &SoakArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<Soa
     let mut last_truth = Vector3::zeros();
     let mut frame_offset: Option<(Vector3<f64>, Vector3<f64>)> = None;
     let mut stall_left = 0u64;
+    // How far the stream's clock has been set back by the injected restarts, ns.
+    let mut clock_back_ns = 0i64;
     let mut rss_warm = 0u64;
     let warmup = (WARMUP_S / DT) as u64;
     let t0 = Instant::now();
@@ -267,16 +272,18 @@ pub fn run(args: &SoakArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<Soa
             break;
         }
         let (mut s, truth, _q) = stream.step();
+        s.t_ns -= clock_back_ns;
         distance += (truth - last_truth).norm();
         last_truth = truth;
         if stall_left > 0 {
             stall_left -= 1;
             continue;
         }
-        // Fault injection, cycling every 10 simulated minutes (offset 5 min).
-        if k % every == every / 2 {
+        // Fault injection, cycling every 5 simulated minutes (offset 2.5 min).
+        let kind = (k / fault_every) % FAULT_KINDS;
+        if k % fault_every == fault_every / 2 {
             faults += 1;
-            match (k / every) % 7 {
+            match kind {
                 0 => s.acc_mps2[0] = f64::NAN,
                 1 => {
                     if let Some(p) = prev_sample {
@@ -291,10 +298,16 @@ pub fn run(args: &SoakArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<Soa
                 3 => stall_left = 40,
                 4 => stall_left = 600,
                 5 => stream_saturate(&mut s),
+                6 => s.t_ns += 1_000_000_000_000,
+                7 => s.acc_mps2[0] = 5000.0,
+                8 => {
+                    clock_back_ns += 60_000_000_000;
+                    s.t_ns -= 60_000_000_000;
+                }
                 _ => stream.bias_gyro.z += 0.01,
             }
         }
-        if (k / every) % 7 == 5 && k % every > every / 2 && k % every < every / 2 + 20 {
+        if kind == 5 && k % fault_every > fault_every / 2 && k % fault_every < fault_every / 2 + 20 {
             stream_saturate(&mut s);
         }
         prev_sample = Some(s);
@@ -404,6 +417,9 @@ fn push_counted(pipe: &mut Estimator, s: &ImuSample, allocs: &mut u64) -> Result
     *allocs += crate::alloc_count::allocations() - a0;
     Ok(())
 }
+
+/// Kinds of fault the soak injects in turn (module docs).
+const FAULT_KINDS: u64 = 10;
 
 fn stream_saturate(s: &mut ImuSample) {
     s.acc_mps2[2] = 157.0;

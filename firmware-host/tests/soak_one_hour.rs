@@ -32,12 +32,17 @@ fn fault_soak_one_hour_flat_memory_no_allocations_faults_counted() {
         "RSS grew: {}",
         r["rss_growth_kib_after_warmup"]
     );
-    assert!(r["faults_injected"].as_u64().unwrap() >= 6);
+    // One fault every 5 simulated minutes, each of the ten kinds within the hour.
+    assert_eq!(r["faults_injected"].as_u64(), Some(12), "{r}");
     let c = &r["counters"];
-    assert!(c["dropped_non_finite"].as_u64().unwrap() >= 1, "{c}");
-    assert!(c["dropped_time_not_advancing"].as_u64().unwrap() >= 2, "{c}");
-    assert!(c["gaps"].as_u64().unwrap() >= 2, "{c}");
-    assert!(c["saturated_samples"].as_u64().unwrap() >= 20, "{c}");
+    let n = |k: &str| c[k].as_u64().unwrap_or_else(|| panic!("{k}: {c}"));
+    assert!(n("dropped_non_finite") >= 1 && n("dropped_out_of_range") >= 1, "{c}");
+    // The duplicate, the sample out of order, and the 19 samples before the restarted clock's
+    // new time base.
+    assert!(n("clock_jumps") >= 1 && n("dropped_time_not_advancing") >= 2 + 19, "{c}");
+    assert!(n("dropped_stamped_ahead") >= 1, "{c}");
+    assert!(n("gaps") >= 2 && n("dropped_after_gap") == n("gaps"), "{c}");
+    assert!(n("saturated_samples") >= 20, "{c}");
     assert!(c["windows"].as_u64().unwrap() > 2500, "{c}");
     assert!(r["final_position_error_m"].as_f64().unwrap().is_finite());
     let _ = std::fs::remove_dir_all(&out);

@@ -117,11 +117,6 @@ impl GapHold {
         self.held = Some(s);
     }
 
-    /// The sample held, if any.
-    pub fn held(&self) -> Option<&ImuSample> {
-        self.held.as_ref()
-    }
-
     /// The next sample comes at `t_ns`, with `last_t_ns` the last one taken: what the held
     /// sample was (it is no longer held).
     pub fn resolve(&mut self, t_ns: i64, last_t_ns: i64) -> HeldSample {
@@ -138,8 +133,9 @@ impl GapHold {
     }
 }
 
-/// Tells a clock that jumped back (a device that restarted its clock, or one sample stamped far
-/// ahead, after which every sample is behind it) from samples that are merely out of order: fed
+/// Tells a clock that jumped back (a device that restarted its clock, or samples stamped far ahead
+/// two or more in a row, after which every sample is behind them; one alone is [`GapHold`]'s)
+/// from samples that are merely out of order: fed
 /// each sample at or before the last one taken, it says when [`CLOCK_JUMP_SAMPLES`] of them in a
 /// row advance among themselves and are more than [`CLOCK_JUMP_MIN_S`] behind. The pipeline and
 /// the resampler then take the new time base instead of dropping every sample until the stream
@@ -194,7 +190,7 @@ mod tests {
         // 1000 s ahead, then the stream goes on 5 ms after the last sample taken: stamped ahead.
         h.hold(at(last + 1_000_000_000_000));
         assert_eq!(h.resolve(last + 5_000_000, last), HeldSample::StampedAhead(at(last + 1_000_000_000_000)));
-        assert!(h.held().is_none());
+        assert_eq!(h.resolve(last + 10_000_000, last), HeldSample::None, "no longer held");
         // 200 ms ahead, then 5 ms after it: a gap.
         h.hold(at(last + 200_000_000));
         assert_eq!(h.resolve(last + 205_000_000, last), HeldSample::AfterGap(at(last + 200_000_000)));

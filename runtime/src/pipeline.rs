@@ -19,15 +19,15 @@
 //! timestamp) and is dropped (`dropped_stamped_ahead`); otherwise it started a real gap, and is
 //! dropped as well (`dropped_after_gap`: one sample interval more of the gap), and the gap
 //! restarts the window at the next sample (the ring is cleared; propagation bridges the gap when
-//! the filter accepts it, otherwise the filter is re-initialised from its current state). A clock that jumps back (a
-//! device that restarted its clock) shows as a run of samples that advance among themselves but
-//! not past the last one taken: [`CLOCK_JUMP_SAMPLES`] of them, more than [`CLOCK_JUMP_MIN_S`]
-//! behind, and the pipeline takes the new time base (`ClockJump`: the filter re-initialised from
-//! its own state, the window restarted). A window whose time span is not the model's (a stream
-//! at another rate than the manifest's `rate_hz`) gives no update. A gyroscope that does not
-//! look like it reads rad/s
-//! (`crate::units`) is reported once (`GyroUnitsSuspect`). Filter faults are reported as events;
-//! poses are never non-finite.
+//! the filter accepts it, otherwise the filter is re-initialised from its current state).
+//! A clock that jumps back (a device that restarted its clock, or samples stamped far ahead two
+//! or more in a row) shows as a run of samples that advance among themselves but not past the
+//! last one taken: [`CLOCK_JUMP_SAMPLES`] of them, more than [`CLOCK_JUMP_MIN_S`] behind, and the
+//! pipeline takes the new time base (`ClockJump`: the filter re-initialised from its own state,
+//! the window restarted). A window whose time span is not the model's (a stream at another rate
+//! than the manifest's `rate_hz`) gives no update. A gyroscope that does not look like it reads
+//! rad/s (`crate::units`) is reported once (`GyroUnitsSuspect`). Filter faults are reported as
+//! events; poses are never non-finite.
 
 use nalgebra::{Matrix3, UnitQuaternion, Vector3};
 
@@ -283,7 +283,8 @@ pub struct PipelineCounters {
     pub clock_jumps: u64,
     /// Samples more than `max_gap_s` after the last one taken whose next sample came between
     /// the two (a glitched timestamp: [`crate::imu::GapHold`]), dropped. Taken, each would have
-    /// restarted the window and the filter and made a clock jump.
+    /// restarted the window (and past 100 ms the filter), and the samples after it would have
+    /// been behind it, dropped until the stream passed it or a clock jump.
     pub dropped_stamped_ahead: u64,
     /// Samples held as [`dropped_stamped_ahead`]'s are (more than `max_gap_s` after the last one
     /// taken) whose next sample did not come between the two: the first sample after a real gap,

@@ -726,6 +726,9 @@ pub fn print_summary(r: &ReplayReport) {
         "windows         {}   updates accepted {} (inflated {}) rejected {}",
         r.windows, r.updates_accepted, r.counters.updates_inflated, r.updates_rejected
     );
+    if let Some(line) = bad_input(&r.counters) {
+        println!("bad input       {line}");
+    }
     if r.zero_velocity == ZeroVelocityUse::On {
         println!(
             "zero-velocity   {} updates (rejected {}); network segment updates over a stance {} ({})",
@@ -742,6 +745,33 @@ pub fn print_summary(r: &ReplayReport) {
         r.mean_routing_weights[0], r.mean_routing_weights[1], r.mean_routing_weights[2], r.mean_routing_weights[3]
     );
     println!("real-time factor {:.0}x (one pipeline thread)", r.realtime_factor);
+}
+
+/// What the pipeline dropped or restarted on for bad input (README, "Bad input policy"), as a
+/// summary line; None when the stream had none.
+fn bad_input(c: &PipelineCounters) -> Option<String> {
+    let dropped = [
+        (c.dropped_non_finite, "non-finite"),
+        (c.dropped_out_of_range, "beyond any IMU's range"),
+        (c.dropped_time_not_advancing, "time not advancing"),
+        (c.dropped_stamped_ahead, "stamped ahead"),
+        (c.dropped_after_gap, "first after a gap"),
+    ];
+    let total: u64 = dropped.iter().map(|(n, _)| n).sum();
+    if total + c.gaps + c.clock_jumps == 0 {
+        return None;
+    }
+    let kinds: Vec<String> = dropped.iter().filter(|(n, _)| *n > 0).map(|(n, what)| format!("{n} {what}")).collect();
+    let plural = |n: u64, one: &str, many: &str| format!("{n} {}", if n == 1 { one } else { many });
+    let mut line = plural(total, "sample dropped", "samples dropped");
+    if !kinds.is_empty() {
+        line += &format!(" ({})", kinds.join(", "));
+    }
+    Some(format!(
+        "{line}; {}, {} (counters in metrics.json)",
+        plural(c.gaps, "gap", "gaps"),
+        plural(c.clock_jumps, "clock jump", "clock jumps")
+    ))
 }
 
 /// Sequence folders of a suite (each subfolder with `imu.csv` or `imu0/data.csv`), sorted.
@@ -764,6 +794,31 @@ mod tests {
     use super::*;
     use mosaic_runtime::pipeline::PendingWindow;
     use nalgebra::{UnitQuaternion, Vector3};
+
+    #[test]
+    fn bad_input_is_summed_up_only_when_there_was_some() {
+        assert_eq!(bad_input(&PipelineCounters::default()), None);
+        let c = PipelineCounters { dropped_stamped_ahead: 1, ..PipelineCounters::default() };
+        assert_eq!(
+            bad_input(&c).as_deref(),
+            Some("1 sample dropped (1 stamped ahead); 0 gaps, 0 clock jumps (counters in metrics.json)")
+        );
+        let c = PipelineCounters {
+            dropped_non_finite: 2,
+            dropped_time_not_advancing: 19,
+            dropped_after_gap: 1,
+            gaps: 1,
+            clock_jumps: 1,
+            ..PipelineCounters::default()
+        };
+        assert_eq!(
+            bad_input(&c).as_deref(),
+            Some(
+                "22 samples dropped (2 non-finite, 19 time not advancing, 1 first after a gap); 1 gap, 1 clock jump \
+                 (counters in metrics.json)"
+            )
+        );
+    }
 
     #[test]
     fn oracle_axes_parse_and_reject_what_is_not_an_axis() {

@@ -727,7 +727,7 @@ pub fn print_summary(r: &ReplayReport) {
         r.windows, r.updates_accepted, r.counters.updates_inflated, r.updates_rejected
     );
     if let Some(line) = bad_input(&r.counters) {
-        println!("bad input       {line}");
+        println!("bad input       {line} (counters in metrics.json)");
     }
     if r.zero_velocity == ZeroVelocityUse::On {
         println!(
@@ -748,8 +748,9 @@ pub fn print_summary(r: &ReplayReport) {
 }
 
 /// What the pipeline dropped or restarted on for bad input (README, "Bad input policy"), as a
-/// summary line; None when the stream had none.
-fn bad_input(c: &PipelineCounters) -> Option<String> {
+/// summary line; None when the stream had none. (`serve` adds its resampler's drops to the
+/// pipeline's.)
+pub fn bad_input(c: &PipelineCounters) -> Option<String> {
     let dropped = [
         (c.dropped_non_finite, "non-finite"),
         (c.dropped_out_of_range, "beyond any IMU's range"),
@@ -767,11 +768,7 @@ fn bad_input(c: &PipelineCounters) -> Option<String> {
     if !kinds.is_empty() {
         line += &format!(" ({})", kinds.join(", "));
     }
-    Some(format!(
-        "{line}; {}, {} (counters in metrics.json)",
-        plural(c.gaps, "gap", "gaps"),
-        plural(c.clock_jumps, "clock jump", "clock jumps")
-    ))
+    Some(format!("{line}; {}, {}", plural(c.gaps, "gap", "gaps"), plural(c.clock_jumps, "clock jump", "clock jumps")))
 }
 
 /// Sequence folders of a suite (each subfolder with `imu.csv` or `imu0/data.csv`), sorted.
@@ -799,10 +796,7 @@ mod tests {
     fn bad_input_is_summed_up_only_when_there_was_some() {
         assert_eq!(bad_input(&PipelineCounters::default()), None);
         let c = PipelineCounters { dropped_stamped_ahead: 1, ..PipelineCounters::default() };
-        assert_eq!(
-            bad_input(&c).as_deref(),
-            Some("1 sample dropped (1 stamped ahead); 0 gaps, 0 clock jumps (counters in metrics.json)")
-        );
+        assert_eq!(bad_input(&c).as_deref(), Some("1 sample dropped (1 stamped ahead); 0 gaps, 0 clock jumps"));
         let c = PipelineCounters {
             dropped_non_finite: 2,
             dropped_time_not_advancing: 19,
@@ -813,10 +807,7 @@ mod tests {
         };
         assert_eq!(
             bad_input(&c).as_deref(),
-            Some(
-                "22 samples dropped (2 non-finite, 19 time not advancing, 1 first after a gap); 1 gap, 1 clock jump \
-                 (counters in metrics.json)"
-            )
+            Some("22 samples dropped (2 non-finite, 19 time not advancing, 1 first after a gap); 1 gap, 1 clock jump")
         );
     }
 

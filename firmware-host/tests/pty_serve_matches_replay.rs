@@ -1090,6 +1090,8 @@ fn pty_serve_measures_the_rate_again_after_a_reconnect() {
     // serve warns.
     assert_eq!(c["clock_jumps"], 1, "{c}");
     assert!(stderr.contains("warning: the IMU's clock jumped back (1 so far"), "{stderr}");
+    let summed = format!("[serve] bad input: {} samples dropped (", c["dropped_time_not_advancing"]);
+    assert!(stderr.contains(&summed) && stderr.contains("; 0 gaps, 1 clock jump (counters"), "{stderr}");
     assert_eq!(c["windows_skipped_rate"], 0, "{c}");
     // Windows come every 1.25 s once 2.5 s have filled the ring: at most 15 from the first 20 s,
     // so the second stream gave some too.

@@ -549,3 +549,27 @@ fn fault_gyroscope_in_degrees_per_second_is_reported() {
         assert_eq!(p.gyro_units_problem().is_some(), caught, "carrier {carrier}: {:?}", p.gyro_units_problem());
     }
 }
+
+/// Every counter of bad input or of what it restarts is in the README's "Bad input policy", so
+/// that a new one is documented where a reader looks for it.
+#[test]
+fn every_bad_input_counter_is_in_the_readme_policy() {
+    let readme = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../README.md")).expect("README.md");
+    let start = readme.find("\n## Bad input policy").expect("the policy section");
+    let section = &readme[start..];
+    let section = &section[..section[1..].find("\n## ").map_or(section.len(), |e| e + 1)];
+    let counters = serde_json::to_value(mosaic_runtime::pipeline::PipelineCounters::default()).expect("counters");
+    let restarts = ["gaps", "clock_jumps", "filter_restarts", "filter_faults", "rejection_resets"];
+    let mut checked = 0;
+    for name in counters.as_object().expect("an object").keys() {
+        let about_bad_input = name.starts_with("dropped_")
+            || name.starts_with("windows_skipped_")
+            || name == "saturated_samples"
+            || restarts.contains(&name.as_str());
+        if about_bad_input {
+            checked += 1;
+            assert!(section.contains(&format!("`{name}`")), "`{name}` is not in the README's bad-input policy");
+        }
+    }
+    assert!(checked >= 14, "{checked} counters checked");
+}

@@ -14,8 +14,8 @@ use mosaic_runtime::metrics::{self, Metrics, TrajPoint};
 use mosaic_runtime::model::{ModelOptions, MosaicModel};
 use mosaic_runtime::onnx::OrtRuntime;
 use mosaic_runtime::pipeline::{default_filter_config, Pipeline, PipelineConfig, PipelineCounters, RoutingTally};
-use mosaic_runtime::resample::SAME_RATE_TOLERANCE;
-use mosaic_runtime::sequence::{GtState, Origin, Sequence};
+use mosaic_runtime::resample::ResampleCounters;
+use mosaic_runtime::sequence::{rates_differ, GtState, Origin, Sequence};
 use mosaic_runtime::units::GyroUnitsEvidence;
 use serde::Serialize;
 
@@ -481,10 +481,10 @@ fn carrier_index(opts: &ReplayOptions, seq: &Sequence) -> Result<usize> {
 /// that rate (median interval, Hz) and a note on stderr; None when it is at the model's rate.
 /// Shared by `replay`, `eval` and `adapt`.
 pub fn at_model_rate(seq: &Sequence, model_rate_hz: f64, max_gap_s: f64) -> Result<Option<(Sequence, f64)>> {
-    let resampled = seq.resampled_unless_at(model_rate_hz, max_gap_s)?;
+    let bases = seq.imu_time_bases(max_gap_s);
+    let resampled = seq.resampled_over(&bases, model_rate_hz, max_gap_s)?;
     if let Some((_, from)) = &resampled {
-        let bases = seq.imu_time_bases(max_gap_s);
-        if bases.iter().all(|b| (b.rate_hz / from - 1.0).abs() <= SAME_RATE_TOLERANCE) {
+        if !rates_differ(&bases, *from) {
             eprintln!("[{}] IMU at {from:.1} Hz, resampled onto the model's {model_rate_hz} Hz grid", seq.name);
         } else {
             let rates: Vec<String> =
@@ -726,7 +726,7 @@ pub fn print_summary(r: &ReplayReport) {
         "windows         {}   updates accepted {} (inflated {}) rejected {}",
         r.windows, r.updates_accepted, r.counters.updates_inflated, r.updates_rejected
     );
-    if let Some(line) = bad_input(&r.counters) {
+    if let Some(line) = bad_input(&r.counters, None) {
         println!("bad input       {line} (counters in metrics.json)");
     }
     if r.zero_velocity == ZeroVelocityUse::On {
@@ -748,15 +748,17 @@ pub fn print_summary(r: &ReplayReport) {
 }
 
 /// What the pipeline dropped or restarted on for bad input (README, "Bad input policy"), as a
-/// summary line; None when the stream had none. (`serve` adds its resampler's drops to the
-/// pipeline's.)
-pub fn bad_input(c: &PipelineCounters) -> Option<String> {
+/// summary line; None when the stream had none. A resampler in front of it (`serve
+/// --imu-rate-hz`) drops input samples, the pipeline grid samples, so its drops are added; a gap
+/// or a clock jump in the input reaches the pipeline too, so those are the pipeline's.
+pub fn bad_input(c: &PipelineCounters, resampler: Option<&ResampleCounters>) -> Option<String> {
+    let r = resampler.copied().unwrap_or_default();
     let dropped = [
-        (c.dropped_non_finite, "non-finite"),
-        (c.dropped_out_of_range, "beyond any IMU's range"),
-        (c.dropped_time_not_advancing, "time not advancing"),
-        (c.dropped_stamped_ahead, "stamped ahead"),
-        (c.dropped_after_gap, "first after a gap"),
+        (c.dropped_non_finite + r.dropped_non_finite, "non-finite"),
+        (c.dropped_out_of_range + r.dropped_out_of_range, "beyond any IMU's range"),
+        (c.dropped_time_not_advancing + r.dropped_time_not_advancing, "time not advancing"),
+        (c.dropped_stamped_ahead + r.dropped_stamped_ahead, "stamped ahead"),
+        (c.dropped_after_gap + r.dropped_after_gap, "first after a gap"),
     ];
     let total: u64 = dropped.iter().map(|(n, _)| n).sum();
     if total + c.gaps + c.clock_jumps == 0 {
@@ -794,9 +796,9 @@ mod tests {
 
     #[test]
     fn bad_input_is_summed_up_only_when_there_was_some() {
-        assert_eq!(bad_input(&PipelineCounters::default()), None);
+        assert_eq!(bad_input(&PipelineCounters::default(), None), None);
         let c = PipelineCounters { dropped_stamped_ahead: 1, ..PipelineCounters::default() };
-        assert_eq!(bad_input(&c).as_deref(), Some("1 sample dropped (1 stamped ahead); 0 gaps, 0 clock jumps"));
+        assert_eq!(bad_input(&c, None).as_deref(), Some("1 sample dropped (1 stamped ahead); 0 gaps, 0 clock jumps"));
         let c = PipelineCounters {
             dropped_non_finite: 2,
             dropped_time_not_advancing: 19,
@@ -806,7 +808,7 @@ mod tests {
             ..PipelineCounters::default()
         };
         assert_eq!(
-            bad_input(&c).as_deref(),
+            bad_input(&c, None).as_deref(),
             Some("22 samples dropped (2 non-finite, 19 time not advancing, 1 first after a gap); 1 gap, 1 clock jump")
         );
     }

@@ -1042,17 +1042,7 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
             "[serve] {} poses, {} windows, updates accepted {}, zero-velocity updates {} (segments left to them {}), {}",
             n, c.windows, c.updates_accepted, c.zero_velocity_accepted, c.segments_skipped_still, net.status()
         );
-        // The resampler drops input samples, the pipeline grid samples; a gap or a clock jump in
-        // the input reaches the pipeline too, so those are the pipeline's.
-        let mut dropped = c;
-        if let Some(r) = resampler.as_ref().map(Resampler::counters) {
-            dropped.dropped_non_finite += r.dropped_non_finite;
-            dropped.dropped_out_of_range += r.dropped_out_of_range;
-            dropped.dropped_time_not_advancing += r.dropped_time_not_advancing;
-            dropped.dropped_stamped_ahead += r.dropped_stamped_ahead;
-            dropped.dropped_after_gap += r.dropped_after_gap;
-        }
-        if let Some(line) = crate::replay::bad_input(&dropped) {
+        if let Some(line) = crate::replay::bad_input(&c, resampler.as_ref().map(Resampler::counters).as_ref()) {
             eprintln!("[serve] bad input: {line} (counters in --stats-json)");
         }
     }

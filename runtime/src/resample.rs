@@ -528,10 +528,15 @@ mod tests {
         assert!((rms - 0.5f64.sqrt()).abs() < 0.01, "20 Hz passes: rms {rms}");
     }
 
+    /// Sample `i` of a still IMU at 400 Hz.
+    fn still_400_hz(i: i64) -> ImuSample {
+        ImuSample::new(i * 2_500_000, [0.0, 0.0, 9.81], [0.0, 0.0, 0.0])
+    }
+
     #[test]
     fn bad_samples_are_dropped_and_a_gap_restarts() {
         let mut r = Resampler::new(400.0, 200.0, 0.05).unwrap();
-        let s = |i: i64| ImuSample::new(i * 2_500_000, [0.0, 0.0, 9.81], [0.0, 0.0, 0.0]);
+        let s = still_400_hz;
         let mut n = 0;
         for i in 0..400 {
             n += r.push(&s(i)).len();
@@ -558,7 +563,7 @@ mod tests {
     #[test]
     fn a_reading_beyond_any_imu_range_is_dropped_before_the_low_pass() {
         let mut r = Resampler::new(400.0, 200.0, 0.05).unwrap();
-        let s = |i: i64| ImuSample::new(i * 2_500_000, [0.0, 0.0, 9.81], [0.0, 0.0, 0.0]);
+        let s = still_400_hz;
         let mut out = Vec::new();
         for i in 0..800 {
             let mut x = s(i);
@@ -578,7 +583,7 @@ mod tests {
     fn a_clock_that_jumps_back_restarts_on_the_new_time_base() {
         use crate::imu::CLOCK_JUMP_SAMPLES;
         let mut r = Resampler::new(400.0, 200.0, 0.05).unwrap();
-        let s = |i: i64| ImuSample::new(i * 2_500_000, [0.0, 0.0, 9.81], [0.0, 0.0, 0.0]);
+        let s = still_400_hz;
         for i in 0..400 {
             r.push(&s(i));
         }
@@ -612,7 +617,7 @@ mod tests {
     #[test]
     fn a_sample_stamped_ahead_is_dropped_alone() {
         let mut r = Resampler::new(400.0, 200.0, 0.05).unwrap();
-        let s = |i: i64| ImuSample::new(i * 2_500_000, [0.0, 0.0, 9.81], [0.0, 0.0, 0.0]);
+        let s = still_400_hz;
         let mut out = Vec::new();
         for i in 0..800 {
             // Samples 300 and 500 stamped ahead, by 1000 s and by 0.3 s.

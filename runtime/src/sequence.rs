@@ -32,6 +32,12 @@ pub struct TimeBase {
     pub rate_hz: f64,
 }
 
+/// Whether `bases` ([`Sequence::imu_time_bases`]) are at different rates: one more than
+/// [`SAME_RATE_TOLERANCE`] off the whole sequence's median rate `whole_hz`.
+pub fn rates_differ(bases: &[TimeBase], whole_hz: f64) -> bool {
+    bases.iter().any(|b| (b.rate_hz / whole_hz - 1.0).abs() > SAME_RATE_TOLERANCE)
+}
+
 /// The rate of `imu` from its median interval, Hz (None without an advancing interval).
 fn median_rate_hz(imu: &[ImuSample]) -> Option<(f64, usize)> {
     let mut dt: Vec<i64> = imu.windows(2).map(|w| w[1].t_ns - w[0].t_ns).filter(|d| *d > 0).collect();
@@ -222,10 +228,20 @@ impl Sequence {
     /// apart), each is resampled from its own rate, or left as it is when at `rate_hz`, as
     /// `serve --imu-rate-hz auto` did live; the rate returned is then the whole sequence's median.
     pub fn resampled_unless_at(&self, rate_hz: f64, max_gap_s: f64) -> Result<Option<(Self, f64)>, Error> {
+        self.resampled_over(&self.imu_time_bases(max_gap_s), rate_hz, max_gap_s)
+    }
+
+    /// [`Sequence::resampled_unless_at`] with its time bases, as [`Sequence::imu_time_bases`]
+    /// gives them, already at hand.
+    pub fn resampled_over(
+        &self,
+        bases: &[TimeBase],
+        rate_hz: f64,
+        max_gap_s: f64,
+    ) -> Result<Option<(Self, f64)>, Error> {
         let Some(from) = self.imu_rate_hz() else { return Ok(None) };
-        let bases = self.imu_time_bases(max_gap_s);
-        if bases.iter().any(|b| (b.rate_hz / from - 1.0).abs() > SAME_RATE_TOLERANCE) {
-            return self.resampled_by_time_base(&bases, rate_hz, max_gap_s).map(|seq| Some((seq, from)));
+        if rates_differ(bases, from) {
+            return self.resampled_by_time_base(bases, rate_hz, max_gap_s).map(|seq| Some((seq, from)));
         }
         let resampler = Resampler::unless_at(from, rate_hz, max_gap_s);
         let Some(mut r) = resampler.map_err(|e| Error::Config(format!("{}: {e}", self.name)))? else { return Ok(None) };

@@ -23,7 +23,7 @@ use mosaic_runtime::ekf::StaticInitProblem;
 use mosaic_runtime::imu::ImuSample;
 use mosaic_runtime::inference_worker::{InferenceWorker, Submit, WorkerCounters};
 use mosaic_runtime::pipeline::{InitialState, Pipeline, PipelineConfig, PipelineCounters, PoseEstimate, RoutingTally};
-use mosaic_runtime::resample::{RateProbe, Resampler, MAX_INPUT_HZ, PROBE_INTERVALS};
+use mosaic_runtime::resample::{RateProbe, ResampleCounters, Resampler, MAX_INPUT_HZ, PROBE_INTERVALS};
 
 use crate::emulate::WireProtocol;
 use crate::replay::{open_model, write_tum_line, FilterFlags, ReplayOptions, TUM_HEADER};
@@ -473,14 +473,8 @@ struct SetupWarnings {
 }
 
 impl SetupWarnings {
-    fn check(
-        &mut self,
-        pipe: &Pipeline,
-        s: &crate::serial::SourceStats,
-        model_rate_hz: f64,
-        resampler: Option<&Resampler>,
-    ) {
-        if let (false, Some(r)) = (self.given_rate, resampler) {
+    fn check(&mut self, pipe: &Pipeline, s: &crate::serial::SourceStats, model_rate_hz: f64, resampling: &Resampling) {
+        if let (false, Some(r)) = (self.given_rate, &resampling.current) {
             let c = r.counters();
             if c.samples_in >= 200 && c.intervals_off_rate > c.samples_in / 2 {
                 self.given_rate = true;
@@ -512,7 +506,7 @@ impl SetupWarnings {
                  from its own state (counter clock_jumps)"
             );
         }
-        let ahead = pipe.counters().dropped_stamped_ahead + resampler.map_or(0, |r| r.counters().dropped_stamped_ahead);
+        let ahead = pipe.counters().dropped_stamped_ahead + resampling.totals().map_or(0, |r| r.dropped_stamped_ahead);
         if !self.stamped_ahead && ahead > 0 {
             self.stamped_ahead = true;
             eprintln!(
@@ -626,6 +620,38 @@ impl AutoRate {
     }
 }
 
+/// The resampler for the stream's current rate, and the counts of those it replaced:
+/// `--imu-rate-hz auto` measures the rate again after each reconnect, and a device back at
+/// another rate gets another resampler (or none at the model's rate).
+#[derive(Default)]
+struct Resampling {
+    current: Option<Resampler>,
+    /// The replaced resamplers' counts, summed; None while none was replaced.
+    replaced: Option<ResampleCounters>,
+}
+
+impl Resampling {
+    /// The resampler from now on (None: the stream is used as it comes).
+    fn replace(&mut self, next: Option<Resampler>) {
+        if let Some(r) = self.current.take() {
+            self.replaced.get_or_insert_with(ResampleCounters::default).add(&r.counters());
+        }
+        self.current = next;
+    }
+
+    /// The run's counts over every resampler it had; None when it had none.
+    fn totals(&self) -> Option<ResampleCounters> {
+        let mut sum = match (&self.current, self.replaced) {
+            (None, None) => return None,
+            (_, replaced) => replaced.unwrap_or_default(),
+        };
+        if let Some(r) = &self.current {
+            sum.add(&r.counters());
+        }
+        Some(sum)
+    }
+}
+
 /// The resampler for `--imu-rate-hz`, or none when the stream is at the model's rate
 /// ([`Resampler::unless_at`]).
 fn resampler_for(rate: f64, model_rate_hz: f64, max_gap_s: f64) -> Result<Option<Resampler>> {
@@ -658,8 +684,9 @@ struct StatsDoc<'a> {
     pipeline: PipelineCounters,
     worker: Option<WorkerCounters>,
     source: crate::serial::SourceStats,
-    /// With `--imu-rate-hz`.
-    resampler: Option<mosaic_runtime::resample::ResampleCounters>,
+    /// With `--imu-rate-hz`: summed over the run's resamplers (after a reconnect at another
+    /// rate, `auto` replaces the resampler).
+    resampler: Option<ResampleCounters>,
     /// Why the gyroscope does not look like rad/s, when the pipeline said so.
     gyro_units_suspect: Option<mosaic_runtime::units::GyroUnitsEvidence>,
     /// Windows the router weighed, their mean weights (vehicle, pedestrian, quadruped, drone;
@@ -732,10 +759,14 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
     args.filter.apply_zero_velocity(&mut cfg);
     let model_rate_hz = cfg.model_rate_hz;
     let max_gap_s = cfg.max_gap_s;
-    let (mut resampler, mut auto_rate) = match args.imu_rate_hz {
-        None => (None, None),
-        Some(ImuRate::Hz(rate)) => (resampler_for(rate, model_rate_hz, max_gap_s)?, None),
-        Some(ImuRate::Auto) => (None, Some(AutoRate::new())),
+    let mut resampling = Resampling::default();
+    let mut auto_rate = match args.imu_rate_hz {
+        None => None,
+        Some(ImuRate::Hz(rate)) => {
+            resampling.replace(resampler_for(rate, model_rate_hz, max_gap_s)?);
+            None
+        }
+        Some(ImuRate::Auto) => Some(AutoRate::new()),
     };
     // With `auto`: the rate measured first (measured again after each reconnect).
     let mut measured_rate: Option<f64> = None;
@@ -845,6 +876,9 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
                     while crate::stop::requested().is_none() {
                         match src.reconnect() {
                             Ok(()) => {
+                                if let Some(r) = recorder.as_mut() {
+                                    r.reconnected();
+                                }
                                 if args.imu_rate_hz == Some(ImuRate::Auto) {
                                     // The device may have come back at another rate (another
                                     // unit, or one configured afresh): measured again.
@@ -870,7 +904,7 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
             measured_rate.get_or_insert(rate);
             if rate > MAX_INPUT_HZ {
                 // Not resampled: the pipeline's rate check then skips the windows and says so.
-                resampler = None;
+                resampling.replace(None);
                 eprintln!(
                     "\n[serve] warning: --imu-rate-hz auto: {rate} Hz is faster than any IMU (over \
                      {MAX_INPUT_HZ} Hz): the timestamps must be in ns (microseconds read as ns give 1000 \
@@ -878,20 +912,20 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
                 );
             } else {
                 if let Some(r) = recorder.as_mut() {
+                    r.measured_rate(rate);
                     match first_rate {
-                        None => r.measured_rate(rate),
                         Some(first) if (rate / first - 1.0).abs() > mosaic_runtime::resample::SAME_RATE_TOLERANCE => {
                             eprintln!(
-                                "[serve] warning: the recording now holds samples at {first} and {rate} Hz; its \
-                                 meta.json says {first} Hz (mosaic replay and adapt resample each time base from \
-                                 its own rate)"
+                                "[serve] note: the recording now holds samples at {first} and {rate} Hz (its \
+                                 meta.json lists each connection's rate under measured_rates; mosaic replay and \
+                                 adapt resample each time base from its own rate)"
                             );
                         }
-                        Some(_) => {}
+                        _ => {}
                     }
                 }
-                resampler = resampler_for(rate, model_rate_hz, max_gap_s)?;
-                if resampler.is_none() {
+                resampling.replace(resampler_for(rate, model_rate_hz, max_gap_s)?);
+                if resampling.current.is_none() {
                     eprintln!("[serve] the {rate} Hz stream is the model's rate: used as it comes");
                 }
             }
@@ -901,7 +935,7 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
         }
         // The sample as it came, or the model-grid samples it completes.
         let (one, resampled);
-        let grid: &[ImuSample] = match resampler.as_mut() {
+        let grid: &[ImuSample] = match resampling.current.as_mut() {
             Some(r) => {
                 resampled = r.push(&sample);
                 &resampled
@@ -958,7 +992,7 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
             last_status = Instant::now();
             let s = src.stats();
             let c = pipe.counters();
-            warnings.check(&pipe, &s, model_rate_hz, resampler.as_ref());
+            warnings.check(&pipe, &s, model_rate_hz, &resampling);
             let init_problem = pipe.init_problem();
             if args.quiet {
                 continue;
@@ -993,7 +1027,7 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
         );
     }
     // A stream shorter than a status period still gets its warnings.
-    warnings.check(&pipe, &src.stats(), model_rate_hz, resampler.as_ref());
+    warnings.check(&pipe, &src.stats(), model_rate_hz, &resampling);
     // A result still in flight when the stream ended is not applied: no sample follows it.
     net.finish();
     if let Some(o) = &online {
@@ -1027,7 +1061,7 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
             pipeline: c,
             worker: net.worker_counters(),
             source: src.stats(),
-            resampler: resampler.as_ref().map(Resampler::counters),
+            resampler: resampling.totals(),
             gyro_units_suspect: pipe.gyro_units_problem(),
             routing_windows: routing.windows,
             mean_routing_weights: routing.mean_weights(),
@@ -1042,7 +1076,7 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
             "[serve] {} poses, {} windows, updates accepted {}, zero-velocity updates {} (segments left to them {}), {}",
             n, c.windows, c.updates_accepted, c.zero_velocity_accepted, c.segments_skipped_still, net.status()
         );
-        if let Some(line) = crate::replay::bad_input(&c, resampler.as_ref().map(Resampler::counters).as_ref()) {
+        if let Some(line) = crate::replay::bad_input(&c, resampling.totals().as_ref()) {
             eprintln!("[serve] bad input: {line} (counters in --stats-json)");
         }
     }

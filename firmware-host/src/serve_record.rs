@@ -5,8 +5,9 @@
 //! Every sample is recorded as it came off the wire, before any resampling and whatever the
 //! pipeline later does with it (a NaN, a repeated timestamp or a gap is kept, so the replay meets
 //! it as serve did). `DIR/imu.csv` is in the canonical columns (`docs/contracts.md`) at the IMU's
-//! own rate and timestamps; `DIR/meta.json` names the carrier, the rate, the port and protocol,
-//! and with `--init-state` the state the filter started from (`"init": "given"`), so that
+//! own rate and timestamps; `DIR/meta.json` names the carrier, the rate (with `--imu-rate-hz
+//! auto`, each rate measured and the recorded sample it holds from: a device that reconnects at
+//! another rate gives two), the port and protocol, and with `--init-state` the state the filter started from (`"init": "given"`), so that
 //! `mosaic replay --seq DIR` starts as serve did. A 200 Hz stream served with `--inline` then
 //! replays to serve's trajectory bit for bit.
 //!
@@ -40,8 +41,12 @@ enum Record {
     Sample(ImuSample),
     /// The filter started from this state (`--init-state`, resolved at the first sample).
     Initial(InitialState),
-    /// The stream's rate as measured (`--imu-rate-hz auto`), Hz.
-    Rate(f64),
+    /// The stream's rate as measured (`--imu-rate-hz auto`), Hz, from this recorded sample on
+    /// (0-based row of `imu.csv`: the first sample of the connection it was measured on).
+    Rate {
+        hz: f64,
+        from_sample: u64,
+    },
 }
 
 /// What the recording is of, for its `meta.json`.
@@ -50,7 +55,7 @@ pub struct RecordSource {
     pub carrier: String,
     pub gravity_mps2: f64,
     /// The IMU's rate, Hz: as given (`--imu-rate-hz`), else the model's; with `auto`, None until
-    /// measured.
+    /// measured, then the first rate measured.
     pub rate_hz: Option<f64>,
     pub port: String,
     pub protocol: String,
@@ -80,6 +85,15 @@ pub struct Recorder {
     samples: u64,
     dropped_full: u64,
     dropped_writer_stopped: u64,
+    /// The recorded sample the current connection's samples start at.
+    connection_from: u64,
+}
+
+/// One rate measured by `--imu-rate-hz auto`: Hz, from this recorded sample on.
+#[derive(Debug, Clone, Copy, serde::Serialize)]
+struct MeasuredRate {
+    from_sample: u64,
+    rate_hz: f64,
 }
 
 /// `meta.json` for the recording so far.
@@ -89,12 +103,14 @@ fn meta(
     init: InitMode,
     first_last: Option<(i64, i64)>,
     samples: u64,
+    rates: &[MeasuredRate],
 ) -> serde_json::Value {
     let name = dir.file_name().map_or_else(|| "serve_record".to_string(), |n| n.to_string_lossy().into_owned());
     serde_json::json!({
         "name": name,
         "carrier": src.carrier,
         "rate_hz": src.rate_hz,
+        "measured_rates": rates,
         "gravity_mps2": src.gravity_mps2,
         "duration_s": first_last.map(|(a, b)| (b - a) as f64 * 1e-9),
         "path_length_m": null,
@@ -133,6 +149,7 @@ fn write_loop(dir: PathBuf, mut src: RecordSource, mut init: InitMode, rx: Recei
         std::fs::OpenOptions::new().append(true).open(&path).with_context(|| format!("opening {}", path.display()))?;
     let mut out = std::io::BufWriter::with_capacity(1 << 16, file);
     let (mut first_last, mut samples) = (None::<(i64, i64)>, 0u64);
+    let mut rates: Vec<MeasuredRate> = Vec::new();
     let meta_path = dir.join("meta.json");
     for r in rx {
         match r {
@@ -146,13 +163,16 @@ fn write_loop(dir: PathBuf, mut src: RecordSource, mut init: InitMode, rx: Recei
             }
             Record::Initial(state) => {
                 init = InitMode::Given(state);
-                write_json_atomically(&meta_path, &meta(&dir, &src, init, first_last, samples))?;
+                write_json_atomically(&meta_path, &meta(&dir, &src, init, first_last, samples, &rates))?;
             }
-            Record::Rate(hz) => src.rate_hz = Some(hz),
+            Record::Rate { hz, from_sample } => {
+                src.rate_hz.get_or_insert(hz);
+                rates.push(MeasuredRate { from_sample, rate_hz: hz });
+            }
         }
     }
     out.flush().with_context(|| format!("writing {}", path.display()))?;
-    write_json_atomically(&meta_path, &meta(&dir, &src, init, first_last, samples))
+    write_json_atomically(&meta_path, &meta(&dir, &src, init, first_last, samples, &rates))
 }
 
 impl Recorder {
@@ -176,7 +196,7 @@ impl Recorder {
         std::fs::write(&imu, "t_ns,acc_x_mps2,acc_y_mps2,acc_z_mps2,gyro_x_rps,gyro_y_rps,gyro_z_rps\n")
             .with_context(|| format!("--record: writing {}", imu.display()))?;
         let init = init.map_or(InitMode::Static, InitMode::Given);
-        write_json_atomically(&dir.join("meta.json"), &meta(dir, &source, init, None, 0))?;
+        write_json_atomically(&dir.join("meta.json"), &meta(dir, &source, init, None, 0, &[]))?;
         let (tx, rx) = sync_channel(CHANNEL);
         let d = dir.to_path_buf();
         let writer = std::thread::Builder::new()
@@ -194,6 +214,7 @@ impl Recorder {
             samples: 0,
             dropped_full: 0,
             dropped_writer_stopped: 0,
+            connection_from: 0,
         })
     }
 
@@ -226,9 +247,17 @@ impl Recorder {
         let _ = self.send(Record::Initial(*s));
     }
 
-    /// The stream's rate as measured (`--imu-rate-hz auto`).
+    /// The source reconnected: the samples from now on are of the next connection (whose rate
+    /// `auto` measures again).
+    pub fn reconnected(&mut self) {
+        self.connection_from = self.samples;
+    }
+
+    /// The rate of the current connection as measured (`--imu-rate-hz auto`): `meta.json`'s
+    /// `measured_rates` gets it from the connection's first recorded sample on, and its `rate_hz`
+    /// is the first one measured.
     pub fn measured_rate(&mut self, hz: f64) {
-        let _ = self.send(Record::Rate(hz));
+        let _ = self.send(Record::Rate { hz, from_sample: self.connection_from });
     }
 
     /// Closes the channel and waits for the writer to write everything and `meta.json`.
@@ -326,11 +355,42 @@ mod tests {
         let m: serde_json::Value =
             serde_json::from_str(&std::fs::read_to_string(dir.join("meta.json")).unwrap()).unwrap();
         assert_eq!((m["rate_hz"].as_f64(), m["samples"].as_u64()), (Some(400.0), Some(500)), "{m}");
+        assert_eq!(m["measured_rates"], serde_json::json!([{"from_sample": 0, "rate_hz": 400.0}]), "{m}");
         assert_eq!(m["source"]["files"][0], "/dev/ttyUSB0", "{m}");
         let Err(again) = Recorder::start(&dir, source(), None, || {}) else {
             panic!("a second recording was not refused")
         };
         assert!(again.to_string().contains("holds a recording already"), "{again}");
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    /// A device that reconnects at another rate: meta.json lists each connection's rate from
+    /// its first recorded sample, measured after some of its samples came, and keeps the first
+    /// as `rate_hz`.
+    #[test]
+    fn each_connections_rate_is_listed_from_its_first_sample() {
+        let dir = std::env::temp_dir().join(format!("mosaic-record-unit-rates-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let mut r = Recorder::start(&dir, source(), None, || {}).unwrap();
+        let still = |t_ns: i64| ImuSample::new(t_ns, [0.0, 0.0, 9.81], [0.0; 3]);
+        for i in 0..300_i64 {
+            r.sample(&still(i * 2_500_000));
+            if i == 250 {
+                r.measured_rate(400.0);
+            }
+        }
+        r.reconnected();
+        for i in 0..300_i64 {
+            r.sample(&still(i * 5_000_000));
+            if i == 250 {
+                r.measured_rate(200.0);
+            }
+        }
+        assert_eq!(r.finish().error, None);
+        let m: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(dir.join("meta.json")).unwrap()).unwrap();
+        let listed = serde_json::json!([{"from_sample": 0, "rate_hz": 400.0}, {"from_sample": 300, "rate_hz": 200.0}]);
+        assert_eq!((&m["measured_rates"], m["rate_hz"].as_f64()), (&listed, Some(400.0)), "{m}");
         let _ = std::fs::remove_dir_all(&dir);
     }
 

@@ -1030,10 +1030,11 @@ fn pty_serve_stopped_by_a_signal_completes_its_outputs() {
 }
 
 /// `--imu-rate-hz auto` measures the rate again after a reconnect: the port (a symlink, repointed
-/// meanwhile) comes back as a 400 Hz IMU whose clock restarted, after 20 s of a 200 Hz one. Serve
-/// measures 400 Hz, resamples it, takes the new time base, and every window of the second stream
-/// has the model's span. Its recording, replayed, resamples the second stream from its own rate
-/// too, and gives the same windows.
+/// meanwhile) comes back as a 200 Hz IMU whose clock restarted, after 10 s of a 400 Hz one. Serve
+/// resamples the first stream, measures 200 Hz on the second and takes it as it comes on its new
+/// time base; every window has the model's span. The statistics keep the first stream's
+/// resampler counts, and the recording's meta.json lists both rates. The recording, replayed,
+/// resamples each stream from its own rate too, and gives the same windows.
 #[test]
 fn pty_serve_measures_the_rate_again_after_a_reconnect() {
     let (dir, slow) = euroc_20s("mosaic-pty-serve-rerate");
@@ -1047,7 +1048,7 @@ fn pty_serve_measures_the_rate_again_after_a_reconnect() {
         std::os::unix::fs::symlink(pty, &tmp).unwrap();
         std::fs::rename(&tmp, &port).unwrap();
     };
-    let (mut first, pty) = emulate(&slow, "postcard", "0");
+    let (mut first, pty) = emulate(&fast, "postcard", "0");
     point_at(&pty);
     let (stats, rec) = (dir.join("stats.json"), dir.join("rec"));
     let mut serve = mosaic()
@@ -1066,7 +1067,7 @@ fn pty_serve_measures_the_rate_again_after_a_reconnect() {
         let _ = serve.kill();
         panic!("serve did not see the first stream end: {}", out.stderr);
     }
-    let (mut second, pty) = emulate(&fast, "postcard", "0");
+    let (mut second, pty) = emulate(&slow, "postcard", "0");
     point_at(&pty);
     let ok = out.until(120, |o, l| reconnecting(o, l) == 2);
     let _ = second.wait();
@@ -1077,11 +1078,13 @@ fn pty_serve_measures_the_rate_again_after_a_reconnect() {
     assert!(ok && ended && status.success(), "serve ({status}): {stderr}");
     let at_200 = stderr.find("auto: the IMU's timestamps give 200 Hz").unwrap_or_else(|| panic!("{stderr}"));
     let at_400 = stderr.find("auto: the IMU's timestamps give 400 Hz").unwrap_or_else(|| panic!("{stderr}"));
-    assert!(at_200 < at_400, "{stderr}");
+    assert!(at_400 < at_200, "{stderr}");
     assert!(stderr.contains("the 400 Hz stream is low-passed at 90 Hz"), "{stderr}");
+    assert!(stderr.contains("the 200 Hz stream is the model's rate: used as it comes"), "{stderr}");
     let doc: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&stats).unwrap()).unwrap();
     let (c, r) = (&doc["pipeline"], &doc["resampler"]);
-    // The resampler is the second stream's: all of its 4,000 samples, no clock jump of its own.
+    // The resampler was the first stream's, replaced at the reconnect: its 4,000 samples are
+    // still counted, with no clock jump of its own.
     assert_eq!((r["samples_in"].as_u64(), r["clock_jumps"].as_u64()), (Some(4000), Some(0)), "{r}");
     let grid = r["samples_out"].as_u64().unwrap();
     assert!(grid.abs_diff(2000) <= 2, "{r}");
@@ -1105,7 +1108,11 @@ fn pty_serve_measures_the_rate_again_after_a_reconnect() {
         .unwrap();
     let replay_err = String::from_utf8_lossy(&replay.stderr);
     assert!(replay.status.success(), "replay: {replay_err}");
-    assert!(replay_err.contains("200.0 Hz from sample 0, 400.0 Hz from sample 4000"), "{replay_err}");
+    assert!(replay_err.contains("400.0 Hz from sample 0, 200.0 Hz from sample 4000"), "{replay_err}");
+    let meta: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(rec.join("meta.json")).unwrap()).unwrap();
+    let rates = serde_json::json!([{"from_sample": 0, "rate_hz": 400.0}, {"from_sample": 4000, "rate_hz": 200.0}]);
+    assert_eq!(meta["measured_rates"], rates, "{meta}");
     let m: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("metrics.json")).unwrap()).unwrap();
     let rc = &m["counters"];

@@ -93,6 +93,36 @@ pub struct ResampleCounters {
     pub intervals_off_rate: u64,
 }
 
+impl ResampleCounters {
+    /// Adds `other`'s counts to these: the totals of a run whose input changed rate, and with it
+    /// its resampler (`mosaic serve --imu-rate-hz auto` after a reconnect).
+    pub fn add(&mut self, other: &ResampleCounters) {
+        // Destructured, so that a counter added to the struct cannot be left out here.
+        let ResampleCounters {
+            samples_in,
+            samples_out,
+            dropped_non_finite,
+            dropped_out_of_range,
+            dropped_time_not_advancing,
+            dropped_stamped_ahead,
+            dropped_after_gap,
+            clock_jumps,
+            gaps,
+            intervals_off_rate,
+        } = *other;
+        self.samples_in += samples_in;
+        self.samples_out += samples_out;
+        self.dropped_non_finite += dropped_non_finite;
+        self.dropped_out_of_range += dropped_out_of_range;
+        self.dropped_time_not_advancing += dropped_time_not_advancing;
+        self.dropped_stamped_ahead += dropped_stamped_ahead;
+        self.dropped_after_gap += dropped_after_gap;
+        self.clock_jumps += clock_jumps;
+        self.gaps += gaps;
+        self.intervals_off_rate += intervals_off_rate;
+    }
+}
+
 /// One second-order section, transposed direct form II, `a0 = 1`.
 #[derive(Debug, Clone, Copy, PartialEq)]
 struct Biquad {
@@ -526,6 +556,25 @@ mod tests {
         let (_, out) = run(1000.0, 5.0, |t| (2.0 * core::f64::consts::PI * 20.0 * t).sin());
         let rms = (out[100..].iter().map(|s| s.acc_mps2[0].powi(2)).sum::<f64>() / (out.len() - 100) as f64).sqrt();
         assert!((rms - 0.5f64.sqrt()).abs() < 0.01, "20 Hz passes: rms {rms}");
+    }
+
+    #[test]
+    fn counters_add_field_by_field() {
+        let counts = |k: u64| ResampleCounters {
+            samples_in: k,
+            samples_out: 2 * k,
+            dropped_non_finite: 3 * k,
+            dropped_out_of_range: 4 * k,
+            dropped_time_not_advancing: 5 * k,
+            dropped_stamped_ahead: 6 * k,
+            dropped_after_gap: 7 * k,
+            clock_jumps: 8 * k,
+            gaps: 9 * k,
+            intervals_off_rate: 10 * k,
+        };
+        let mut sum = counts(1);
+        sum.add(&counts(100));
+        assert_eq!(sum, counts(101));
     }
 
     /// Sample `i` of a still IMU at 400 Hz.

@@ -172,7 +172,8 @@ MosaicPipeline *mosaic_pipeline_open(const MosaicOptions *options);
  * a reading beyond any IMU's range, a timestamp that does not advance) are dropped and counted,
  * not errors. A sample more than 50 ms after the one before is held until the next one and
  * dropped either way: stamped ahead when the next one comes between the two
- * (counters.dropped_stamped_ahead), else the first after a gap (counters.dropped_after_gap). */
+ * (counters.dropped_stamped_ahead), else the first after a gap (counters.dropped_after_gap).
+ * While one is held, counters.held_unresolved is 1. */
 int mosaic_pipeline_push(MosaicPipeline *pipeline, int64_t t_ns, const double acc_mps2[3],
                          const double gyro_rps[3], MosaicPose *out);
 

@@ -761,7 +761,8 @@ pub fn bad_input(c: &PipelineCounters, resampler: Option<&ResampleCounters>) -> 
         (c.dropped_after_gap + r.dropped_after_gap, "first after a gap"),
     ];
     let total: u64 = dropped.iter().map(|(n, _)| n).sum();
-    if total + c.gaps + c.clock_jumps == 0 {
+    let held = c.held_unresolved + r.held_unresolved;
+    if total + c.gaps + c.clock_jumps + held == 0 {
         return None;
     }
     let kinds: Vec<String> = dropped.iter().filter(|(n, _)| *n > 0).map(|(n, what)| format!("{n} {what}")).collect();
@@ -770,7 +771,15 @@ pub fn bad_input(c: &PipelineCounters, resampler: Option<&ResampleCounters>) -> 
     if !kinds.is_empty() {
         line += &format!(" ({})", kinds.join(", "));
     }
-    Some(format!("{line}; {}, {}", plural(c.gaps, "gap", "gaps"), plural(c.clock_jumps, "clock jump", "clock jumps")))
+    line = format!("{line}; {}, {}", plural(c.gaps, "gap", "gaps"), plural(c.clock_jumps, "clock jump", "clock jumps"));
+    if held > 0 {
+        // The stream ended on a sample more than max_gap_s after the one before it.
+        line += &format!(
+            "; {} at the end, after a gap or stamped ahead (no sample after it to tell), not used",
+            plural(held, "sample held", "samples held")
+        );
+    }
+    Some(line)
 }
 
 /// Sequence folders of a suite (each subfolder with `imu.csv` or `imu0/data.csv`), sorted.
@@ -810,6 +819,15 @@ mod tests {
         assert_eq!(
             bad_input(&c, None).as_deref(),
             Some("22 samples dropped (2 non-finite, 19 time not advancing, 1 first after a gap); 1 gap, 1 clock jump")
+        );
+        // A stream that ends on a held sample says so, even with nothing else.
+        let held = mosaic_runtime::resample::ResampleCounters { held_unresolved: 1, ..Default::default() };
+        assert_eq!(
+            bad_input(&PipelineCounters::default(), Some(&held)).as_deref(),
+            Some(
+                "0 samples dropped; 0 gaps, 0 clock jumps; 1 sample held at the end, after a gap or stamped ahead \
+                 (no sample after it to tell), not used"
+            )
         );
     }
 

@@ -127,6 +127,11 @@ impl GapHold {
         }
     }
 
+    /// Whether a sample is held, waiting for the next one.
+    pub fn is_holding(&self) -> bool {
+        self.held.is_some()
+    }
+
     /// Forgets the held sample (a new start).
     pub fn clear(&mut self) {
         self.held = None;

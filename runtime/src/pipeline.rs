@@ -292,6 +292,10 @@ pub struct PipelineCounters {
     ///
     /// [`dropped_stamped_ahead`]: PipelineCounters::dropped_stamped_ahead
     pub dropped_after_gap: u64,
+    /// 1 while a sample is held for the next one to tell whether it was stamped ahead or came
+    /// after a gap ([`crate::imu::GapHold`]), else 0. A stream that ends with one held leaves it
+    /// here: counted in `samples_in`, neither taken nor dropped.
+    pub held_unresolved: u64,
     /// Samples at or before the time of a state given by [`Pipeline::init_from_state`], pushed
     /// before the first sample after it (the state already holds them): dropped, but not counted
     /// as bad input in `dropped_time_not_advancing`. A resampled stream gives one or two when the
@@ -640,7 +644,7 @@ impl<const N: usize> Pipeline<N> {
     }
     /// Counters so far (filter counters folded in).
     pub fn counters(&self) -> PipelineCounters {
-        self.counters
+        PipelineCounters { held_unresolved: u64::from(self.gap_hold.is_holding()), ..self.counters }
     }
     /// The filter.
     pub fn ekf(&self) -> &Ekf<N> {

@@ -82,6 +82,9 @@ pub struct ResampleCounters {
     /// The first input sample after each gap, held as those are and dropped: the filter and the
     /// grid restart at the one after it.
     pub dropped_after_gap: u64,
+    /// 1 while an input sample is held for the next one to tell which of the two it is, else 0:
+    /// at the end of a stream, counted in `samples_in` and neither used nor dropped.
+    pub held_unresolved: u64,
     /// Times the input's clock jumped back ([`crate::imu::ClockJumpDetector`]): the filter and
     /// the grid restarted on the new time base (the run's earlier samples are in
     /// `dropped_time_not_advancing`).
@@ -106,6 +109,7 @@ impl ResampleCounters {
             dropped_time_not_advancing,
             dropped_stamped_ahead,
             dropped_after_gap,
+            held_unresolved,
             clock_jumps,
             gaps,
             intervals_off_rate,
@@ -117,6 +121,7 @@ impl ResampleCounters {
         self.dropped_time_not_advancing += dropped_time_not_advancing;
         self.dropped_stamped_ahead += dropped_stamped_ahead;
         self.dropped_after_gap += dropped_after_gap;
+        self.held_unresolved += held_unresolved;
         self.clock_jumps += clock_jumps;
         self.gaps += gaps;
         self.intervals_off_rate += intervals_off_rate;
@@ -344,7 +349,7 @@ impl Resampler {
 
     /// Counters so far.
     pub fn counters(&self) -> ResampleCounters {
-        self.counters
+        ResampleCounters { held_unresolved: u64::from(self.gap_hold.is_holding()), ..self.counters }
     }
 
     /// Takes one input sample and returns the grid samples it completes (none, one or more).
@@ -568,6 +573,7 @@ mod tests {
             dropped_time_not_advancing: 5 * k,
             dropped_stamped_ahead: 6 * k,
             dropped_after_gap: 7 * k,
+            held_unresolved: 11 * k,
             clock_jumps: 8 * k,
             gaps: 9 * k,
             intervals_off_rate: 10 * k,
@@ -683,6 +689,10 @@ mod tests {
         // One grid with no restart: 2 s at 200 Hz, 5 ms apart throughout.
         assert!(out.len().abs_diff(400) <= 1, "{} grid samples", out.len());
         assert!(out.windows(2).all(|w| w[1].t_ns - w[0].t_ns == 5_000_000), "the grid is unbroken");
+        // A last sample 1 s on is held for a next one that does not come: counted as held.
+        assert_eq!(r.counters().held_unresolved, 0);
+        assert!(r.push(&s(800 + 400)).is_empty());
+        assert_eq!((r.counters().held_unresolved, r.counters().samples_in), (1, 801));
     }
 
     #[test]

@@ -204,7 +204,7 @@ fn fault_a_sample_stamped_ahead_is_dropped_alone() {
     s[5000].t_ns += 300_000_000;
     let o = run(&s);
     let c = o.pipeline.counters();
-    assert_eq!((c.dropped_stamped_ahead, c.dropped_after_gap), (2, 0), "{c:?}");
+    assert_eq!((c.dropped_stamped_ahead, c.dropped_after_gap, c.held_unresolved), (2, 0, 0), "{c:?}");
     assert!(has_event(&o.pipeline, EventKind::DroppedStampedAhead));
     assert_eq!((c.gaps, c.clock_jumps, c.filter_restarts, c.dropped_time_not_advancing), (0, 0, 0, 0), "{c:?}");
     assert_eq!(c.samples_used, s.len() as u64 - 2, "{c:?}");
@@ -216,6 +216,24 @@ fn fault_a_sample_stamped_ahead_is_dropped_alone() {
     assert!(o.final_err_m < 0.5, "final error {} m", o.final_err_m);
     let apart = (o.poses.last().unwrap().p_w_m - clean.poses.last().unwrap().p_w_m).norm();
     assert!(apart < 0.05, "{apart} m from the clean run at the end");
+}
+
+#[test]
+fn fault_a_stream_ending_with_a_sample_held_counts_it() {
+    // The last sample comes 1 s after the one before: held for the next one, which never comes.
+    // It is counted as held (in `samples_in`, neither used nor dropped) until a sample tells
+    // which it was.
+    let mut s = stream(10.0);
+    let n = s.len();
+    s[n - 1].t_ns += 1_000_000_000;
+    let mut o = run(&s);
+    let c = o.pipeline.counters();
+    assert_eq!((c.held_unresolved, c.dropped_after_gap, c.dropped_stamped_ahead, c.gaps), (1, 0, 0, 0), "{c:?}");
+    assert_eq!((c.samples_in, c.samples_used), (n as u64, n as u64 - 1), "{c:?}");
+    // A sample after it: it came after a gap, and nothing is held any more.
+    assert!(o.pipeline.push(&imu(s[n - 1].t_ns as f64 * 1e-9 + 1.0 / RATE)).is_some());
+    let c = o.pipeline.counters();
+    assert_eq!((c.held_unresolved, c.dropped_after_gap, c.gaps), (0, 1, 1), "{c:?}");
 }
 
 #[test]

@@ -38,12 +38,3 @@ PY
   echo "[setup] placed $ORT_LIB (from $src)"
 fi
 
-# plotters renders text through fontconfig/freetype; install the headers where missing.
-if ! pkg-config --exists fontconfig 2>/dev/null; then
-  if command -v apt-get >/dev/null && [[ "$(id -u)" == 0 ]]; then
-    echo "[setup] installing libfontconfig1-dev (plot text rendering)"
-    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libfontconfig1-dev fonts-dejavu-core >/dev/null
-  else
-    echo "[setup] warning: fontconfig development files missing; install libfontconfig1-dev" >&2
-  fi
-fi

@@ -1079,15 +1079,14 @@ fn print_demo_summary(r: &DemoReport) {
 /// The online figure: selected-sample ratio, losses and round time per round.
 fn plot_rounds(path: &Path, reports: &[RoundReport], stream_rounds: u32, threshold: f32) -> Result<()> {
     use plotters::prelude::*;
-    let root = BitMapBackend::new(path, (1400, 900)).into_drawing_area();
-    root.fill(&WHITE)?;
+    let root = crate::plot::canvas(path, (1400, 900))?;
     let root = root.titled(
         &format!(
             "router-guided online adaptation: {} rounds (stream ended after round {})",
             reports.len(),
             stream_rounds
         ),
-        ("sans-serif", 22),
+        (crate::plot::FONT, 22),
     )?;
     let panels = root.split_evenly((3, 1));
     let n = reports.len().max(1) as f64;
@@ -1098,7 +1097,7 @@ fn plot_rounds(path: &Path, reports: &[RoundReport], stream_rounds: u32, thresho
     let gray = RGBColor(150, 150, 150);
 
     let mut c = ChartBuilder::on(&panels[0])
-        .caption(format!("selected-sample ratio (mismatch 1 - w'_c > {threshold})"), ("sans-serif", 18))
+        .caption(format!("selected-sample ratio (mismatch 1 - w'_c > {threshold})"), (crate::plot::FONT, 18))
         .margin(10)
         .x_label_area_size(30)
         .y_label_area_size(50)
@@ -1138,7 +1137,7 @@ fn plot_rounds(path: &Path, reports: &[RoundReport], stream_rounds: u32, thresho
     let mut c = ChartBuilder::on(&panels[1])
         .caption(
             "loss (NLL + velocity MSE + 0.1 KL to the carrier prior); x: round rejected by the guard",
-            ("sans-serif", 18),
+            (crate::plot::FONT, 18),
         )
         .margin(10)
         .x_label_area_size(30)
@@ -1173,7 +1172,7 @@ fn plot_rounds(path: &Path, reports: &[RoundReport], stream_rounds: u32, thresho
 
     let tmax = reports.iter().map(|r| r.round_time_s).fold(0.0, f64::max).max(1e-3) * 1.1;
     let mut c = ChartBuilder::on(&panels[2])
-        .caption("time per round (scoring + train steps + guard), s", ("sans-serif", 18))
+        .caption("time per round (scoring + train steps + guard), s", (crate::plot::FONT, 18))
         .margin(10)
         .x_label_area_size(30)
         .y_label_area_size(50)

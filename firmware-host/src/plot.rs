@@ -1,10 +1,35 @@
 //! Plots (PNG): the trajectory (top view and height over time, estimate vs ground truth vs dead
 //! reckoning) and the position error per axis against the filter's own 3-sigma bounds.
+//!
+//! Text is drawn in DejaVu Sans compiled into the binary (the `dejavu` crate, rendered by
+//! `ab_glyph`), so plotting needs no font library or font file on the machine.
 
 use std::path::Path;
+use std::sync::OnceLock;
 
 use anyhow::{Context, Result};
+use plotters::coord::Shift;
 use plotters::prelude::*;
+
+/// The font family of every plot's text ([`canvas`] registers it).
+pub const FONT: &str = "sans-serif";
+
+/// Registers [`FONT`] (once per process).
+fn register_font() -> Result<()> {
+    static REGISTERED: OnceLock<bool> = OnceLock::new();
+    let registered = *REGISTERED
+        .get_or_init(|| plotters::style::register_font(FONT, FontStyle::Normal, dejavu::sans::regular()).is_ok());
+    anyhow::ensure!(registered, "the plot font compiled into the binary (DejaVu Sans) does not load");
+    Ok(())
+}
+
+/// A white canvas of `size` pixels for a PNG at `path`, with the plot font registered.
+pub fn canvas(path: &Path, size: (u32, u32)) -> Result<DrawingArea<BitMapBackend<'_>, Shift>> {
+    register_font()?;
+    let root = BitMapBackend::new(path, size).into_drawing_area();
+    root.fill(&WHITE)?;
+    Ok(root)
+}
 
 /// One line to draw: label, colour, points (t_s, x_m, y_m, z_m).
 pub struct Track<'a> {
@@ -35,9 +60,8 @@ fn bounds(tracks: &[Track<'_>], f: impl Fn(&(f64, f64, f64, f64)) -> f64) -> (f6
 /// Draws the trajectory figure. `clip_tracks` lists tracks (e.g. dead reckoning) whose points may
 /// leave the plot range; the range is set by the others so a diverging baseline does not squash it.
 pub fn trajectory_png(path: &Path, title: &str, tracks: &[Track<'_>], range_from: &[usize]) -> Result<()> {
-    let root = BitMapBackend::new(path, (1400, 650)).into_drawing_area();
-    root.fill(&WHITE)?;
-    let root = root.titled(title, ("sans-serif", 22))?;
+    let root = canvas(path, (1400, 650))?;
+    let root = root.titled(title, (FONT, 22))?;
     let (left, right) = root.split_horizontally(650);
     let ranged: Vec<&Track<'_>> = range_from.iter().filter_map(|&i| tracks.get(i)).collect();
     let ranged_tracks: Vec<Track<'_>> =
@@ -48,7 +72,7 @@ pub fn trajectory_png(path: &Path, title: &str, tracks: &[Track<'_>], range_from
     let span = (x1 - x0).max(y1 - y0);
     let (cx, cy) = ((x0 + x1) / 2.0, (y0 + y1) / 2.0);
     let mut top = ChartBuilder::on(&left)
-        .caption("top view (world frame)", ("sans-serif", 18))
+        .caption("top view (world frame)", (FONT, 18))
         .margin(10)
         .x_label_area_size(35)
         .y_label_area_size(50)
@@ -71,7 +95,7 @@ pub fn trajectory_png(path: &Path, title: &str, tracks: &[Track<'_>], range_from
     let (t0, t1) = bounds(tracks, |p| p.0);
     let (z0, z1) = bounds(&ranged_tracks, |p| p.3);
     let mut h = ChartBuilder::on(&right)
-        .caption("height over time", ("sans-serif", 18))
+        .caption("height over time", (FONT, 18))
         .margin(10)
         .x_label_area_size(35)
         .y_label_area_size(50)
@@ -93,9 +117,8 @@ pub type ErrorSample = (f64, [f64; 3], [f64; 3]);
 /// Draws the position error of each world axis over time with the filter's +-3 sigma bounds: the
 /// consistency plot of a filter (the error should stay inside its bounds about 99.7 % of the time).
 pub fn errors_png(path: &Path, title: &str, samples: &[ErrorSample]) -> Result<()> {
-    let root = BitMapBackend::new(path, (1400, 900)).into_drawing_area();
-    root.fill(&WHITE)?;
-    let root = root.titled(title, ("sans-serif", 22))?;
+    let root = canvas(path, (1400, 900))?;
+    let root = root.titled(title, (FONT, 22))?;
     let (t0, t1) = match (samples.first(), samples.last()) {
         (Some(a), Some(b)) if b.0 > a.0 => (a.0, b.0),
         _ => (0.0, 1.0),
@@ -139,4 +162,41 @@ pub fn errors_png(path: &Path, title: &str, samples: &[ErrorSample]) -> Result<(
     }
     root.present().with_context(|| format!("writing {}", path.display()))?;
     Ok(())
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+mod tests {
+    use super::*;
+
+    /// Text is drawn with the font compiled in: a caption darkens pixels, and a second caption
+    /// in the same process (the font registered once) does too.
+    #[test]
+    fn captions_are_drawn_with_the_built_in_font() {
+        let (w, h) = (240u32, 60u32);
+        for text in ["ATE 4.299 m", "height over time"] {
+            let mut rgb = vec![255u8; (w * h * 3) as usize];
+            {
+                register_font().unwrap();
+                let root = BitMapBackend::with_buffer(&mut rgb, (w, h)).into_drawing_area();
+                root.titled(text, (FONT, 22)).unwrap();
+                root.present().unwrap();
+            }
+            let dark = rgb.chunks(3).filter(|p| p.iter().all(|&c| c < 128)).count();
+            assert!(dark > 100, "`{text}`: {dark} dark pixels");
+        }
+    }
+
+    /// The build compiles no C or C++ and needs no system library found by pkg-config (the
+    /// plots' fonts once needed fontconfig and freetype): a Jetson build, or a cross build for
+    /// aarch64, needs Rust and a linker only.
+    #[test]
+    fn the_build_compiles_no_c_code() {
+        let lock = std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("../Cargo.lock")).unwrap();
+        for name in ["cc", "cmake", "pkg-config", "yeslogic-fontconfig-sys", "freetype-sys"] {
+            let entry = format!("[[package]]\nname = \"{name}\"\n");
+            assert!(!lock.contains(&entry), "Cargo.lock has `{name}`");
+        }
+        assert!(lock.contains("[[package]]\nname = \"plotters\"\n"), "the entry format changed");
+    }
 }

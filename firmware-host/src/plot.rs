@@ -57,6 +57,90 @@ fn bounds(tracks: &[Track<'_>], f: impl Fn(&(f64, f64, f64, f64)) -> f64) -> (f6
     (lo - pad, hi + pad)
 }
 
+/// Segment `a`-`b` cut to the rectangle `x` x `y` (Liang-Barsky): the parameters (t0, t1) of
+/// its part inside, 0 <= t0 <= t1 <= 1; None when no part of it is inside.
+fn clip_segment(a: (f64, f64), b: (f64, f64), x: (f64, f64), y: (f64, f64)) -> Option<(f64, f64)> {
+    let (dx, dy) = (b.0 - a.0, b.1 - a.1);
+    let (mut t0, mut t1) = (0.0_f64, 1.0_f64);
+    for (p, q) in [(-dx, a.0 - x.0), (dx, x.1 - a.0), (-dy, a.1 - y.0), (dy, y.1 - a.1)] {
+        if p == 0.0 {
+            if q < 0.0 {
+                return None;
+            }
+        } else if p < 0.0 {
+            t0 = t0.max(q / p);
+        } else {
+            t1 = t1.min(q / p);
+        }
+    }
+    (t0 <= t1).then_some((t0, t1))
+}
+
+/// The parts of a polyline inside the rectangle `x` x `y`, each cut at the rectangle's edge, a
+/// new part wherever the line leaves it. plotters would put the points outside on the edge,
+/// drawing a diverging line along the border as if it were there.
+fn clipped_runs(points: impl IntoIterator<Item = (f64, f64)>, x: (f64, f64), y: (f64, f64)) -> Vec<Vec<(f64, f64)>> {
+    let at = |a: (f64, f64), b: (f64, f64), t: f64| (a.0 + t * (b.0 - a.0), a.1 + t * (b.1 - a.1));
+    let mut runs: Vec<Vec<(f64, f64)>> = Vec::new();
+    // Whether the last run ends at the previous point (it was inside).
+    let mut open = false;
+    let mut prev: Option<(f64, f64)> = None;
+    for p in points {
+        match prev {
+            None => {
+                open = clip_segment(p, p, x, y).is_some();
+                if open {
+                    runs.push(vec![p]);
+                }
+            }
+            Some(a) => match clip_segment(a, p, x, y) {
+                Some((t0, t1)) => {
+                    match runs.last_mut() {
+                        Some(run) if open => run.push(at(a, p, t1)),
+                        _ => runs.push(vec![at(a, p, t0), at(a, p, t1)]),
+                    }
+                    open = t1 >= 1.0;
+                }
+                None => open = false,
+            },
+        }
+        prev = Some(p);
+    }
+    runs
+}
+
+/// Draws `points` in `color`, cut to the chart's ranges `x` x `y` ([`clipped_runs`]), with `label`
+/// in the legend.
+fn draw_clipped<DB: DrawingBackend>(
+    chart: &mut ChartContext<
+        '_,
+        DB,
+        Cartesian2d<plotters::coord::types::RangedCoordf64, plotters::coord::types::RangedCoordf64>,
+    >,
+    points: impl IntoIterator<Item = (f64, f64)>,
+    (x, y): ((f64, f64), (f64, f64)),
+    color: RGBColor,
+    label: Option<&str>,
+) -> Result<()>
+where
+    DB::ErrorType: 'static,
+{
+    let mut runs = clipped_runs(points, x, y).into_iter();
+    let first = runs.next().unwrap_or_default();
+    let series = chart
+        .draw_series(LineSeries::new(first, color.stroke_width(2)))
+        .map_err(|e| anyhow::anyhow!("drawing a line: {e}"))?;
+    if let Some(label) = label {
+        series.label(label).legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], color.stroke_width(3)));
+    }
+    for run in runs {
+        chart
+            .draw_series(LineSeries::new(run, color.stroke_width(2)))
+            .map_err(|e| anyhow::anyhow!("drawing a line: {e}"))?;
+    }
+    Ok(())
+}
+
 /// Draws the trajectory figure. `clip_tracks` lists tracks (e.g. dead reckoning) whose points may
 /// leave the plot range; the range is set by the others so a diverging baseline does not squash it.
 pub fn trajectory_png(path: &Path, title: &str, tracks: &[Track<'_>], range_from: &[usize]) -> Result<()> {
@@ -71,20 +155,17 @@ pub fn trajectory_png(path: &Path, title: &str, tracks: &[Track<'_>], range_from
     // Equal axis scale for the top view.
     let span = (x1 - x0).max(y1 - y0);
     let (cx, cy) = ((x0 + x1) / 2.0, (y0 + y1) / 2.0);
+    let top_range = ((cx - span / 2.0, cx + span / 2.0), (cy - span / 2.0, cy + span / 2.0));
     let mut top = ChartBuilder::on(&left)
         .caption("top view (world frame)", (FONT, 18))
         .margin(10)
         .x_label_area_size(35)
         .y_label_area_size(50)
-        .build_cartesian_2d(cx - span / 2.0..cx + span / 2.0, cy - span / 2.0..cy + span / 2.0)?;
+        .build_cartesian_2d(top_range.0 .0..top_range.0 .1, top_range.1 .0..top_range.1 .1)?;
     top.configure_mesh().x_desc("x [m]").y_desc("y [m]").draw()?;
     for t in tracks {
-        let color = t.color;
         let pts = t.points.iter().filter(|p| p.1.is_finite() && p.2.is_finite()).map(|p| (p.1, p.2));
-        top.draw_series(LineSeries::new(pts, color.stroke_width(2)))
-            .context("drawing top view")?
-            .label(t.label)
-            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], color.stroke_width(3)));
+        draw_clipped(&mut top, pts, top_range, t.color, Some(t.label)).context("drawing the top view")?;
     }
     top.configure_series_labels()
         .background_style(WHITE.mix(0.85))
@@ -102,9 +183,8 @@ pub fn trajectory_png(path: &Path, title: &str, tracks: &[Track<'_>], range_from
         .build_cartesian_2d(t0..t1, z0..z1)?;
     h.configure_mesh().x_desc("t [s]").y_desc("z [m]").draw()?;
     for t in tracks {
-        let color = t.color;
         let pts = t.points.iter().filter(|p| p.3.is_finite()).map(|p| (p.0, p.3));
-        h.draw_series(LineSeries::new(pts, color.stroke_width(2)))?;
+        draw_clipped(&mut h, pts, ((t0, t1), (z0, z1)), t.color, None).context("drawing the height")?;
     }
     root.present().with_context(|| format!("writing {}", path.display()))?;
     Ok(())
@@ -185,6 +265,25 @@ mod tests {
             let dark = rgb.chunks(3).filter(|p| p.iter().all(|&c| c < 128)).count();
             assert!(dark > 100, "`{text}`: {dark} dark pixels");
         }
+    }
+
+    /// A line leaving the range ends at its edge and one coming back starts a new part there;
+    /// a segment passing the range by gives nothing, and one crossing it gives its inside part.
+    #[test]
+    fn lines_are_cut_at_the_edge_of_the_range() {
+        let (x, y) = ((0.0, 10.0), (0.0, 10.0));
+        let same = |runs: Vec<Vec<(f64, f64)>>, want: &[&[(f64, f64)]]| {
+            let near = |a: &(f64, f64), b: &(f64, f64)| (a.0 - b.0).abs() < 1e-12 && (a.1 - b.1).abs() < 1e-12;
+            let ok = runs.len() == want.len()
+                && runs.iter().zip(want).all(|(r, w)| r.len() == w.len() && r.iter().zip(*w).all(|(a, b)| near(a, b)));
+            assert!(ok, "{runs:?} against {want:?}");
+        };
+        let runs = clipped_runs([(5.0, 5.0), (5.0, 8.0), (5.0, 20.0), (8.0, 20.0), (8.0, 5.0), (9.0, 5.0)], x, y);
+        same(runs, &[&[(5.0, 5.0), (5.0, 8.0), (5.0, 10.0)], &[(8.0, 10.0), (8.0, 5.0), (9.0, 5.0)]]);
+        same(clipped_runs([(-5.0, 20.0), (20.0, 20.0), (20.0, -3.0)], x, y), &[]);
+        same(clipped_runs([(-5.0, 5.0), (15.0, 5.0)], x, y), &[&[(0.0, 5.0), (10.0, 5.0)]]);
+        // From a point outside to one inside: the part starts at the edge.
+        same(clipped_runs([(-10.0, 0.0), (10.0, 10.0)], x, y), &[&[(0.0, 5.0), (10.0, 10.0)]]);
     }
 
     /// The build compiles no C or C++ and needs no system library found by pkg-config (the

@@ -2,14 +2,19 @@
 //! more than 30 windows through the full pipeline (network with adapter and yaw averaging, EKF
 //! updates), including one theta swap between windows, then a stretch at another IMU rate (its
 //! windows skipped) and the same rate through the resampler. Counted by a global allocator
-//! wrapper.
+//! wrapper on the test's thread, the one the whole real-time path runs on here (the network
+//! inline, ONNX Runtime with one intra-op thread): the harness's own allocations, such as its
+//! notice that a test has run for over 60 s (on a slow or emulated machine), are not the
+//! pipeline's.
 #[path = "common/alloc_probe.rs"]
 mod alloc_probe;
+#[path = "common/thread_alloc.rs"]
+mod thread_alloc;
 
 mod common;
 
-use alloc_probe::{moving_sample, Counting, ALLOCS, COUNTING};
-use std::sync::atomic::Ordering;
+use alloc_probe::moving_sample;
+use thread_alloc::{counted, ThreadCounting};
 
 use mosaic_runtime::bundle::Bundle;
 use mosaic_runtime::imu::ImuSample;
@@ -18,7 +23,7 @@ use mosaic_runtime::pipeline::{Pipeline, PipelineConfig};
 use mosaic_runtime::resample::Resampler;
 
 #[global_allocator]
-static GLOBAL: Counting = Counting;
+static GLOBAL: ThreadCounting = ThreadCounting;
 
 /// The probe stream with a 3 m/s^2 vertical jolt: for 10 s, one of 0.1 s every second (still
 /// between them: stance-like), then for 10 s one of 10 ms every 0.1 s (never still for the
@@ -57,40 +62,39 @@ fn no_alloc_pipeline_10k_samples_with_adapter_and_theta_swap() {
     let windows_before = before.windows;
     assert!(windows_before >= 1, "warm-up ran a window");
     let mut resampler = Resampler::new(400.0, 200.0, 0.05).expect("resampler");
-    ALLOCS.store(0, Ordering::SeqCst);
-    COUNTING.store(true, Ordering::SeqCst);
-    let mut poses = 0u64;
-    for i in warm..warm + 10_000 {
-        if p.push(&with_jolts(i)).is_some() {
-            poses += 1;
-        }
-        if i == warm + 5_000 {
-            if let Some(m) = p.model_mut() {
-                m.set_theta(&alt).expect("theta swap");
+    let ((poses, windows, skipped), allocs) = counted(|| {
+        let mut poses = 0u64;
+        for i in warm..warm + 10_000 {
+            if p.push(&with_jolts(i)).is_some() {
+                poses += 1;
+            }
+            if i == warm + 5_000 {
+                if let Some(m) = p.model_mut() {
+                    m.set_theta(&alt).expect("theta swap");
+                }
             }
         }
-    }
-    let windows = p.counters().windows - windows_before;
-    // Then the IMU is switched to 400 Hz: its windows are skipped for their span and the
-    // mismatch is logged, on the same allocation-free path; then the same IMU through the
-    // resampler, whose windows run again.
-    let t_switch = with_jolts(warm + 10_000 - 1).t_ns;
-    let at_400_hz = |k: usize| {
-        let mut s = with_jolts(warm + 10_000 + k);
-        s.t_ns = t_switch + k as i64 * 2_500_000;
-        s
-    };
-    for k in 1..=2_000usize {
-        let _ = p.push(&at_400_hz(k));
-    }
-    let skipped = p.counters();
-    for k in 2_001..=6_000usize {
-        for s in &resampler.push(&at_400_hz(k)) {
-            let _ = p.push(s);
+        let windows = p.counters().windows - windows_before;
+        // Then the IMU is switched to 400 Hz: its windows are skipped for their span and the
+        // mismatch is logged, on the same allocation-free path; then the same IMU through the
+        // resampler, whose windows run again.
+        let t_switch = with_jolts(warm + 10_000 - 1).t_ns;
+        let at_400_hz = |k: usize| {
+            let mut s = with_jolts(warm + 10_000 + k);
+            s.t_ns = t_switch + k as i64 * 2_500_000;
+            s
+        };
+        for k in 1..=2_000usize {
+            let _ = p.push(&at_400_hz(k));
         }
-    }
-    COUNTING.store(false, Ordering::SeqCst);
-    let allocs = ALLOCS.load(Ordering::SeqCst);
+        let skipped = p.counters();
+        for k in 2_001..=6_000usize {
+            for s in &resampler.push(&at_400_hz(k)) {
+                let _ = p.push(s);
+            }
+        }
+        (poses, windows, skipped)
+    });
     let c = p.counters();
     assert!(skipped.windows_skipped_rate >= 6, "the 400 Hz part's windows: {skipped:?}");
     assert!(c.windows >= skipped.windows + 5, "the resampled part's windows: {c:?}");

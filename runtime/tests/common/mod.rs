@@ -15,9 +15,12 @@ pub fn bundle_dir() -> PathBuf {
     repo().join("models/mosaic-v1")
 }
 
-/// An ONNX Runtime with the provisioned library and `threads` intra-op threads.
+/// An ONNX Runtime with `threads` intra-op threads: the library `MOSAIC_ORT_LIB` names, as the
+/// runtime takes it first (another build, or the aarch64 one of `scripts/check_aarch64.sh`), else
+/// the provisioned one.
 pub fn runtime(threads: usize) -> OrtRuntime {
-    let lib = repo().join(".ort/libonnxruntime.so.1.32.0");
+    let lib = std::env::var_os(mosaic_runtime::onnx::ORT_LIB_ENV)
+        .map_or_else(|| repo().join(".ort").join(mosaic_runtime::onnx::ORT_LIB_FILE), PathBuf::from);
     match OrtRuntime::new(OrtConfig { library_path: Some(lib), intra_threads: threads, ..OrtConfig::default() }) {
         Ok(rt) => rt,
         Err(e) => panic!("ONNX Runtime unavailable (run scripts/setup.sh): {e}"),

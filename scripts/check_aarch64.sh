@@ -76,11 +76,11 @@ emulated() {
 
 seq=data/eval/euroc_V1_01_easy
 echo "[aarch64] replay of $seq: native, then emulated (about a minute)"
-./target/release/mosaic replay --seq "$seq" --model models/mosaic-v1 --out "$work/x86" --no-plots > "$work/x86.txt"
+./target/release/mosaic replay --seq "$seq" --model models/mosaic-v1 --out "$work/x86" > "$work/x86.txt"
 emulated "$runner" "target/$TARGET/release/mosaic" replay --seq "$seq" --model models/mosaic-v1 \
-  --out "$work/arm" --no-plots > "$work/arm.txt"
+  --out "$work/arm" > "$work/arm.txt"
 for f in x86 arm; do
-  echo "  $f: $(grep -E '^ATE ' "$work/$f.txt" | tr -s ' '); $(grep -E '^windows ' "$work/$f.txt" | tr -s ' ')"
+  echo "  $f: $(grep -E '^ATE +[0-9]' "$work/$f.txt" | tr -s ' '); $(grep -E '^windows ' "$work/$f.txt" | tr -s ' ')"
 done
 .venv/bin/python - "$work/x86/trajectory.tum" "$work/arm/trajectory.tum" <<'PY'
 import sys

@@ -664,7 +664,7 @@ fn stream_online(
                 std::thread::sleep(due - now);
             }
         }
-        if i >= lag && (i - lag) % ref_every == 0 {
+        if i >= lag && (i - lag).is_multiple_of(ref_every) {
             feed.push_reference(reference_from_gt(&gt[i - lag], noise, rng));
         }
         let w_before = p.counters().windows;

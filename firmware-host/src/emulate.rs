@@ -116,7 +116,7 @@ pub const AHEAD_NS: i64 = 1_000_000_000_000;
 impl Faults {
     /// The fault frame `k` gets, if any.
     pub fn at(&self, k: u64) -> Option<Fault> {
-        let hits = |n: u64| n >= 2 && (k + 1) % n == 0;
+        let hits = |n: u64| n >= 2 && (k + 1).is_multiple_of(n);
         [
             (self.drop, Fault::Drop),
             (self.corrupt, Fault::Corrupt),
@@ -533,7 +533,7 @@ fn play(playlist: &Playlist<'_>, sink: &mut Sink, speed: f64, faults: Faults) ->
             );
             if tty {
                 eprint!("\r{line}   ");
-            } else if (now.duration_since(start).as_secs()) % 10 == 0 {
+            } else if (now.duration_since(start).as_secs()).is_multiple_of(10) {
                 eprintln!("{line}");
             }
             next_status = now + Duration::from_secs(1);

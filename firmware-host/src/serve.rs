@@ -976,7 +976,7 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
             routing.observe(&pipe);
             if let Some(mut p) = pose {
                 p.updated |= applied;
-                if !args.no_stdout && n % args.every == 0 {
+                if !args.no_stdout && n.is_multiple_of(args.every) {
                     if let Err(e) = write_pose(&mut out, &p) {
                         stdout_failed = Some(e);
                         break 'stream;

@@ -73,7 +73,7 @@ impl Checkpoint {
         let bad = |p: String| Error::file(path, p);
         if bytes.len() < 8 || &bytes[..8] != MAGIC {
             // A raw theta file?
-            if bytes.len() % 4 == 0 && expect_len.is_some_and(|n| n * 4 == bytes.len()) {
+            if bytes.len().is_multiple_of(4) && expect_len.is_some_and(|n| n * 4 == bytes.len()) {
                 let theta = bytes.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
                 return Ok(Self::from_theta(theta, "{\"source\":\"raw theta file\"}"));
             }

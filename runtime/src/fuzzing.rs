@@ -48,7 +48,7 @@ pub fn run_pipeline_bytes(data: &[u8]) -> Result<u64, &'static str> {
             let base = ImuSample::new(t_ns, [0.0, 0.0, 9.81], [0.0; 3]);
             let mut s = ImuSample::new(t_ns, [f(0), f(1), f(2)], [f(3), f(4), f(5)]);
             // Keep half the records plausible so the filter runs for long stretches.
-            if r[0] % 2 == 0 {
+            if r[0].is_multiple_of(2) {
                 for k in 0..3 {
                     s.acc_mps2[k] = base.acc_mps2[k] + (s.acc_mps2[k] % 3.0).clamp(-3.0, 3.0);
                     s.gyro_rps[k] = (s.gyro_rps[k] % 0.5).clamp(-0.5, 0.5);

@@ -871,7 +871,7 @@ impl<const N: usize> Pipeline<N> {
         let due = self.ring.push(*s, self.ekf.attitude());
         // Clone at segment boundaries: every seg_len samples from epoch_start + T/4.
         let rel = index.saturating_sub(self.epoch_start);
-        if rel >= self.quarter as u64 && (rel - self.quarter as u64) % self.seg_len as u64 == 0 {
+        if rel >= self.quarter as u64 && (rel - self.quarter as u64).is_multiple_of(self.seg_len as u64) {
             self.clone_zupts.write((index, self.counters.zero_velocity_accepted));
             if self.ekf.clone_pose(index).is_err() {
                 self.counters.filter_faults += 1;

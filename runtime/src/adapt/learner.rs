@@ -525,7 +525,10 @@ impl Learner {
                 rep.steps += 1;
                 rep.max_step_time_s = rep.max_step_time_s.max(t_step.elapsed().as_secs_f64());
                 let every = self.cfg.anchor_every;
-                if every > 0 && rep.steps as usize % every == 0 && self.load_anchor_batch(self.anchor_next)? {
+                if every > 0
+                    && (rep.steps as usize).is_multiple_of(every)
+                    && self.load_anchor_batch(self.anchor_next)?
+                {
                     self.anchor_next = self.anchor_next.wrapping_add(1);
                     let out = self.ts.train(lr);
                     self.restore_prior()?;

@@ -169,7 +169,7 @@ impl StillnessDetector {
         }
         self.run = self.run.saturating_add(1);
         let (w, max) = (self.cfg.window_samples, self.cfg.max_run_samples);
-        self.moved && self.run >= w && self.run <= max && (self.run - w) % self.cfg.every_samples == 0
+        self.moved && self.run >= w && self.run <= max && (self.run - w).is_multiple_of(self.cfg.every_samples)
     }
 
     /// Consecutive still samples so far.

@@ -132,13 +132,13 @@ pub fn ekf_bench<const N: usize>(seq: &Sequence, passes: usize) -> Result<EkfRow
                 Ok(()) | Err(EkfError::Fault(_)) => {}
                 Err(e) => bail!("EKF rejected sample {k} of {}: {e}", seq.name),
             }
-            if rel >= QUARTER && (rel - QUARTER) % SEG == 0 {
+            if rel >= QUARTER && (rel - QUARTER).is_multiple_of(SEG) {
                 let t0 = Instant::now();
                 let r = ekf.clone_pose(k as u64);
                 clone.push(elapsed_ns(t0));
                 r.map_err(|e| anyhow!("clone at {k}: {e}"))?;
             }
-            if rel + 1 >= WINDOW && (rel + 1 - WINDOW) % STRIDE == 0 {
+            if rel + 1 >= WINDOW && (rel + 1 - WINDOW).is_multiple_of(STRIDE) {
                 let start = k + 1 - WINDOW;
                 let mut meas: [Option<(u64, u64, Vector3<f64>)>; 2] = [None, None];
                 for (m, slot) in meas.iter_mut().enumerate() {

@@ -125,24 +125,27 @@ fn draw_clipped<DB: DrawingBackend>(
 where
     DB::ErrorType: 'static,
 {
-    let mut runs = clipped_runs(points, x, y).into_iter();
-    let first = runs.next().unwrap_or_default();
-    let series = chart
-        .draw_series(LineSeries::new(first, color.stroke_width(2)))
-        .map_err(|e| anyhow::anyhow!("drawing a line: {e}"))?;
-    if let Some(label) = label {
-        series.label(label).legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], color.stroke_width(3)));
+    let mut runs = clipped_runs(points, x, y);
+    if runs.is_empty() {
+        // A track wholly outside still gets its legend entry.
+        runs.push(Vec::new());
     }
-    for run in runs {
-        chart
+    for (k, run) in runs.into_iter().enumerate() {
+        let series = chart
             .draw_series(LineSeries::new(run, color.stroke_width(2)))
             .map_err(|e| anyhow::anyhow!("drawing a line: {e}"))?;
+        if let (0, Some(label)) = (k, label) {
+            series
+                .label(label)
+                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], color.stroke_width(3)));
+        }
     }
     Ok(())
 }
 
-/// Draws the trajectory figure. `clip_tracks` lists tracks (e.g. dead reckoning) whose points may
-/// leave the plot range; the range is set by the others so a diverging baseline does not squash it.
+/// Draws the trajectory figure. `range_from` lists the tracks that set the plot range; the others
+/// (e.g. dead reckoning) may leave it, and are cut at its edge, so that a diverging baseline does
+/// not squash the plot.
 pub fn trajectory_png(path: &Path, title: &str, tracks: &[Track<'_>], range_from: &[usize]) -> Result<()> {
     let root = canvas(path, (1400, 650))?;
     let root = root.titled(title, (FONT, 22))?;
@@ -155,17 +158,17 @@ pub fn trajectory_png(path: &Path, title: &str, tracks: &[Track<'_>], range_from
     // Equal axis scale for the top view.
     let span = (x1 - x0).max(y1 - y0);
     let (cx, cy) = ((x0 + x1) / 2.0, (y0 + y1) / 2.0);
-    let top_range = ((cx - span / 2.0, cx + span / 2.0), (cy - span / 2.0, cy + span / 2.0));
+    let (xr, yr) = ((cx - span / 2.0, cx + span / 2.0), (cy - span / 2.0, cy + span / 2.0));
     let mut top = ChartBuilder::on(&left)
         .caption("top view (world frame)", (FONT, 18))
         .margin(10)
         .x_label_area_size(35)
         .y_label_area_size(50)
-        .build_cartesian_2d(top_range.0 .0..top_range.0 .1, top_range.1 .0..top_range.1 .1)?;
+        .build_cartesian_2d(xr.0..xr.1, yr.0..yr.1)?;
     top.configure_mesh().x_desc("x [m]").y_desc("y [m]").draw()?;
     for t in tracks {
         let pts = t.points.iter().filter(|p| p.1.is_finite() && p.2.is_finite()).map(|p| (p.1, p.2));
-        draw_clipped(&mut top, pts, top_range, t.color, Some(t.label)).context("drawing the top view")?;
+        draw_clipped(&mut top, pts, (xr, yr), t.color, Some(t.label)).context("drawing the top view")?;
     }
     top.configure_series_labels()
         .background_style(WHITE.mix(0.85))

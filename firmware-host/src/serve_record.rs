@@ -7,8 +7,8 @@
 //! it as serve did). `DIR/imu.csv` is in the canonical columns (`docs/contracts.md`) at the IMU's
 //! own rate and timestamps; `DIR/meta.json` names the carrier, the rate (with `--imu-rate-hz
 //! auto`, each rate measured and the recorded sample it holds from: a device that reconnects at
-//! another rate gives two), the port and protocol, and with `--init-state` the state the filter started from (`"init": "given"`), so that
-//! `mosaic replay --seq DIR` starts as serve did. A 200 Hz stream served with `--inline` then
+//! another rate gives two), the port and protocol, and with `--init-state` the state the filter
+//! started from (`"init": "given"`), so that `mosaic replay --seq DIR` starts as serve did. A 200 Hz stream served with `--inline` then
 //! replays to serve's trajectory bit for bit.
 //!
 //! The reading thread only hands each sample to a writer thread through a bounded channel
@@ -54,8 +54,8 @@ enum Record {
 pub struct RecordSource {
     pub carrier: String,
     pub gravity_mps2: f64,
-    /// The IMU's rate, Hz: as given (`--imu-rate-hz`), else the model's; with `auto`, None until
-    /// measured, then the first rate measured.
+    /// The IMU's rate, Hz: as given (`--imu-rate-hz`), else the model's; None with `auto`
+    /// (meta.json then names the first rate measured).
     pub rate_hz: Option<f64>,
     pub port: String,
     pub protocol: String,
@@ -109,7 +109,7 @@ fn meta(
     serde_json::json!({
         "name": name,
         "carrier": src.carrier,
-        "rate_hz": src.rate_hz,
+        "rate_hz": src.rate_hz.or_else(|| rates.first().map(|r| r.rate_hz)),
         "measured_rates": rates,
         "gravity_mps2": src.gravity_mps2,
         "duration_s": first_last.map(|(a, b)| (b - a) as f64 * 1e-9),
@@ -143,7 +143,7 @@ fn write_json_atomically(path: &Path, value: &serde_json::Value) -> Result<()> {
 
 /// The writer thread: rows into `imu.csv`; `meta.json` rewritten when the initial state comes and
 /// when the channel closes.
-fn write_loop(dir: PathBuf, mut src: RecordSource, mut init: InitMode, rx: Receiver<Record>) -> Result<()> {
+fn write_loop(dir: PathBuf, src: RecordSource, mut init: InitMode, rx: Receiver<Record>) -> Result<()> {
     let path = dir.join("imu.csv");
     let file =
         std::fs::OpenOptions::new().append(true).open(&path).with_context(|| format!("opening {}", path.display()))?;
@@ -165,10 +165,7 @@ fn write_loop(dir: PathBuf, mut src: RecordSource, mut init: InitMode, rx: Recei
                 init = InitMode::Given(state);
                 write_json_atomically(&meta_path, &meta(&dir, &src, init, first_last, samples, &rates))?;
             }
-            Record::Rate { hz, from_sample } => {
-                src.rate_hz.get_or_insert(hz);
-                rates.push(MeasuredRate { from_sample, rate_hz: hz });
-            }
+            Record::Rate { hz, from_sample } => rates.push(MeasuredRate { from_sample, rate_hz: hz }),
         }
     }
     out.flush().with_context(|| format!("writing {}", path.display()))?;

@@ -1,11 +1,12 @@
 #!/usr/bin/env bash
 # Builds the workspace for aarch64 Linux (a Jetson's CPU) on an x86_64 machine and runs it there
 # under qemu-user: the EuRoC V1_01 replay of `make demo`, compared with the same replay run
-# natively, and with --tests a set of the runtime's and the CLI's test binaries as well.
+# natively; the same sequence through the C interface from a C and a C++ program, compared with
+# that replay; and with --tests a set of the runtime's and the CLI's test binaries as well.
 #
 # Needs: rustup (it adds the aarch64-unknown-linux-gnu standard library), the Debian packages
-# gcc-aarch64-linux-gnu and qemu-user (installed with apt-get when run as root), and the aarch64
-# onnxruntime wheel of export/requirements.txt's version from PyPI (downloaded into
+# gcc-aarch64-linux-gnu, g++-aarch64-linux-gnu and qemu-user (installed with apt-get when run as
+# root), and the aarch64 onnxruntime wheel of export/requirements.txt's version from PyPI (downloaded into
 # .ort/aarch64/). ONNX Runtime reads the CPU's make from /proc/cpuinfo and crashes on an x86_64
 # one, so the emulated runs see an ARM Cortex-A78AE's (a Jetson Orin's core) bound over it in a
 # private mount namespace (unshare: root, or a kernel that allows user namespaces).
@@ -21,6 +22,7 @@ RUN_TESTS=0
 
 missing=()
 command -v aarch64-linux-gnu-gcc >/dev/null || missing+=(gcc-aarch64-linux-gnu)
+command -v aarch64-linux-gnu-g++ >/dev/null || missing+=(g++-aarch64-linux-gnu)
 command -v qemu-aarch64 >/dev/null || missing+=(qemu-user)
 if ((${#missing[@]})); then
   if command -v apt-get >/dev/null && [[ "$(id -u)" == 0 ]]; then
@@ -93,6 +95,29 @@ print(f"  {len(a)} poses at the same times; largest position difference {d * 1e6
 if d > 1e-3:
     sys.exit("[aarch64] the aarch64 trajectory is more than 1 mm from the native one")
 PY
+
+# The C interface as a C or C++ program on the board links it: the test programs of capi/tests,
+# cross-compiled with warnings as errors against the aarch64 libmosaic_edge.so, stream the same
+# sequence through mosaic.h (MosaicOptions filled by the aarch64 compiler: MOSAIC_NO_ZUPT, which
+# does nothing for a drone, makes them open through it) and through mosaic.hpp. Their poses must
+# be the emulated replay's, byte for byte, as they are natively (capi/tests/c_abi.rs).
+lib="$ROOT/target/$TARGET/release"
+for lang in c cpp; do
+  case $lang in
+    c) compiler=aarch64-linux-gnu-gcc std=-std=c11 src=c/replay_csv.c ;;
+    cpp) compiler=aarch64-linux-gnu-g++ std=-std=c++17 src=cpp/replay_csv.cpp ;;
+  esac
+  "$compiler" "$std" -Wall -Wextra -Werror -pedantic -I capi/include "capi/tests/$src" \
+    -L"$lib" -lmosaic_edge -Wl,-rpath,"$lib" -o "$work/replay_$lang"
+done
+echo "[aarch64] the same sequence through the C interface, from C and from C++ (emulated)"
+for lang in c cpp; do
+  emulated "$runner" "$work/replay_$lang" models/mosaic-v1 drone "$seq/imu.csv" "$work/$lang.tum" 0 2 \
+    > "$work/$lang.json" 2> "$work/$lang.err" || { cat "$work/$lang.err" >&2; exit 1; }
+  grep -v '^#' "$work/arm/trajectory.tum" | cmp -s - "$work/$lang.tum" ||
+    { echo "[aarch64] the $lang program's poses are not the emulated replay's" >&2; exit 1; }
+  echo "  $lang: $(grep -c . "$work/$lang.tum") poses, the emulated replay's byte for byte; $(head -1 "$work/$lang.err")"
+done
 
 if ((RUN_TESTS)); then
   export CARGO_TARGET_AARCH64_UNKNOWN_LINUX_GNU_RUNNER="$runner"

@@ -8,8 +8,8 @@
 //! own rate and timestamps; `DIR/meta.json` names the carrier, the rate (with `--imu-rate-hz
 //! auto`, each rate measured and the recorded sample it holds from: a device that reconnects at
 //! another rate gives two), the port and protocol, and with `--init-state` the state the filter
-//! started from (`"init": "given"`), so that `mosaic replay --seq DIR` starts as serve did. A 200 Hz stream served with `--inline` then
-//! replays to serve's trajectory bit for bit.
+//! started from (`"init": "given"`), so that `mosaic replay --seq DIR` starts as serve did. A
+//! 200 Hz stream served with `--inline` then replays to serve's trajectory bit for bit.
 //!
 //! The reading thread only hands each sample to a writer thread through a bounded channel
 //! allocated at start (`try_send`: no allocation, no blocking on a slow disk); a sample that finds

@@ -57,7 +57,7 @@ fn adapt_no_alloc_online_inference_and_adaptation_threads() {
     let pace = Duration::from_micros(150);
     let mut i = 0usize;
     let step = |p: &mut Pipeline, feed: &mut mosaic_runtime::adapt::AdaptFeed, i: usize| {
-        if i % 10 == 0 {
+        if i.is_multiple_of(10) {
             feed.push_reference(reference(i));
         }
         let _ = p.push(&moving_sample(i));

@@ -259,7 +259,7 @@ fn no_alloc_on_either_side_after_warm_up_with_theta_offers() {
             poses += 1;
         }
         if i % 2_500 == 0 {
-            let t = if offered % 2 == 0 { &alt[..] } else { &base[..] };
+            let t = if offered.is_multiple_of(2) { &alt[..] } else { &base[..] };
             if theta.offer(t) || worker.offer_theta(t) {
                 offered += 1;
             }

@@ -42,7 +42,7 @@ fn scenario<const N: usize>(ekf: &mut Ekf<N>, dense: &mut [f64]) -> (u64, u64, u
                 let v_w = (cj.p_w_m - ci.p_w_m) / ((cj.t_ns - ci.t_ns) as f64 * 1e-9);
                 let v_l0 = mosaic_runtime::geometry::rz(psi_i).transpose() * v_w;
                 let (z, var) = ekf.l0_to_clone_frame(tag - 1, &v_l0, &Vector3::repeat(1e-3), psi_i).unwrap();
-                let z = if tag % 7 == 0 { z + Vector3::new(5.0, 0.0, 0.0) } else { z };
+                let z = if tag.is_multiple_of(7) { z + Vector3::new(5.0, 0.0, 0.0) } else { z };
                 let out = ekf.update_segment(tag - 1, tag, z, var, (tag % 4) as usize).unwrap();
                 assert!(!matches!(out, UpdateOutcome::RejectedInvalid));
                 // Invalid values and misuse on the same path.

@@ -30,7 +30,7 @@ static GLOBAL: ThreadCounting = ThreadCounting;
 /// detector's 0.1 s), and so on.
 fn with_jolts(i: usize) -> ImuSample {
     let mut s = moving_sample(i);
-    let stance_like = (i / 2000) % 2 == 0;
+    let stance_like = (i / 2000).is_multiple_of(2);
     if (stance_like && i % 200 < 20) || (!stance_like && i % 20 < 2) {
         s.acc_mps2[2] += 3.0;
     }

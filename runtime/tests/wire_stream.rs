@@ -399,7 +399,7 @@ impl embedded_io::ErrorType for Trickle<'_> {
 impl embedded_io::Read for Trickle<'_> {
     fn read(&mut self, buf: &mut [u8]) -> Result<usize, TimedOut> {
         self.reads += 1;
-        if self.timeout_every > 0 && self.reads % self.timeout_every == 0 {
+        if self.timeout_every > 0 && self.reads.is_multiple_of(self.timeout_every) {
             return Err(TimedOut);
         }
         let n = self.chunk.min(buf.len()).min(self.data.len());

@@ -268,7 +268,7 @@ pub fn run<const N: usize>(cfg: &EkfConfig, spec: &RunSpec) -> RunResult {
         }
         prev_clone = Some((tag, kin));
         out.pos_err.push((ekf.position_w_m() - truth.p_w_m).norm());
-        if clones % spec.nees_every_clones == 0 {
+        if clones.is_multiple_of(spec.nees_every_clones) {
             let e = truth.boxminus(ekf.state());
             let p = ekf.covariance_current();
             let nees = (e.transpose() * p.try_inverse().expect("P invertible") * e)[(0, 0)];

@@ -79,7 +79,7 @@ impl io::Read for Closed {
 }
 
 /// Statistics of a source, for a status line or a health check.
-#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize)]
 pub struct SourceStats {
     /// Samples returned so far.
     pub samples: u64,

@@ -27,7 +27,7 @@ use mosaic_runtime::resample::{RateProbe, ResampleCounters, Resampler, MAX_INPUT
 
 use crate::emulate::WireProtocol;
 use crate::replay::{open_model, write_tum_line, FilterFlags, ReplayOptions, TUM_HEADER};
-use crate::serial::{SerialImuSource, SourceError};
+use crate::serial::{SerialImuSource, SourceError, SourceStats};
 use crate::serve_adapt::ServeAdaptation;
 use crate::serve_record::{RecordSource, RecordStats, Recorder};
 
@@ -182,14 +182,18 @@ fn write_pose(out: &mut impl Write, p: &PoseEstimate) -> std::io::Result<()> {
     )
 }
 
-fn open_until_ready(args: &ServeArgs) -> Result<SerialImuSource> {
+/// Opens the port, retrying every 0.5 s while it is not there (a device not yet plugged in or
+/// enumerated). None: serve was asked to stop first, and then ends as at the end of an empty
+/// stream (exit status 0, its outputs written with no pose), as a stop while reconnecting does.
+fn open_until_ready(args: &ServeArgs) -> Result<Option<SerialImuSource>> {
     let mut warned = false;
     loop {
         if let Some(signal) = crate::stop::requested() {
-            anyhow::bail!("stopped by {signal} before {} opened: nothing was served", args.port);
+            eprintln!("\n[serve] {signal} before {} opened: nothing was served", args.port);
+            return Ok(None);
         }
         match SerialImuSource::open(&args.port, args.baud, args.protocol.into()) {
-            Ok(s) => return Ok(s),
+            Ok(s) => return Ok(Some(s)),
             Err(e @ SourceError::Open { .. }) => {
                 if args.exit_on_disconnect {
                     return Err(e.into());
@@ -473,7 +477,7 @@ struct SetupWarnings {
 }
 
 impl SetupWarnings {
-    fn check(&mut self, pipe: &Pipeline, s: &crate::serial::SourceStats, model_rate_hz: f64, resampling: &Resampling) {
+    fn check(&mut self, pipe: &Pipeline, s: &SourceStats, model_rate_hz: f64, resampling: &Resampling) {
         if let (false, Some(r)) = (self.given_rate, &resampling.current) {
             let c = r.counters();
             if c.samples_in >= 200 && c.intervals_off_rate > c.samples_in / 2 {
@@ -683,7 +687,7 @@ struct StatsDoc<'a> {
     poses: u64,
     pipeline: PipelineCounters,
     worker: Option<WorkerCounters>,
-    source: crate::serial::SourceStats,
+    source: SourceStats,
     /// With `--imu-rate-hz`: summed over the run's resamplers (after a reconnect at another
     /// rate, `auto` replaces the resampler).
     resampler: Option<ResampleCounters>,
@@ -826,7 +830,8 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
         let list: Vec<String> = threads.iter().map(|(name, p)| format!("{name}: {p}")).collect();
         eprintln!("[serve] threads: {}", list.join("; "));
     }
-    let mut src = open_until_ready(args)?;
+    // None: stopped before the port opened (the loop then ends at once, as on a stop).
+    let mut source = open_until_ready(args)?;
     let stdout = std::io::stdout();
     let mut out = std::io::BufWriter::new(stdout.lock());
     let mut tum = match &args.tum {
@@ -854,6 +859,7 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
             }
             break;
         }
+        let Some(src) = source.as_mut() else { break };
         let sample = match backlog.pop_front() {
             Some(s) => s,
             None => match src.next_sample() {
@@ -1026,8 +1032,9 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
             auto.held.len()
         );
     }
+    let source_stats = source.as_ref().map_or_else(SourceStats::default, SerialImuSource::stats);
     // A stream shorter than a status period still gets its warnings.
-    warnings.check(&pipe, &src.stats(), model_rate_hz, &resampling);
+    warnings.check(&pipe, &source_stats, model_rate_hz, &resampling);
     // A result still in flight when the stream ended is not applied: no sample follows it.
     net.finish();
     if let Some(o) = &online {
@@ -1060,7 +1067,7 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
             poses: n,
             pipeline: c,
             worker: net.worker_counters(),
-            source: src.stats(),
+            source: source_stats,
             resampler: resampling.totals(),
             gyro_units_suspect: pipe.gyro_units_problem(),
             routing_windows: routing.windows,

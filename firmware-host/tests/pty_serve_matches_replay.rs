@@ -1029,6 +1029,66 @@ fn pty_serve_stopped_by_a_signal_completes_its_outputs() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+/// A stop before the port ever opened (a service stopped before its IMU was plugged in) ends
+/// serve as a stop while reconnecting does: exit status 0, the TUM file with its header and no
+/// pose, `--stats-json` with zero counts, the recording's `meta.json` with no sample.
+#[test]
+fn pty_serve_stopped_before_its_port_opens_exits_cleanly() {
+    let dir = std::env::temp_dir().join(format!("mosaic-pty-serve-never-opened-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let (port, tum_path, stats, rec) =
+        (dir.join("not-plugged-in"), dir.join("a.tum"), dir.join("a.json"), dir.join("rec"));
+    for signal in ["TERM", "INT"] {
+        let mut serve = mosaic()
+            .args(["serve", "--protocol", "postcard", "--carrier", "drone", "--port"])
+            .arg(&port)
+            .arg("--tum")
+            .arg(&tum_path)
+            .arg("--stats-json")
+            .arg(&stats)
+            .arg("--record")
+            .arg(&rec)
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap();
+        let mut out = ChildLines::of(&mut serve);
+        if !out.until(120, |_, line| line.contains("retrying every 0.5 s")) {
+            let _ = serve.kill();
+            panic!("SIG{signal}: serve did not say that it waits for the port: {}", out.stderr);
+        }
+        assert!(Command::new("kill")
+            .args([&format!("-{signal}"), &serve.id().to_string()])
+            .status()
+            .unwrap()
+            .success());
+        if !out.to_end(60) {
+            let _ = serve.kill();
+            panic!("SIG{signal}: serve did not end within 60 s of the signal: {}", out.stderr);
+        }
+        let status = serve.wait().unwrap();
+        let stderr = &out.stderr;
+        assert!(status.success(), "SIG{signal}: serve ended with {status}: {stderr}");
+        assert!(stderr.contains("opened: nothing was served"), "SIG{signal}: {stderr}");
+        assert_eq!(out.stdout, 0, "SIG{signal}: no JSON pose");
+        let text = std::fs::read_to_string(&tum_path).unwrap();
+        assert!(text.starts_with("# timestamp_s") && tum(&tum_path, false).is_empty(), "SIG{signal}: {text}");
+        let doc: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&stats).unwrap()).unwrap();
+        assert_eq!(doc["poses"].as_u64(), Some(0), "{doc}");
+        assert_eq!(doc["pipeline"]["samples_in"].as_u64(), Some(0), "{doc}");
+        assert_eq!(doc["source"]["samples"].as_u64(), Some(0), "{doc}");
+        let m: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(rec.join("meta.json")).unwrap()).unwrap();
+        assert_eq!(m["samples"].as_u64(), Some(0), "SIG{signal}: the recording's meta.json {m}");
+        for f in [&tum_path, &stats] {
+            std::fs::remove_file(f).unwrap();
+        }
+        std::fs::remove_dir_all(&rec).unwrap();
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
 /// `--imu-rate-hz auto` measures the rate again after a reconnect: the port (a symlink, repointed
 /// meanwhile) comes back as a 200 Hz IMU whose clock restarted, after 10 s of a 400 Hz one. Serve
 /// resamples the first stream, measures 200 Hz on the second and takes it as it comes on its new

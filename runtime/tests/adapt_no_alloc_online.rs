@@ -2,14 +2,14 @@
 //! inference thread (pipeline with adapter, reference samples, window capture, label
 //! completion, theta swaps between windows) and the adaptation thread (ingest, update rounds,
 //! publishing theta, atomic checkpoint writes) at the same time. Counted by a global allocator
-//! wrapper over every thread of the process.
+//! wrapper over every thread of the process but the test harness's main one
+//! (`common/alloc_probe.rs`).
 #[path = "common/alloc_probe.rs"]
 mod alloc_probe;
 
 mod common;
 
-use alloc_probe::{moving_sample, Counting, ALLOCS, COUNTING};
-use std::sync::atomic::Ordering;
+use alloc_probe::{moving_sample, start_counting, stop_counting, Counting};
 use std::time::{Duration, Instant};
 
 use mosaic_runtime::adapt::{LearnerConfig, OnlineAdaptation, OnlineConfig, RefSample};
@@ -79,8 +79,7 @@ fn adapt_no_alloc_online_inference_and_adaptation_threads() {
     let rounds0 = adapt.rounds_done();
     let c0 = feed.counters();
 
-    ALLOCS.store(0, Ordering::SeqCst);
-    COUNTING.store(true, Ordering::SeqCst);
+    start_counting();
     let counted_from = i;
     let t1 = Instant::now();
     while (i - counted_from < 10_000
@@ -92,8 +91,7 @@ fn adapt_no_alloc_online_inference_and_adaptation_threads() {
         i += 1;
         std::thread::sleep(pace);
     }
-    COUNTING.store(false, Ordering::SeqCst);
-    let allocs = ALLOCS.load(Ordering::SeqCst);
+    let allocs = stop_counting();
     let c1 = feed.counters();
     let rounds = adapt.rounds_done() - rounds0;
     let summary = adapt.finish().expect("join");

@@ -1,15 +1,15 @@
 //! Zero Rust heap allocations in the adaptation update loop after initialisation: ingesting
 //! windows, update rounds (mismatch scores, Top-M, train steps, guard evaluations, a rejected
 //! round's restore), and atomic checkpoint writes. Counted by a global allocator wrapper over
-//! every thread of the process. (ONNX Runtime's own C++ allocations go through libc malloc and
-//! are not counted here; see `ort_malloc_budget.rs` for those on the inference path.)
+//! every thread of the process but the harness's main one. (ONNX Runtime's own C++ allocations
+//! go through libc malloc and are not counted here; see `ort_malloc_budget.rs` for those on the
+//! inference path.)
 #[path = "common/alloc_probe.rs"]
 mod alloc_probe;
 
 mod common;
 
-use alloc_probe::{Counting, ALLOCS, COUNTING};
-use std::sync::atomic::Ordering;
+use alloc_probe::{start_counting, stop_counting, Counting};
 
 use mosaic_runtime::adapt::{CheckpointSink, GuardOutcome, Learner, LearnerConfig};
 use mosaic_runtime::bundle::Bundle;
@@ -47,8 +47,7 @@ fn adapt_no_alloc_update_rounds_and_checkpoint_writes() {
     l.round().expect("warm-up round");
     sink.write(&l).expect("warm-up write");
 
-    ALLOCS.store(0, Ordering::SeqCst);
-    COUNTING.store(true, Ordering::SeqCst);
+    start_counting();
     let mut kept = 0u32;
     let mut losses = [0f32; 6];
     for (r, loss) in losses.iter_mut().enumerate() {
@@ -65,8 +64,7 @@ fn adapt_no_alloc_update_rounds_and_checkpoint_writes() {
             sink.write(&l).expect("checkpoint write");
         }
     }
-    COUNTING.store(false, Ordering::SeqCst);
-    let allocs = ALLOCS.load(Ordering::SeqCst);
+    let allocs = stop_counting();
     assert!(losses.iter().all(|v| v.is_finite()), "{losses:?}");
     assert!(kept >= 1 && sink.writes() == u64::from(kept) + 1, "kept {kept}, writes {}", sink.writes());
     assert_eq!(l.buffer().train_len(), 24);
@@ -83,12 +81,11 @@ fn adapt_no_alloc_update_rounds_and_checkpoint_writes() {
         wild.ingest(cache.row(k / 2), target.row(k / 2), k as i64, 0.5).expect("ingest");
     }
     wild.round().expect("warm-up");
-    ALLOCS.store(0, Ordering::SeqCst);
-    COUNTING.store(true, Ordering::SeqCst);
+    start_counting();
     let rep = wild.round().expect("round");
-    COUNTING.store(false, Ordering::SeqCst);
+    let allocs = stop_counting();
     assert!(matches!(rep.guard, GuardOutcome::Rejected | GuardOutcome::RejectedNonFinite), "{rep:?}");
-    assert_eq!(ALLOCS.load(Ordering::SeqCst), 0, "allocations in a round with guard {:?}", rep.guard);
+    assert_eq!(allocs, 0, "allocations in a round with guard {:?}", rep.guard);
 
     let ck = Checkpoint::load(&path, Some(bundle.manifest.theta_len)).expect("checkpoint loads");
     assert_eq!(ck.theta, l.theta());

@@ -10,11 +10,10 @@ mod alloc_probe;
 
 mod common;
 
-use std::sync::atomic::Ordering;
 use std::sync::Mutex;
 use std::time::Duration;
 
-use alloc_probe::{moving_sample, Counting, ALLOCS, COUNTING};
+use alloc_probe::{moving_sample, start_counting, stop_counting, Counting};
 use mosaic_runtime::bundle::Bundle;
 use mosaic_runtime::inference_worker::{InferenceWorker, Submit};
 use mosaic_runtime::metrics::{self, TrajPoint};
@@ -250,8 +249,7 @@ fn no_alloc_on_either_side_after_warm_up_with_theta_offers() {
     let _ = worker.poll_apply(&mut p).expect("apply");
     let before = worker.counters();
     assert!(before.applied >= 1, "warm-up applied a window: {before:?}");
-    ALLOCS.store(0, Ordering::SeqCst);
-    COUNTING.store(true, Ordering::SeqCst);
+    start_counting();
     let mut poses = 0u64;
     let mut offered = 0u64;
     for i in warm..warm + 10_000 {
@@ -267,8 +265,7 @@ fn no_alloc_on_either_side_after_warm_up_with_theta_offers() {
     }
     worker.wait_idle();
     let _ = worker.poll_apply(&mut p).expect("apply");
-    COUNTING.store(false, Ordering::SeqCst);
-    let allocs = ALLOCS.load(Ordering::SeqCst);
+    let allocs = stop_counting();
     worker.finish();
     let c = worker.counters();
     eprintln!("worker {c:?}\npipeline {:?}", p.counters());

@@ -445,7 +445,7 @@ pub struct DemoArgs {
     /// Seed (reference noise, batch order).
     #[arg(long, default_value_t = 1)]
     seed: u64,
-    /// Start from <out>/adapter.ckpt when it exists (default: a fresh adapter).
+    /// Start from OUT/adapter.ckpt when it exists (default: a fresh adapter).
     #[arg(long)]
     resume: bool,
     #[command(flatten)]

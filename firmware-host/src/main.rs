@@ -155,7 +155,7 @@ enum Command {
     /// Offline fine-tuning of the adapter on target-domain sequences (writes an adapter checkpoint).
     Adapt(adapt_cmd::AdaptArgs),
     /// The online-adaptation demonstration: shifted target domain, online adaptation, before/after
-    /// evaluation; writes <out>/adaptation_report.json.
+    /// evaluation; writes OUT/adaptation_report.json.
     AdaptDemo(adapt_cmd::DemoArgs),
     /// The demo: replay of the bundled EuRoC V1_01 sequence with the default model.
     Demo {

@@ -1089,6 +1089,84 @@ fn pty_serve_stopped_before_its_port_opens_exits_cleanly() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+/// The shell line of `docs/deploy/mosaic-serve.service`'s `ExecStart` as `/bin/sh` gets it
+/// (continued lines joined, `$$` and `%%` unescaped as systemd does), with the unit's paths and
+/// port replaced: `/var/lib/mosaic` by `state`, the binary, the models and the port by this
+/// build's, and `--fifo 50 --cpu 1` (CAP_SYS_NICE, a second CPU) by `--cpu 0`.
+fn unit_shell_line(state: &Path, port: &str) -> String {
+    let unit = std::fs::read_to_string(repo().join("docs/deploy/mosaic-serve.service")).unwrap();
+    let joined = unit.replace("\\\n", " ");
+    let exec = joined.lines().find_map(|l| l.strip_prefix("ExecStart=")).expect("the unit has an ExecStart");
+    let line =
+        exec.strip_prefix("/bin/sh -c '").and_then(|l| l.strip_suffix('\'')).expect("ExecStart=/bin/sh -c '...'");
+    let mut line = line.replace("%%", "%").replace("$$", "$");
+    let models = repo().join("models");
+    for (unit_value, here) in [
+        ("/var/lib/mosaic", state.to_str().unwrap()),
+        ("/opt/mosaic/bin/mosaic", env!("CARGO_BIN_EXE_mosaic")),
+        ("/opt/mosaic/models", models.to_str().unwrap()),
+        ("/dev/ttyTHS1", port),
+        ("--cpu 1 --fifo 50", "--cpu 0"),
+    ] {
+        assert!(line.contains(unit_value), "the unit's ExecStart no longer has `{unit_value}`: {line}");
+        line = line.replace(unit_value, here);
+    }
+    line
+}
+
+/// The systemd unit's command line serves a stream, and SIGTERM (`systemctl stop`) ends it with
+/// status 0 and its run folder complete: the TUM file with every pose, the stats, the recording
+/// of every sample. Started twice, it makes two run folders (a recording folder is never reused).
+#[test]
+fn pty_the_systemd_units_command_serves_and_stops_cleanly() {
+    let (dir, seq) = euroc_20s("mosaic-pty-unit");
+    let state = dir.join("state");
+    std::fs::create_dir_all(&state).unwrap();
+    for start in 0..2 {
+        let (mut emu, pty) = emulate_with(&seq, "xbus", "0", &[], Stdio::null());
+        let mut serve = Command::new("/bin/sh")
+            .arg("-c")
+            .arg(unit_shell_line(&state, &pty))
+            .env("MOSAIC_ORT_LIB", repo().join(".ort/libonnxruntime.so.1.32.0"))
+            .current_dir(&state)
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap();
+        let mut out = ChildLines::of(&mut serve);
+        // The emulator ends after the stream: serve then waits for the port to come back.
+        if !out.until(120, |_, line| line.contains("reconnecting")) {
+            let _ = serve.kill();
+            panic!("start {start}: the unit's serve did not read the stream to its end: {}", out.stderr);
+        }
+        let _ = emu.wait();
+        // `exec`: the shell's pid is serve's, as the unit's main process.
+        assert!(Command::new("kill").args(["-TERM", &serve.id().to_string()]).status().unwrap().success());
+        if !out.to_end(60) {
+            let _ = serve.kill();
+            panic!("start {start}: serve did not end within 60 s of SIGTERM: {}", out.stderr);
+        }
+        let status = serve.wait().unwrap();
+        assert!(status.success(), "start {start}: the unit's serve ended with {status}: {}", out.stderr);
+        assert_eq!(out.stdout, 0, "--no-stdout");
+        // A run folder per start; the run's clock is to the second, so the next start waits.
+        let mut runs: Vec<_> = std::fs::read_dir(&state).unwrap().map(|e| e.unwrap().path()).collect();
+        runs.sort();
+        assert_eq!(runs.len(), start + 1, "run folders {runs:?}");
+        let run = runs.last().unwrap();
+        let doc: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(run.join("stats.json")).unwrap()).unwrap();
+        let poses = doc["poses"].as_u64().unwrap() as usize;
+        assert!(poses > 3000, "start {start}: {poses} poses: {doc}");
+        assert_eq!(tum(&run.join("live.tum"), false).len(), poses, "start {start}: TUM rows against {doc}");
+        let m: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(run.join("rec/meta.json")).unwrap()).unwrap();
+        assert_eq!(m["samples"].as_u64(), Some(4000), "start {start}: the recording's meta.json {m}");
+        std::thread::sleep(std::time::Duration::from_millis(1100));
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
 /// `--imu-rate-hz auto` measures the rate again after a reconnect: the port (a symlink, repointed
 /// meanwhile) comes back as a 200 Hz IMU whose clock restarted, after 10 s of a 400 Hz one. Serve
 /// resamples the first stream, measures 200 Hz on the second and takes it as it comes on its new

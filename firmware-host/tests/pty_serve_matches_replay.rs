@@ -20,7 +20,7 @@ mod tum_distance;
 
 use std::io::{BufRead, BufReader};
 use std::path::Path;
-use std::process::{Command, Stdio};
+use std::process::{Command, ExitStatus, Stdio};
 
 use common::{mosaic, replay_with as replay_into, repo};
 
@@ -979,14 +979,8 @@ fn pty_serve_stopped_by_a_signal_completes_its_outputs() {
             let _ = serve.kill();
             panic!("SIG{signal}: serve gave no sign of being ready for the signal: {}", out.stderr);
         }
-        let pid = serve.id().to_string();
-        assert!(Command::new("kill").args([&format!("-{signal}"), &pid]).status().unwrap().success());
-        if !out.to_end(60) {
-            let _ = serve.kill();
-            panic!("SIG{signal}: serve did not end within 60 s of the signal: {}", out.stderr);
-        }
+        let status = stop_with(&mut serve, &mut out, signal, &format!("SIG{signal}"));
         let (poses_out, stderr) = (out.stdout, out.stderr);
-        let status = serve.wait().unwrap();
         assert!(status.success(), "SIG{signal}: serve ended with {status}: {stderr}");
         let emulated = if signal == "INT" {
             // Stopped by SIGINT as well, the emulator prints its counts and exits 0.
@@ -1058,16 +1052,7 @@ fn pty_serve_stopped_before_its_port_opens_exits_cleanly() {
             let _ = serve.kill();
             panic!("SIG{signal}: serve did not say that it waits for the port: {}", out.stderr);
         }
-        assert!(Command::new("kill")
-            .args([&format!("-{signal}"), &serve.id().to_string()])
-            .status()
-            .unwrap()
-            .success());
-        if !out.to_end(60) {
-            let _ = serve.kill();
-            panic!("SIG{signal}: serve did not end within 60 s of the signal: {}", out.stderr);
-        }
-        let status = serve.wait().unwrap();
+        let status = stop_with(&mut serve, &mut out, signal, &format!("SIG{signal}"));
         let stderr = &out.stderr;
         assert!(status.success(), "SIG{signal}: serve ended with {status}: {stderr}");
         assert!(stderr.contains("opened: nothing was served"), "SIG{signal}: {stderr}");
@@ -1141,12 +1126,7 @@ fn pty_the_systemd_units_command_serves_and_stops_cleanly() {
         }
         let _ = emu.wait();
         // `exec`: the shell's pid is serve's, as the unit's main process.
-        assert!(Command::new("kill").args(["-TERM", &serve.id().to_string()]).status().unwrap().success());
-        if !out.to_end(60) {
-            let _ = serve.kill();
-            panic!("start {start}: serve did not end within 60 s of SIGTERM: {}", out.stderr);
-        }
-        let status = serve.wait().unwrap();
+        let status = stop_with(&mut serve, &mut out, "TERM", &format!("start {start}"));
         assert!(status.success(), "start {start}: the unit's serve ended with {status}: {}", out.stderr);
         assert_eq!(out.stdout, 0, "--no-stdout");
         // A run folder per start; the run's clock is to the second, so the next start waits.
@@ -1336,6 +1316,17 @@ fn wait_or_kill(child: &mut std::process::Child, limit_s: u64) -> Option<std::pr
     let _ = child.kill();
     let _ = child.wait();
     None
+}
+
+/// Sends SIG`signal` to `serve` and waits for it to end: its exit status (killed, and the test
+/// failed with `what` and its stderr, after 60 s).
+fn stop_with(serve: &mut std::process::Child, out: &mut ChildLines, signal: &str, what: &str) -> ExitStatus {
+    assert!(Command::new("kill").args([&format!("-{signal}"), &serve.id().to_string()]).status().unwrap().success());
+    if !out.to_end(60) {
+        let _ = serve.kill();
+        panic!("{what}: serve did not end within 60 s of SIG{signal}: {}", out.stderr);
+    }
+    serve.wait().unwrap()
 }
 
 /// A child's stdout and stderr read line by line on threads (so that a full pipe never holds it

@@ -1,6 +1,7 @@
 //! Shared by the process-wide allocation tests (`adapt_no_alloc_*`, `async_inference`): a
-//! counting global allocator and the gently moving IMU stream they feed. Each test binary
-//! installs the allocator with `#[global_allocator] static GLOBAL: Counting = Counting;`.
+//! counting global allocator and the gently moving IMU stream they feed (`no_alloc_pipeline`
+//! takes the stream alone). Each test binary installs the allocator with `#[global_allocator]
+//! static GLOBAL: Counting = Counting;`.
 //!
 //! It counts on every thread of the process but the main one, which is the test harness's: the
 //! tests themselves run on threads of their own, and the harness's notice that a test has run for

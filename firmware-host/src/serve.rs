@@ -738,6 +738,26 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
             if given.len() == 1 { "it" } else { "them" },
         );
     }
+    // The output files first: a path that cannot be written then stops serve at once, instead of
+    // once the port has opened (the TUM file) or after the whole run (the stats).
+    let mut tum = match &args.tum {
+        Some(p) => {
+            let mut f = std::io::BufWriter::new(
+                std::fs::File::create(p).with_context(|| format!("--tum: creating {}", p.display()))?,
+            );
+            writeln!(f, "{TUM_HEADER}")?;
+            Some(f)
+        }
+        None => None,
+    };
+    if let Some(p) = &args.stats_json {
+        // Opened for appending: a file there is left as it is until the run's stats replace it.
+        std::fs::OpenOptions::new()
+            .append(true)
+            .create(true)
+            .open(p)
+            .with_context(|| format!("--stats-json: {} cannot be written", p.display()))?;
+    }
     let opts = ReplayOptions { filter: args.filter, ..ReplayOptions::quiet(&args.model, args.adapter.as_deref()) };
     let (bundle, mut model) = open_model(rt, &opts)?;
     let (background, background_reports) = Background::new(args);
@@ -834,15 +854,6 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
     let mut source = open_until_ready(args)?;
     let stdout = std::io::stdout();
     let mut out = std::io::BufWriter::new(stdout.lock());
-    let mut tum = match &args.tum {
-        Some(p) => {
-            let mut f =
-                std::io::BufWriter::new(std::fs::File::create(p).with_context(|| format!("creating {}", p.display()))?);
-            writeln!(f, "{TUM_HEADER}")?;
-            Some(f)
-        }
-        None => None,
-    };
     let mut n = 0u64;
     let mut samples = 0u64;
     let mut last_status = Instant::now();

@@ -1074,6 +1074,36 @@ fn pty_serve_stopped_before_its_port_opens_exits_cleanly() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+/// An output path that cannot be written (its folder missing) stops serve at start, naming the
+/// option, before it waits for the port: not once the IMU is plugged in (the TUM file), nor after
+/// the whole run (the stats).
+#[test]
+fn pty_serve_refuses_an_output_it_cannot_write_at_start() {
+    let dir = std::env::temp_dir().join(format!("mosaic-pty-serve-bad-output-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let missing = dir.join("no-such-folder");
+    for (option, file) in [("--tum", "a.tum"), ("--stats-json", "a.json")] {
+        let mut serve = mosaic()
+            .args(["serve", "--protocol", "postcard", "--carrier", "drone", "--port"])
+            .arg(dir.join("not-plugged-in"))
+            .arg(option)
+            .arg(missing.join(file))
+            .stdout(Stdio::null())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap();
+        let status = wait_or_kill(&mut serve, 60)
+            .unwrap_or_else(|| panic!("{option} in a missing folder: serve waited for the port instead of stopping"));
+        let mut stderr = String::new();
+        std::io::Read::read_to_string(&mut serve.stderr.take().unwrap(), &mut stderr).unwrap();
+        assert!(!status.success(), "{option}: {stderr}");
+        assert!(stderr.contains(option) && stderr.contains("no-such-folder"), "{option}: {stderr}");
+        assert!(!stderr.contains("retrying"), "{option}: serve got as far as the port: {stderr}");
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
 /// The shell line of `docs/deploy/mosaic-serve.service`'s `ExecStart` as `/bin/sh` gets it
 /// (continued lines joined, `$$` and `%%` unescaped as systemd does), with the unit's paths and
 /// port replaced: `/var/lib/mosaic` by `state`, the binary, the models and the port by this

@@ -705,6 +705,21 @@ struct StatsDoc<'a> {
     record: Option<RecordStats>,
 }
 
+/// Opens the output file of `option` for writing (emptied with `truncate`, else appended to),
+/// creating its folder if need be, as `--record` and `mosaic replay --out` do.
+fn output_file(option: &str, path: &std::path::Path, truncate: bool) -> Result<std::fs::File> {
+    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).with_context(|| format!("{option}: creating the folder {}", dir.display()))?;
+    }
+    std::fs::OpenOptions::new()
+        .write(true)
+        .create(true)
+        .truncate(truncate)
+        .append(!truncate)
+        .open(path)
+        .with_context(|| format!("{option}: {} cannot be written", path.display()))
+}
+
 fn write_stats(path: &std::path::Path, doc: &StatsDoc<'_>) -> Result<()> {
     let text = serde_json::to_string_pretty(doc)?;
     std::fs::write(path, text + "\n").with_context(|| format!("writing {}", path.display()))
@@ -742,21 +757,15 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
     // once the port has opened (the TUM file) or after the whole run (the stats).
     let mut tum = match &args.tum {
         Some(p) => {
-            let mut f = std::io::BufWriter::new(
-                std::fs::File::create(p).with_context(|| format!("--tum: creating {}", p.display()))?,
-            );
+            let mut f = std::io::BufWriter::new(output_file("--tum", p, true)?);
             writeln!(f, "{TUM_HEADER}")?;
             Some(f)
         }
         None => None,
     };
     if let Some(p) = &args.stats_json {
-        // Opened for appending: a file there is left as it is until the run's stats replace it.
-        std::fs::OpenOptions::new()
-            .append(true)
-            .create(true)
-            .open(p)
-            .with_context(|| format!("--stats-json: {} cannot be written", p.display()))?;
+        // Not truncated: a file there is left as it is until the run's stats replace it.
+        output_file("--stats-json", p, false)?;
     }
     let opts = ReplayOptions { filter: args.filter, ..ReplayOptions::quiet(&args.model, args.adapter.as_deref()) };
     let (bundle, mut model) = open_model(rt, &opts)?;

@@ -1074,33 +1074,46 @@ fn pty_serve_stopped_before_its_port_opens_exits_cleanly() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
-/// An output path that cannot be written (its folder missing) stops serve at start, naming the
+/// An output path that cannot be written (under a file, here) stops serve at start, naming the
 /// option, before it waits for the port: not once the IMU is plugged in (the TUM file), nor after
-/// the whole run (the stats).
+/// the whole run (the stats). A folder that does not exist yet is made, as `--record` makes its.
 #[test]
 fn pty_serve_refuses_an_output_it_cannot_write_at_start() {
     let dir = std::env::temp_dir().join(format!("mosaic-pty-serve-bad-output-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
-    let missing = dir.join("no-such-folder");
+    let (a_file, port) = (dir.join("a-file"), dir.join("not-plugged-in"));
+    std::fs::write(&a_file, "not a folder\n").unwrap();
+    let serve_with = |outputs: &[(&str, std::path::PathBuf)]| {
+        let mut c = mosaic();
+        c.args(["serve", "--protocol", "postcard", "--carrier", "drone", "--port"]).arg(&port);
+        for (option, path) in outputs {
+            c.arg(option).arg(path);
+        }
+        c.stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap()
+    };
     for (option, file) in [("--tum", "a.tum"), ("--stats-json", "a.json")] {
-        let mut serve = mosaic()
-            .args(["serve", "--protocol", "postcard", "--carrier", "drone", "--port"])
-            .arg(dir.join("not-plugged-in"))
-            .arg(option)
-            .arg(missing.join(file))
-            .stdout(Stdio::null())
-            .stderr(Stdio::piped())
-            .spawn()
-            .unwrap();
+        let mut serve = serve_with(&[(option, a_file.join(file))]);
         let status = wait_or_kill(&mut serve, 60)
-            .unwrap_or_else(|| panic!("{option} in a missing folder: serve waited for the port instead of stopping"));
+            .unwrap_or_else(|| panic!("{option} under a file: serve waited for the port instead of stopping"));
         let mut stderr = String::new();
         std::io::Read::read_to_string(&mut serve.stderr.take().unwrap(), &mut stderr).unwrap();
         assert!(!status.success(), "{option}: {stderr}");
-        assert!(stderr.contains(option) && stderr.contains("no-such-folder"), "{option}: {stderr}");
+        assert!(stderr.contains(option) && stderr.contains("a-file"), "{option}: {stderr}");
         assert!(!stderr.contains("retrying"), "{option}: serve got as far as the port: {stderr}");
     }
+    let new = dir.join("new/run");
+    let mut serve = serve_with(&[("--tum", new.join("a.tum")), ("--stats-json", new.join("a.json"))]);
+    let mut out = ChildLines::of(&mut serve);
+    if !out.until(120, |_, line| line.contains("retrying every 0.5 s")) {
+        let _ = serve.kill();
+        panic!("outputs in a new folder: serve did not get as far as the port: {}", out.stderr);
+    }
+    let status = stop_with(&mut serve, &mut out, "TERM", "outputs in a new folder");
+    assert!(status.success(), "outputs in a new folder: {status}: {}", out.stderr);
+    assert!(std::fs::read_to_string(new.join("a.tum")).unwrap().starts_with("# timestamp_s"));
+    let doc: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(new.join("a.json")).unwrap()).unwrap();
+    assert_eq!(doc["poses"].as_u64(), Some(0), "{doc}");
     let _ = std::fs::remove_dir_all(&dir);
 }
 

@@ -48,8 +48,7 @@ fn euroc_20s_replayed(tag: &str) -> (std::path::PathBuf, std::path::PathBuf) {
 
 /// [`euroc_20s_replayed`] without the replay, in a folder emptied first.
 fn euroc_20s(tag: &str) -> (std::path::PathBuf, std::path::PathBuf) {
-    let dir = std::env::temp_dir().join(format!("{tag}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
+    let dir = fresh_dir(tag);
     let seq = dir.join("seq");
     f32_sequence(&seq, 4000);
     (dir, seq)
@@ -121,6 +120,38 @@ fn emulate_with(
     let pty = first.trim().to_string();
     assert!(pty.starts_with("/dev/"), "emulate printed `{pty}`");
     (emu, pty)
+}
+
+/// A folder of the test's own in the temporary folder, made empty.
+fn fresh_dir(tag: &str) -> std::path::PathBuf {
+    let dir = std::env::temp_dir().join(format!("{tag}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+/// `mosaic serve` (postcard, drone) on a port that is not there, with `outputs` (option, path),
+/// stdout and stderr piped; with `wait`, once it says that it waits for the port (killed and
+/// failed, with `what`, if it does not within 120 s).
+fn serve_unplugged(
+    port: &Path,
+    outputs: &[(&str, std::path::PathBuf)],
+    wait: Option<&str>,
+) -> (std::process::Child, ChildLines) {
+    let mut c = mosaic();
+    c.args(["serve", "--protocol", "postcard", "--carrier", "drone", "--port"]).arg(port);
+    for (option, path) in outputs {
+        c.arg(option).arg(path);
+    }
+    let mut serve = c.stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap();
+    let mut out = ChildLines::of(&mut serve);
+    if let Some(what) = wait {
+        if !out.until(120, |_, line| line.contains("retrying every 0.5 s")) {
+            let _ = serve.kill();
+            panic!("{what}: serve did not say that it waits for the port: {}", out.stderr);
+        }
+    }
+    (serve, out)
 }
 
 fn tum(path: &Path, relative_time: bool) -> Vec<String> {
@@ -1028,30 +1059,12 @@ fn pty_serve_stopped_by_a_signal_completes_its_outputs() {
 /// pose, `--stats-json` with zero counts, the recording's `meta.json` with no sample.
 #[test]
 fn pty_serve_stopped_before_its_port_opens_exits_cleanly() {
-    let dir = std::env::temp_dir().join(format!("mosaic-pty-serve-never-opened-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = fresh_dir("mosaic-pty-serve-never-opened");
     let (port, tum_path, stats, rec) =
         (dir.join("not-plugged-in"), dir.join("a.tum"), dir.join("a.json"), dir.join("rec"));
     for signal in ["TERM", "INT"] {
-        let mut serve = mosaic()
-            .args(["serve", "--protocol", "postcard", "--carrier", "drone", "--port"])
-            .arg(&port)
-            .arg("--tum")
-            .arg(&tum_path)
-            .arg("--stats-json")
-            .arg(&stats)
-            .arg("--record")
-            .arg(&rec)
-            .stdout(Stdio::piped())
-            .stderr(Stdio::piped())
-            .spawn()
-            .unwrap();
-        let mut out = ChildLines::of(&mut serve);
-        if !out.until(120, |_, line| line.contains("retrying every 0.5 s")) {
-            let _ = serve.kill();
-            panic!("SIG{signal}: serve did not say that it waits for the port: {}", out.stderr);
-        }
+        let outputs = [("--tum", tum_path.clone()), ("--stats-json", stats.clone()), ("--record", rec.clone())];
+        let (mut serve, mut out) = serve_unplugged(&port, &outputs, Some(&format!("SIG{signal}")));
         let status = stop_with(&mut serve, &mut out, signal, &format!("SIG{signal}"));
         let stderr = &out.stderr;
         assert!(status.success(), "SIG{signal}: serve ended with {status}: {stderr}");
@@ -1079,36 +1092,22 @@ fn pty_serve_stopped_before_its_port_opens_exits_cleanly() {
 /// the whole run (the stats). A folder that does not exist yet is made, as `--record` makes its.
 #[test]
 fn pty_serve_refuses_an_output_it_cannot_write_at_start() {
-    let dir = std::env::temp_dir().join(format!("mosaic-pty-serve-bad-output-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = fresh_dir("mosaic-pty-serve-bad-output");
     let (a_file, port) = (dir.join("a-file"), dir.join("not-plugged-in"));
     std::fs::write(&a_file, "not a folder\n").unwrap();
-    let serve_with = |outputs: &[(&str, std::path::PathBuf)]| {
-        let mut c = mosaic();
-        c.args(["serve", "--protocol", "postcard", "--carrier", "drone", "--port"]).arg(&port);
-        for (option, path) in outputs {
-            c.arg(option).arg(path);
-        }
-        c.stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap()
-    };
     for (option, file) in [("--tum", "a.tum"), ("--stats-json", "a.json")] {
-        let mut serve = serve_with(&[(option, a_file.join(file))]);
+        let (mut serve, mut out) = serve_unplugged(&port, &[(option, a_file.join(file))], None);
         let status = wait_or_kill(&mut serve, 60)
             .unwrap_or_else(|| panic!("{option} under a file: serve waited for the port instead of stopping"));
-        let mut stderr = String::new();
-        std::io::Read::read_to_string(&mut serve.stderr.take().unwrap(), &mut stderr).unwrap();
+        assert!(out.to_end(10), "{option}: serve's pipes stayed open");
+        let stderr = &out.stderr;
         assert!(!status.success(), "{option}: {stderr}");
         assert!(stderr.contains(option) && stderr.contains("a-file"), "{option}: {stderr}");
         assert!(!stderr.contains("retrying"), "{option}: serve got as far as the port: {stderr}");
     }
     let new = dir.join("new/run");
-    let mut serve = serve_with(&[("--tum", new.join("a.tum")), ("--stats-json", new.join("a.json"))]);
-    let mut out = ChildLines::of(&mut serve);
-    if !out.until(120, |_, line| line.contains("retrying every 0.5 s")) {
-        let _ = serve.kill();
-        panic!("outputs in a new folder: serve did not get as far as the port: {}", out.stderr);
-    }
+    let outputs = [("--tum", new.join("a.tum")), ("--stats-json", new.join("a.json"))];
+    let (mut serve, mut out) = serve_unplugged(&port, &outputs, Some("outputs in a new folder"));
     let status = stop_with(&mut serve, &mut out, "TERM", "outputs in a new folder");
     assert!(status.success(), "outputs in a new folder: {status}: {}", out.stderr);
     assert!(std::fs::read_to_string(new.join("a.tum")).unwrap().starts_with("# timestamp_s"));

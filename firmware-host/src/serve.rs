@@ -705,17 +705,15 @@ struct StatsDoc<'a> {
     record: Option<RecordStats>,
 }
 
-/// Opens the output file of `option` for writing (emptied with `truncate`, else appended to),
-/// creating its folder if need be, as `--record` and `mosaic replay --out` do.
-fn output_file(option: &str, path: &std::path::Path, truncate: bool) -> Result<std::fs::File> {
+/// Opens the output file of `option` for appending (created if need be, with its folder, as
+/// `--record` and `mosaic replay --out` make theirs; what is there is kept).
+fn output_file(option: &str, path: &std::path::Path) -> Result<std::fs::File> {
     if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).with_context(|| format!("{option}: creating the folder {}", dir.display()))?;
     }
     std::fs::OpenOptions::new()
-        .write(true)
+        .append(true)
         .create(true)
-        .truncate(truncate)
-        .append(!truncate)
         .open(path)
         .with_context(|| format!("{option}: {} cannot be written", path.display()))
 }
@@ -753,19 +751,12 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
             if given.len() == 1 { "it" } else { "them" },
         );
     }
-    // The output files first: a path that cannot be written then stops serve at once, instead of
-    // once the port has opened (the TUM file) or after the whole run (the stats).
-    let mut tum = match &args.tum {
-        Some(p) => {
-            let mut f = std::io::BufWriter::new(output_file("--tum", p, true)?);
-            writeln!(f, "{TUM_HEADER}")?;
-            Some(f)
-        }
-        None => None,
-    };
+    // The output files are opened first (not emptied yet): a path that cannot be written then
+    // stops serve at once, instead of once the port has opened (the TUM file) or after the whole
+    // run (the stats; a file there is left as it is until the run's stats replace it).
+    let tum_file = args.tum.as_deref().map(|p| output_file("--tum", p)).transpose()?;
     if let Some(p) = &args.stats_json {
-        // Not truncated: a file there is left as it is until the run's stats replace it.
-        output_file("--stats-json", p, false)?;
+        output_file("--stats-json", p)?;
     }
     let opts = ReplayOptions { filter: args.filter, ..ReplayOptions::quiet(&args.model, args.adapter.as_deref()) };
     let (bundle, mut model) = open_model(rt, &opts)?;
@@ -859,6 +850,17 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
         let list: Vec<String> = threads.iter().map(|(name, p)| format!("{name}: {p}")).collect();
         eprintln!("[serve] threads: {}", list.join("; "));
     }
+    // The TUM file is emptied only now that everything else has been checked: a refused start
+    // leaves an earlier run's as it was.
+    let mut tum = match tum_file {
+        Some(f) => {
+            f.set_len(0).context("--tum: emptying the file")?;
+            let mut f = std::io::BufWriter::new(f);
+            writeln!(f, "{TUM_HEADER}")?;
+            Some(f)
+        }
+        None => None,
+    };
     // None: stopped before the port opened (the loop then ends at once, as on a stop).
     let mut source = open_until_ready(args)?;
     let stdout = std::io::stdout();

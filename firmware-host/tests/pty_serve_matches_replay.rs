@@ -1089,7 +1089,8 @@ fn pty_serve_stopped_before_its_port_opens_exits_cleanly() {
 
 /// An output path that cannot be written (under a file, here) stops serve at start, naming the
 /// option, before it waits for the port: not once the IMU is plugged in (the TUM file), nor after
-/// the whole run (the stats). A folder that does not exist yet is made, as `--record` makes its.
+/// the whole run (the stats). A folder that does not exist yet is made, as `--record` makes its,
+/// and a start refused for another reason leaves an earlier run's TUM file as it was.
 #[test]
 fn pty_serve_refuses_an_output_it_cannot_write_at_start() {
     let dir = fresh_dir("mosaic-pty-serve-bad-output");
@@ -1105,6 +1106,16 @@ fn pty_serve_refuses_an_output_it_cannot_write_at_start() {
         assert!(stderr.contains(option) && stderr.contains("a-file"), "{option}: {stderr}");
         assert!(!stderr.contains("retrying"), "{option}: serve got as far as the port: {stderr}");
     }
+    // A start refused for another reason (a recording folder that holds one) leaves the TUM file
+    // of an earlier run as it was.
+    let (old_tum, old_rec) = (dir.join("old.tum"), dir.join("old-rec"));
+    std::fs::create_dir_all(&old_rec).unwrap();
+    std::fs::write(old_rec.join("imu.csv"), "t_ns\n").unwrap();
+    std::fs::write(&old_tum, "an earlier run\n").unwrap();
+    let (mut serve, mut out) = serve_unplugged(&port, &[("--tum", old_tum.clone()), ("--record", old_rec)], None);
+    let status = wait_or_kill(&mut serve, 60).unwrap_or_else(|| panic!("--record of a recording: serve went on"));
+    assert!(out.to_end(10) && !status.success(), "--record of a recording: {status}: {}", out.stderr);
+    assert_eq!(std::fs::read_to_string(&old_tum).unwrap(), "an earlier run\n", "{}", out.stderr);
     let new = dir.join("new/run");
     let outputs = [("--tum", new.join("a.tum")), ("--stats-json", new.join("a.json"))];
     let (mut serve, mut out) = serve_unplugged(&port, &outputs, Some("outputs in a new folder"));

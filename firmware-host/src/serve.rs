@@ -396,20 +396,39 @@ fn background_placements(rx: &BackgroundReports, expected: usize) -> Result<Vec<
 /// Pins the reading thread (`--cpu`) and puts it under SCHED_FIFO (`--fifo`).
 fn place_reading_thread(args: &ServeArgs) -> Result<ThreadPlacement> {
     if let Some(cpu) = args.cpu {
-        let allowed = mosaic_sched::allowed_cpus();
-        if !allowed.contains(&cpu) {
-            anyhow::bail!("--cpu {cpu}: this process may only use CPUs {allowed:?}");
-        }
+        check_cpu(cpu)?;
         mosaic_sched::pin_current_thread(&[cpu]).map_err(|e| anyhow::anyhow!("--cpu {cpu}: {e}"))?;
     }
     if let Some(prio) = args.fifo {
-        mosaic_sched::set_fifo(prio).map_err(|e| {
-            anyhow::anyhow!(
-                "--fifo {prio}: {e}; SCHED_FIFO needs CAP_SYS_NICE (run as root, `sudo setcap cap_sys_nice+ep` on the binary, or an rtprio limit in /etc/security/limits.conf)"
-            )
-        })?;
+        mosaic_sched::set_fifo(prio).map_err(|e| fifo_refused(prio, &e))?;
     }
     Ok(ThreadPlacement::current())
+}
+
+/// Whether the reading thread can be placed as asked, before anything is started or written (a
+/// start refused later would leave a `--record` folder that the next start may not reuse):
+/// `--cpu` among the process's CPUs, and `--fifo` tried and undone on this thread.
+fn check_reading_thread_placement(args: &ServeArgs) -> Result<()> {
+    if let Some(cpu) = args.cpu {
+        check_cpu(cpu)?;
+    }
+    if let Some(prio) = args.fifo {
+        mosaic_sched::set_fifo(prio).map_err(|e| fifo_refused(prio, &e))?;
+        mosaic_sched::set_normal().map_err(|e| anyhow::anyhow!("--fifo {prio}: undoing the check: {e}"))?;
+    }
+    Ok(())
+}
+
+fn check_cpu(cpu: usize) -> Result<()> {
+    let allowed = mosaic_sched::allowed_cpus();
+    anyhow::ensure!(allowed.contains(&cpu), "--cpu {cpu}: this process may only use CPUs {allowed:?}");
+    Ok(())
+}
+
+fn fifo_refused(prio: i32, e: &str) -> anyhow::Error {
+    anyhow::anyhow!(
+        "--fifo {prio}: {e}; SCHED_FIFO needs CAP_SYS_NICE (run as root, `sudo setcap cap_sys_nice+ep` on the binary, or an rtprio limit in /etc/security/limits.conf)"
+    )
 }
 
 /// Starts the worker thread with `model`: pinned like the reading thread (inherited) and at
@@ -705,17 +724,23 @@ struct StatsDoc<'a> {
     record: Option<RecordStats>,
 }
 
-/// Opens the output file of `option` for appending (created if need be, with its folder, as
-/// `--record` and `mosaic replay --out` make theirs; what is there is kept).
-fn output_file(option: &str, path: &std::path::Path) -> Result<std::fs::File> {
+/// Whether the output file of `option` can be written, leaving it as it was: its folder is made
+/// if need be (as `--record` and `mosaic replay --out` make theirs), a file there is opened for
+/// appending and left alone, and where there is none one is created and removed again.
+fn check_writable(option: &str, path: &std::path::Path) -> Result<()> {
     if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).with_context(|| format!("{option}: creating the folder {}", dir.display()))?;
     }
+    let existed = path.exists();
     std::fs::OpenOptions::new()
         .append(true)
         .create(true)
         .open(path)
-        .with_context(|| format!("{option}: {} cannot be written", path.display()))
+        .with_context(|| format!("{option}: {} cannot be written", path.display()))?;
+    if !existed {
+        std::fs::remove_file(path).with_context(|| format!("{option}: removing the check's {}", path.display()))?;
+    }
+    Ok(())
 }
 
 fn write_stats(path: &std::path::Path, doc: &StatsDoc<'_>) -> Result<()> {
@@ -751,12 +776,13 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
             if given.len() == 1 { "it" } else { "them" },
         );
     }
-    // The output files are opened first (not emptied yet): a path that cannot be written then
-    // stops serve at once, instead of once the port has opened (the TUM file) or after the whole
-    // run (the stats; a file there is left as it is until the run's stats replace it).
-    let tum_file = args.tum.as_deref().map(|p| output_file("--tum", p)).transpose()?;
-    if let Some(p) = &args.stats_json {
-        output_file("--stats-json", p)?;
+    check_reading_thread_placement(args)?;
+    // The output files are checked first: a path that cannot be written then stops serve at once,
+    // instead of once the port has opened (the TUM file) or after the whole run (the stats).
+    for (option, path) in [("--tum", &args.tum), ("--stats-json", &args.stats_json)] {
+        if let Some(p) = path {
+            check_writable(option, p)?;
+        }
     }
     let opts = ReplayOptions { filter: args.filter, ..ReplayOptions::quiet(&args.model, args.adapter.as_deref()) };
     let (bundle, mut model) = open_model(rt, &opts)?;
@@ -850,11 +876,11 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
         let list: Vec<String> = threads.iter().map(|(name, p)| format!("{name}: {p}")).collect();
         eprintln!("[serve] threads: {}", list.join("; "));
     }
-    // The TUM file is emptied only now that everything else has been checked: a refused start
+    // The TUM file is created only now that everything else has been checked: a refused start
     // leaves an earlier run's as it was.
-    let mut tum = match tum_file {
-        Some(f) => {
-            f.set_len(0).context("--tum: emptying the file")?;
+    let mut tum = match &args.tum {
+        Some(p) => {
+            let f = std::fs::File::create(p).with_context(|| format!("--tum: creating {}", p.display()))?;
             let mut f = std::io::BufWriter::new(f);
             writeln!(f, "{TUM_HEADER}")?;
             Some(f)

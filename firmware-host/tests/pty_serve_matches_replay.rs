@@ -1090,7 +1090,8 @@ fn pty_serve_stopped_before_its_port_opens_exits_cleanly() {
 /// An output path that cannot be written (under a file, here) stops serve at start, naming the
 /// option, before it waits for the port: not once the IMU is plugged in (the TUM file), nor after
 /// the whole run (the stats). A folder that does not exist yet is made, as `--record` makes its,
-/// and a start refused for another reason leaves an earlier run's TUM file as it was.
+/// and a start refused for another reason leaves the outputs as they were: an earlier run's TUM
+/// file, no file where there was none, no recording folder for a `--cpu` it may not use.
 #[test]
 fn pty_serve_refuses_an_output_it_cannot_write_at_start() {
     let dir = fresh_dir("mosaic-pty-serve-bad-output");
@@ -1112,10 +1113,35 @@ fn pty_serve_refuses_an_output_it_cannot_write_at_start() {
     std::fs::create_dir_all(&old_rec).unwrap();
     std::fs::write(old_rec.join("imu.csv"), "t_ns\n").unwrap();
     std::fs::write(&old_tum, "an earlier run\n").unwrap();
-    let (mut serve, mut out) = serve_unplugged(&port, &[("--tum", old_tum.clone()), ("--record", old_rec)], None);
-    let status = wait_or_kill(&mut serve, 60).unwrap_or_else(|| panic!("--record of a recording: serve went on"));
-    assert!(out.to_end(10) && !status.success(), "--record of a recording: {status}: {}", out.stderr);
-    assert_eq!(std::fs::read_to_string(&old_tum).unwrap(), "an earlier run\n", "{}", out.stderr);
+    let refused = |args: &[(&str, std::path::PathBuf)], what: &str| {
+        let (mut serve, mut out) = serve_unplugged(&port, args, None);
+        let status = wait_or_kill(&mut serve, 60).unwrap_or_else(|| panic!("{what}: serve went on"));
+        assert!(out.to_end(10) && !status.success(), "{what}: {status}: {}", out.stderr);
+        out.stderr
+    };
+    let stderr = refused(&[("--tum", old_tum.clone()), ("--record", old_rec.clone())], "--record of a recording");
+    assert_eq!(std::fs::read_to_string(&old_tum).unwrap(), "an earlier run\n", "{stderr}");
+    // Nor does it leave files where there were none.
+    let (none_tum, none_stats) = (dir.join("none.tum"), dir.join("none.json"));
+    let outputs = [("--tum", none_tum.clone()), ("--stats-json", none_stats.clone()), ("--record", old_rec)];
+    let stderr = refused(&outputs, "--record of a recording, new outputs");
+    assert!(!none_tum.exists() && !none_stats.exists(), "outputs left by a refused start: {stderr}");
+    // A CPU the process may not use is refused before the recording folder is made.
+    let new_rec = dir.join("new-rec");
+    let mut serve = mosaic()
+        .args(["serve", "--protocol", "postcard", "--carrier", "drone", "--cpu", "4095", "--port"])
+        .arg(&port)
+        .arg("--record")
+        .arg(&new_rec)
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let status = wait_or_kill(&mut serve, 60).unwrap_or_else(|| panic!("--cpu 4095: serve went on"));
+    let mut stderr = String::new();
+    std::io::Read::read_to_string(&mut serve.stderr.take().unwrap(), &mut stderr).unwrap();
+    assert!(!status.success() && stderr.contains("--cpu 4095"), "--cpu 4095: {status}: {stderr}");
+    assert!(!new_rec.exists(), "--cpu 4095: a recording folder was made for a refused start: {stderr}");
     let new = dir.join("new/run");
     let outputs = [("--tum", new.join("a.tum")), ("--stats-json", new.join("a.json"))];
     let (mut serve, mut out) = serve_unplugged(&port, &outputs, Some("outputs in a new folder"));

@@ -130,18 +130,18 @@ fn fresh_dir(tag: &str) -> std::path::PathBuf {
     dir
 }
 
-/// `mosaic serve` (postcard, drone) on a port that is not there, with `outputs` (option, path),
-/// stdout and stderr piped; with `wait`, once it says that it waits for the port (killed and
-/// failed, with `what`, if it does not within 120 s).
+/// `mosaic serve` (postcard, drone) on a port that is not there, with `options` (option, value:
+/// the outputs, mostly), stdout and stderr piped; with `wait`, once it says that it waits for the
+/// port (killed and failed, with `what`, if it does not within 120 s).
 fn serve_unplugged(
     port: &Path,
-    outputs: &[(&str, std::path::PathBuf)],
+    options: &[(&str, std::path::PathBuf)],
     wait: Option<&str>,
 ) -> (std::process::Child, ChildLines) {
     let mut c = mosaic();
     c.args(["serve", "--protocol", "postcard", "--carrier", "drone", "--port"]).arg(port);
-    for (option, path) in outputs {
-        c.arg(option).arg(path);
+    for (option, value) in options {
+        c.arg(option).arg(value);
     }
     let mut serve = c.stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap();
     let mut out = ChildLines::of(&mut serve);
@@ -1128,19 +1128,8 @@ fn pty_serve_refuses_an_output_it_cannot_write_at_start() {
     assert!(!none_tum.exists() && !none_stats.exists(), "outputs left by a refused start: {stderr}");
     // A CPU the process may not use is refused before the recording folder is made.
     let new_rec = dir.join("new-rec");
-    let mut serve = mosaic()
-        .args(["serve", "--protocol", "postcard", "--carrier", "drone", "--cpu", "4095", "--port"])
-        .arg(&port)
-        .arg("--record")
-        .arg(&new_rec)
-        .stdout(Stdio::null())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let status = wait_or_kill(&mut serve, 60).unwrap_or_else(|| panic!("--cpu 4095: serve went on"));
-    let mut stderr = String::new();
-    std::io::Read::read_to_string(&mut serve.stderr.take().unwrap(), &mut stderr).unwrap();
-    assert!(!status.success() && stderr.contains("--cpu 4095"), "--cpu 4095: {status}: {stderr}");
+    let stderr = refused(&[("--cpu", "4095".into()), ("--record", new_rec.clone())], "--cpu 4095");
+    assert!(stderr.contains("--cpu 4095"), "{stderr}");
     assert!(!new_rec.exists(), "--cpu 4095: a recording folder was made for a refused start: {stderr}");
     let new = dir.join("new/run");
     let outputs = [("--tum", new.join("a.tum")), ("--stats-json", new.join("a.json"))];

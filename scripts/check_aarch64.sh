@@ -7,9 +7,10 @@
 # Needs: rustup (it adds the aarch64-unknown-linux-gnu standard library), the Debian packages
 # gcc-aarch64-linux-gnu, g++-aarch64-linux-gnu and qemu-user (installed with apt-get when run as
 # root), and the aarch64 onnxruntime wheel of export/requirements.txt's version from PyPI
-# (downloaded into .ort/aarch64/). ONNX Runtime reads the CPU's make from /proc/cpuinfo and crashes on an x86_64
-# one, so the emulated runs see an ARM Cortex-A78AE's (a Jetson Orin's core) bound over it in a
-# private mount namespace (unshare: root, or a kernel that allows user namespaces).
+# (downloaded into .ort/aarch64/). ONNX Runtime reads the CPU's make from /proc/cpuinfo and
+# crashes on an x86_64 one, so the emulated runs see an ARM Cortex-A78AE's (a Jetson Orin's core)
+# bound over it in a private mount namespace (unshare: root, or a kernel that allows user
+# namespaces).
 #
 # Usage: bash scripts/check_aarch64.sh [--tests]
 # Run scripts/setup.sh first (the native replay and the comparison use .venv and .ort).

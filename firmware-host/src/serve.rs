@@ -393,10 +393,10 @@ fn background_placements(rx: &BackgroundReports, expected: usize) -> Result<Vec<
     Ok(out)
 }
 
-/// Pins the reading thread (`--cpu`) and puts it under SCHED_FIFO (`--fifo`).
+/// Pins the reading thread (`--cpu`) and puts it under SCHED_FIFO (`--fifo`), as
+/// [`check_reading_thread_placement`] found possible at start.
 fn place_reading_thread(args: &ServeArgs) -> Result<ThreadPlacement> {
     if let Some(cpu) = args.cpu {
-        check_cpu(cpu)?;
         mosaic_sched::pin_current_thread(&[cpu]).map_err(|e| anyhow::anyhow!("--cpu {cpu}: {e}"))?;
     }
     if let Some(prio) = args.fifo {
@@ -410,18 +410,13 @@ fn place_reading_thread(args: &ServeArgs) -> Result<ThreadPlacement> {
 /// `--cpu` among the process's CPUs, and `--fifo` tried and undone on this thread.
 fn check_reading_thread_placement(args: &ServeArgs) -> Result<()> {
     if let Some(cpu) = args.cpu {
-        check_cpu(cpu)?;
+        let allowed = mosaic_sched::allowed_cpus();
+        anyhow::ensure!(allowed.contains(&cpu), "--cpu {cpu}: this process may only use CPUs {allowed:?}");
     }
     if let Some(prio) = args.fifo {
         mosaic_sched::set_fifo(prio).map_err(|e| fifo_refused(prio, &e))?;
         mosaic_sched::set_normal().map_err(|e| anyhow::anyhow!("--fifo {prio}: undoing the check: {e}"))?;
     }
-    Ok(())
-}
-
-fn check_cpu(cpu: usize) -> Result<()> {
-    let allowed = mosaic_sched::allowed_cpus();
-    anyhow::ensure!(allowed.contains(&cpu), "--cpu {cpu}: this process may only use CPUs {allowed:?}");
     Ok(())
 }
 

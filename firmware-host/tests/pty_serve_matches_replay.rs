@@ -1097,13 +1097,15 @@ fn pty_serve_refuses_an_output_it_cannot_write_at_start() {
     let dir = fresh_dir("mosaic-pty-serve-bad-output");
     let (a_file, port) = (dir.join("a-file"), dir.join("not-plugged-in"));
     std::fs::write(&a_file, "not a folder\n").unwrap();
+    // Serve's stderr, once it has ended by itself with a failure.
+    let refused = |args: &[(&str, std::path::PathBuf)], what: &str| {
+        let (mut serve, mut out) = serve_unplugged(&port, args, None);
+        let status = wait_or_kill(&mut serve, 60).unwrap_or_else(|| panic!("{what}: serve went on"));
+        assert!(out.to_end(10) && !status.success(), "{what}: {status}: {}", out.stderr);
+        out.stderr
+    };
     for (option, file) in [("--tum", "a.tum"), ("--stats-json", "a.json")] {
-        let (mut serve, mut out) = serve_unplugged(&port, &[(option, a_file.join(file))], None);
-        let status = wait_or_kill(&mut serve, 60)
-            .unwrap_or_else(|| panic!("{option} under a file: serve waited for the port instead of stopping"));
-        assert!(out.to_end(10), "{option}: serve's pipes stayed open");
-        let stderr = &out.stderr;
-        assert!(!status.success(), "{option}: {stderr}");
+        let stderr = refused(&[(option, a_file.join(file))], &format!("{option} under a file"));
         assert!(stderr.contains(option) && stderr.contains("a-file"), "{option}: {stderr}");
         assert!(!stderr.contains("retrying"), "{option}: serve got as far as the port: {stderr}");
     }
@@ -1113,12 +1115,6 @@ fn pty_serve_refuses_an_output_it_cannot_write_at_start() {
     std::fs::create_dir_all(&old_rec).unwrap();
     std::fs::write(old_rec.join("imu.csv"), "t_ns\n").unwrap();
     std::fs::write(&old_tum, "an earlier run\n").unwrap();
-    let refused = |args: &[(&str, std::path::PathBuf)], what: &str| {
-        let (mut serve, mut out) = serve_unplugged(&port, args, None);
-        let status = wait_or_kill(&mut serve, 60).unwrap_or_else(|| panic!("{what}: serve went on"));
-        assert!(out.to_end(10) && !status.success(), "{what}: {status}: {}", out.stderr);
-        out.stderr
-    };
     let stderr = refused(&[("--tum", old_tum.clone()), ("--record", old_rec.clone())], "--record of a recording");
     assert_eq!(std::fs::read_to_string(&old_tum).unwrap(), "an earlier run\n", "{stderr}");
     // Nor does it leave files where there were none.
@@ -1145,7 +1141,7 @@ fn pty_serve_refuses_an_output_it_cannot_write_at_start() {
 /// The shell line of `docs/deploy/mosaic-serve.service`'s `ExecStart` as `/bin/sh` gets it
 /// (continued lines joined, `$$` and `%%` unescaped as systemd does), with the unit's paths and
 /// port replaced: `/var/lib/mosaic` by `state`, the binary, the models and the port by this
-/// build's, and `--fifo 50 --cpu 1` (CAP_SYS_NICE, a second CPU) by `--cpu 0`.
+/// build's, and `--cpu 1 --fifo 50` (a second CPU, CAP_SYS_NICE) by `--cpu 0`.
 fn unit_shell_line(state: &Path, port: &str) -> String {
     let unit = std::fs::read_to_string(repo().join("docs/deploy/mosaic-serve.service")).unwrap();
     let joined = unit.replace("\\\n", " ");

@@ -108,11 +108,10 @@ fn sources(root: &Path) -> Vec<PathBuf> {
 #[test]
 fn files_and_tests_named_in_the_documents_exist() {
     let root = repo_root();
-    let code: Vec<(PathBuf, String)> =
-        sources(&root).into_iter().map(|p| (p.clone(), std::fs::read_to_string(&p).unwrap_or_default())).collect();
+    let code: Vec<String> = sources(&root).iter().map(|p| std::fs::read_to_string(p).unwrap_or_default()).collect();
     let defines = |name: &str| {
         let (rs, py) = (format!("fn {name}"), format!("def {name}"));
-        code.iter().any(|(_, text)| text.contains(&rs) || text.contains(&py))
+        code.iter().any(|text| text.contains(&rs) || text.contains(&py))
     };
     let is_target = |name: &str| {
         ["runtime", "firmware-host", "capi", "tests", "benches"]

@@ -884,6 +884,10 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
     };
     // None: stopped before the port opened (the loop then ends at once, as on a stop).
     let mut source = open_until_ready(args)?;
+    // The start went through (the port is open, or serve was stopped first): the recording stays.
+    if let Some(r) = recorder.as_mut() {
+        r.accept();
+    }
     let stdout = std::io::stdout();
     let mut out = std::io::BufWriter::new(stdout.lock());
     let mut n = 0u64;

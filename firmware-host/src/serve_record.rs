@@ -87,6 +87,12 @@ pub struct Recorder {
     dropped_writer_stopped: u64,
     /// The recorded sample the current connection's samples start at.
     connection_from: u64,
+    /// Whether serve's start went through ([`Recorder::accept`]). A recorder dropped before that
+    /// removes what it wrote, so that a refused start leaves no recording folder behind.
+    accepted: bool,
+    /// The folders [`Recorder::start`] made (`dir` first, then the parents it made), removed with
+    /// the recording of a refused start.
+    made: Vec<PathBuf>,
 }
 
 /// One rate measured by `--imu-rate-hz auto`: Hz, from this recorded sample on.
@@ -183,6 +189,8 @@ impl Recorder {
         init: Option<InitialState>,
         setup: impl FnOnce() + Send + 'static,
     ) -> Result<Self> {
+        let made: Vec<PathBuf> =
+            dir.ancestors().take_while(|d| !d.as_os_str().is_empty() && !d.exists()).map(Path::to_path_buf).collect();
         std::fs::create_dir_all(dir).with_context(|| format!("--record: creating {}", dir.display()))?;
         let imu = dir.join("imu.csv");
         anyhow::ensure!(
@@ -212,7 +220,37 @@ impl Recorder {
             dropped_full: 0,
             dropped_writer_stopped: 0,
             connection_from: 0,
+            accepted: false,
+            made,
         })
+    }
+
+    /// Serve's start went through: the recording stays from now on, even one that ends with no
+    /// sample (a stop before the port opened) or on an error.
+    pub fn accept(&mut self) {
+        self.accepted = true;
+    }
+
+    /// A start refused after the recorder was started: the writer is stopped and the recording's
+    /// files ([`REFERENCE_FILE`] included) and the folders `start` made are removed again, so that
+    /// the folder can be given to the next start. A folder that was there before is left, with
+    /// whatever else it holds.
+    fn discard(&mut self) {
+        let _ = self.finish();
+        for name in ["imu.csv", "meta.json", REFERENCE_FILE] {
+            let path = self.dir.join(name);
+            match std::fs::remove_file(&path) {
+                Err(e) if e.kind() != std::io::ErrorKind::NotFound => {
+                    eprintln!("[serve] warning: could not remove {} of the refused start: {e}", path.display());
+                }
+                _ => {}
+            }
+        }
+        for d in &self.made {
+            if std::fs::remove_dir(d).is_err() {
+                break;
+            }
+        }
     }
 
     /// The recording's folder.
@@ -276,9 +314,12 @@ impl Recorder {
 }
 
 impl Drop for Recorder {
-    /// A serve that ends on an error still leaves a complete recording of what it read.
+    /// A serve that ends on an error still leaves a complete recording of what it read; a start
+    /// refused before [`Recorder::accept`] leaves none.
     fn drop(&mut self) {
-        if self.writer.is_some() {
+        if !self.accepted {
+            self.discard();
+        } else if self.writer.is_some() {
             let _ = self.finish();
         }
     }
@@ -310,6 +351,7 @@ mod tests {
         let dir = std::env::temp_dir().join(format!("mosaic-record-unit-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);
         let mut r = Recorder::start(&dir, source(), None, || {}).unwrap();
+        r.accept();
         let mut sent = Vec::new();
         for i in 0..500_i64 {
             let x = 0.1 + i as f64 / 3.0;
@@ -369,6 +411,7 @@ mod tests {
         let dir = std::env::temp_dir().join(format!("mosaic-record-unit-rates-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);
         let mut r = Recorder::start(&dir, source(), None, || {}).unwrap();
+        r.accept();
         let still = |t_ns: i64| ImuSample::new(t_ns, [0.0, 0.0, 9.81], [0.0; 3]);
         for i in 0..300_i64 {
             r.sample(&still(i * 2_500_000));
@@ -391,12 +434,42 @@ mod tests {
         let _ = std::fs::remove_dir_all(&dir);
     }
 
+    /// A start refused after the recorder started (serve never accepted it) leaves no recording:
+    /// the folders it made are gone, and a folder that was there keeps what else it held.
+    #[test]
+    fn a_recorder_of_a_refused_start_removes_what_it_made() {
+        let base = std::env::temp_dir().join(format!("mosaic-record-unit-refused-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&base);
+        let new = base.join("runs/1");
+        let r = Recorder::start(&new, source(), None, || {}).unwrap();
+        std::fs::write(new.join(REFERENCE_FILE), "t_ns\n").unwrap();
+        assert!(new.join("imu.csv").is_file() && new.join("meta.json").is_file());
+        drop(r);
+        assert!(!base.exists(), "left: {:?}", std::fs::read_dir(&base).map(|d| d.count()));
+        let old = base.join("kept");
+        std::fs::create_dir_all(&old).unwrap();
+        std::fs::write(old.join("notes.txt"), "mine\n").unwrap();
+        drop(Recorder::start(&old, source(), None, || {}).unwrap());
+        let left: Vec<_> = std::fs::read_dir(&old).unwrap().map(|e| e.unwrap().file_name()).collect();
+        assert_eq!(left, ["notes.txt"]);
+        // The same folder then takes the next start's recording, which stays once accepted.
+        let mut r = Recorder::start(&old, source(), None, || {}).unwrap();
+        r.accept();
+        drop(r);
+        let m: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(old.join("meta.json")).unwrap()).unwrap();
+        assert_eq!(m["samples"].as_u64(), Some(0), "{m}");
+        assert!(old.join("imu.csv").is_file() && old.join("notes.txt").is_file());
+        let _ = std::fs::remove_dir_all(&base);
+    }
+
     /// A state the loader would not take is refused by name when the folder is loaded.
     #[test]
     fn a_given_state_that_is_not_one_is_refused_on_load() {
         let dir = std::env::temp_dir().join(format!("mosaic-record-unit-bad-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);
         let mut r = Recorder::start(&dir, source(), None, || {}).unwrap();
+        r.accept();
         r.sample(&ImuSample::new(0, [0.0, 0.0, 9.81], [0.0; 3]));
         let _ = r.finish();
         let meta = dir.join("meta.json");

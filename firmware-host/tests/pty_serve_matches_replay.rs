@@ -1127,6 +1127,26 @@ fn pty_serve_refuses_an_output_it_cannot_write_at_start() {
     let stderr = refused(&[("--cpu", "4095".into()), ("--record", new_rec.clone())], "--cpu 4095");
     assert!(stderr.contains("--cpu 4095"), "{stderr}");
     assert!(!new_rec.exists(), "--cpu 4095: a recording folder was made for a refused start: {stderr}");
+    // A start refused once the recording has begun (online adaptation cannot resume its
+    // checkpoint) removes the recording again: a new folder is gone, one that was there is empty.
+    let (checkpoint, reference) = (dir.join("corrupt.ckpt"), dir.join("reference.csv"));
+    std::fs::write(&checkpoint, "not a checkpoint\n").unwrap();
+    std::fs::write(&reference, "t_ns,v_x_mps,v_y_mps,v_z_mps,yaw_rad\n").unwrap();
+    let empty_rec = dir.join("empty-rec");
+    std::fs::create_dir_all(&empty_rec).unwrap();
+    for rec in [new_rec.join("run"), empty_rec.clone()] {
+        let outputs =
+            [("--adapt-checkpoint", checkpoint.clone()), ("--reference", reference.clone()), ("--record", rec)];
+        let stderr = refused(&outputs, "a corrupt checkpoint");
+        assert!(stderr.contains("corrupt.ckpt"), "{stderr}");
+    }
+    assert!(!new_rec.exists(), "a corrupt checkpoint: the refused start left its recording folder");
+    assert_eq!(std::fs::read_dir(&empty_rec).unwrap().count(), 0, "a corrupt checkpoint: files left in {empty_rec:?}");
+    // The folder then takes the next start's recording, as a folder never used does.
+    let outputs = [("--record", empty_rec.clone())];
+    let (mut serve, mut out) = serve_unplugged(&port, &outputs, Some("--record after a refused start"));
+    let status = stop_with(&mut serve, &mut out, "TERM", "--record after a refused start");
+    assert!(status.success() && empty_rec.join("meta.json").is_file(), "{status}: {}", out.stderr);
     let new = dir.join("new/run");
     let outputs = [("--tum", new.join("a.tum")), ("--stats-json", new.join("a.json"))];
     let (mut serve, mut out) = serve_unplugged(&port, &outputs, Some("outputs in a new folder"));

@@ -24,6 +24,7 @@ mod adapt_io;
 mod alloc_count;
 mod emulate;
 mod eval;
+mod notify;
 mod plot;
 mod replay;
 mod seqio;

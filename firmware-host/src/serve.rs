@@ -26,6 +26,7 @@ use mosaic_runtime::pipeline::{InitialState, Pipeline, PipelineConfig, PipelineC
 use mosaic_runtime::resample::{RateProbe, ResampleCounters, Resampler, MAX_INPUT_HZ, PROBE_INTERVALS};
 
 use crate::emulate::WireProtocol;
+use crate::notify::Notifier;
 use crate::replay::{open_model, write_tum_line, FilterFlags, ReplayOptions, TUM_HEADER};
 use crate::serial::{SerialImuSource, SourceError, SourceStats};
 use crate::serve_adapt::ServeAdaptation;
@@ -185,15 +186,19 @@ fn write_pose(out: &mut impl Write, p: &PoseEstimate) -> std::io::Result<()> {
 /// Opens the port, retrying every 0.5 s while it is not there (a device not yet plugged in or
 /// enumerated). None: serve was asked to stop first, and then ends as at the end of an empty
 /// stream (exit status 0, its outputs written with no pose), as a stop while reconnecting does.
-fn open_until_ready(args: &ServeArgs) -> Result<Option<SerialImuSource>> {
+fn open_until_ready(args: &ServeArgs, notify: &mut Notifier) -> Result<Option<SerialImuSource>> {
     let mut warned = false;
     loop {
+        notify.tick();
         if let Some(signal) = crate::stop::requested() {
             eprintln!("\n[serve] {signal} before {} opened: nothing was served", args.port);
             return Ok(None);
         }
         match SerialImuSource::open(&args.port, args.baud, args.protocol.into()) {
-            Ok(s) => return Ok(Some(s)),
+            Ok(s) => {
+                notify.serving();
+                return Ok(Some(s));
+            }
             Err(e @ SourceError::Open { .. }) => {
                 if args.exit_on_disconnect {
                     return Err(e.into());
@@ -882,8 +887,17 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
         }
         None => None,
     };
+    // Under a `Type=notify` systemd unit: the start is accepted once this point is reached.
+    let mut notify = Notifier::from_env(&args.port);
+    if notify.active() && !args.quiet {
+        match notify.keepalive() {
+            Some(every) => eprintln!("[serve] systemd: notified of the start; watchdog keep-alive every {every:?}"),
+            None => eprintln!("[serve] systemd: notified of the start (no watchdog)"),
+        }
+    }
+    notify.ready();
     // None: stopped before the port opened (the loop then ends at once, as on a stop).
-    let mut source = open_until_ready(args)?;
+    let mut source = open_until_ready(args, &mut notify)?;
     // The start went through (the port is open, or serve was stopped first): the recording stays.
     if let Some(r) = recorder.as_mut() {
         r.accept();
@@ -900,6 +914,7 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
     // serve then ends as at the end of the stream, and fails with it.
     let mut stdout_failed: Option<std::io::Error> = None;
     'stream: loop {
+        notify.tick();
         if let Some(signal) = crate::stop::requested() {
             if !args.quiet {
                 eprintln!("\n[serve] {signal}: stopping as at the end of the stream (a second {signal} ends at once)");
@@ -925,10 +940,13 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
                         break;
                     }
                     eprintln!("\n[serve] {e}; reconnecting");
+                    notify.reconnecting();
                     // Until the port is back, or serve is asked to stop (the loop's top then ends it).
                     while crate::stop::requested().is_none() {
+                        notify.tick();
                         match src.reconnect() {
                             Ok(()) => {
+                                notify.serving();
                                 if let Some(r) = recorder.as_mut() {
                                     r.reconnected();
                                 }
@@ -1069,6 +1087,7 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
             }
         }
     }
+    notify.stopping();
     if let Some(e) = &stdout_failed {
         eprintln!("\n[serve] stdout: {e}: stopping as at the end of the stream");
     }

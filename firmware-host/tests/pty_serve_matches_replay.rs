@@ -1087,6 +1087,50 @@ fn pty_serve_stopped_before_its_port_opens_exits_cleanly() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+/// Under a `Type=notify` systemd unit (`NOTIFY_SOCKET`, `WATCHDOG_USEC`), serve says it is ready
+/// once its start is accepted, keeps the watchdog fed while it waits for a port that is not there
+/// (that is not a hang), and says it is stopping; a watchdog that is another process's
+/// (`WATCHDOG_PID`) gets no keep-alive.
+#[test]
+fn pty_serve_tells_systemd_it_is_ready_alive_and_stopping() {
+    let dir = fresh_dir("mosaic-pty-serve-notify");
+    let port = dir.join("not-plugged-in");
+    for (watchdog_pid, what) in [(None, "its own watchdog"), (Some("1"), "another process's watchdog")] {
+        let listener = NotifyListener::bind(dir.join("notify.sock"));
+        let mut c = mosaic();
+        c.args(["serve", "--protocol", "postcard", "--carrier", "drone", "--port"]).arg(&port);
+        c.env("NOTIFY_SOCKET", &listener.path).env("WATCHDOG_USEC", "1000000");
+        match watchdog_pid {
+            Some(pid) => c.env("WATCHDOG_PID", pid),
+            None => c.env_remove("WATCHDOG_PID"),
+        };
+        let mut serve = c.stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap();
+        let mut out = ChildLines::of(&mut serve);
+        if !out.until(120, |_, line| line.contains("retrying every 0.5 s")) {
+            let _ = serve.kill();
+            panic!("{what}: serve did not wait for the port: {}", out.stderr);
+        }
+        // Two and a half watchdog periods of waiting for the port.
+        std::thread::sleep(std::time::Duration::from_millis(2500));
+        let status = stop_with(&mut serve, &mut out, "TERM", what);
+        assert!(status.success(), "{what}: {status}: {}", out.stderr);
+        std::thread::sleep(std::time::Duration::from_millis(200));
+        match watchdog_pid {
+            None => {
+                let keepalives = listener.check_run(1.0, what);
+                assert!(keepalives >= 4, "{what}: {keepalives} keep-alives: {:?}", listener.messages());
+            }
+            Some(_) => {
+                let texts: Vec<String> = listener.messages().into_iter().map(|(_, m)| m).collect();
+                assert!(texts.first().is_some_and(|m| m.starts_with("READY=1")), "{what}: {texts:?}");
+                assert!(texts.last().is_some_and(|m| m.starts_with("STOPPING=1")), "{what}: {texts:?}");
+                assert!(!texts.iter().any(|m| m == "WATCHDOG=1"), "{what}: {texts:?}");
+            }
+        }
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
 /// An output path that cannot be written (under a file, here) stops serve at start, naming the
 /// option, before it waits for the port: not once the IMU is plugged in (the TUM file), nor after
 /// the whole run (the stats). A folder that does not exist yet is made, as `--record` makes its,
@@ -1191,12 +1235,22 @@ fn pty_the_systemd_units_command_serves_and_stops_cleanly() {
     let (dir, seq) = euroc_20s("mosaic-pty-unit");
     let state = dir.join("state");
     std::fs::create_dir_all(&state).unwrap();
+    let unit = std::fs::read_to_string(repo().join("docs/deploy/mosaic-serve.service")).unwrap();
+    for setting in ["Type=notify", "NotifyAccess=main", "WatchdogSec="] {
+        assert!(unit.lines().any(|l| l.starts_with(setting)), "the unit has no `{setting}`");
+    }
     for start in 0..2 {
-        let (mut emu, pty) = emulate_with(&seq, "xbus", "0", &[], Stdio::null());
+        // systemd's environment for the unit's notify protocol; the watchdog at 2 s instead of
+        // the unit's WatchdogSec, so that the 5 s stream (at 4x) sees keep-alives.
+        let listener = NotifyListener::bind(dir.join(format!("notify-{start}.sock")));
+        let (mut emu, pty) = emulate_with(&seq, "xbus", "4", &[], Stdio::null());
         let mut serve = Command::new("/bin/sh")
             .arg("-c")
             .arg(unit_shell_line(&state, &pty))
             .env("MOSAIC_ORT_LIB", repo().join(".ort/libonnxruntime.so.1.32.0"))
+            .env("NOTIFY_SOCKET", &listener.path)
+            .env("WATCHDOG_USEC", "2000000")
+            .env_remove("WATCHDOG_PID")
             .current_dir(&state)
             .stdout(Stdio::piped())
             .stderr(Stdio::piped())
@@ -1209,6 +1263,8 @@ fn pty_the_systemd_units_command_serves_and_stops_cleanly() {
             panic!("start {start}: the unit's serve did not read the stream to its end: {}", out.stderr);
         }
         let _ = emu.wait();
+        // Reconnecting for longer than the watchdog: that is not a hang.
+        std::thread::sleep(std::time::Duration::from_millis(2500));
         // `exec`: the shell's pid is serve's, as the unit's main process.
         let status = stop_with(&mut serve, &mut out, "TERM", &format!("start {start}"));
         assert!(status.success(), "start {start}: the unit's serve ended with {status}: {}", out.stderr);
@@ -1226,6 +1282,13 @@ fn pty_the_systemd_units_command_serves_and_stops_cleanly() {
         let m: serde_json::Value =
             serde_json::from_str(&std::fs::read_to_string(run.join("rec/meta.json")).unwrap()).unwrap();
         assert_eq!(m["samples"].as_u64(), Some(4000), "start {start}: the recording's meta.json {m}");
+        // Ready, serving, reconnecting once the emulator ended, stopping; fed all along.
+        let keepalives = listener.check_run(2.0, &format!("start {start}"));
+        assert!(keepalives >= 3, "start {start}: {keepalives} keep-alives: {:?}", listener.messages());
+        let texts: Vec<String> = listener.messages().into_iter().map(|(_, m)| m).collect();
+        let at = |status: &str| texts.iter().position(|m| m.starts_with(status));
+        let (serving, reconnecting) = (at("STATUS=serving"), at("STATUS=reconnecting"));
+        assert!(serving.is_some() && serving < reconnecting, "start {start}: {texts:?}");
         std::thread::sleep(std::time::Duration::from_millis(1100));
     }
     let _ = std::fs::remove_dir_all(&dir);
@@ -1411,6 +1474,50 @@ fn stop_with(serve: &mut std::process::Child, out: &mut ChildLines, signal: &str
         panic!("{what}: serve did not end within 60 s of SIG{signal}: {}", out.stderr);
     }
     serve.wait().unwrap()
+}
+
+/// systemd's side of the notify protocol: a datagram socket that a serve given its path as
+/// `NOTIFY_SOCKET` reports to, and the messages it got, each with its arrival (seconds since the
+/// socket was bound).
+struct NotifyListener {
+    path: std::path::PathBuf,
+    got: std::sync::Arc<std::sync::Mutex<Vec<(f64, String)>>>,
+}
+
+impl NotifyListener {
+    fn bind(path: std::path::PathBuf) -> Self {
+        let _ = std::fs::remove_file(&path);
+        let socket = std::os::unix::net::UnixDatagram::bind(&path).unwrap();
+        let got = std::sync::Arc::new(std::sync::Mutex::new(Vec::new()));
+        let (into, t0) = (std::sync::Arc::clone(&got), std::time::Instant::now());
+        std::thread::spawn(move || {
+            let mut buf = [0u8; 512];
+            while let Ok(n) = socket.recv(&mut buf) {
+                let message = String::from_utf8_lossy(&buf[..n]).into_owned();
+                into.lock().unwrap().push((t0.elapsed().as_secs_f64(), message));
+            }
+        });
+        Self { path, got }
+    }
+
+    fn messages(&self) -> Vec<(f64, String)> {
+        self.got.lock().unwrap().clone()
+    }
+
+    /// The messages from `READY=1` to `STOPPING=1`, checked: one of each, in that order, with no
+    /// two further apart than `watchdog_s` (systemd's watchdog would not have fired), and the
+    /// number of keep-alives among them.
+    fn check_run(&self, watchdog_s: f64, what: &str) -> usize {
+        let got = self.messages();
+        let texts: Vec<&str> = got.iter().map(|(_, m)| m.as_str()).collect();
+        assert_eq!(texts.iter().filter(|m| m.starts_with("READY=1")).count(), 1, "{what}: {texts:?}");
+        assert!(texts.first().is_some_and(|m| m.starts_with("READY=1\nSTATUS=waiting")), "{what}: {texts:?}");
+        assert!(texts.last().is_some_and(|m| m.starts_with("STOPPING=1")), "{what}: {texts:?}");
+        assert_eq!(texts.iter().filter(|m| m.starts_with("STOPPING=1")).count(), 1, "{what}: {texts:?}");
+        let widest = got.windows(2).map(|w| w[1].0 - w[0].0).fold(0.0, f64::max);
+        assert!(widest < watchdog_s, "{what}: {widest:.2} s between two messages: {got:?}");
+        texts.iter().filter(|m| **m == "WATCHDOG=1").count()
+    }
 }
 
 /// A child's stdout and stderr read line by line on threads (so that a full pipe never holds it

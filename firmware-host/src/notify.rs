@@ -29,6 +29,44 @@ pub struct Notifier {
     ready: String,
     serving: String,
     reconnecting: String,
+    /// When the last live `STATUS=` line went ([`Notifier::live_status`]).
+    last_status: Option<Instant>,
+    /// The live status line's text, formatted in place (no allocation on the reading thread).
+    status_buf: StackText<STATUS_BYTES>,
+}
+
+/// Bytes a live `STATUS=` line may take (longer text is cut).
+const STATUS_BYTES: usize = 384;
+/// Seconds between live `STATUS=` lines.
+const STATUS_EVERY: Duration = Duration::from_secs(5);
+
+/// Text formatted into a fixed buffer; what does not fit is cut at a character boundary.
+struct StackText<const N: usize> {
+    buf: [u8; N],
+    len: usize,
+}
+
+impl<const N: usize> StackText<N> {
+    const fn new() -> Self {
+        Self { buf: [0; N], len: 0 }
+    }
+
+    fn as_bytes(&self) -> &[u8] {
+        &self.buf[..self.len]
+    }
+}
+
+impl<const N: usize> std::fmt::Write for StackText<N> {
+    fn write_str(&mut self, s: &str) -> std::fmt::Result {
+        let room = N - self.len;
+        let mut take = s.len().min(room);
+        while !s.is_char_boundary(take) {
+            take -= 1;
+        }
+        self.buf[self.len..self.len + take].copy_from_slice(&s.as_bytes()[..take]);
+        self.len += take;
+        Ok(())
+    }
 }
 
 /// The keep-alive interval for `$WATCHDOG_USEC` / `$WATCHDOG_PID` as given (half the timeout),
@@ -80,6 +118,8 @@ impl Notifier {
             ready: format!("READY=1\nSTATUS=waiting for the IMU on {port}"),
             serving: format!("STATUS=serving the IMU on {port}"),
             reconnecting: format!("STATUS=reconnecting to the IMU on {port}"),
+            last_status: None,
+            status_buf: StackText::new(),
         }
     }
 
@@ -122,6 +162,20 @@ impl Notifier {
         self.send("STOPPING=1\nSTATUS=stopping");
     }
 
+    /// A live `STATUS=` line for `systemctl status` (what the status line on stderr says), at most
+    /// every 5 s: `text` is formatted only when one is due, into a fixed buffer (no allocation).
+    pub fn live_status(&mut self, text: std::fmt::Arguments<'_>) {
+        if self.socket.is_none() || self.last_status.is_some_and(|t| t.elapsed() < STATUS_EVERY) {
+            return;
+        }
+        self.last_status = Some(Instant::now());
+        self.status_buf.len = 0;
+        let _ = std::fmt::Write::write_fmt(&mut self.status_buf, format_args!("STATUS={text}"));
+        if let Some(s) = &self.socket {
+            let _ = s.send(self.status_buf.as_bytes());
+        }
+    }
+
     /// Called from every turn of the reading loop: a keep-alive when one is due. One clock read
     /// when none is; no allocation either way.
     pub fn tick(&mut self) {
@@ -150,6 +204,18 @@ mod tests {
         for usec in [None, Some("0"), Some(""), Some("-5"), Some("ten")] {
             assert_eq!(keepalive_interval(usec, None, 7), None, "{usec:?}");
         }
+    }
+
+    #[test]
+    fn a_status_longer_than_its_buffer_is_cut_at_a_character() {
+        use std::fmt::Write;
+        let mut t = StackText::<8>::new();
+        write!(t, "ab{}", "cdéfgh").unwrap();
+        // "abcd" + "é" (2 bytes) + "fg" = 8 bytes; "h" does not fit.
+        assert_eq!(std::str::from_utf8(t.as_bytes()).unwrap(), "abcdéfg");
+        let mut t = StackText::<5>::new();
+        write!(t, "abcdé").unwrap();
+        assert_eq!(t.as_bytes(), b"abcd", "é does not fit whole");
     }
 
     #[test]

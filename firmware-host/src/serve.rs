@@ -1065,6 +1065,24 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
             let c = pipe.counters();
             warnings.check(&pipe, &s, model_rate_hz, &resampling);
             let init_problem = pipe.init_problem();
+            match init_problem {
+                Some(problem) => notify.live_status(format_args!(
+                    "serving {}: {:.0} Hz, samples {}, initialising: {problem}",
+                    args.port, s.rate_hz, s.samples
+                )),
+                None => notify.live_status(format_args!(
+                    "serving {}: {:.0} Hz, samples {}, dropped {}, corrupt {}, gaps {}, windows {}, updates {}/{}",
+                    args.port,
+                    s.rate_hz,
+                    s.samples,
+                    s.dropped_frames,
+                    s.corrupt_frames,
+                    s.seq_gaps,
+                    c.windows,
+                    c.updates_accepted,
+                    c.updates_accepted + c.updates_rejected_gate + c.updates_rejected_invalid
+                )),
+            }
             if args.quiet {
                 continue;
             }

@@ -1289,6 +1289,9 @@ fn pty_the_systemd_units_command_serves_and_stops_cleanly() {
         let at = |status: &str| texts.iter().position(|m| m.starts_with(status));
         let (serving, reconnecting) = (at("STATUS=serving"), at("STATUS=reconnecting"));
         assert!(serving.is_some() && serving < reconnecting, "start {start}: {texts:?}");
+        // The live status for `systemctl status`, with the stream's counts.
+        let live = texts.iter().find(|m| m.starts_with("STATUS=serving") && m.contains(" Hz, samples "));
+        assert!(live.is_some(), "start {start}: no live status: {texts:?}");
         std::thread::sleep(std::time::Duration::from_millis(1100));
     }
     let _ = std::fs::remove_dir_all(&dir);

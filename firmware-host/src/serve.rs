@@ -916,7 +916,8 @@ pub fn run(args: &ServeArgs, rt: &mosaic_runtime::onnx::OrtRuntime) -> Result<()
     'stream: loop {
         notify.tick();
         if let Some(signal) = crate::stop::requested() {
-            if !args.quiet {
+            // (A stop before the port opened has said so already.)
+            if !args.quiet && source.is_some() {
                 eprintln!("\n[serve] {signal}: stopping as at the end of the stream (a second {signal} ends at once)");
             }
             break;

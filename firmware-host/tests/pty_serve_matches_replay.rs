@@ -1069,6 +1069,7 @@ fn pty_serve_stopped_before_its_port_opens_exits_cleanly() {
         let stderr = &out.stderr;
         assert!(status.success(), "SIG{signal}: serve ended with {status}: {stderr}");
         assert!(stderr.contains("opened: nothing was served"), "SIG{signal}: {stderr}");
+        assert!(!stderr.contains("stopping as at the end of the stream"), "SIG{signal}: said twice: {stderr}");
         assert_eq!(out.stdout, 0, "SIG{signal}: no JSON pose");
         let text = std::fs::read_to_string(&tum_path).unwrap();
         assert!(text.starts_with("# timestamp_s") && tum(&tum_path, false).is_empty(), "SIG{signal}: {text}");

@@ -242,6 +242,9 @@ pub struct Run {
     pub p_cov_m2: Vec<nalgebra::Matrix3<f64>>,
     /// Per point: the filter's velocity, world frame, m/s.
     pub v_w_mps: Vec<nalgebra::Vector3<f64>>,
+    /// Per point: the pose in the odometry frame (`PoseEstimate::p_o_m`, `q_ob`: continuous
+    /// through the filter's corrections), for `odometry.tum`.
+    pub odom: Vec<TrajPoint>,
     pub counters: PipelineCounters,
     pub wall_s: f64,
     pub mean_weights: [f64; 4],
@@ -256,6 +259,7 @@ impl Run {
             points: Vec::with_capacity(n),
             p_cov_m2: Vec::with_capacity(n),
             v_w_mps: Vec::with_capacity(n),
+            odom: Vec::with_capacity(n),
             counters: PipelineCounters::default(),
             wall_s: 0.0,
             mean_weights: [0.0; 4],
@@ -268,6 +272,7 @@ impl Run {
         self.points.push((i, TrajPoint { t_ns: pose.t_ns, p_w_m: pose.p_w_m, q_wb: pose.q_wb }));
         self.p_cov_m2.push(pose.p_cov_m2);
         self.v_w_mps.push(pose.v_w_mps);
+        self.odom.push(TrajPoint { t_ns: pose.t_ns, p_w_m: pose.p_o_m, q_wb: pose.q_ob });
     }
 
     /// Ends the run with the pipeline's counters and verdicts, the wall time and the routing.
@@ -441,12 +446,25 @@ pub fn write_tum_line(
 /// Header line of the project's TUM files.
 pub const TUM_HEADER: &str = "# timestamp_s tx ty tz qx qy qz qw  (world frame z up, body-to-world attitude)";
 
+/// Header line of `odometry.tum`.
+pub const ODOM_TUM_HEADER: &str =
+    "# timestamp_s tx ty tz qx qy qz qw  (odometry frame: the world frame moved by each correction, z up, body-to-odometry attitude)";
+
 /// Writes a TUM trajectory (`t_s x y z qx qy qz qw`).
 pub fn write_tum(path: &Path, points: &[(usize, TrajPoint)]) -> Result<()> {
+    write_tum_with(path, TUM_HEADER, points.iter().map(|(_, p)| p))
+}
+
+/// [`write_tum`] of the odometry-frame poses.
+fn write_tum_points(path: &Path, points: &[TrajPoint]) -> Result<()> {
+    write_tum_with(path, ODOM_TUM_HEADER, points.iter())
+}
+
+fn write_tum_with<'a>(path: &Path, header: &str, points: impl Iterator<Item = &'a TrajPoint>) -> Result<()> {
     let mut f =
         std::io::BufWriter::new(std::fs::File::create(path).with_context(|| format!("creating {}", path.display()))?);
-    writeln!(f, "{TUM_HEADER}")?;
-    for (_, p) in points {
+    writeln!(f, "{header}")?;
+    for p in points {
         write_tum_line(&mut f, p.t_ns, &p.p_w_m, &p.q_wb)?;
     }
     f.flush()?;
@@ -550,6 +568,7 @@ pub fn replay(rt: &OrtRuntime, opts: &ReplayOptions, seq: &Sequence, out: &Path)
     let dr = run_pipeline(seq, None, PipelineConfig { updates: false, ..cfg }, false)?;
     write_tum(&out.join("trajectory.tum"), &run.points)?;
     write_tum(&out.join("dead_reckoning.tum"), &dr.points)?;
+    write_tum_points(&out.join("odometry.tum"), &run.odom)?;
     // One pairing with the ground truth serves the metrics and the consistency check.
     let paired = run.paired_with(seq);
     let m = paired.as_ref().map(|(e, g)| metrics::compute(e, g, 200.0));
@@ -677,7 +696,10 @@ fn plot_run(out: &Path, seq: &Sequence, run: &Run, dr: &Run, label: &'static str
 /// truth).
 pub fn print_written(out: &Path, r: &ReplayReport) {
     let errors = if r.ate_m.is_some() { ", errors.csv, errors.png" } else { "" };
-    println!("wrote {}/{{trajectory.tum, dead_reckoning.tum, metrics.json, trajectory.png{errors}}}", out.display());
+    println!(
+        "wrote {}/{{trajectory.tum, odometry.tum, dead_reckoning.tum, metrics.json, trajectory.png{errors}}}",
+        out.display()
+    );
 }
 
 /// Prints a replay summary.

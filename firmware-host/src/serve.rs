@@ -145,14 +145,15 @@ pub struct ServeArgs {
 }
 
 /// One JSON line per pose (README, "Serial streaming"): world frame z up, SI units, 1-sigma
-/// uncertainties from the filter's covariance diagonal, and the position covariance's upper
-/// triangle (xx, xy, xz, yy, yz, zz).
+/// uncertainties from the filter's covariance diagonal, the position covariance's upper
+/// triangle (xx, xy, xz, yy, yz, zz), and the pose in the odometry frame (continuous through the
+/// filter's corrections).
 fn write_pose(out: &mut impl Write, p: &PoseEstimate) -> std::io::Result<()> {
-    let q = p.q_wb.quaternion();
+    let (q, qo) = (p.q_wb.quaternion(), p.q_ob.quaternion());
     let (ps, vs, a, c) = (&p.p_sigma_m, &p.v_sigma_mps, &p.att_sigma_rad, &p.p_cov_m2);
     writeln!(
         out,
-        "{{\"t_ns\":{},\"p_w_m\":[{:.6},{:.6},{:.6}],\"q_wxyz\":[{:.9},{:.9},{:.9},{:.9}],\"v_w_mps\":[{:.6},{:.6},{:.6}],\"p_sigma_m\":[{:.6},{:.6},{:.6}],\"p_cov_m2\":[{:.6e},{:.6e},{:.6e},{:.6e},{:.6e},{:.6e}],\"v_sigma_mps\":[{:.6},{:.6},{:.6}],\"att_sigma_rad\":[{:.6},{:.6},{:.6}],\"updated\":{}}}",
+        "{{\"t_ns\":{},\"p_w_m\":[{:.6},{:.6},{:.6}],\"q_wxyz\":[{:.9},{:.9},{:.9},{:.9}],\"v_w_mps\":[{:.6},{:.6},{:.6}],\"p_sigma_m\":[{:.6},{:.6},{:.6}],\"p_cov_m2\":[{:.6e},{:.6e},{:.6e},{:.6e},{:.6e},{:.6e}],\"v_sigma_mps\":[{:.6},{:.6},{:.6}],\"att_sigma_rad\":[{:.6},{:.6},{:.6}],\"updated\":{},\"p_o_m\":[{:.6},{:.6},{:.6}],\"q_o_wxyz\":[{:.9},{:.9},{:.9},{:.9}],\"v_o_mps\":[{:.6},{:.6},{:.6}]}}",
         p.t_ns,
         p.p_w_m.x,
         p.p_w_m.y,
@@ -179,7 +180,17 @@ fn write_pose(out: &mut impl Write, p: &PoseEstimate) -> std::io::Result<()> {
         a.x,
         a.y,
         a.z,
-        p.updated
+        p.updated,
+        p.p_o_m.x,
+        p.p_o_m.y,
+        p.p_o_m.z,
+        qo.w,
+        qo.i,
+        qo.j,
+        qo.k,
+        p.v_o_mps.x,
+        p.v_o_mps.y,
+        p.v_o_mps.z
     )
 }
 

@@ -192,6 +192,15 @@ fn json_lines_match_tum(stdout: &str, tum_rows: &[String], protocol: &str) {
         }
         assert!(cov[1] * cov[1] <= cov[0] * cov[3] * (1.0 + 1e-5), "{protocol}: p_cov_m2 {cov:?} not PSD");
     }
+    // The odometry-frame pose steps by the sample's motion alone (speed x 5 ms, and 1 mm for the
+    // acceleration and the printed digits), the updates' corrections notwithstanding.
+    for w in lines.windows(2) {
+        let (a, b) = (v3(&w[0], "p_o_m"), v3(&w[1], "p_o_m"));
+        let speed = |j: &serde_json::Value| v3(j, "v_o_mps").iter().map(|v| v * v).sum::<f64>().sqrt();
+        let step = ((0..3).map(|i| (b[i] - a[i]).powi(2)).sum::<f64>()).sqrt();
+        assert!(step <= speed(&w[0]).max(speed(&w[1])) * 0.005 + 1e-3, "{protocol}: odometry step {step} m: {w:?}");
+        assert_eq!(w[1]["q_o_wxyz"].as_array().map(Vec::len), Some(4), "{protocol}: {}", w[1]);
+    }
     let horizontal = |j: &serde_json::Value| v3(j, "p_sigma_m")[0].hypot(v3(j, "p_sigma_m")[1]);
     let (first, last) = (lines.first().unwrap(), lines.last().unwrap());
     assert!(horizontal(last) > horizontal(first), "{protocol}: position sigma {first} -> {last}");

@@ -30,9 +30,22 @@ fn replay_is_bit_identical_twice_and_writes_all_outputs() {
     let b = std::fs::read(d.join("b/trajectory.tum")).unwrap();
     assert!(a.len() > 1000);
     assert_eq!(a, b, "two replays differ");
-    for f in ["metrics.json", "trajectory.png", "dead_reckoning.tum"] {
+    for f in ["metrics.json", "trajectory.png", "dead_reckoning.tum", "odometry.tum"] {
         assert!(d.join("a").join(f).is_file(), "{f} written");
     }
+    // One odometry-frame pose per pose, at the same times; it parts from the world-frame one
+    // once the filter corrects its pose.
+    let rows = |f: &str| -> Vec<Vec<f64>> {
+        let text = std::fs::read_to_string(d.join("a").join(f)).unwrap();
+        text.lines()
+            .filter(|l| !l.starts_with('#'))
+            .map(|l| l.split(' ').map(|v| v.parse().unwrap()).collect())
+            .collect()
+    };
+    let (world, odom) = (rows("trajectory.tum"), rows("odometry.tum"));
+    assert_eq!(world.len(), odom.len());
+    assert!(world.iter().zip(&odom).all(|(w, o)| w[0] == o[0] && o.len() == 8));
+    assert!(world.iter().zip(&odom).any(|(w, o)| (1..4).any(|i| (w[i] - o[i]).abs() > 1e-3)), "never corrected");
     let m: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(d.join("a/metrics.json")).unwrap()).unwrap();
     for k in [

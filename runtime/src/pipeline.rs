@@ -29,7 +29,7 @@
 //! rad/s (`crate::units`) is reported once (`GyroUnitsSuspect`). Filter faults are reported as
 //! events; poses are never non-finite.
 
-use nalgebra::{Matrix3, UnitQuaternion, Vector3};
+use nalgebra::{Isometry3, Matrix3, Translation3, UnitQuaternion, Vector3};
 
 use crate::ekf::measurement::aggregate_uniform;
 use crate::ekf::propagation::{POS, THETA, VEL};
@@ -216,6 +216,17 @@ pub struct PoseEstimate {
     pub phase: Phase,
     /// True when a window update was applied at this sample.
     pub updated: bool,
+    /// Position in the odometry frame O, m: the world frame moved by every correction the filter
+    /// has applied (window and zero-velocity updates, a restart, a given state), so that this
+    /// position never jumps. It drifts as dead reckoning between corrections would, and is what a
+    /// controller differentiates or closes a loop on (the `odom` frame of ROS REP-105, with the
+    /// world frame as `map`). O is the world frame until the first correction;
+    /// [`Pipeline::odom_from_world`] maps world to O.
+    pub p_o_m: Vector3<f64>,
+    /// Attitude in the odometry frame, R_B^O (continuous as `p_o_m` is).
+    pub q_ob: UnitQuaternion<f64>,
+    /// Velocity in the odometry frame, m/s (`v_w_mps` rotated into O).
+    pub v_o_mps: Vector3<f64>,
 }
 
 /// A quaternion whose norm is this far from 1 is refused rather than normalised
@@ -490,6 +501,11 @@ pub struct Pipeline<const N: usize = 4> {
     /// Per recent clone: (its ring index, `zero_velocity_accepted` at that sample), so that the
     /// zero-velocity updates within a segment are the difference between its two clones.
     clone_zupts: heapless::HistoryBuf<(u64, u64), CLONE_ZUPT_HISTORY>,
+    /// World to odometry frame ([`PoseEstimate::p_o_m`]): every correction `C` of the body pose
+    /// (`X_after = C X_before`) is composed in as `T <- T C^-1`, so that `T X` is continuous.
+    odom_from_world: Isometry3<f64>,
+    /// The filter's body-to-world pose at the last pose returned, if any.
+    last_out: Option<Isometry3<f64>>,
 }
 
 /// The static-initialisation problem inside a filter error, if it is one.
@@ -574,6 +590,8 @@ impl<const N: usize> Pipeline<N> {
             rate_mismatched: false,
             consecutive_rejections: 0,
             carried_p_cov_m2: Matrix3::zeros(),
+            odom_from_world: Isometry3::identity(),
+            last_out: None,
             events: heapless::HistoryBuf::new(),
             clone_zupts: heapless::HistoryBuf::new(),
             cfg,
@@ -675,17 +693,63 @@ impl<const N: usize> Pipeline<N> {
         self.events.write(PipelineEvent { t_ns, kind });
     }
 
+    /// The filter's body-to-world pose now.
+    fn body_to_world(&self) -> Isometry3<f64> {
+        Isometry3::from_parts(Translation3::from(self.ekf.position_w_m()), self.ekf.attitude())
+    }
+
+    /// Composes the corrections applied since the last pose into the odometry frame: the pose
+    /// moved from `last_out` to `before` (before this sample's propagation: results applied
+    /// between two samples, a given state) and from `propagated` to now (within this sample:
+    /// zero-velocity and window updates, a restart). Only the propagation, `before` to
+    /// `propagated`, is motion.
+    fn absorb_corrections(&mut self, before: &Isometry3<f64>, propagated: &Isometry3<f64>) {
+        let now = self.body_to_world();
+        let mut t = self.odom_from_world;
+        // (A pose that did not move is no correction: left out, so that without corrections the
+        // odometry frame stays the world frame exactly, not to rounding.)
+        if let Some(last) = self.last_out.filter(|last| last != before) {
+            t = t * last * before.inverse();
+        }
+        if propagated != &now {
+            t = t * propagated * now.inverse();
+        }
+        if t == self.odom_from_world {
+            self.last_out = Some(now);
+            return;
+        }
+        t.rotation.renormalize();
+        // A correction that is not finite would be one of a pose that is not: the filter is
+        // restarted for that (`pose_is_finite`), and the odometry frame is kept as it was.
+        if t.translation.vector.iter().all(|v| v.is_finite()) && t.rotation.coords.iter().all(|v| v.is_finite()) {
+            self.odom_from_world = t;
+        }
+        self.last_out = Some(now);
+    }
+
+    /// World to odometry frame ([`PoseEstimate::p_o_m`]): `p_o = T p_w`, `R_B^O = T.rotation R_B^W`.
+    /// The identity until the filter first corrects its pose; it changes at every correction
+    /// (the world-frame pose jumps there, the odometry-frame pose does not).
+    pub fn odom_from_world(&self) -> Isometry3<f64> {
+        self.odom_from_world
+    }
+
     fn pose(&self, t_ns: i64, updated: bool) -> PoseEstimate {
         let d = self.ekf.covariance_diag();
         // A covariance diagonal is non-negative; max(0) keeps a rounding-level negative from a NaN.
         let sigma =
             |at: usize| Vector3::new(d[at].max(0.0).sqrt(), d[at + 1].max(0.0).sqrt(), d[at + 2].max(0.0).sqrt());
         let p_cov_m2 = self.ekf.covariance_current().fixed_view::<3, 3>(POS, POS) + self.carried_p_cov_m2;
+        let (p_w_m, q_wb, v_w_mps) = (self.ekf.position_w_m(), self.ekf.attitude(), self.ekf.velocity_w_mps());
+        let t = &self.odom_from_world;
         PoseEstimate {
             t_ns,
-            p_w_m: self.ekf.position_w_m(),
-            q_wb: self.ekf.attitude(),
-            v_w_mps: self.ekf.velocity_w_mps(),
+            p_w_m,
+            q_wb,
+            v_w_mps,
+            p_o_m: t.transform_point(&nalgebra::Point3::from(p_w_m)).coords,
+            q_ob: t.rotation * q_wb,
+            v_o_mps: t.rotation * v_w_mps,
             p_sigma_m: p_cov_m2.diagonal().map(|v| v.max(0.0).sqrt()),
             p_cov_m2,
             v_sigma_mps: sigma(VEL),
@@ -838,6 +902,7 @@ impl<const N: usize> Pipeline<N> {
     }
 
     fn step(&mut self, s: &ImuSample) -> Option<PoseEstimate> {
+        let before = self.body_to_world();
         match self.ekf.propagate(s.t_ns, s.acc(), s.gyro()) {
             Ok(()) => {}
             Err(EkfError::Fault(_)) => {
@@ -856,6 +921,7 @@ impl<const N: usize> Pipeline<N> {
             }
         }
         self.counters.samples_used += 1;
+        let propagated = self.body_to_world();
         self.zero_velocity_step(s);
         let index = self.next_index;
         self.next_index += 1;
@@ -885,6 +951,7 @@ impl<const N: usize> Pipeline<N> {
             self.counters.filter_faults += 1;
             let _ = self.restart_filter(s.t_ns);
         }
+        self.absorb_corrections(&before, &propagated);
         Some(self.pose(s.t_ns, updated))
     }
 

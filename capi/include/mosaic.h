@@ -215,6 +215,15 @@ int mosaic_pipeline_push_reference(MosaicPipeline *pipeline, int64_t t_ns, const
  * thread is then stopped), or the time ran out (the thread is asked to stop). */
 int mosaic_pipeline_adapt_final_rounds(MosaicPipeline *pipeline, uint32_t rounds);
 
+/* The world-to-odometry transform: t_m[3] (m) and q_wxyz[4] (a unit quaternion, w x y z). A
+ * pose in the odometry frame is p_o = R(q) p_w_m + t_m, attitude q * q_wb_wxyz: the world frame
+ * moved by every correction the filter has applied (segment and zero-velocity updates, a restart,
+ * mosaic_pipeline_init_state), so that the odometry-frame pose never jumps and drifts instead,
+ * for a controller (ROS REP-105's odom beside map). The identity until the first correction;
+ * read it after each push to follow the pose in both frames. Returns 0, or MOSAIC_ERROR on a
+ * null argument. Allocates nothing. */
+int mosaic_pipeline_odom_from_world(const MosaicPipeline *pipeline, double t_m[3], double q_wxyz[4]);
+
 /* Return values of mosaic_pipeline_last_window. */
 #define MOSAIC_WINDOW 1    /* a window was written to *out */
 #define MOSAIC_NO_WINDOW 0 /* no window has been run yet */

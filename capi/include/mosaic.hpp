@@ -128,6 +128,20 @@ class Pipeline {
         return r;
     }
 
+    /* The world-to-odometry transform (see mosaic_pipeline_odom_from_world): translation t_m and
+     * rotation q_wxyz, with p_o = R(q) p_w + t. */
+    struct OdomFromWorld {
+        std::array<double, 3> t_m;
+        std::array<double, 4> q_wxyz;
+    };
+    OdomFromWorld odom_from_world() const {
+        OdomFromWorld t{};
+        if (mosaic_pipeline_odom_from_world(p_.get(), t.t_m.data(), t.q_wxyz.data()) == MOSAIC_ERROR) {
+            throw Error(std::string("odom_from_world: ") + mosaic_last_error());
+        }
+        return t;
+    }
+
     /* The last window the network ran on (routing weights, mismatch), nothing before the first. */
     std::optional<MosaicWindow> last_window() const {
         MosaicWindow w;

@@ -116,6 +116,7 @@ def load(path: Optional[os.PathLike] = None) -> ctypes.CDLL:
         "mosaic_pipeline_adapt_final_rounds": (c_int, [ctypes.c_void_p, c_uint32]),
         "mosaic_pipeline_init_state": (c_int, [ctypes.c_void_p, c_int64, d4, d3, d3]),
         "mosaic_pipeline_last_window": (c_int, [ctypes.c_void_p, POINTER(Window)]),
+        "mosaic_pipeline_odom_from_world": (c_int, [ctypes.c_void_p, d3, d4]),
         "mosaic_pipeline_status_json": (c_size_t, [ctypes.c_void_p, c_char_p, c_size_t]),
         "mosaic_pipeline_free": (None, [ctypes.c_void_p]),
         "mosaic_version": (c_char_p, []),
@@ -214,6 +215,14 @@ class Pipeline:
         if r == _ERROR:
             raise MosaicError(f"last_window: {self._error()}")
         return w if r == 1 else None
+
+    def odom_from_world(self) -> tuple:
+        """The world-to-odometry transform as (t_m, q_wxyz): p_o = R(q) p_w + t_m (see
+        mosaic_pipeline_odom_from_world)."""
+        t, q = (c_double * 3)(), (c_double * 4)()
+        if self._lib.mosaic_pipeline_odom_from_world(self._handle(), t, q) == _ERROR:
+            raise MosaicError(f"odom_from_world: {self._error()}")
+        return tuple(t), tuple(q)
 
     def status(self) -> dict:
         """The status document (version, options, phase, counters, last window, adaptation)."""

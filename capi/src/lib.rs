@@ -725,6 +725,38 @@ pub struct MosaicWindow {
     pub windows: u64,
 }
 
+/// Writes the world-to-odometry transform (`mosaic.h`): `t_m` (3 doubles, m) and `q_wxyz` (4,
+/// the rotation as a unit quaternion), with which a pose's odometry-frame position is
+/// `R(q) p_w_m + t_m` and its attitude `q * q_wb`: the world frame moved by every correction the
+/// filter has applied, so that the odometry-frame pose does not jump at them
+/// ([`mosaic_runtime::pipeline::Pipeline::odom_from_world`]). The identity until the first
+/// correction. 0, or [`MOSAIC_ERROR`] on a null argument. Allocates nothing.
+///
+/// # Safety
+/// `pipeline` comes from [`mosaic_pipeline_new`] or [`mosaic_pipeline_open`]; `t_m` points to 3
+/// doubles and `q_wxyz` to 4.
+#[no_mangle]
+pub unsafe extern "C" fn mosaic_pipeline_odom_from_world(
+    pipeline: *const MosaicPipeline,
+    t_m: *mut f64,
+    q_wxyz: *mut f64,
+) -> c_int {
+    guarded(MOSAIC_ERROR, || {
+        if pipeline.is_null() || t_m.is_null() || q_wxyz.is_null() {
+            return Err("mosaic_pipeline_odom_from_world: a null argument".to_string());
+        }
+        // SAFETY: non-null, from mosaic_pipeline_new / _open.
+        let t = unsafe { &(*pipeline).pipeline }.odom_from_world();
+        let (v, q) = (t.translation.vector, t.rotation.quaternion());
+        // SAFETY: non-null, 3 and 4 doubles by the caller's contract.
+        unsafe {
+            std::ptr::copy_nonoverlapping([v.x, v.y, v.z].as_ptr(), t_m, 3);
+            std::ptr::copy_nonoverlapping([q.w, q.i, q.j, q.k].as_ptr(), q_wxyz, 4);
+        }
+        Ok(0)
+    })
+}
+
 /// `mosaic_pipeline_last_window`: a window was written.
 pub const MOSAIC_WINDOW: c_int = 1;
 /// `mosaic_pipeline_last_window`: no window has been run yet.

@@ -1,7 +1,8 @@
 //! Pushing samples through the C interface allocates nothing once the pipeline runs: EuRoC
 //! V1_01's first 60 s (after a 15 s warm-up, 36 windows of network inference), and the same
 //! samples as a 400 Hz IMU through the resampler, and with the network on its own thread, counted
-//! by a global allocator on the pushing thread, each push followed by a read of the last window,
+//! by a global allocator on the pushing thread, each push followed by a read of the last window
+//! and of the odometry frame's transform,
 //! and with online adaptation (references pushed at 20 Hz, rounds and theta swaps during the
 //! counted stretch), inline and with the network on its own thread; an error return (a null
 //! argument) is counted apart.
@@ -108,6 +109,12 @@ fn c_push_allocates_nothing_after_the_first_window() {
                     // SAFETY: a pipeline from `open`, one window.
                     let w = unsafe { mosaic_edge::mosaic_pipeline_last_window(&p, &mut window) };
                     assert_eq!(w, mosaic_edge::MOSAIC_WINDOW);
+                    // And the odometry frame's transform (a controller following both frames).
+                    let (mut t_m, mut q) = ([0.0f64; 3], [0.0f64; 4]);
+                    // SAFETY: a pipeline from `open`, three and four doubles.
+                    let o =
+                        unsafe { mosaic_edge::mosaic_pipeline_odom_from_world(&p, t_m.as_mut_ptr(), q.as_mut_ptr()) };
+                    assert_eq!(o, 0);
                     r == mosaic_edge::MOSAIC_POSE
                 })
                 .count()

@@ -7,6 +7,7 @@
 // initial state, and a reference or final adaptation rounds without online adaptation throw, and
 // that a moved pipeline still works. Used by capi/tests/c_abi.rs.
 #include <cinttypes>
+#include <cmath>
 #include <cstddef>
 #include <cstdio>
 #include <cstdlib>
@@ -55,6 +56,12 @@ int main(int argc, char **argv) {
             std::cerr << "a window before any sample\n";
             return 3;
         }
+        const auto identity = p.odom_from_world();
+        if (identity.t_m != std::array<double, 3>{0.0, 0.0, 0.0} ||
+            identity.q_wxyz != std::array<double, 4>{1.0, 0.0, 0.0, 0.0}) {
+            std::cerr << "the odometry frame is not the world frame before any sample\n";
+            return 3;
+        }
         std::ifstream in(argv[3]);
         std::FILE *out = std::fopen(argv[4], "w");
         std::string line;
@@ -80,6 +87,16 @@ int main(int argc, char **argv) {
             samples++;
         }
         std::fclose(out);
+        // The updates moved the odometry frame off the world frame; its rotation stays a unit one.
+        const auto odom = p.odom_from_world();
+        double norm2 = 0.0;
+        for (double c : odom.q_wxyz) {
+            norm2 += c * c;
+        }
+        if (odom.t_m == std::array<double, 3>{0.0, 0.0, 0.0} || std::fabs(norm2 - 1.0) > 1e-9) {
+            std::cerr << "the odometry frame after the updates is not a correction's\n";
+            return 3;
+        }
         if (auto w = p.last_window()) {
             std::fprintf(stderr, "last window: %" PRId64 " %.9g %.9g %.9g %.9g %.9g %.17g %" PRIu64 "\n", w->t_end_ns,
                          w->weights[0], w->weights[1], w->weights[2], w->weights[3], w->mismatch, w->psi0_rad,

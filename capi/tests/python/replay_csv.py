@@ -34,6 +34,9 @@ def main() -> int:
         if p.last_window() is not None:
             print("a window before any sample", file=sys.stderr)
             return 3
+        if p.odom_from_world() != ((0.0, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0)):
+            print(f"the odometry frame is not the world frame before any sample: {p.odom_from_world()}", file=sys.stderr)
+            return 3
         next(f)  # the header
         for line in f:
             c = line.rstrip("\n").split(",")
@@ -47,6 +50,10 @@ def main() -> int:
         status = p.status()
         if status["version"] != version(lib):
             print(f"the status's version {status['version']} is not {version(lib)}", file=sys.stderr)
+            return 3
+        t, q = p.odom_from_world()
+        if t == (0.0, 0.0, 0.0) or abs(sum(x * x for x in q) - 1.0) > 1e-9:
+            print(f"the odometry frame after the updates: {t} {q}", file=sys.stderr)
             return 3
         w = p.last_window()
         if w is None or w.windows != status["counters"]["windows"]:

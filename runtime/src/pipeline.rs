@@ -706,22 +706,22 @@ impl<const N: usize> Pipeline<N> {
     fn absorb_corrections(&mut self, before: &Isometry3<f64>, propagated: &Isometry3<f64>) {
         let now = self.body_to_world();
         let mut t = self.odom_from_world;
-        // (A pose that did not move is no correction: left out, so that without corrections the
-        // odometry frame stays the world frame exactly, not to rounding.)
+        // A pose that did not move is no correction, and is left out: without corrections the
+        // odometry frame stays the world frame exactly, not to rounding.
+        let mut corrected = false;
         if let Some(last) = self.last_out.filter(|last| last != before) {
             t = t * last * before.inverse();
+            corrected = true;
         }
         if propagated != &now {
             t = t * propagated * now.inverse();
-        }
-        if t == self.odom_from_world {
-            self.last_out = Some(now);
-            return;
+            corrected = true;
         }
         t.rotation.renormalize();
         // A correction that is not finite would be one of a pose that is not: the filter is
         // restarted for that (`pose_is_finite`), and the odometry frame is kept as it was.
-        if t.translation.vector.iter().all(|v| v.is_finite()) && t.rotation.coords.iter().all(|v| v.is_finite()) {
+        let finite = t.translation.vector.iter().chain(t.rotation.coords.iter()).all(|v| v.is_finite());
+        if corrected && finite {
             self.odom_from_world = t;
         }
         self.last_out = Some(now);

@@ -6,8 +6,6 @@
 mod common;
 
 use mosaic_runtime::ekf::ZuptConfig;
-use mosaic_runtime::geometry::rz;
-use mosaic_runtime::metrics;
 use mosaic_runtime::pipeline::{Pipeline, PipelineConfig, PoseEstimate};
 use mosaic_runtime::sequence::Sequence;
 
@@ -32,27 +30,14 @@ fn run(
         ..PipelineConfig::default()
     };
     let mut p: Pipeline = Pipeline::new(None, cfg).expect("pipeline");
-    let mut imu_index_of_ring: Vec<usize> = Vec::new();
     let mut out = Vec::new();
-    let mut vel = vec![0f32; p.window_len() * 3];
-    let var = vec![0.01f32; p.window_len() * 3];
-    let mut r_fw_gw = None;
+    let mut feed = common::oracle::OracleFeed::new(&p, velocity_scale);
     for (i, s) in seq.imu.iter().enumerate() {
         if let Some(pose) = p.push(s) {
-            if r_fw_gw.is_none() {
-                r_fw_gw = Some(rz(metrics::yaw(&pose.q_wb) - metrics::yaw(&gt[i].q_wb)));
-            }
-            imu_index_of_ring.push(i);
+            feed.pose(i, &pose, gt);
             out.push((pose, p.odom_from_world()));
         }
-        if let Some(w) = p.pending_window() {
-            let r_l0 = rz(w.psi0_rad).transpose() * r_fw_gw.unwrap_or_else(|| rz(0.0));
-            for k in 0..w.len {
-                let v = r_l0 * gt[imu_index_of_ring[(w.start_index as usize) + k]].v_w_mps * velocity_scale;
-                vel[3 * k..3 * k + 3].copy_from_slice(&[v.x as f32, v.y as f32, v.z as f32]);
-            }
-            p.apply_window(&vel, &var).expect("apply");
-        }
+        feed.apply_pending(&mut p, gt);
     }
     assert!(out.len() > 1000, "{} poses", out.len());
     out

@@ -6,7 +6,6 @@
 mod common;
 
 use mosaic_runtime::ekf::ZuptConfig;
-use mosaic_runtime::geometry::rz;
 use mosaic_runtime::metrics::{self, TrajPoint};
 use mosaic_runtime::pipeline::{Pipeline, PipelineConfig};
 use mosaic_runtime::sequence::{InitMode, Sequence};
@@ -26,33 +25,17 @@ fn run(seq: &Sequence, oracle: bool) -> (metrics::Metrics, u64) {
     if let Some(state) = seq.initial_state() {
         p.init_at(&state).expect("init");
     }
-    let mut imu_index_of_ring: Vec<usize> = Vec::new();
     let mut est = Vec::new();
     let mut gts = Vec::new();
-    let mut vel = vec![0f32; p.window_len() * 3];
-    let var = vec![0.01f32; p.window_len() * 3];
-    // The filter's world frame differs from the reference's by a yaw (static initialisation
-    // starts at yaw 0): GT velocities are rotated into the filter's world frame.
-    let mut r_fw_gw = None;
+    // Ground-truth world velocity in each window's L0 frame (the filter's yaw at its start).
+    let mut feed = common::oracle::OracleFeed::new(&p, 1.0);
     for (i, s) in seq.imu.iter().enumerate() {
         if let Some(pose) = p.push(s) {
-            if r_fw_gw.is_none() {
-                r_fw_gw = Some(rz(metrics::yaw(&pose.q_wb) - metrics::yaw(&gt[i].q_wb)));
-            }
-            imu_index_of_ring.push(i);
+            feed.pose(i, &pose, gt);
             est.push(TrajPoint { t_ns: pose.t_ns, p_w_m: pose.p_w_m, q_wb: pose.q_wb });
             gts.push(gt[i]);
         }
-        if let Some(w) = p.pending_window() {
-            // Ground-truth world velocity in the window's L0 frame (the filter's yaw at its start).
-            let r_l0 = rz(w.psi0_rad).transpose() * r_fw_gw.unwrap_or_else(|| rz(0.0));
-            for k in 0..w.len {
-                let imu_i = imu_index_of_ring[(w.start_index as usize) + k];
-                let v = r_l0 * gt[imu_i].v_w_mps;
-                vel[3 * k..3 * k + 3].copy_from_slice(&[v.x as f32, v.y as f32, v.z as f32]);
-            }
-            p.apply_window(&vel, &var).expect("apply");
-        }
+        feed.apply_pending(&mut p, gt);
     }
     (metrics::compute(&est, &gts, 200.0), p.counters().updates_accepted)
 }

@@ -3,6 +3,8 @@
 
 use std::path::{Path, PathBuf};
 
+pub mod oracle;
+
 use mosaic_runtime::onnx::{OrtConfig, OrtRuntime};
 
 /// Repository root.

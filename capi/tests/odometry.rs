@@ -4,6 +4,9 @@
 //! between pushes). A null argument is an error.
 #![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
+#[path = "../../runtime/tests/common/odometry_steps.rs"]
+mod odometry_steps;
+
 use std::path::Path;
 
 use nalgebra::{Isometry3, Point3, Quaternion, Translation3, UnitQuaternion, Vector3};
@@ -29,8 +32,7 @@ fn c_odometry_frame_follows_the_pose_without_its_jumps() {
         let mut p = mosaic_edge::open(&options).expect("pipeline");
         assert_eq!(odom_from_world(&p), Isometry3::identity(), "before any pose");
         let mut pose = mosaic_edge::MosaicPose::default();
-        let mut last: Option<(Vector3<f64>, Vector3<f64>, f64)> = None;
-        let (mut world_max, mut unexplained_max, mut poses) = (0.0f64, f64::NEG_INFINITY, 0);
+        let mut points: Vec<odometry_steps::OdomPoint> = Vec::new();
         for s in &euroc.imu[..12_000] {
             let (a, w) = (s.acc(), s.gyro());
             // SAFETY: a pipeline from `open`, three doubles each, one pose.
@@ -42,17 +44,13 @@ fn c_odometry_frame_follows_the_pose_without_its_jumps() {
             if r != mosaic_edge::MOSAIC_POSE {
                 continue;
             }
-            poses += 1;
             let t = odom_from_world(&p);
             let p_w = Vector3::from(pose.p_w_m);
             let p_o = t.transform_point(&Point3::from(p_w)).coords;
-            let speed = (t.rotation * Vector3::from(pose.v_w_mps)).norm();
-            if let Some((prev_w, prev_o, prev_speed)) = last {
-                world_max = world_max.max((p_w - prev_w).norm());
-                unexplained_max = unexplained_max.max((p_o - prev_o).norm() - prev_speed.max(speed) * 0.005 - 1e-3);
-            }
-            last = Some((p_w, p_o, speed));
+            points.push((p_w, p_o, (t.rotation * Vector3::from(pose.v_w_mps)).norm()));
         }
+        let poses = points.len();
+        let (world_max, _, unexplained_max) = odometry_steps::largest_steps(&points, 0.005);
         eprintln!("inference thread {thread}: {poses} poses, largest world step {world_max:.3} m, odometry beyond the motion {unexplained_max:.5} m");
         assert!(poses > 11_000, "{poses} poses");
         assert!(world_max > 0.05, "the world-frame pose should jump at the updates: {world_max} m");

@@ -447,7 +447,7 @@ pub fn write_tum_line(
 pub const TUM_HEADER: &str = "# timestamp_s tx ty tz qx qy qz qw  (world frame z up, body-to-world attitude)";
 
 /// Header line of `odometry.tum`.
-pub const ODOM_TUM_HEADER: &str =
+const ODOM_TUM_HEADER: &str =
     "# timestamp_s tx ty tz qx qy qz qw  (odometry frame: the world frame moved by each correction, z up, body-to-odometry attitude)";
 
 /// Writes a TUM trajectory (`t_s x y z qx qy qz qw`).
@@ -455,11 +455,7 @@ pub fn write_tum(path: &Path, points: &[(usize, TrajPoint)]) -> Result<()> {
     write_tum_with(path, TUM_HEADER, points.iter().map(|(_, p)| p))
 }
 
-/// [`write_tum`] of the odometry-frame poses.
-fn write_tum_points(path: &Path, points: &[TrajPoint]) -> Result<()> {
-    write_tum_with(path, ODOM_TUM_HEADER, points.iter())
-}
-
+/// Writes a TUM trajectory under `header` (the frame it is in).
 fn write_tum_with<'a>(path: &Path, header: &str, points: impl Iterator<Item = &'a TrajPoint>) -> Result<()> {
     let mut f =
         std::io::BufWriter::new(std::fs::File::create(path).with_context(|| format!("creating {}", path.display()))?);
@@ -568,7 +564,7 @@ pub fn replay(rt: &OrtRuntime, opts: &ReplayOptions, seq: &Sequence, out: &Path)
     let dr = run_pipeline(seq, None, PipelineConfig { updates: false, ..cfg }, false)?;
     write_tum(&out.join("trajectory.tum"), &run.points)?;
     write_tum(&out.join("dead_reckoning.tum"), &dr.points)?;
-    write_tum_points(&out.join("odometry.tum"), &run.odom)?;
+    write_tum_with(&out.join("odometry.tum"), ODOM_TUM_HEADER, run.odom.iter())?;
     // One pairing with the ground truth serves the metrics and the consistency check.
     let paired = run.paired_with(seq);
     let m = paired.as_ref().map(|(e, g)| metrics::compute(e, g, 200.0));

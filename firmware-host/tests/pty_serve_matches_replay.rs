@@ -138,11 +138,21 @@ fn serve_unplugged(
     options: &[(&str, std::path::PathBuf)],
     wait: Option<&str>,
 ) -> (std::process::Child, ChildLines) {
+    spawn_unplugged(&mut serve_unplugged_command(port, options), wait)
+}
+
+/// [`serve_unplugged`]'s command, for a test that sets more on it (its environment).
+fn serve_unplugged_command(port: &Path, options: &[(&str, std::path::PathBuf)]) -> Command {
     let mut c = mosaic();
     c.args(["serve", "--protocol", "postcard", "--carrier", "drone", "--port"]).arg(port);
     for (option, value) in options {
         c.arg(option).arg(value);
     }
+    c
+}
+
+/// Spawns a [`serve_unplugged_command`] as [`serve_unplugged`] does.
+fn spawn_unplugged(c: &mut Command, wait: Option<&str>) -> (std::process::Child, ChildLines) {
     let mut serve = c.stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap();
     let mut out = ChildLines::of(&mut serve);
     if let Some(what) = wait {
@@ -1107,19 +1117,13 @@ fn pty_serve_tells_systemd_it_is_ready_alive_and_stopping() {
     let port = dir.join("not-plugged-in");
     for (watchdog_pid, what) in [(None, "its own watchdog"), (Some("1"), "another process's watchdog")] {
         let listener = NotifyListener::bind(dir.join("notify.sock"));
-        let mut c = mosaic();
-        c.args(["serve", "--protocol", "postcard", "--carrier", "drone", "--port"]).arg(&port);
+        let mut c = serve_unplugged_command(&port, &[]);
         c.env("NOTIFY_SOCKET", &listener.path).env("WATCHDOG_USEC", "1000000");
         match watchdog_pid {
             Some(pid) => c.env("WATCHDOG_PID", pid),
             None => c.env_remove("WATCHDOG_PID"),
         };
-        let mut serve = c.stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap();
-        let mut out = ChildLines::of(&mut serve);
-        if !out.until(120, |_, line| line.contains("retrying every 0.5 s")) {
-            let _ = serve.kill();
-            panic!("{what}: serve did not wait for the port: {}", out.stderr);
-        }
+        let (mut serve, mut out) = spawn_unplugged(&mut c, Some(what));
         // Two and a half watchdog periods of waiting for the port.
         std::thread::sleep(std::time::Duration::from_millis(2500));
         let status = stop_with(&mut serve, &mut out, "TERM", what);

@@ -703,7 +703,8 @@ impl<const N: usize> Pipeline<N> {
     /// between two samples, a given state) and from `propagated` to now (within this sample:
     /// zero-velocity and window updates, a restart). Only the propagation, `before` to
     /// `propagated`, is motion.
-    fn absorb_corrections(&mut self, before: &Isometry3<f64>, propagated: &Isometry3<f64>) {
+    /// Returns the body pose now (the pose's position and attitude).
+    fn absorb_corrections(&mut self, before: &Isometry3<f64>, propagated: &Isometry3<f64>) -> Isometry3<f64> {
         let now = self.body_to_world();
         let mut t = self.odom_from_world;
         // A pose that did not move is no correction, and is left out: without corrections the
@@ -725,6 +726,7 @@ impl<const N: usize> Pipeline<N> {
             self.odom_from_world = t;
         }
         self.last_out = Some(now);
+        now
     }
 
     /// World to odometry frame ([`PoseEstimate::p_o_m`]): `p_o = T p_w`, `R_B^O = T.rotation R_B^W`.
@@ -734,13 +736,14 @@ impl<const N: usize> Pipeline<N> {
         self.odom_from_world
     }
 
-    fn pose(&self, t_ns: i64, updated: bool) -> PoseEstimate {
+    /// The pose at `body` (the filter's body-to-world pose now).
+    fn pose(&self, t_ns: i64, updated: bool, body: &Isometry3<f64>) -> PoseEstimate {
         let d = self.ekf.covariance_diag();
         // A covariance diagonal is non-negative; max(0) keeps a rounding-level negative from a NaN.
         let sigma =
             |at: usize| Vector3::new(d[at].max(0.0).sqrt(), d[at + 1].max(0.0).sqrt(), d[at + 2].max(0.0).sqrt());
         let p_cov_m2 = self.ekf.covariance_current().fixed_view::<3, 3>(POS, POS) + self.carried_p_cov_m2;
-        let (p_w_m, q_wb, v_w_mps) = (self.ekf.position_w_m(), self.ekf.attitude(), self.ekf.velocity_w_mps());
+        let (p_w_m, q_wb, v_w_mps) = (body.translation.vector, body.rotation, self.ekf.velocity_w_mps());
         let t = &self.odom_from_world;
         PoseEstimate {
             t_ns,
@@ -951,8 +954,8 @@ impl<const N: usize> Pipeline<N> {
             self.counters.filter_faults += 1;
             let _ = self.restart_filter(s.t_ns);
         }
-        self.absorb_corrections(&before, &propagated);
-        Some(self.pose(s.t_ns, updated))
+        let body = self.absorb_corrections(&before, &propagated);
+        Some(self.pose(s.t_ns, updated, &body))
     }
 
     /// Feeds the stillness detector and applies a zero-velocity update when one is due.

@@ -43,20 +43,10 @@ fn run(
     out
 }
 
-/// The largest step of the world-frame and of the odometry-frame position between two poses,
-/// m, and the largest odometry step beyond what the sample's own motion explains (its speed
-/// times the interval, and 1 mm for the acceleration over it).
+/// [`common::odometry_steps::largest_steps`] of these poses.
 fn steps(poses: &[(PoseEstimate, nalgebra::Isometry3<f64>)]) -> (f64, f64, f64) {
-    let (mut world, mut odom, mut unexplained) = (0.0f64, 0.0f64, f64::NEG_INFINITY);
-    for w in poses.windows(2) {
-        let (a, b) = (&w[0].0, &w[1].0);
-        world = world.max((b.p_w_m - a.p_w_m).norm());
-        let step = (b.p_o_m - a.p_o_m).norm();
-        odom = odom.max(step);
-        let motion = a.v_o_mps.norm().max(b.v_o_mps.norm()) * DT_S + 1e-3;
-        unexplained = unexplained.max(step - motion);
-    }
-    (world, odom, unexplained)
+    let points: Vec<_> = poses.iter().map(|(p, _)| (p.p_w_m, p.p_o_m, p.v_o_mps.norm())).collect();
+    common::odometry_steps::largest_steps(&points, DT_S)
 }
 
 /// The odometry pose is the world pose through `odom_from_world`, at every sample.

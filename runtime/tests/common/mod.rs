@@ -3,6 +3,7 @@
 
 use std::path::{Path, PathBuf};
 
+pub mod odometry_steps;
 pub mod oracle;
 
 use mosaic_runtime::onnx::{OrtConfig, OrtRuntime};
